@@ -1,0 +1,24 @@
+# Each target sets up .venv on first use; a second `make setup` does nothing.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.matlens-installed
+
+.PHONY: setup demo test bench clean
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@bash .ci/setup-venv "$(PYTHON)" "$(VENV)"
+	@touch $(STAMP)
+
+demo: setup
+	$(BIN)/matlens demo recordings/demo
+
+test: setup
+	$(BIN)/python -m pytest
+
+bench: setup
+	$(BIN)/python bench/log_io.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,151 @@
+"""`matlens`: one command with subcommands. Bad input is one sentence and exit status 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+
+from .errors import UserError
+from .session import SESSION_FILE, Session
+
+
+def _log_paths(arg: str) -> list[Path]:
+    """A LOG argument: an .mcap file, a session folder (with all its runs) or a run folder."""
+    p = Path(arg)
+    if p.is_dir():
+        if (p / SESSION_FILE).is_file():
+            s = Session(p)
+            return s.log() + [f for run in s.runs() for f in s.sidecars(run)]
+        files = sorted(p.glob("*.mcap"))
+        if not files:
+            raise UserError(f"{p} holds no {SESSION_FILE} and no .mcap files; give a session, a run folder or an .mcap file.")
+        return files
+    return [p]
+
+
+def _fmt_time(ns: int | None) -> str:
+    if ns is None:
+        return "-"
+    return datetime.fromtimestamp(ns / 1e9, tz=timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
+
+
+def _fmt_bytes(n: int) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return str(n)
+
+
+def print_summary(s: dict, out=sys.stdout) -> None:
+    span = (s["end_ns"] - s["start_ns"]) / 1e9 if s["start_ns"] is not None else 0.0
+    state = "complete" if s["complete"] else "INCOMPLETE"
+    print(f"{s['path']}  {_fmt_bytes(s['bytes'])}  profile {s['profile'] or '-'}  {state}  "
+          f"{s['messages']} messages  {s.get('chunks', 0)} chunks", file=out)
+    print(f"  span {span:.3f} s  {_fmt_time(s['start_ns'])} .. {_fmt_time(s['end_ns'])} UTC", file=out)
+    if s["problem"]:
+        print(f"  problem: {s['problem']}", file=out)
+    if s["channels"]:
+        w_topic = max(len(c["topic"]) for c in s["channels"])
+        w_type = max(len(c["type"]) for c in s["channels"])
+        print(f"  {'topic':<{w_topic}}  {'type':<{w_type}}  {'count':>7}  {'rate Hz':>8}  {'span s':>8}", file=out)
+        for c in s["channels"]:
+            rate = f"{c['rate_hz']:.2f}" if c["rate_hz"] else "-"
+            cspan = f"{(c['end_ns'] - c['start_ns']) / 1e9:.3f}" if c["start_ns"] is not None else "-"
+            print(f"  {c['topic']:<{w_topic}}  {c['type']:<{w_type}}  {c['count']:>7}  {rate:>8}  {cspan:>8}", file=out)
+    prov = s["provenance"]
+    if prov:
+        print(f"  provenance: stage {prov.get('stage', '?')} v{prov.get('stage_version', '?')}, "
+              f"code {prov.get('code_version', '?')}, {prov.get('frames', '?')} frames in "
+              f"{float(prov.get('seconds', 0)):.2f} s", file=out)
+        if prov.get("params"):
+            print(f"    params: {json.dumps(prov['params'], sort_keys=True)}", file=out)
+        for name, digest in (prov.get("inputs") or {}).items():
+            print(f"    input: {name} {digest}", file=out)
+
+
+def cmd_info(args) -> int:
+    from .mcaplog import summarize
+
+    paths = [p for arg in args.logs for p in _log_paths(arg)]
+    summaries = [summarize(p) for p in paths]
+    if args.json:
+        json.dump(summaries, sys.stdout, indent=2)
+        print()
+    else:
+        for s in summaries:
+            print_summary(s)
+    return 0
+
+
+def cmd_repair(args) -> int:
+    from .mcaplog import repair
+
+    result = repair(args.src, args.output)
+    tail = f" (input: {result['stop']})" if result["stop"] else ""
+    print(f"wrote {args.output}: {result['messages']} messages from {result['chunks']} complete chunks{tail}")
+    return 0
+
+
+def cmd_bundle(args) -> int:
+    from .mcaplog import bundle
+
+    session = Session.open(args.session)
+    n = bundle(session.log(args.run), Path(args.output))
+    print(f"wrote {args.output}: {n} messages from {session.name} and run {args.run}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import demo
+
+    return demo(Path(args.out))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="matlens", description="RGB-D material mapping as an MCAP dataflow.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("info", help="channels, types, counts, rates, span and provenance of logs")
+    p.add_argument("logs", nargs="+", metavar="LOG", help="an .mcap file, a session folder or a run folder")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("repair", help="recover every complete chunk of a cut MCAP file into a valid one")
+    p.add_argument("src")
+    p.add_argument("-o", "--output", required=True)
+    p.set_defaults(func=cmd_repair)
+
+    p = sub.add_parser("bundle", help="merge a session and a run into one self-contained MCAP")
+    p.add_argument("session")
+    p.add_argument("run")
+    p.add_argument("-o", "--output", required=True)
+    p.set_defaults(func=cmd_bundle)
+
+    p = sub.add_parser("demo", help="the main job end to end on a synthetic session")
+    p.add_argument("out", nargs="?", default="recordings/demo")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args) or 0
+    except UserError as exc:
+        if args.debug:
+            raise
+        print(f"matlens: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("matlens: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

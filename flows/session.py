@@ -1,0 +1,91 @@
+"""Sessions on disk: `<session>/session.mcap` and `<session>/runs/<run>/<stage>.mcap` sidecars."""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import subprocess
+from importlib import metadata
+from pathlib import Path
+
+from .errors import UserError
+
+SESSION_FILE = "session.mcap"
+
+
+class Session:
+    """Knows where a session's recording and its runs live; opening one checks it exists."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    @classmethod
+    def open(cls, path: str | Path) -> "Session":
+        path = Path(path)
+        if path.is_file() and path.name == SESSION_FILE:
+            path = path.parent
+        if not path.exists():
+            raise UserError(f"{path} does not exist; give a session folder (one holding {SESSION_FILE}).")
+        if not (path / SESSION_FILE).is_file():
+            raise UserError(f"{path} is not a session: it has no {SESSION_FILE} (create one with `matlens simulate` or `matlens import`).")
+        return cls(path)
+
+    @property
+    def name(self) -> str:
+        return self.root.name
+
+    @property
+    def mcap(self) -> Path:
+        return self.root / SESSION_FILE
+
+    @property
+    def runs_dir(self) -> Path:
+        return self.root / "runs"
+
+    def run_dir(self, run: str) -> Path:
+        return self.runs_dir / run
+
+    def runs(self) -> list[str]:
+        return sorted(p.name for p in self.runs_dir.iterdir() if p.is_dir()) if self.runs_dir.is_dir() else []
+
+    def sidecars(self, run: str) -> list[Path]:
+        """The finished sidecars of a run (never `.partial` ones)."""
+        d = self.run_dir(run)
+        if not d.is_dir():
+            known = ", ".join(self.runs()) or "none yet"
+            raise UserError(f"session {self.name} has no run {run!r} (runs: {known}).")
+        return sorted(d.glob("*.mcap"))
+
+    def log(self, run: str | None = None) -> list[Path]:
+        """session.mcap plus the sidecars of `run`: the files that read as one log."""
+        return [self.mcap] + (self.sidecars(run) if run else [])
+
+
+@functools.lru_cache(maxsize=None)
+def code_version() -> str:
+    """Package version plus the git commit (and `-dirty`) when running from a checkout."""
+    version = metadata.version("matlens") if _installed() else "0+unknown"
+    repo = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "-C", str(repo), "describe", "--always", "--dirty", "--abbrev=12"],
+                                capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return f"{version}+{commit}" if commit else version
+
+
+def _installed() -> bool:
+    try:
+        metadata.version("matlens")
+        return True
+    except metadata.PackageNotFoundError:
+        return False
+
+
+def file_digest(path: str | Path) -> str:
+    """blake2b of a file's bytes: the identity of an input in provenance and cache keys."""
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return "blake2b:" + h.hexdigest()

@@ -1,0 +1,63 @@
+"""Every topic matlens writes: its type, the part that writes it and the parts that read it.
+
+schemas/README.md shows this table to people; a test keeps the two in step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+# The ten material classes of the thesis, in network output order, and the label for
+# "no class is likely enough". Each has one colour used everywhere (RGB, 0-255).
+MATERIALS = ("cloth", "cardboard", "ceramic", "glass", "metal", "paper", "plastic", "rubber", "sponge", "wood")
+OTHER = "other"
+MATERIAL_COLORS = {
+    "cloth": (214, 39, 40), "cardboard": (196, 156, 98), "ceramic": (227, 119, 194), "glass": (23, 190, 207),
+    "metal": (127, 127, 127), "paper": (255, 237, 160), "plastic": (31, 119, 180), "rubber": (50, 50, 50),
+    "sponge": (255, 187, 0), "wood": (140, 86, 75), OTHER: (188, 189, 34),
+}
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    type: str
+    writer: str
+    readers: str
+    note: str
+
+
+_CAM = "/camera/camera"
+TOPICS = [
+    Topic(f"{_CAM}/color/image_raw", "sensor_msgs/msg/Image", "simulate, record, import",
+          "detect, material, slam, view", "colour, rgb8"),
+    Topic(f"{_CAM}/aligned_depth_to_color/image_raw", "sensor_msgs/msg/Image", "simulate, record, import",
+          "detect, material, slam, map, view", "depth aligned to colour, 16UC1 millimetres, 0 = no return"),
+    Topic(f"{_CAM}/color/camera_info", "sensor_msgs/msg/CameraInfo", "simulate, record, import",
+          "slam, map, view", "colour intrinsics (depth shares them once aligned)"),
+    Topic("/groundtruth/pose", "geometry_msgs/msg/PoseStamped", "simulate, import (TUM)",
+          "slam (pass-through), eval, view", "camera pose in the world frame per frame"),
+    Topic("/groundtruth/boxes", "matlens_msgs/msg/LabeledBox2DArray", "simulate", "eval, view",
+          "2D box, class and material of every visible object per frame"),
+    Topic("/groundtruth/objects", "matlens_msgs/msg/ObjectArray", "simulate", "eval, view",
+          "3D boxes and materials of every object in the room"),
+    Topic("/groundtruth/voxels", "matlens_msgs/msg/VoxelLabels", "simulate", "eval",
+          "material label of every occupied voxel of the room"),
+    Topic("/matlens/detections", "vision_msgs/msg/Detection2DArray", "detect", "material, map, eval, diff, view",
+          "2D boxes with class, score and a per-frame detection id"),
+    Topic("/matlens/materials", "matlens_msgs/msg/MaterialArray", "material", "map, eval, diff, view",
+          "logits, probabilities and label per detection"),
+    Topic("/matlens/slam/pose", "geometry_msgs/msg/PoseStamped", "slam", "map, eval, diff, view",
+          "camera pose in the map frame, tracked frames only"),
+    Topic("/matlens/slam/state", "matlens_msgs/msg/TrackingState", "slam", "eval, view",
+          "tracking state, keyframe flag, inliers per frame"),
+    Topic("/matlens/slam/trajectory", "geometry_msgs/msg/PoseStamped", "slam", "map, eval, diff, view",
+          "the optimised pose of every frame, written at the end with each frame's log time"),
+    Topic("/matlens/slam/map_points", "sensor_msgs/msg/PointCloud2", "slam", "view", "sparse map points"),
+    Topic("/matlens/objects", "matlens_msgs/msg/ObjectArray", "map", "eval, diff, view",
+          "persistent 3D objects with fused materials, at each keyframe"),
+    Topic("/matlens/map/voxels", "matlens_msgs/msg/VoxelLabels", "map", "eval, diff, view, export-map",
+          "voxel labels: snapshots of the evolving map and the final map"),
+    Topic("/matlens/<stage>/timing", "matlens_msgs/msg/StageTiming", "run (every stage)", "view, diff",
+          "wall time the stage spent on each frame"),
+]

@@ -23,11 +23,11 @@ from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
-from mcap.writer import CompressionType, Writer
 
 from schemas import REGISTRY, Registry
 
 from .errors import UserError
+from .mcapwriter import McapFileWriter
 
 MAGIC = b"\x89MCAP0\r\n"
 PROVENANCE = "matlens.provenance"
@@ -81,9 +81,8 @@ class LogWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._registry = registry
         self._file = open(self.partial, "wb")
-        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp)
-        self._writer.start(profile=profile, library=f"matlens {code_version()}")
+        self._writer = McapFileWriter(self._file, profile=profile, library=f"matlens {code_version()}",
+                                      chunk_size=chunk_size, compression="" if compression == "none" else compression)
         self._schemas: dict[tuple[str, bytes], int] = {}
         self._channels: dict[str, tuple[int, str]] = {}
         self._sequence: dict[int, int] = {}
@@ -142,6 +141,10 @@ class LogWriter:
         """Finish what was written as a valid file, but keep the `.partial` name: not whole."""
         self._finish()
         return self.partial
+
+    def flush(self) -> None:
+        """Put everything written so far on disk (a killed writer then loses at most the open chunk)."""
+        self._writer.flush()
 
     def _finish(self) -> None:
         if not self.closed:
@@ -286,7 +289,7 @@ class LogReader:
                 reader = SeekingReader(f)
                 for schema, channel, msg in reader.iter_messages(
                         topics=sorted(topics) if topics is not None else None,
-                        start_time=start, end_time=end, log_time_order=True):
+                        starting_at=start, ending_before=end, log_time_order=True):
                     yield _log_message(schema, channel, msg, path)
                 return
         scan = Scan()
@@ -339,8 +342,9 @@ def summarize(path: str | Path) -> dict:
         header, metadata = scan.header, scan.metadata
         channels = {cid: (scan.schemas.get(ch.schema_id), ch) for cid, ch in scan.channels.items()}
         out.update(complete=False, chunks=scan.complete_chunks, readable_bytes=scan.readable_bytes,
-                   problem=(f"no summary section ({scan.stop}); {scan.complete_chunks} complete chunks "
-                            f"are readable; `matlens repair` writes a valid copy"))
+                   problem=(("the summary section is unreadable" if scan.ended_cleanly else
+                             f"no summary section ({scan.stop})") + f"; {scan.complete_chunks} complete chunks "
+                            "are readable; `matlens repair` writes a valid copy"))
     out["profile"] = header.profile if header else ""
     out["library"] = header.library if header else ""
     rows = []

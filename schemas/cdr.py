@@ -21,17 +21,30 @@ _DTYPES = {name: np.dtype("<" + fmt if fmt not in "?bB" else fmt) for name, (fmt
 _DTYPES["bool"] = np.dtype(np.bool_)
 
 Decoder = Callable[[memoryview, int], tuple[object, int]]
-Encoder = Callable[[bytearray, object], None]
+Encoder = Callable[["_Out", object], None]
 
 
 class CdrError(ValueError):
     """A message does not match its definition (truncated, wrong field types, bad header)."""
 
 
-def _pad(buf: bytearray, size: int) -> None:
-    rem = (len(buf) - 4) % size
-    if rem:
-        buf += b"\0" * (size - rem)
+class _Out:
+    """Encoder output as a list of byte strings and views, joined once at the end (one copy)."""
+
+    __slots__ = ("parts", "pos")
+
+    def __init__(self) -> None:
+        self.parts: list = []
+        self.pos = 0  # bytes after the encapsulation header: CDR aligns relative to it
+
+    def add(self, data) -> None:
+        self.parts.append(data)
+        self.pos += len(data)
+
+    def pad(self, size: int) -> None:
+        rem = self.pos % size
+        if rem:
+            self.add(b"\0" * (size - rem))
 
 
 class Codec:
@@ -117,23 +130,23 @@ class Codec:
 
     # ---- encoding -------------------------------------------------------------------
     def encode(self, type_name: str, msg: object) -> bytes:
-        buf = bytearray(HEADER_LE)
+        out = _Out()
         try:
-            self.encoder(type_name)(buf, msg)
+            self.encoder(type_name)(out, msg)
         except (struct.error, TypeError, AttributeError, ValueError, OverflowError) as exc:
             raise CdrError(f"{type_name}: cannot encode ({exc})") from None
-        return bytes(buf)
+        return b"".join([HEADER_LE, *out.parts])
 
     def encoder(self, type_name: str) -> Encoder:
         enc = self._encoders.get(type_name)
         if enc is None:
             msgdef = self._defs[type_name]
-            self._encoders[type_name] = lambda buf, msg: self._encoders[type_name](buf, msg)
+            self._encoders[type_name] = lambda out, msg: self._encoders[type_name](out, msg)
             field_encs = [(f.name, self._field_encoder(f)) for f in msgdef.fields]
 
-            def enc(buf, msg, field_encs=field_encs):
+            def enc(out, msg, field_encs=field_encs):
                 for name, fenc in field_encs:
-                    fenc(buf, getattr(msg, name))
+                    fenc(out, getattr(msg, name))
 
             self._encoders[type_name] = enc
         return enc
@@ -146,7 +159,7 @@ class Codec:
         if f.is_primitive:
             dtype, size = _DTYPES[f.type], PRIMITIVES[f.type][1]
 
-            def enc_numeric(buf, value):
+            def enc_numeric(out, value):
                 if isinstance(value, (bytes, bytearray, memoryview)) and size == 1:
                     raw = value
                     n = len(raw)
@@ -158,24 +171,24 @@ class Codec:
                     if n != fixed:
                         raise ValueError(f"field {name} needs {fixed} values, got {n}")
                 else:
-                    _pad(buf, 4)
-                    buf += _U32.pack(n)
+                    out.pad(4)
+                    out.add(_U32.pack(n))
                 if n:
-                    _pad(buf, size)
-                    buf += raw
+                    out.pad(size)
+                    out.add(raw)
 
             return enc_numeric
 
-        def enc_list(buf, value):
+        def enc_list(out, value):
             n = len(value)
             if fixed >= 0:
                 if n != fixed:
                     raise ValueError(f"field {name} needs {fixed} values, got {n}")
             else:
-                _pad(buf, 4)
-                buf += _U32.pack(n)
+                out.pad(4)
+                out.add(_U32.pack(n))
             for item in value:
-                elem(buf, item)
+                elem(out, item)
 
         return enc_list
 
@@ -186,14 +199,14 @@ class Codec:
             fmt, size = PRIMITIVES[f.type]
             pack = struct.Struct("<" + fmt).pack
 
-            def enc_scalar(buf, value):
+            def enc_scalar(out, value):
                 if size > 1:
-                    _pad(buf, size)
-                buf += pack(value)
+                    out.pad(size)
+                out.add(pack(value))
 
             return enc_scalar
         nested = f.type
-        return lambda buf, value: self.encoder(nested)(buf, value)
+        return lambda out, value: self.encoder(nested)(out, value)
 
 
 def _numeric_array_decoder(dtype: np.dtype, fixed: int) -> Decoder:
@@ -230,9 +243,8 @@ def _decode_string(buf, pos):
     return str(buf[pos:end - 1], "utf-8"), end
 
 
-def _encode_string(buf, value):
+def _encode_string(out, value):
     raw = value.encode("utf-8")
-    _pad(buf, 4)
-    buf += _U32.pack(len(raw) + 1)
-    buf += raw
-    buf += b"\0"
+    out.pad(4)
+    out.add(_U32.pack(len(raw) + 1))
+    out.add(raw + b"\0")

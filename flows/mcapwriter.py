@@ -2,8 +2,8 @@
 
 The `mcap` package's writer compresses each chunk in the calling thread with zstd level 3,
 which holds a 640x480 RGB-D stream to about 100 frames/s on one core. Here a full chunk is
-handed to a small thread pool (zstd and crc32 release the GIL) and written out in order once
-compressed; zstd level 1 compresses camera data to within 2 % of level 3 at twice the speed.
+handed to a small thread pool (zstd and crc32 release the GIL) and a writer thread puts the
+compressed chunks on disk in order, so the caller waits neither for compression nor for disk; zstd level 1 compresses camera data to within 2 % of level 3 at twice the speed.
 Records are serialised with the `mcap` package's own record classes, and the layout is the
 standard one: header, chunks (each with the schemas and channels it first uses) followed by
 their message indexes, metadata, data end, then the summary section with its offsets.
@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import struct
 import zlib
-from collections import deque
+import queue
+import threading
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import IO
 
@@ -75,8 +76,11 @@ class McapFileWriter:
         self._chunk_size = chunk_size
         self._compression, self._level = compression, level
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="mcap-compress")
-        self._pending: deque[tuple[Future, _OpenChunk, int]] = deque()
-        self._max_pending = max_pending
+        # Sealed chunks (and metadata records) in file order, written by one thread: bounded,
+        # so a caller that outruns the compressors waits instead of filling memory.
+        self._queue: queue.Queue = queue.Queue(maxsize=max_pending)
+        self._error: BaseException | None = None
+        self._writer = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._chunk = _OpenChunk()
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
@@ -87,6 +91,7 @@ class McapFileWriter:
                                  channel_message_counts={})
         self._write_raw(MAGIC)
         self._write_record(Header(profile=profile, library=library))
+        self._writer.start()
 
     # ---- the data section -----------------------------------------------------------
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
@@ -123,53 +128,76 @@ class McapFileWriter:
             self._seal_chunk()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        self._drain(all_=True)
-        offset = self._pos
-        length = self._write_record(Metadata(name=name, metadata=data))
-        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
-        self._stats.metadata_count += 1
+        self._put(Metadata(name=name, metadata=data))
 
     def flush(self) -> None:
         """Seal the open chunk and write everything pending (for a recorder's periodic sync)."""
         self._seal_chunk()
-        self._drain(all_=True)
+        self._queue.join()
+        self._raise_writer_error()
         self._out.flush()
 
     def _seal_chunk(self) -> None:
         c = self._chunk
         if c.count == 0:
             return
-        self._pending.append((self._pool.submit(_compress, c.parts, self._compression, self._level), c, c.count))
+        self._put((self._pool.submit(_compress, c.parts, self._compression, self._level), c))
         self._chunk = _OpenChunk()
-        self._drain()
 
-    def _drain(self, all_: bool = False) -> None:
-        """Write compressed chunks in order: the finished ones, and wait while too many are pending."""
-        while self._pending and (all_ or len(self._pending) > self._max_pending or self._pending[0][0].done()):
-            future, c, size = self._pending.popleft()
-            compressed, crc = future.result()
-            start = self._pos
-            chunk_len = self._write_record(Chunk(message_start_time=c.start, message_end_time=c.end,
-                                                 uncompressed_size=size, uncompressed_crc=crc,
-                                                 compression=self._compression, data=compressed))
-            offsets, builder = {}, RecordBuilder()
-            for channel_id, index in c.indexes.items():
-                offsets[channel_id] = self._pos + builder.count
-                index.write(builder)
-            index_bytes = builder.end()
-            self._write_raw(index_bytes)
-            if c.messages:
-                self._chunk_indexes.append(ChunkIndex(
-                    message_start_time=c.start, message_end_time=c.end, chunk_start_offset=start,
-                    chunk_length=chunk_len, message_index_offsets=offsets, message_index_length=len(index_bytes),
-                    compression=self._compression, compressed_size=len(compressed), uncompressed_size=size))
-            self._stats.chunk_count += 1
+    def _put(self, item) -> None:
+        self._raise_writer_error()
+        self._queue.put(item)
+
+    def _raise_writer_error(self) -> None:
+        if self._error is not None:
+            raise OSError(f"writing the MCAP file failed: {self._error}") from self._error
+
+    def _write_loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            try:
+                if item is None:
+                    return
+                if self._error is None:
+                    if isinstance(item, Metadata):
+                        self._write_metadata(item)
+                    else:
+                        self._write_chunk(*item)
+            except BaseException as exc:  # disk full, closed stream: reported to the caller
+                self._error = exc
+            finally:
+                self._queue.task_done()
+
+    def _write_metadata(self, record: Metadata) -> None:
+        offset = self._pos
+        length = self._write_record(record)
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=record.name))
+        self._stats.metadata_count += 1
+
+    def _write_chunk(self, future: Future, c: _OpenChunk) -> None:
+        compressed, crc = future.result()
+        start = self._pos
+        chunk_len = self._write_record(Chunk(message_start_time=c.start, message_end_time=c.end,
+                                             uncompressed_size=c.count, uncompressed_crc=crc,
+                                             compression=self._compression, data=compressed))
+        offsets, builder = {}, RecordBuilder()
+        for channel_id, index in c.indexes.items():
+            offsets[channel_id] = self._pos + builder.count
+            index.write(builder)
+        index_bytes = builder.end()
+        self._write_raw(index_bytes)
+        if c.messages:
+            self._chunk_indexes.append(ChunkIndex(
+                message_start_time=c.start, message_end_time=c.end, chunk_start_offset=start,
+                chunk_length=chunk_len, message_index_offsets=offsets, message_index_length=len(index_bytes),
+                compression=self._compression, compressed_size=len(compressed), uncompressed_size=c.count))
+        self._stats.chunk_count += 1
 
     # ---- the summary ----------------------------------------------------------------
     def finish(self) -> None:
         self._seal_chunk()
-        self._drain(all_=True)
-        self._pool.shutdown()
+        self._stop_threads()
+        self._raise_writer_error()
         self._write_record(DataEnd(data_section_crc=0))
         summary_start = self._pos
         builder, offsets = RecordBuilder(), []
@@ -198,9 +226,11 @@ class McapFileWriter:
         self._write_raw(MAGIC)
         self._out.flush()
 
-    def abandon(self) -> None:
-        """Stop the workers without writing a summary (the file stays as a killed recorder leaves it)."""
-        self._pool.shutdown(cancel_futures=True)
+    def _stop_threads(self) -> None:
+        if self._writer.is_alive():
+            self._queue.put(None)
+            self._writer.join()
+        self._pool.shutdown()
 
     # ---- bytes ----------------------------------------------------------------------
     def _write_record(self, record) -> int:

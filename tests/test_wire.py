@@ -73,6 +73,14 @@ def _plain(v):
     return v
 
 
+def test_files_pass_crc_validation(all_types_file):
+    path, _ = all_types_file
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        assert sum(1 for _ in reader.iter_messages()) == 3 * len(ALL)
+        assert reader.get_summary().statistics.message_count == 3 * len(ALL)
+
+
 def test_mcap_ros2_decoder_reads_every_type(all_types_file):
     path, written = all_types_file
     factory = DecoderFactory()

@@ -99,6 +99,15 @@ def cmd_bundle(args) -> int:
     return 0
 
 
+def cmd_simulate(args) -> int:
+    from .simulate import simulate
+
+    path = simulate(Path(args.out), args.room, args.frames, args.seed, args.width, args.height, args.fps,
+                    args.voxel_size)
+    print(f"wrote {path}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import demo
 
@@ -109,6 +118,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="matlens", description="RGB-D material mapping as an MCAP dataflow.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("simulate", help="a synthetic D435 session of a room, with ground truth")
+    p.add_argument("out", help="session folder to create")
+    p.add_argument("--room", default="conference", help="conference, kitchen, office, experiments, swarm or random")
+    p.add_argument("--frames", type=int, default=300)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--voxel-size", type=float, default=0.05, help="ground-truth voxel size, metres")
+    p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("info", help="channels, types, counts, rates, span and provenance of logs")
     p.add_argument("logs", nargs="+", metavar="LOG", help="an .mcap file, a session folder or a run folder")

@@ -1,0 +1,367 @@
+"""`matlens simulate`: a D435-like session of a synthetic room, with full ground truth.
+
+The session has the channels of a real realsense-ros 4.x recording (colour, aligned depth,
+camera info, the static mounting transform) plus ground truth: the camera pose per frame,
+2D boxes of every visible object with class, material and visible fraction, a per-frame
+instance-id image, the 3D objects, and the material of every surface voxel. Same seed, same
+message bytes.
+
+The rover drives an elliptical corridor left free around the middle of the room, facing
+along its path, with speed limited by 1.0 m/s and the turn rate by 0.5 rad/s. When the
+session is long enough it drives the whole loop and ends where it started; a shorter
+session drives part of the loop and backs up to the start, so SLAM can close a loop either way.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+import os
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+from scipy import ndimage
+
+from schemas import REGISTRY
+from schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
+
+from .errors import UserError
+from .mcaplog import QOS_DEFAULT, LogWriter
+from .progress import Progress
+from .session import SESSION_FILE
+from .simrender import Camera, Renderer, part_mesh, structure_meshes
+from .simroom import ROOMS, Room, build_room
+
+MAX_SPEED, MAX_TURN = 1.0, 0.5           # rover limits (thesis table 4.1)
+DRIVE_SPEED, DRIVE_TURN = 0.9, 0.42       # what the simulated driver stays under
+CAMERA_HEIGHT, CAMERA_PITCH = 0.38, math.radians(4.0)  # mounting: 0.38 m up, tilted 4 degrees up
+START_TIME_NS = 1_767_225_600 * 10**9     # 2026-01-01 00:00:00 UTC
+OPTICAL = "camera_color_optical_frame"
+CAM = "/camera/camera"
+TOPIC_RGB, TOPIC_DEPTH = f"{CAM}/color/image_raw", f"{CAM}/aligned_depth_to_color/image_raw"
+TOPIC_INFO, TOPIC_DEPTH_INFO = f"{CAM}/color/camera_info", f"{CAM}/aligned_depth_to_color/camera_info"
+QOS_LATCHED = QOS_DEFAULT.replace("durability: 2", "durability: 1")  # transient local, like /tf_static
+CLASSES = list(MATERIALS)
+# link -> optical: optical z forward = link x, optical x right = link -y, optical y down = link -z
+R_LINK_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+@dataclass
+class Drive:
+    """The rover's base poses over time and the camera poses that follow from the mount."""
+
+    times: np.ndarray        # seconds from the start
+    xy: np.ndarray           # N x 2
+    heading: np.ndarray      # N
+    speed: np.ndarray        # N, m/s (negative when backing up)
+    turn_rate: np.ndarray    # N, rad/s
+    T_world_base: np.ndarray  # N x 4 x 4
+    T_base_optical: np.ndarray  # 4 x 4
+    loop: bool
+
+    @property
+    def T_world_optical(self) -> np.ndarray:
+        return self.T_world_base @ self.T_base_optical
+
+
+def _rot(axis: str, a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]), "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+
+
+def mount() -> np.ndarray:
+    """base_link -> camera_color_optical_frame: 12 cm forward, 0.38 m up, pitched up 4 degrees."""
+    T = np.eye(4)
+    T[:3, :3] = _rot("y", -CAMERA_PITCH) @ R_LINK_OPTICAL
+    T[:3, 3] = (0.12, 0.0, CAMERA_HEIGHT)
+    return T
+
+
+def drive(room: Room, frames: int, fps: float, seed: int) -> Drive:
+    rng = np.random.default_rng([seed, 5])
+    a, b = room.corridor
+    phi = np.linspace(0, 2 * math.pi, 4001)
+    start, sense = rng.uniform(0, 2 * math.pi), (1 if rng.uniform() < 0.5 else -1)
+    phi = start + sense * phi
+    pts = np.stack([a * np.cos(phi), b * np.sin(phi)], 1)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    curvature = a * b / (a**2 * np.sin(phi) ** 2 + b**2 * np.cos(phi) ** 2) ** 1.5
+    v_limit = np.minimum(DRIVE_SPEED, DRIVE_TURN / curvature)
+    ds_over_v = np.concatenate([[0.0], seg / v_limit[1:]])
+    t_fastest = np.cumsum(ds_over_v)  # time along the loop at the limit profile
+    duration = max(frames - 1, 1) / fps
+    times = np.arange(frames) / fps
+    loop = t_fastest[-1] <= duration
+    if loop:  # slow the limit profile down uniformly so the loop takes the whole session
+        s_t = np.interp(times, t_fastest * duration / t_fastest[-1], s)
+    else:  # out along the loop and back: s = s_max (1 - cos(2 pi t / T)) / 2
+        v_peak = min(DRIVE_SPEED, DRIVE_TURN / curvature.max())
+        s_max = v_peak * duration / math.pi
+        s_t = s_max * (1 - np.cos(2 * math.pi * times / duration)) / 2
+    xy = np.stack([np.interp(s_t, s, pts[:, 0]), np.interp(s_t, s, pts[:, 1])], 1)
+    tangent = np.stack([np.interp(s_t, s, np.gradient(pts[:, 0], s)), np.interp(s_t, s, np.gradient(pts[:, 1], s))], 1)
+    heading = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
+    speed = np.gradient(s_t, times) if frames > 1 else np.zeros(1)
+    turn = np.gradient(heading, times) if frames > 1 else np.zeros(1)
+    # small roll/pitch jitter and height bumps from the floor, smooth in time
+    freqs = rng.uniform(0.5, 3.0, (3, 4))
+    phases = rng.uniform(0, 2 * math.pi, (3, 4))
+    jitter = (np.sin(2 * math.pi * freqs[:, None, :] * times[None, :, None] + phases[:, None, :])).sum(-1) / 4
+    T = np.zeros((frames, 4, 4))
+    for i in range(frames):
+        R = _rot("z", heading[i]) @ _rot("y", 0.012 * jitter[0, i]) @ _rot("x", 0.01 * jitter[1, i])
+        T[i, :3, :3] = R
+        T[i, :3, 3] = (xy[i, 0], xy[i, 1], 0.003 * jitter[2, i])
+        T[i, 3, 3] = 1.0
+    return Drive(times, xy, heading, speed, turn, T, mount(), bool(loop))
+
+
+# ---- messages ---------------------------------------------------------------------------
+
+def _header(t_ns: int, frame_id: str):
+    return REGISTRY.new("std_msgs/msg/Header", frame_id=frame_id,
+                        stamp=REGISTRY.new("builtin_interfaces/msg/Time", sec=t_ns // 10**9, nanosec=t_ns % 10**9))
+
+
+def quaternion(R: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) of a rotation matrix, w >= 0."""
+    w = math.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = math.copysign(math.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
+    y = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
+    z = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
+    q = np.array([x, y, z, w])
+    return q / np.linalg.norm(q)
+
+
+def _pose(T: np.ndarray):
+    q = quaternion(T[:3, :3])
+    return REGISTRY.new("geometry_msgs/msg/Pose",
+                        position=REGISTRY.new("geometry_msgs/msg/Point", x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+                        orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=q[0], y=q[1], z=q[2], w=q[3]))
+
+
+def camera_info(cam: Camera, header):
+    return REGISTRY.new(
+        "sensor_msgs/msg/CameraInfo", header=header, height=cam.height, width=cam.width,
+        distortion_model="plumb_bob", d=np.zeros(5), k=[cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1],
+        r=[1, 0, 0, 0, 1, 0, 0, 0, 1], p=[cam.fx, 0, cam.cx, 0, 0, cam.fy, cam.cy, 0, 0, 0, 1, 0])
+
+
+def image(header, array: np.ndarray, encoding: str):
+    h, w = array.shape[:2]
+    return REGISTRY.new("sensor_msgs/msg/Image", header=header, height=h, width=w, encoding=encoding,
+                        step=array.strides[0], data=np.ascontiguousarray(array).view(np.uint8).reshape(-1))
+
+
+def _one_hot(material: str) -> np.ndarray:
+    p = np.zeros(len(CLASSES), np.float32)
+    if material in CLASSES:
+        p[CLASSES.index(material)] = 1.0
+    return p
+
+
+def ground_truth_objects(room: Room, header):
+    objs = []
+    for o in room.objects:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = o.rotation, o.centre
+        bbox = REGISTRY.new("vision_msgs/msg/BoundingBox3D", center=_pose(T),
+                            size=REGISTRY.new("geometry_msgs/msg/Vector3", x=o.size[0], y=o.size[1], z=o.size[2]))
+        c = o.centre
+        objs.append(REGISTRY.new("matlens_msgs/msg/Object3D", id=o.id, class_id=o.cls, bbox=bbox,
+                                 centroid=REGISTRY.new("geometry_msgs/msg/Point", x=c[0], y=c[1], z=c[2]),
+                                 probabilities=_one_hot(o.material), material=o.material, observations=0))
+    return REGISTRY.new("matlens_msgs/msg/ObjectArray", header=header, classes=CLASSES, objects=objs)
+
+
+def ground_truth_voxels(room: Room, voxel_size: float, header):
+    """Every surface voxel of the room: objects with their material, walls and floor unlabelled."""
+    labels: dict[tuple, tuple[int, int]] = {}
+    names = CLASSES + [OTHER]
+    meshes = [(0, m) for _, m in structure_meshes(room)]
+    meshes += [(o.id, part_mesh(o, p)) for o in room.objects for p in o.parts]
+    rng = np.random.default_rng(7)
+    for oid, mesh in meshes:
+        pts = _sample_surface(mesh, spacing=voxel_size / 3, rng=rng)
+        keys = np.unique(np.floor(pts / voxel_size).astype(np.int32), axis=0)
+        obj = next((o for o in room.objects if o.id == oid), None)
+        label = names.index(obj.material) if obj is not None else 255
+        for k in map(tuple, keys):
+            if k not in labels or (labels[k][1] == 0 and oid != 0):  # objects win over walls
+                labels[k] = (label, oid)
+    ijk = np.array(sorted(labels), dtype=np.int32).reshape(-1, 3)
+    lab = np.array([labels[tuple(k)][0] for k in ijk], np.uint8)
+    oids = np.array([labels[tuple(k)][1] for k in ijk], np.uint32)
+    grey = np.array([128, 128, 128], np.uint8)
+    rgb = np.array([MATERIAL_COLORS[names[v]] if v != 255 else grey for v in lab], np.uint8).reshape(-1, 3)
+    return REGISTRY.new("matlens_msgs/msg/VoxelLabels", header=header, voxel_size=voxel_size, classes=names,
+                        ijk=ijk.reshape(-1), labels=lab, segments=oids, objects=oids, rgb=rgb.reshape(-1), final=True)
+
+
+def _sample_surface(mesh, spacing: float, rng: np.random.Generator) -> np.ndarray:
+    """Points spread uniformly over a mesh's triangles, about one per spacing^2 of area."""
+    v, tri = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    a, b, c = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
+    area = np.linalg.norm(np.cross(b - a, c - a), axis=1) / 2
+    n = int(min(2_000_000, max(200, area.sum() / spacing**2)))
+    pick = rng.choice(len(tri), size=n, p=area / area.sum())
+    r1, r2 = rng.uniform(size=(2, n, 1))
+    s1 = np.sqrt(r1)
+    return (1 - s1) * a[pick] + s1 * (1 - r2) * b[pick] + s1 * r2 * c[pick]
+
+
+def boxes_of(instances: np.ndarray, room: Room, renderer: Renderer, T_world_cam: np.ndarray, header):
+    """Ground-truth 2D boxes: the extent of each object's instance pixels, with visible fraction."""
+    counts = np.bincount(instances.reshape(-1), minlength=len(room.objects) + 1)
+    slices = ndimage.find_objects(instances)
+    boxes = []
+    for obj in room.objects:
+        if obj.id > len(slices) or slices[obj.id - 1] is None:
+            continue
+        sy, sx = slices[obj.id - 1]
+        full = renderer.unoccluded_pixels(obj, T_world_cam)
+        visible = float(min(1.0, counts[obj.id] / full)) if full > 0 else 1.0
+        bbox = REGISTRY.new("vision_msgs/msg/BoundingBox2D",
+                            center=REGISTRY.new("vision_msgs/msg/Pose2D", position=REGISTRY.new(
+                                "vision_msgs/msg/Point2D", x=(sx.start + sx.stop) / 2, y=(sy.start + sy.stop) / 2)),
+                            size_x=float(sx.stop - sx.start), size_y=float(sy.stop - sy.start))
+        boxes.append(REGISTRY.new("matlens_msgs/msg/LabeledBox2D", id=str(obj.id), class_id=obj.cls,
+                                  material=obj.material, bbox=bbox, visible_fraction=visible))
+    return REGISTRY.new("matlens_msgs/msg/LabeledBox2DArray", header=header, boxes=boxes)
+
+
+# ---- the job ----------------------------------------------------------------------------
+
+class FrameMaker:
+    """Renders frame i of a session into encoded messages: a pure function of (room, seed, i)."""
+
+    def __init__(self, room_name: str, frames: int, seed: int, width: int, height: int, fps: float):
+        self.room = build_room(room_name, seed)
+        self.camera = Camera.d435(width, height)
+        self.renderer = Renderer(self.room, self.camera, seed)
+        self.motion = drive(self.room, frames, fps, seed)
+        self.poses = self.motion.T_world_optical
+        self.times_ns = [START_TIME_NS + int(round(t * 1e9)) for t in self.motion.times]
+        self._phase = np.random.default_rng([seed, 11]).uniform(0, 2 * math.pi, 2)
+
+    def exposure(self, i: int) -> float:
+        """Auto-exposure drifting slowly, as it does when the rover turns towards brighter walls."""
+        t = self.motion.times[i]
+        return 1.0 + 0.12 * math.sin(2 * math.pi * t / 7.0 + self._phase[0]) + 0.05 * math.sin(2 * math.pi * t / 2.3 + self._phase[1])
+
+    def make(self, i: int) -> list[tuple[str, str, bytes]]:
+        t, pose = self.times_ns[i], self.poses[i]
+        frame = self.renderer.render(pose, i, self.exposure(i))
+        hdr = _header(t, OPTICAL)
+        info = camera_info(self.camera, hdr)
+        msgs = [(TOPIC_RGB, "sensor_msgs/msg/Image", image(hdr, frame.rgb, "rgb8")),
+                (TOPIC_DEPTH, "sensor_msgs/msg/Image", image(hdr, frame.depth_mm, "16UC1")),
+                (TOPIC_INFO, "sensor_msgs/msg/CameraInfo", info),
+                (TOPIC_DEPTH_INFO, "sensor_msgs/msg/CameraInfo", info),
+                ("/groundtruth/pose", "geometry_msgs/msg/PoseStamped",
+                 REGISTRY.new("geometry_msgs/msg/PoseStamped", header=_header(t, "world"), pose=_pose(pose))),
+                ("/groundtruth/instances", "sensor_msgs/msg/Image", image(hdr, frame.instances, "16UC1")),
+                ("/groundtruth/boxes", "matlens_msgs/msg/LabeledBox2DArray",
+                 boxes_of(frame.instances, self.room, self.renderer, pose, hdr))]
+        return [(topic, typ, REGISTRY.encode(typ, msg)) for topic, typ, msg in msgs]
+
+
+_WORKER: FrameMaker | None = None
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _worker_init(*args) -> None:
+    global _WORKER
+    _WORKER = FrameMaker(*args)
+
+
+def _worker_make(i: int):
+    return _WORKER.make(i)
+
+
+def _frames_in_order(args: tuple, frames: int, workers: int, local: FrameMaker) -> Iterator[list]:
+    """Frames 0..N-1 in order, rendered by `workers` processes (a window of tasks in flight)."""
+    if workers <= 1 or frames < 8:
+        for i in range(frames):
+            yield local.make(i)
+        return
+    ctx = multiprocessing.get_context("spawn")  # open3d and threads do not survive fork
+    # one thread per worker for BLAS and OpenMP: busy-waiting pools of two processes fight over two cores
+    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+    os.environ.update({k: "1" for k in _THREAD_VARS})  # read by the workers as they start
+    try:
+        yield from _pooled(args, frames, workers, ctx)
+    finally:
+        for k, v in saved.items():
+            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+
+
+def _pooled(args: tuple, frames: int, workers: int, ctx) -> Iterator[list]:
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=args) as pool:
+        pending = deque(pool.submit(_worker_make, i) for i in range(min(frames, 3 * workers)))
+        nxt = len(pending)
+        while pending:
+            result = pending.popleft().result()
+            if nxt < frames:
+                pending.append(pool.submit(_worker_make, nxt))
+                nxt += 1
+            yield result
+
+
+def simulate(out: Path, room_name: str = "conference", frames: int = 300, seed: int = 0, width: int = 640,
+             height: int = 480, fps: float = 30.0, voxel_size: float = 0.05, workers: int = 2,
+             quiet: bool = False) -> Path:
+    if room_name not in ROOMS:
+        raise UserError(f"unknown room {room_name!r}; choose one of {', '.join(ROOMS)}.")
+    if frames < 1 or width < 16 or height < 16 or fps <= 0 or voxel_size <= 0:
+        raise UserError("--frames, --width, --height, --fps and --voxel-size must be positive (width and height at least 16).")
+    path = Path(out) / SESSION_FILE
+    if path.exists():
+        raise UserError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
+    args = (room_name, frames, seed, width, height, fps)
+    maker = FrameMaker(*args)
+    room, t_ns = maker.room, maker.times_ns
+    progress = None if quiet else Progress(f"simulate {room_name}", frames)
+    with LogWriter(path) as w:
+        h0 = _header(t_ns[0], "world")
+        latched = [("/tf_static", "tf2_msgs/msg/TFMessage", _static_tf(t_ns[0])),
+                   ("/groundtruth/objects", "matlens_msgs/msg/ObjectArray", ground_truth_objects(room, h0)),
+                   ("/groundtruth/voxels", "matlens_msgs/msg/VoxelLabels", ground_truth_voxels(room, voxel_size, h0))]
+        for topic, msg_type, msg in latched:
+            w.channel(topic, msg_type, metadata={"offered_qos_profiles": QOS_LATCHED})
+            w.write(topic, msg_type, msg, t_ns[0], t_ns[0])
+        for i, messages in enumerate(_frames_in_order(args, frames, workers, maker)):
+            for topic, msg_type, data in messages:
+                w.write(topic, msg_type, data, t_ns[i], t_ns[i])
+            if progress:
+                progress.update()
+        w.add_metadata("matlens.simulation", {"room": room_name, "seed": str(seed), "frames": str(frames),
+                                              "width": str(width), "height": str(height), "fps": str(fps),
+                                              "loop": str(maker.motion.loop).lower(), "objects": str(len(room.objects))})
+    if progress:
+        progress.close()
+    return path
+
+
+def _static_tf(t_ns: int):
+    """base_link -> camera_link -> camera_color_optical_frame, as realsense-ros publishes the latter."""
+    T = mount()
+    link = np.eye(4)
+    link[:3, :3], link[:3, 3] = T[:3, :3] @ R_LINK_OPTICAL.T, T[:3, 3]
+    link_to_optical = np.eye(4)
+    link_to_optical[:3, :3] = R_LINK_OPTICAL
+    transforms = []
+    for parent, child, M in (("base_link", "camera_link", link), ("camera_link", OPTICAL, link_to_optical)):
+        q = quaternion(M[:3, :3])
+        transforms.append(REGISTRY.new(
+            "geometry_msgs/msg/TransformStamped", header=_header(t_ns, parent), child_frame_id=child,
+            transform=REGISTRY.new("geometry_msgs/msg/Transform",
+                                   translation=REGISTRY.new("geometry_msgs/msg/Vector3", x=M[0, 3], y=M[1, 3], z=M[2, 3]),
+                                   rotation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=q[0], y=q[1], z=q[2], w=q[3]))))
+    return REGISTRY.new("tf2_msgs/msg/TFMessage", transforms=transforms)

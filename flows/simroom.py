@@ -92,6 +92,16 @@ class SimObject:
     parts: list[Part]
     seed: int
     tint: np.ndarray = field(default_factory=lambda: np.ones(3))
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(3))  # box centre in the object frame
+
+    @staticmethod
+    def with_parts(**kw) -> "SimObject":
+        """An object whose box (size, offset) is the extent of its parts."""
+        obj = SimObject(**kw)
+        lo = np.min([np.array(p.centre) - np.array(p.size) / 2 for p in obj.parts], axis=0)
+        hi = np.max([np.array(p.centre) + np.array(p.size) / 2 for p in obj.parts], axis=0)
+        obj.size, obj.offset = hi - lo, (hi + lo) / 2
+        return obj
 
     @property
     def rotation(self) -> np.ndarray:
@@ -100,7 +110,7 @@ class SimObject:
 
     @property
     def centre(self) -> np.ndarray:
-        return self.position + np.array([0.0, 0.0, self.size[2] / 2])
+        return self.position + self.rotation @ self.offset
 
     def corners(self) -> np.ndarray:
         """The 8 corners of the object's box in the world."""
@@ -322,9 +332,9 @@ def _try_room(name: str, rng: np.random.Generator) -> Room | None:
                 placed = (np.array([spot[0][0], spot[0][1], 0.0]), spot[1])
         if placed is None:
             return None
-        obj = SimObject(id=len(objects) + 1, cls=cls, material=gt, look=look, position=placed[0], yaw=placed[1],
-                        size=size, parts=_parts(cls, size, look), seed=int(rng.integers(2**31)),
-                        tint=rng.uniform(0.8, 1.2, 3))
+        obj = SimObject.with_parts(id=len(objects) + 1, cls=cls, material=gt, look=look, position=placed[0],
+                                   yaw=placed[1], size=size, parts=_parts(cls, size, look),
+                                   seed=int(rng.integers(2**31)), tint=rng.uniform(0.8, 1.2, 3))
         objects.append(obj)
         if cls in ("desk", "metal desk"):
             desk_tops.append(obj)

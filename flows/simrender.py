@@ -27,7 +27,7 @@ TILE = 512
 # Appearance parameters: specular strength, shininess, chance of no depth return.
 SHINE = {"wood": (0.15, 20), "metal": (0.7, 40), "cardboard": (0.03, 8), "cloth": (0.02, 5),
          "plastic": (0.45, 60), "paper": (0.05, 10), "rubber": (0.08, 12), "sponge": (0.01, 4),
-         "ceramic": (0.8, 90), "glass": (0.9, 120), "fiber": (0.03, 6), "polyester": (0.08, 15),
+         "ceramic": (0.8, 90), "glass": (0.9, 120), "melamine": (0.5, 70), "fiber": (0.03, 6), "polyester": (0.08, 15),
          "wall": (0.03, 8), "floor": (0.08, 25), "ceiling": (0.0, 1)}
 LIGHT = np.array([0.35, 0.25, 0.9], np.float32) / np.float32(np.linalg.norm([0.35, 0.25, 0.9]))
 PALETTE = np.array([[0.85, 0.15, 0.12], [0.12, 0.35, 0.8], [0.15, 0.6, 0.25], [0.95, 0.75, 0.1],
@@ -307,6 +307,9 @@ class Renderer:
         if look == "ceramic":
             band = (np.abs(local[:, 2] - rng.uniform(0.05, 0.2)) < 0.01)[:, None]
             return np.where(band, PALETTE[seed % len(PALETTE)], np.array([0.92, 0.92, 0.9]))
+        if look == "melamine":  # whiteboard face: white, faint smudges of old marker
+            smudge = 0.06 * np.clip(T(N, u, v, 12, seed) - 0.55, 0, 1)
+            return np.array([0.93, 0.94, 0.95]) * (1 - smudge)[:, None]
         if look == "glass":
             return np.broadcast_to(np.array([0.08, 0.1, 0.12]), (n, 3)) + 0.05 * T(N, u, v, 20, seed)[:, None]
         if look == "wall":

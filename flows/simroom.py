@@ -257,8 +257,14 @@ class _Layout:
         return None
 
 
-def _look(material: str) -> tuple[str, str]:
-    """(ground-truth material, appearance) for a material as the thesis names it."""
+def _look(cls: str, material: str) -> tuple[str, str]:
+    """(ground-truth material, appearance) for a material as the thesis names it.
+
+    A whiteboard is wood under a white melamine face: labelled wood, it looks like glossy white
+    plastic (the thesis's classifier called it `other` for that reason, table 4.14).
+    """
+    if cls == "white board":
+        return material, "melamine"
     if material in MATERIALS:
         return material, material
     return OTHER, material  # fiber, polyester: rendered as such, labelled `other`
@@ -304,7 +310,7 @@ def _try_room(name: str, rng: np.random.Generator) -> Room | None:
         size = np.array(base) * (1 + rng.uniform(-jitter, jitter, 3))
         if cls in ("trash bin", "bottle"):
             size[1] = size[0]
-        gt, look = _look(mat)
+        gt, look = _look(cls, mat)
         placed = None
         if mode == WALL:
             slot = layout.wall_slot(size[0], floor_clearance=(cls == "door"))

@@ -108,6 +108,38 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    from .flowdef import load_flow
+    from .runner import run_flow
+
+    session = Session.open(args.session)
+    flow = load_flow(args.flow, args.set)
+    report = run_flow(session, flow, args.run or flow.name, force=args.force, workers=args.workers)
+    for name, st in report["stages"].items():
+        extra = f"{st['frames']} frames in {st['seconds']:.1f} s" if st["status"] == "run" else f"from {st['from']}"
+        print(f"  {name:<12} {st['status']:<7} {extra}" + (f"  warnings: {'; '.join(st['warnings'])}" if st["warnings"] else ""))
+    print(f"run {report['run']} of {session.name}: {report['seconds']:.1f} s, sidecars in {session.run_dir(report['run'])}")
+    return 0
+
+
+def cmd_runs(args) -> int:
+    from .runner import list_runs
+
+    session = Session.open(args.session)
+    rows = list_runs(session)
+    if args.json:
+        json.dump(rows, sys.stdout, indent=2)
+        print()
+        return 0
+    if not rows:
+        print(f"{session.name} has no runs yet (start one with `matlens run {args.session}`)")
+    for r in rows:
+        stages = ", ".join(f"{k} ({v})" for k, v in r["stages"].items()) or "-"
+        secs = f"{r['seconds']:.1f} s" if r["seconds"] is not None else r["state"]
+        print(f"{r['run']:<16} {r['finished'] or '-':<26} flow {r['flow']:<12} {secs:>9}  {stages}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import demo
 
@@ -129,6 +161,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--voxel-size", type=float, default=0.05, help="ground-truth voxel size, metres")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("run", help="execute a flow over a session, writing one sidecar per stage")
+    p.add_argument("session")
+    p.add_argument("--flow", default="default", help="a flow name (flows/*.toml) or a .toml file")
+    p.add_argument("--run", help="run name (default: the flow's name)")
+    p.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE", help="override a parameter")
+    p.add_argument("--force", action="store_true", help="rerun every stage, reusing nothing")
+    p.add_argument("--workers", type=int, default=1, help="worker processes for stateless stages")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("runs", help="list the runs of a session")
+    p.add_argument("session")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_runs)
 
     p = sub.add_parser("info", help="channels, types, counts, rates, span and provenance of logs")
     p.add_argument("logs", nargs="+", metavar="LOG", help="an .mcap file, a session folder or a run folder")

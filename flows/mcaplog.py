@@ -365,6 +365,18 @@ def summarize(path: str | Path) -> dict:
     return out
 
 
+def channel_counts(path: str | Path) -> dict[str, int] | None:
+    """{topic: message count} from a finished file's summary alone (None without a summary)."""
+    path = Path(path)
+    check_magic(path)
+    with open(path, "rb") as f:
+        summary = _summary_or_none(f)
+    if summary is None or summary.statistics is None:
+        return None
+    counts = summary.statistics.channel_message_counts
+    return {ch.topic: counts.get(cid, 0) for cid, ch in summary.channels.items()}
+
+
 def _parse_provenance(data: dict[str, str]) -> dict:
     parsed = {}
     for k, v in data.items():

@@ -15,10 +15,6 @@ session drives part of the loop and backs up to the start, so SLAM can close a l
 from __future__ import annotations
 
 import math
-import multiprocessing
-import os
-from collections import deque
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -31,6 +27,7 @@ from schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
 
 from .errors import UserError
 from .mcaplog import QOS_DEFAULT, LogWriter
+from .parallel import ordered_map
 from .progress import Progress
 from .session import SESSION_FILE
 from .simrender import Camera, Renderer, part_mesh, structure_meshes
@@ -273,7 +270,6 @@ class FrameMaker:
 
 
 _WORKER: FrameMaker | None = None
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _worker_init(*args) -> None:
@@ -286,32 +282,10 @@ def _worker_make(i: int):
 
 
 def _frames_in_order(args: tuple, frames: int, workers: int, local: FrameMaker) -> Iterator[list]:
-    """Frames 0..N-1 in order, rendered by `workers` processes (a window of tasks in flight)."""
+    """Frames 0..N-1 in order, rendered here or by `workers` processes."""
     if workers <= 1 or frames < 8:
-        for i in range(frames):
-            yield local.make(i)
-        return
-    ctx = multiprocessing.get_context("spawn")  # open3d and threads do not survive fork
-    # one thread per worker for BLAS and OpenMP: busy-waiting pools of two processes fight over two cores
-    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
-    os.environ.update({k: "1" for k in _THREAD_VARS})  # read by the workers as they start
-    try:
-        yield from _pooled(args, frames, workers, ctx)
-    finally:
-        for k, v in saved.items():
-            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
-
-
-def _pooled(args: tuple, frames: int, workers: int, ctx) -> Iterator[list]:
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=args) as pool:
-        pending = deque(pool.submit(_worker_make, i) for i in range(min(frames, 3 * workers)))
-        nxt = len(pending)
-        while pending:
-            result = pending.popleft().result()
-            if nxt < frames:
-                pending.append(pool.submit(_worker_make, nxt))
-                nxt += 1
-            yield result
+        return (local.make(i) for i in range(frames))
+    return ordered_map(_worker_make, range(frames), workers, _worker_init, args)
 
 
 def simulate(out: Path, room_name: str = "conference", frames: int = 300, seed: int = 0, width: int = 640,

@@ -1,0 +1,388 @@
+"""`matlens run`: execute a flow over a session, one sidecar per stage, nothing recomputed twice.
+
+Planning happens before any work: every stage's inputs must come from the session or from a
+stage earlier in the flow, and stages are ordered by those edges. Each stage has a key (name,
+class, version, parameters and the keys of its inputs); a finished sidecar anywhere in the
+session with the same key is reused (linked into the run), otherwise the stage runs: its
+inputs are read from the session and the upstream sidecars as one log, joined per frame,
+and its outputs plus a per-frame timing channel go into `<stage>.mcap` (written as `.partial`
+and renamed when whole, so an interrupted run leaves nothing that looks complete).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from schemas import REGISTRY, TOPICS
+from stages.base import Frame, Input, Stage, stage_class
+
+from .errors import UserError
+from .flowdef import Flow, StageSpec
+from .mcaplog import PROVENANCE, LogReader, LogWriter, channel_counts
+from .parallel import ordered_map
+from .progress import Progress
+from .session import Session, code_version, file_digest
+
+TIMING_TYPE = "matlens_msgs/msg/StageTiming"
+BATCH = 8  # frames per task for parallel workers
+
+
+def timing_topic(stage_name: str) -> str:
+    return f"/matlens/{stage_name}/timing"
+
+
+@dataclass
+class Planned:
+    spec: StageSpec
+    providers: dict[str, str]        # input topic -> "session" or the providing stage's name
+    key: str = ""
+    status: str = ""                 # "run" or "reused"
+    report: dict = field(default_factory=dict)
+
+
+# ---- planning ---------------------------------------------------------------------------
+
+def plan(flow: Flow, session_topics: set[str]) -> list[Planned]:
+    """Order the stages by their inputs; fail with one sentence if an input has no source."""
+    produced: dict[str, str] = {}
+    for spec in flow.stages:
+        for topic in list(spec.stage.outputs()) + [timing_topic(spec.name)]:
+            if topic in produced:
+                raise UserError(f"stages {produced[topic]} and {spec.name} of flow {flow.name} both write {topic}.")
+            produced[topic] = spec.name
+    nodes: dict[str, Planned] = {}
+    for spec in flow.stages:
+        providers = {}
+        for inp in spec.stage.inputs():
+            if inp.topic in produced and produced[inp.topic] != spec.name:
+                providers[inp.topic] = produced[inp.topic]
+            elif inp.topic in session_topics:
+                providers[inp.topic] = "session"
+            elif inp.required:
+                raise UserError(f"stage {spec.name} needs {inp.topic}, which neither the session nor any stage of "
+                                f"flow {flow.name} provides ({_who_writes(inp.topic)}).")
+        nodes[spec.name] = Planned(spec, providers)
+    ordered: list[Planned] = []
+    done: set[str] = set()
+    while len(ordered) < len(nodes):
+        ready = [n for n in nodes.values() if n.spec.name not in done
+                 and all(p == "session" or p in done for p in n.providers.values())]
+        if not ready:
+            stuck = ", ".join(n for n in nodes if n not in done)
+            raise UserError(f"the stages {stuck} of flow {flow.name} depend on each other in a cycle.")
+        ordered.append(ready[0])
+        done.add(ready[0].spec.name)
+    return ordered
+
+
+def _who_writes(topic: str) -> str:
+    for t in TOPICS:
+        if t.name == topic:
+            return f"it is written by {t.writer}"
+    return "no part of matlens writes it; check the topic name"
+
+
+def stage_key(node: Planned, keys: dict[str, str]) -> str:
+    spec = node.spec
+    blob = json.dumps({"name": spec.name, "uses": spec.uses, "version": spec.stage.version, "params": spec.params,
+                       "inputs": {t: keys[p] for t, p in sorted(node.providers.items())}}, sort_keys=True)
+    return "stage:" + hashlib.blake2b(blob.encode(), digest_size=16).hexdigest()
+
+
+def session_key(session: Session) -> str:
+    """The digest of session.mcap, cached next to it by size and modification time."""
+    stat = session.mcap.stat()
+    cache = session.root / ".session-digest"
+    stamp = f"{stat.st_size} {stat.st_mtime_ns}"
+    if cache.is_file():
+        cached_stamp, _, digest = cache.read_text().strip().partition("\n")
+        if cached_stamp == stamp:
+            return digest
+    digest = file_digest(session.mcap)
+    try:
+        cache.write_text(f"{stamp}\n{digest}\n")
+    except OSError:
+        pass  # a read-only session still runs, only slower next time
+    return digest
+
+
+def read_provenance(path: Path) -> dict | None:
+    try:
+        with open(path, "rb") as f:
+            for meta in make_reader(f).iter_metadata():
+                if meta.name == PROVENANCE:
+                    return {k: _json_or_str(v) for k, v in meta.metadata.items()}
+    except Exception:  # an unreadable or foreign file is simply not a cache hit
+        return None
+    return None
+
+
+def _json_or_str(v: str):
+    try:
+        return json.loads(v)
+    except ValueError:
+        return v
+
+
+def _find_cached(session: Session, name: str, key: str, prefer: Path) -> Path | None:
+    candidates = [prefer] + sorted(session.runs_dir.glob(f"*/{name}.mcap"))
+    for path in candidates:
+        if path.is_file():
+            prov = read_provenance(path)
+            if prov and prov.get("key") == key:
+                return path
+    return None
+
+
+# ---- running ----------------------------------------------------------------------------
+
+def run_flow(session: Session, flow: Flow, run: str, force: bool = False, workers: int = 1,
+             quiet: bool = False) -> dict:
+    if not run or "/" in run or run.startswith("."):
+        raise UserError(f"run name {run!r} must be a plain folder name.")
+    topic_counts = channel_counts(session.mcap)
+    if topic_counts is None:
+        raise UserError(f"{session.mcap} has no summary (was its recorder killed?); "
+                        "`matlens repair` writes a valid copy to run on.")
+    nodes = plan(flow, set(topic_counts))
+    run_dir = session.run_dir(run)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    keys = {"session": session_key(session)}
+    for node in nodes:
+        node.key = keys[node.spec.name] = stage_key(node, keys)
+    _write_atomic(run_dir / "flow.toml", flow.to_toml({"code_version": code_version(), "session": session.name}))
+    started = time.time()
+    frames_of: dict[str, int] = {}
+    for node in nodes:
+        name = node.spec.name
+        target = run_dir / f"{name}.mcap"
+        cached = None if force else _find_cached(session, name, node.key, target)
+        if cached is not None:
+            if cached != target:
+                _link(cached, target)
+            node.status = "reused"
+            prov = read_provenance(target) or {}
+            node.report = {"status": "reused", "from": str(cached.relative_to(session.root)),
+                           "frames": prov.get("frames", 0), "seconds": 0.0, "original_seconds": prov.get("seconds"),
+                           "warnings": prov.get("warnings", [])}
+            if not quiet:
+                print(f"{name}: reused {cached.relative_to(session.root)}")
+        else:
+            inputs = [session.mcap] + sorted({run_dir / f"{p}.mcap" for p in node.providers.values() if p != "session"})
+            node.status = "run"
+            node.report = _run_stage(node, inputs, target, keys, topic_counts, frames_of, workers, quiet)
+        frames_of[name] = int(node.report.get("frames") or 0)
+    report = {"session": session.name, "run": run, "flow": flow.name, "code_version": code_version(),
+              "started": _iso(started), "finished": _iso(time.time()), "seconds": round(time.time() - started, 3),
+              "stages": {n.spec.name: {"key": n.key, **n.report} for n in nodes}}
+    _write_atomic(run_dir / "report.json", json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topic_counts: dict, frames_of: dict,
+               workers: int, quiet: bool) -> dict:
+    spec, stage = node.spec, node.spec.stage
+    declared = stage.inputs()
+    trigger = next((i for i in declared if i.trigger), next(i for i in declared if not i.latched))
+    total = topic_counts.get(trigger.topic) if node.providers.get(trigger.topic) == "session" \
+        else frames_of.get(node.providers.get(trigger.topic, ""))
+    progress = None if quiet else Progress(spec.name, total)
+    outputs = stage.outputs()
+    started = time.time()
+    latencies: list[float] = []
+    writer = LogWriter(target)
+    try:
+        frames = _frames(LogReader(inputs), declared, trigger, stage)
+        if stage.stateless and workers > 1:
+            batches = _batched(frames, BATCH)
+            results = (r for batch in ordered_map(_worker_process, batches, workers, _worker_init,
+                                                   (spec.uses, spec.params)) for r in batch)
+        else:
+            stage.setup()
+            results = (_process_one(stage, f) for f in frames)
+        last_time = None
+        for log_time, encoded, seconds, warnings in results:
+            for topic, data, t in encoded:
+                _write(writer, outputs, spec.name, topic, data, t if t is not None else log_time)
+            writer.write(timing_topic(spec.name), TIMING_TYPE, _timing(spec.name, log_time, seconds), log_time)
+            latencies.append(seconds)
+            for w in warnings:
+                stage.warn(w)
+            last_time = log_time
+            if progress:
+                progress.update()
+        if stage.stateless and workers > 1 and type(stage).finish is not Stage.finish:
+            stage.setup()  # the workers did the frames; finish() runs here
+        for out in stage.finish():
+            t = out.log_time if out.log_time is not None else last_time
+            _write(writer, outputs, spec.name, out.topic, REGISTRY.encode(outputs[out.topic], out.msg), t or 0)
+    except BaseException:
+        writer.abort()  # kept as <stage>.mcap.partial: never mistaken for a finished sidecar
+        raise
+    seconds = time.time() - started
+    lat = np.array(latencies) * 1000 if latencies else np.zeros(1)
+    report = {"status": "run", "frames": len(latencies), "seconds": round(seconds, 3),
+              "ms_per_frame": {"p50": round(float(np.percentile(lat, 50)), 3), "p90": round(float(np.percentile(lat, 90)), 3),
+                               "p99": round(float(np.percentile(lat, 99)), 3), "max": round(float(lat.max()), 3)},
+              "warnings": list(stage.warnings)}
+    writer.close(provenance={
+        "stage": spec.name, "uses": spec.uses, "stage_version": stage.version, "params": spec.params, "key": node.key,
+        "inputs": {t: keys[p] for t, p in sorted(node.providers.items())}, "code_version": code_version(),
+        "started": _iso(started), "finished": _iso(time.time()), "frames": len(latencies),
+        "seconds": round(seconds, 3), "warnings": list(stage.warnings)})
+    if progress:
+        progress.close()
+    return report
+
+
+def _frames(reader: LogReader, declared: list[Input], trigger: Input, stage: Stage):
+    """Yield (log_time, {topic: LogMessage}) per trigger message: all inputs with its log time,
+    and the latest message of latched inputs. Frames missing a required input are skipped."""
+    latched = {i.topic for i in declared if i.latched}
+    required = [i.topic for i in declared if i.required and not i.latched]
+    latest: dict = {}
+    group: dict = {}
+    group_time = None
+    skipped = 0
+
+    def flush():
+        nonlocal skipped
+        if trigger.topic not in group:
+            return None
+        if any(t not in group for t in required):
+            skipped += 1
+            return None
+        msgs = {t: latest[t] for t in latched if t in latest}
+        msgs.update(group)
+        return group_time, msgs
+
+    for m in reader.messages(topics=[i.topic for i in declared]):
+        if m.log_time != group_time:
+            frame = flush()
+            if frame:
+                yield frame
+            group, group_time = {}, m.log_time
+        if m.topic in latched:
+            latest[m.topic] = m
+        group[m.topic] = m
+    frame = flush()
+    if frame:
+        yield frame
+    if skipped:
+        stage.warn(f"{skipped} frames lacked a required input and were skipped")
+
+
+def _process_one(stage: Stage, frame) -> tuple:
+    log_time, msgs = frame
+    decoded = Frame(log_time, {t: m.decode() for t, m in msgs.items()})
+    outputs_decl = stage.outputs()
+    t0 = time.perf_counter()
+    outs = stage.process(decoded)
+    seconds = time.perf_counter() - t0
+    encoded = []
+    for out in outs:
+        if out.topic not in outputs_decl:
+            raise UserError(f"stage {stage.name} returned {out.topic}, which it does not declare as an output.")
+        encoded.append((out.topic, REGISTRY.encode(outputs_decl[out.topic], out.msg), out.log_time))
+    return log_time, encoded, seconds, []
+
+
+def _batched(frames, size: int):
+    batch = []
+    for log_time, msgs in frames:
+        batch.append((log_time, {t: (m.type, m.data, m.schema.data if m.schema else b"") for t, m in msgs.items()}))
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+_WORKER_STAGE: Stage | None = None
+
+
+def _worker_init(uses: str, params: dict) -> None:
+    global _WORKER_STAGE
+    _WORKER_STAGE = stage_class(uses)(**params)
+    _WORKER_STAGE.setup()
+
+
+def _worker_process(batch) -> list:
+    out = []
+    for log_time, raw in batch:
+        msgs = {}
+        for topic, (typ, data, schema) in raw.items():
+            if typ not in REGISTRY and schema:
+                REGISTRY.add_schema_text(typ, schema.decode())
+            msgs[topic] = _Raw(typ, data)
+        before = len(_WORKER_STAGE.warnings)
+        result = _process_one(_WORKER_STAGE, (log_time, msgs))
+        out.append(result[:3] + (_WORKER_STAGE.warnings[before:],))
+    return out
+
+
+class _Raw:
+    """The part of a LogMessage a worker needs: its type and bytes."""
+
+    def __init__(self, type_name: str, data: bytes):
+        self.type, self.data = type_name, data
+
+    def decode(self):
+        return REGISTRY.decode(self.type, self.data)
+
+
+def _write(writer: LogWriter, outputs: dict, stage: str, topic: str, data: bytes, log_time: int) -> None:
+    if topic not in outputs:
+        raise UserError(f"stage {stage} returned {topic}, which it does not declare as an output.")
+    writer.write(topic, outputs[topic], data, log_time)
+
+
+def _timing(stage: str, log_time: int, seconds: float):
+    stamp = REGISTRY.new("builtin_interfaces/msg/Time", sec=log_time // 10**9, nanosec=log_time % 10**9)
+    return REGISTRY.new(TIMING_TYPE, header=REGISTRY.new("std_msgs/msg/Header", stamp=stamp), stage=stage,
+                        seconds=seconds)
+
+
+def _link(src: Path, dst: Path) -> None:
+    tmp = dst.with_name(dst.name + ".partial")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _iso(t: float) -> str:
+    return datetime.fromtimestamp(t, tz=timezone.utc).isoformat(timespec="seconds")
+
+
+def list_runs(session: Session) -> list[dict]:
+    """Name, date, flow, stages (run or reused) and total time of each run of a session."""
+    rows = []
+    for run in session.runs():
+        report_path = session.run_dir(run) / "report.json"
+        if not report_path.is_file():
+            rows.append({"run": run, "finished": "", "flow": "?", "stages": {}, "seconds": None, "state": "incomplete"})
+            continue
+        rep = json.loads(report_path.read_text())
+        rows.append({"run": run, "finished": rep.get("finished", ""), "flow": rep.get("flow", "?"),
+                     "stages": {k: v.get("status") for k, v in rep.get("stages", {}).items()},
+                     "seconds": rep.get("seconds"), "state": "complete"})
+    return rows

@@ -1,0 +1,136 @@
+"""The stage contract: what a stage declares and how the runner calls it.
+
+A stage is a class with a name, a version, typed parameters, the topics it reads (`inputs`)
+and the topics it writes with their types (`outputs`). The runner joins its inputs per frame
+(every message with the trigger topic's log time, plus the latest message of latched topics
+such as camera info) and calls `process(frame)` in log-time order, then `finish()` once at the
+end. Both return `Output`s; an output without a log time takes the frame's, so every channel
+lines up on one timeline. A stage never opens a file: it sees decoded messages and returns
+message objects. `stateless = True` lets the runner batch frames over worker processes.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+
+class StageError(ValueError):
+    """A stage was configured wrongly (unknown parameter, value out of range, unknown stage)."""
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    type: type
+    default: Any
+    help: str = ""
+    choices: tuple | None = None
+    min: float | None = None
+    max: float | None = None
+
+    def coerce(self, stage: str, value: Any) -> Any:
+        """Check and convert a value (from TOML or `--set` text) to this parameter's type."""
+        try:
+            if isinstance(value, str) and self.type is not str:
+                if self.type is bool:
+                    if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                        raise ValueError(value)
+                    value = value.lower() in ("true", "1", "yes")
+                else:
+                    value = self.type(value)
+            elif self.type is float and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            if not isinstance(value, self.type) or (self.type is int and isinstance(value, bool)):
+                raise ValueError(value)
+        except (TypeError, ValueError):
+            raise StageError(f"{stage}.{self.name} must be a {self.type.__name__}, not {value!r}") from None
+        if self.choices is not None and value not in self.choices:
+            raise StageError(f"{stage}.{self.name} must be one of {', '.join(map(str, self.choices))}, not {value!r}")
+        if (self.min is not None and value < self.min) or (self.max is not None and value > self.max):
+            raise StageError(f"{stage}.{self.name} must be within [{self.min}, {self.max}], not {value!r}")
+        return value
+
+
+@dataclass(frozen=True)
+class Input:
+    topic: str
+    required: bool = True
+    latched: bool = False   # the latest message at or before the frame (camera info, static tf)
+    trigger: bool = False   # a frame happens at each message of this topic
+
+
+@dataclass
+class Output:
+    topic: str
+    msg: Any
+    log_time: int | None = None  # None: the log time of the frame being processed
+
+
+@dataclass
+class Frame:
+    log_time: int
+    messages: dict[str, Any] = field(default_factory=dict)
+
+    def get(self, topic: str, default=None):
+        return self.messages.get(topic, default)
+
+
+class Stage:
+    name: ClassVar[str] = ""
+    version: ClassVar[str] = "1"
+    params: ClassVar[tuple[Param, ...]] = ()
+    stateless: ClassVar[bool] = False
+
+    def __init__(self, **values):
+        known = {p.name: p for p in self.params}
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            valid = ", ".join(known) or "none"
+            raise StageError(f"stage {self.name} has no parameter {unknown[0]!r} (its parameters: {valid})")
+        self.config = {p.name: p.coerce(self.name, values.get(p.name, p.default)) for p in self.params}
+        self.warnings: list[str] = []
+
+    def setup(self) -> None:
+        """Build models and state from `self.config`; the runner calls it once before the first
+        frame, in every worker process (constructing a stage stays cheap, for planning)."""
+
+    def inputs(self) -> list[Input]:
+        raise NotImplementedError
+
+    def outputs(self) -> dict[str, str]:
+        """{topic: message type} of everything `process` and `finish` may return."""
+        raise NotImplementedError
+
+    def process(self, frame: Frame) -> list[Output]:
+        raise NotImplementedError
+
+    def finish(self) -> list[Output]:
+        return []
+
+    def warn(self, message: str) -> None:
+        if message not in self.warnings:
+            self.warnings.append(message)
+
+
+# Built-in stages by name; a flow can also name any importable `package.module:Class`.
+BUILTIN = {
+    "relay": "stages.relay:Relay",
+}
+
+
+def stage_class(ref: str) -> type[Stage]:
+    """The class of a built-in stage name or a `module:Class` reference."""
+    path = BUILTIN.get(ref, ref)
+    if ":" not in path:
+        raise StageError(f"unknown stage {ref!r}; built-in stages: {', '.join(sorted(BUILTIN))} "
+                         "(or name your own as package.module:Class)")
+    module, _, qual = path.partition(":")
+    try:
+        cls = getattr(importlib.import_module(module), qual)
+    except (ImportError, AttributeError) as exc:
+        raise StageError(f"cannot load stage {ref!r}: {exc}") from None
+    if not (isinstance(cls, type) and issubclass(cls, Stage)):
+        raise StageError(f"{ref!r} is not a matlens stage class")
+    return cls

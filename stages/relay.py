@@ -1,0 +1,29 @@
+"""relay: republish one channel under another topic, unchanged.
+
+Useful to put a topic of the session where a flow expects it (an external trajectory where
+the map stage reads poses) and as the runner's throughput probe: it does no work of its own.
+"""
+
+from __future__ import annotations
+
+from .base import Frame, Input, Output, Param, Stage
+
+
+class Relay(Stage):
+    name = "relay"
+    version = "1"
+    stateless = True
+    params = (
+        Param("source", str, "/camera/camera/color/image_raw", "topic to read"),
+        Param("target", str, "/matlens/relay/image_raw", "topic to write"),
+        Param("type", str, "sensor_msgs/msg/Image", "message type of both topics"),
+    )
+
+    def inputs(self) -> list[Input]:
+        return [Input(self.config["source"], trigger=True)]
+
+    def outputs(self) -> dict[str, str]:
+        return {self.config["target"]: self.config["type"]}
+
+    def process(self, frame: Frame) -> list[Output]:
+        return [Output(self.config["target"], frame.messages[self.config["source"]])]

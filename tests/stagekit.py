@@ -1,0 +1,89 @@
+"""Small stages for the runner's tests: real stages, importable by worker processes."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from schemas import REGISTRY
+from stages.base import Frame, Input, Output, Param, Stage
+
+RGB = "/camera/camera/color/image_raw"
+DEPTH = "/camera/camera/aligned_depth_to_color/image_raw"
+INFO = "/camera/camera/color/camera_info"
+
+
+def _detections(header, scores: list[float], ids: list[str]):
+    dets = []
+    for score, i in zip(scores, ids):
+        hyp = REGISTRY.new("vision_msgs/msg/ObjectHypothesisWithPose",
+                           hypothesis=REGISTRY.new("vision_msgs/msg/ObjectHypothesis", class_id="stat", score=score))
+        dets.append(REGISTRY.new("vision_msgs/msg/Detection2D", header=header, results=[hyp], id=i))
+    return REGISTRY.new("vision_msgs/msg/Detection2DArray", header=header, detections=dets)
+
+
+class ImageStats(Stage):
+    """Stateless: mean colour and valid-depth fraction of each frame, times a gain."""
+
+    name = "imagestats"
+    version = "1"
+    stateless = True
+    params = (Param("gain", float, 1.0, min=0.0), Param("sleep", float, 0.0, min=0.0))
+
+    def inputs(self):
+        return [Input(RGB, trigger=True), Input(DEPTH), Input(INFO, latched=True)]
+
+    def outputs(self):
+        return {"/test/stats": "vision_msgs/msg/Detection2DArray"}
+
+    def process(self, frame: Frame):
+        if self.config["sleep"]:
+            time.sleep(self.config["sleep"])
+        rgb, depth = frame.messages[RGB], frame.messages[DEPTH]
+        assert frame.messages[INFO].width == rgb.width  # latched camera info arrives with every frame
+        mean = float(np.asarray(rgb.data).mean()) * self.config["gain"]
+        valid = float((depth.data.view(np.uint16) > 0).mean())
+        if valid < 0.2:
+            self.warn("little valid depth")
+        return [Output("/test/stats", _detections(rgb.header, [mean, valid], ["mean", "valid"]))]
+
+
+class Accumulate(Stage):
+    """Stateful: a running sum of the upstream score, and one summary at the end."""
+
+    name = "accumulate"
+    version = "1"
+    params = (Param("scale", float, 1.0),)
+
+    def setup(self):
+        self.total, self.count, self.header = 0.0, 0, None
+
+    def inputs(self):
+        return [Input("/test/stats", trigger=True)]
+
+    def outputs(self):
+        return {"/test/total": "vision_msgs/msg/Detection2DArray"}
+
+    def process(self, frame: Frame):
+        msg = frame.messages["/test/stats"]
+        self.total += msg.detections[0].results[0].hypothesis.score * self.config["scale"]
+        self.count += 1
+        self.header = msg.header
+        return [Output("/test/total", _detections(msg.header, [self.total], ["total"]))]
+
+    def finish(self):
+        t = self.header.stamp.sec * 10**9 + self.header.stamp.nanosec
+        return [Output("/test/total", _detections(self.header, [self.total / max(self.count, 1)], ["mean"]), log_time=t + 1)]
+
+
+class NeedsPoses(Stage):
+    """Reads a topic no test flow provides."""
+
+    name = "needsposes"
+
+    def inputs(self):
+        return [Input("/matlens/slam/trajectory", trigger=True)]
+
+    def outputs(self):
+        return {"/test/none": "vision_msgs/msg/Detection2DArray"}

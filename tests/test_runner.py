@@ -1,0 +1,190 @@
+"""The runner: planning, caching from provenance, interruption, parallel workers, reports."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from flows.flowdef import load_flow
+from flows.mcaplog import LogReader, summarize
+from flows.runner import read_provenance, run_flow, timing_topic
+from flows.session import Session
+from flows.simulate import simulate
+from tests.conftest import ROOT, run_cli
+
+FLOW = """
+description = "test flow"
+[stages.stats]
+uses = "tests.stagekit:ImageStats"
+gain = 2.0
+[stages.total]
+uses = "tests.stagekit:Accumulate"
+"""
+
+
+@pytest.fixture(scope="module")
+def base_session(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runner")
+    simulate(root / "s", "swarm", frames=16, seed=1, width=64, height=48, quiet=True)
+    return root / "s"
+
+
+@pytest.fixture
+def session(base_session, tmp_path):
+    """A fresh copy of the session (no runs yet)."""
+    dst = tmp_path / "s"
+    dst.mkdir()
+    shutil.copy(base_session / "session.mcap", dst / "session.mcap")
+    return Session.open(dst)
+
+
+@pytest.fixture
+def flow_file(tmp_path):
+    path = tmp_path / "test.toml"
+    path.write_text(FLOW)
+    return path
+
+
+def _content(path):
+    """A sidecar's messages without the timing channel, whose values are wall times."""
+    return [(m.topic, m.log_time, bytes(m.data)) for m in LogReader([path]).messages()
+            if not m.topic.endswith("/timing")]
+
+
+def _statuses(report):
+    return {k: v["status"] for k, v in report["stages"].items()}
+
+
+def test_run_writes_sidecars_provenance_report_and_timing(session, flow_file):
+    report = run_flow(session, load_flow(str(flow_file)), "a", quiet=True)
+    assert _statuses(report) == {"stats": "run", "total": "run"}
+    run_dir = session.run_dir("a")
+    assert sorted(p.name for p in run_dir.iterdir()) == ["flow.toml", "report.json", "stats.mcap", "total.mcap"]
+    stats = summarize(run_dir / "stats.mcap")
+    counts = {c["topic"]: c["count"] for c in stats["channels"]}
+    assert counts == {"/test/stats": 16, timing_topic("stats"): 16}
+    total = {c["topic"]: c["count"] for c in summarize(run_dir / "total.mcap")["channels"]}
+    assert total["/test/total"] == 17  # one per frame plus the summary from finish()
+    prov = stats["provenance"]
+    assert prov["stage"] == "stats" and prov["params"] == {"gain": 2.0, "sleep": 0.0} and prov["frames"] == 16
+    assert prov["inputs"]["/camera/camera/color/image_raw"].startswith("blake2b:")
+    assert read_provenance(run_dir / "total.mcap")["inputs"] == {"/test/stats": prov["key"]}
+    rep = json.loads((run_dir / "report.json").read_text())
+    assert rep["stages"]["stats"]["frames"] == 16 and rep["stages"]["stats"]["ms_per_frame"]["p50"] >= 0
+    # outputs carry their frame's log time
+    frames = {m.log_time for m in LogReader([session.mcap]).messages(topics=["/camera/camera/color/image_raw"])}
+    assert {m.log_time for m in LogReader([run_dir / "stats.mcap"]).messages()} == frames
+    # the resolved flow.toml is itself a flow, and running it reuses everything
+    again = run_flow(session, load_flow(str(run_dir / "flow.toml")), "b", quiet=True)
+    assert _statuses(again) == {"stats": "reused", "total": "reused"}
+
+
+def test_second_run_runs_nothing(session, flow_file):
+    run_flow(session, load_flow(str(flow_file)), "a", quiet=True)
+    before = {p.name: p.stat().st_mtime_ns for p in session.run_dir("a").glob("*.mcap")}
+    report = run_flow(session, load_flow(str(flow_file)), "a", quiet=True)
+    assert _statuses(report) == {"stats": "reused", "total": "reused"}
+    assert {p.name: p.stat().st_mtime_ns for p in session.run_dir("a").glob("*.mcap")} == before
+    other = run_flow(session, load_flow(str(flow_file)), "elsewhere", quiet=True)
+    assert _statuses(other) == {"stats": "reused", "total": "reused"}
+    assert _content(session.run_dir("elsewhere") / "total.mcap") == _content(session.run_dir("a") / "total.mcap")
+
+
+def test_changing_a_parameter_reruns_that_stage_and_downstream_only(session, flow_file):
+    run_flow(session, load_flow(str(flow_file)), "a", quiet=True)
+    keys = {n: read_provenance(session.run_dir("a") / f"{n}.mcap")["key"] for n in ("stats", "total")}
+    down = run_flow(session, load_flow(str(flow_file), ["total.scale=3"]), "b", quiet=True)
+    assert _statuses(down) == {"stats": "reused", "total": "run"}
+    prov_b = {n: read_provenance(session.run_dir("b") / f"{n}.mcap") for n in ("stats", "total")}
+    assert prov_b["stats"]["key"] == keys["stats"] and prov_b["total"]["key"] != keys["total"]
+    assert prov_b["total"]["params"] == {"scale": 3.0}
+    up = run_flow(session, load_flow(str(flow_file), ["stats.gain=1.5"]), "c", quiet=True)
+    assert _statuses(up) == {"stats": "run", "total": "run"}
+    assert read_provenance(session.run_dir("c") / "total.mcap")["inputs"]["/test/stats"] != keys["stats"]
+    forced = run_flow(session, load_flow(str(flow_file)), "a", force=True, quiet=True)
+    assert _statuses(forced) == {"stats": "run", "total": "run"}
+
+
+def test_parallel_and_serial_runs_give_identical_sidecars(session, flow_file):
+    run_flow(session, load_flow(str(flow_file)), "serial", quiet=True)
+    report = run_flow(session, load_flow(str(flow_file)), "parallel", force=True, workers=2, quiet=True)
+    assert _statuses(report) == {"stats": "run", "total": "run"}
+    for name in ("stats", "total"):
+        assert _content(session.run_dir("parallel") / f"{name}.mcap") == _content(session.run_dir("serial") / f"{name}.mcap")
+    assert report["stages"]["stats"]["warnings"] == json.loads(
+        (session.run_dir("serial") / "report.json").read_text())["stages"]["stats"]["warnings"]
+
+
+def test_a_killed_run_leaves_no_complete_sidecar_and_the_rerun_matches(session, flow_file, tmp_path):
+    slow = tmp_path / "slow.toml"
+    slow.write_text(FLOW.replace("gain = 2.0", "gain = 2.0\nsleep = 0.15"))
+    reference = tmp_path / "ref"
+    reference.mkdir()
+    shutil.copy(session.mcap, reference / "session.mcap")
+    run_flow(Session.open(reference), load_flow(str(slow)), "r", quiet=True)
+
+    proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "run", str(session.root), "--flow", str(slow), "--run", "r"],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    partial = session.run_dir("r") / "stats.mcap.partial"
+    deadline = time.time() + 60
+    while not partial.exists() and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.8)  # a few frames into the stage
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert partial.exists() and not (session.run_dir("r") / "stats.mcap").exists()
+    assert Session.open(session.root).sidecars("r") == []
+    report = run_flow(session, load_flow(str(slow)), "r", quiet=True)
+    assert _statuses(report) == {"stats": "run", "total": "run"}
+    for name in ("stats", "total"):
+        assert _content(session.run_dir("r") / f"{name}.mcap") == _content(reference / "runs" / "r" / f"{name}.mcap")
+
+
+def test_missing_input_fails_before_any_work(session, tmp_path):
+    flow = tmp_path / "bad.toml"
+    flow.write_text('[stages.needs]\nuses = "tests.stagekit:NeedsPoses"\n')
+    proc = run_cli("run", str(session.root), "--flow", str(flow))
+    assert proc.returncode == 2
+    assert "/matlens/slam/trajectory" in proc.stderr and "slam" in proc.stderr.split("trajectory", 1)[1]
+    assert not session.runs_dir.exists() or not any(session.runs_dir.iterdir())
+
+
+@pytest.mark.parametrize("args, phrase", [
+    (["--set", "nosuch.x=1"], "its stages: stats, total"),
+    (["--set", "stats.colour=1"], "its parameters: gain, sleep"),
+    (["--set", "stats.gain=loud"], "must be a float"),
+    (["--set", "stats.gain=-1"], "within"),
+    (["--flow", "nonexistent"], "no flow"),
+])
+def test_bad_flows_and_parameters_name_what_is_valid(session, flow_file, args, phrase):
+    cmd = ["run", str(session.root), "--flow", str(flow_file)] + args
+    if args[0] == "--flow":
+        cmd = ["run", str(session.root)] + args
+    proc = run_cli(*cmd)
+    assert proc.returncode == 2 and phrase in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_runs_lists_runs_with_their_stages(session, flow_file):
+    run_flow(session, load_flow(str(flow_file)), "first", quiet=True)
+    run_flow(session, load_flow(str(flow_file), ["total.scale=2"]), "second", quiet=True)
+    proc = run_cli("runs", str(session.root), check=True)
+    lines = proc.stdout.strip().splitlines()
+    assert lines[0].startswith("first") and "stats (run)" in lines[0]
+    assert lines[1].startswith("second") and "stats (reused)" in lines[1] and "total (run)" in lines[1]
+    rows = json.loads(run_cli("runs", "--json", str(session.root), check=True).stdout)
+    assert [r["run"] for r in rows] == ["first", "second"]
+
+
+def test_cli_run_prints_stage_statuses(session, flow_file):
+    proc = run_cli("run", str(session.root), "--flow", str(flow_file), "--run", "cli", check=True)
+    assert "stats" in proc.stdout and "16 frames" in proc.stdout
+    again = run_cli("run", str(session.root), "--flow", str(flow_file), "--run", "cli", check=True)
+    assert again.stdout.count("reused") >= 2

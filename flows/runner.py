@@ -24,7 +24,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from schemas import REGISTRY, TOPICS
-from stages.base import Frame, Input, Stage, stage_class
+from stages.base import Frame, Input, Stage, StageError, stage_class
 
 from .errors import UserError
 from .flowdef import Flow, StageSpec
@@ -45,6 +45,7 @@ def timing_topic(stage_name: str) -> str:
 class Planned:
     spec: StageSpec
     providers: dict[str, str]        # input topic -> "session" or the providing stage's name
+    files: dict[str, str] = field(default_factory=dict)  # file parameter -> digest
     key: str = ""
     status: str = ""                 # "run" or "reused"
     report: dict = field(default_factory=dict)
@@ -92,10 +93,28 @@ def _who_writes(topic: str) -> str:
     return "no part of matlens writes it; check the topic name"
 
 
+def file_digests(spec: StageSpec) -> dict[str, str]:
+    """Digests of the files a stage's parameters name (models), checked before any work."""
+    out = {}
+    for name in spec.stage.file_params():
+        path = Path(spec.stage.config[name]).expanduser()
+        if not path.is_file():
+            raise UserError(f"{spec.name}.{name}: {path} does not exist; give the path of the file.")
+        out[name] = file_digest(path)
+    return out
+
+
+def load_files(stage: Stage) -> None:
+    """Read the files named by a stage's parameters: stages get bytes, never paths to open."""
+    for name in stage.file_params():
+        stage.files[name] = Path(stage.config[name]).expanduser().read_bytes()
+
+
 def stage_key(node: Planned, keys: dict[str, str]) -> str:
     spec = node.spec
     blob = json.dumps({"name": spec.name, "uses": spec.uses, "version": spec.stage.version, "params": spec.params,
-                       "inputs": {t: keys[p] for t, p in sorted(node.providers.items())}}, sort_keys=True)
+                       "files": node.files, "inputs": {t: keys[p] for t, p in sorted(node.providers.items())}},
+                      sort_keys=True)
     return "stage:" + hashlib.blake2b(blob.encode(), digest_size=16).hexdigest()
 
 
@@ -159,6 +178,7 @@ def run_flow(session: Session, flow: Flow, run: str, force: bool = False, worker
     run_dir.mkdir(parents=True, exist_ok=True)
     keys = {"session": session_key(session)}
     for node in nodes:
+        node.files = file_digests(node.spec)
         node.key = keys[node.spec.name] = stage_key(node, keys)
     _write_atomic(run_dir / "flow.toml", flow.to_toml({"code_version": code_version(), "session": session.name}))
     started = time.time()
@@ -203,13 +223,14 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topi
     writer = LogWriter(target)
     try:
         frames = _frames(LogReader(inputs), declared, trigger, stage)
+        batch = max(1, int(stage.config.get("batch", 1)))
         if stage.stateless and workers > 1:
-            batches = _batched(frames, BATCH)
-            results = (r for batch in ordered_map(_worker_process, batches, workers, _worker_init,
-                                                   (spec.uses, spec.params)) for r in batch)
+            batches = (_raw_batch(b) for b in _batched(frames, max(BATCH, batch)))
+            results = (r for done in ordered_map(_worker_process, batches, workers, _worker_init,
+                                                  (spec.uses, spec.params)) for r in done)
         else:
-            stage.setup()
-            results = (_process_one(stage, f) for f in frames)
+            _setup(stage)
+            results = (r for b in _batched(frames, batch) for r in _process_frames(stage, b))
         last_time = None
         for log_time, encoded, seconds, warnings in results:
             for topic, data, t in encoded:
@@ -222,7 +243,7 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topi
             if progress:
                 progress.update()
         if stage.stateless and workers > 1 and type(stage).finish is not Stage.finish:
-            stage.setup()  # the workers did the frames; finish() runs here
+            _setup(stage)  # the workers did the frames; finish() runs here
         for out in stage.finish():
             t = out.log_time if out.log_time is not None else last_time
             _write(writer, outputs, spec.name, out.topic, REGISTRY.encode(outputs[out.topic], out.msg), t or 0)
@@ -237,6 +258,7 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topi
               "warnings": list(stage.warnings)}
     writer.close(provenance={
         "stage": spec.name, "uses": spec.uses, "stage_version": stage.version, "params": spec.params, "key": node.key,
+        "files": node.files,
         "inputs": {t: keys[p] for t, p in sorted(node.providers.items())}, "code_version": code_version(),
         "started": _iso(started), "finished": _iso(time.time()), "frames": len(latencies),
         "seconds": round(seconds, 3), "warnings": list(stage.warnings)})
@@ -282,30 +304,53 @@ def _frames(reader: LogReader, declared: list[Input], trigger: Input, stage: Sta
         stage.warn(f"{skipped} frames lacked a required input and were skipped")
 
 
-def _process_one(stage: Stage, frame) -> tuple:
-    log_time, msgs = frame
-    decoded = Frame(log_time, {t: m.decode() for t, m in msgs.items()})
-    outputs_decl = stage.outputs()
+def _setup(stage: Stage) -> None:
+    load_files(stage)
+    try:
+        stage.setup()
+    except StageError as exc:
+        raise UserError(f"{exc}.") from None
+
+
+def _process_frames(stage: Stage, batch: list) -> list[tuple]:
+    """Decode, process and encode a batch of frames: (log_time, encoded outputs, seconds, warnings)."""
+    frames = [Frame(log_time, {t: m.decode() for t, m in msgs.items()}) for log_time, msgs in batch]
+    declared = stage.outputs()
+    before = len(stage.warnings)
     t0 = time.perf_counter()
-    outs = stage.process(decoded)
-    seconds = time.perf_counter() - t0
-    encoded = []
-    for out in outs:
-        if out.topic not in outputs_decl:
-            raise UserError(f"stage {stage.name} returned {out.topic}, which it does not declare as an output.")
-        encoded.append((out.topic, REGISTRY.encode(outputs_decl[out.topic], out.msg), out.log_time))
-    return log_time, encoded, seconds, []
+    try:
+        results = stage.process_batch(frames) if len(frames) > 1 else [stage.process(frames[0])]
+    except StageError as exc:
+        raise UserError(f"{exc}.") from None
+    seconds = (time.perf_counter() - t0) / len(frames)
+    warnings = stage.warnings[before:]
+    out = []
+    for frame, outs in zip(frames, results):
+        encoded = []
+        for o in outs:
+            if o.topic not in declared:
+                raise UserError(f"stage {stage.name} returned {o.topic}, which it does not declare as an output.")
+            encoded.append((o.topic, REGISTRY.encode(declared[o.topic], o.msg), o.log_time))
+        out.append((frame.log_time, encoded, seconds, warnings))
+        warnings = []
+    return out
 
 
 def _batched(frames, size: int):
     batch = []
-    for log_time, msgs in frames:
-        batch.append((log_time, {t: (m.type, m.data, m.schema.data if m.schema else b"") for t, m in msgs.items()}))
+    for frame in frames:
+        batch.append(frame)
         if len(batch) == size:
             yield batch
             batch = []
     if batch:
         yield batch
+
+
+def _raw_batch(batch: list) -> list:
+    """Frames as plain (type, bytes, schema) tuples, to send to a worker process."""
+    return [(log_time, {t: (m.type, m.data, m.schema.data if m.schema else b"") for t, m in msgs.items()})
+            for log_time, msgs in batch]
 
 
 _WORKER_STAGE: Stage | None = None
@@ -314,21 +359,20 @@ _WORKER_STAGE: Stage | None = None
 def _worker_init(uses: str, params: dict) -> None:
     global _WORKER_STAGE
     _WORKER_STAGE = stage_class(uses)(**params)
-    _WORKER_STAGE.setup()
+    _setup(_WORKER_STAGE)
 
 
 def _worker_process(batch) -> list:
-    out = []
+    frames = []
     for log_time, raw in batch:
         msgs = {}
         for topic, (typ, data, schema) in raw.items():
             if typ not in REGISTRY and schema:
                 REGISTRY.add_schema_text(typ, schema.decode())
             msgs[topic] = _Raw(typ, data)
-        before = len(_WORKER_STAGE.warnings)
-        result = _process_one(_WORKER_STAGE, (log_time, msgs))
-        out.append(result[:3] + (_WORKER_STAGE.warnings[before:],))
-    return out
+        frames.append((log_time, msgs))
+    size = max(1, int(_WORKER_STAGE.config.get("batch", 1)))
+    return [r for i in range(0, len(frames), size) for r in _process_frames(_WORKER_STAGE, frames[i:i + size])]
 
 
 class _Raw:

@@ -29,6 +29,7 @@ class Param:
     choices: tuple | None = None
     min: float | None = None
     max: float | None = None
+    file: bool = False  # names a file (a model): the runner reads it into `stage.files[name]`
 
     def coerce(self, stage: str, value: Any) -> Any:
         """Check and convert a value (from TOML or `--set` text) to this parameter's type."""
@@ -91,6 +92,11 @@ class Stage:
             raise StageError(f"stage {self.name} has no parameter {unknown[0]!r} (its parameters: {valid})")
         self.config = {p.name: p.coerce(self.name, values.get(p.name, p.default)) for p in self.params}
         self.warnings: list[str] = []
+        self.files: dict[str, bytes] = {}  # contents of file parameters, given by the runner
+
+    def file_params(self) -> list[str]:
+        """Names of the file parameters that are set (their files must exist)."""
+        return [p.name for p in self.params if p.file and self.config[p.name]]
 
     def setup(self) -> None:
         """Build models and state from `self.config`; the runner calls it once before the first
@@ -106,6 +112,10 @@ class Stage:
     def process(self, frame: Frame) -> list[Output]:
         raise NotImplementedError
 
+    def process_batch(self, frames: list[Frame]) -> list[list[Output]]:
+        """Several frames at once (the runner batches by the `batch` parameter where there is one)."""
+        return [self.process(f) for f in frames]
+
     def finish(self) -> list[Output]:
         return []
 
@@ -117,6 +127,7 @@ class Stage:
 # Built-in stages by name; a flow can also name any importable `package.module:Class`.
 BUILTIN = {
     "relay": "stages.relay:Relay",
+    "detect": "stages.detect:Detect",
 }
 
 

@@ -1,0 +1,360 @@
+"""detect: 2D object boxes per frame, from a YOLO model or from the aligned depth alone.
+
+`depth` (the default, no weights) follows the organised-segmentation idea of Trevor et al.
+2013: find the dominant planes of the organised point cloud (floor, walls) by RANSAC and
+remove them; the remaining surface, cut at depth discontinuities, falls into connected
+components, each an object proposal. Things flush with a plane (posters, doors, boards, mats)
+have no depth of their own, so each plane's colour is modelled (a quadratic in the pixel
+coordinates absorbs shading and vignetting) and regions that depart from it become proposals
+too; and closed holes in the depth (glass returns nothing) are proposals. Class `object`.
+
+`yolo` runs an exported YOLOv5/YOLOv8 model (see stages/yolo.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from schemas import REGISTRY
+
+from .base import Frame, Input, Output, Param, Stage, StageError
+from .yolo import ModelError, YoloModel, letterbox, nms, parse_names
+
+RGB = "/camera/camera/color/image_raw"
+DEPTH = "/camera/camera/aligned_depth_to_color/image_raw"
+INFO = "/camera/camera/color/camera_info"
+DETECTIONS = "/matlens/detections"
+
+
+class Detect(Stage):
+    name = "detect"
+    version = "1"
+    stateless = True
+    params = (
+        Param("backend", str, "depth", "depth (no weights) or yolo", choices=("depth", "yolo")),
+        Param("model", str, "", "YOLO model file (.onnx or TorchScript)", file=True),
+        Param("names", str, "", "class names file when the model carries none", file=True),
+        Param("layout", str, "auto", "YOLO output layout", choices=("auto", "v5", "v8")),
+        Param("imgsz", int, 640, "YOLO input size for models without a fixed one", min=32),
+        Param("conf", float, 0.25, "minimum score", min=0.0, max=1.0),
+        Param("iou", float, 0.45, "NMS IoU threshold", min=0.0, max=1.0),
+        Param("max_det", int, 300, "most boxes per frame", min=1),
+        Param("classes", str, "", "comma-separated class names to keep (empty: all)"),
+        Param("every", int, 1, "detect on every n-th frame only", min=1),
+        Param("batch", int, 1, "frames per YOLO inference call", min=1),
+        Param("rgb_topic", str, RGB), Param("depth_topic", str, DEPTH), Param("info_topic", str, INFO),
+        # depth backend
+        Param("stride", int, 2, "depth backend works on every n-th pixel", min=1, max=8),
+        Param("max_planes", int, 4, "planes removed per frame", min=0, max=10),
+        Param("plane_fraction", float, 0.08, "a plane must cover this share of valid depth", min=0.0, max=1.0),
+        Param("min_area", int, 400, "smallest proposal, pixels at full resolution", min=1),
+        Param("colour_threshold", float, 0.09, "colour departure from a plane that makes a proposal", min=0.0),
+    )
+
+    def inputs(self) -> list[Input]:
+        c = self.config
+        ins = [Input(c["rgb_topic"], trigger=True)]
+        if c["backend"] == "depth":
+            ins += [Input(c["depth_topic"]), Input(c["info_topic"], latched=True)]
+        return ins
+
+    def outputs(self) -> dict[str, str]:
+        return {DETECTIONS: "vision_msgs/msg/Detection2DArray"}
+
+    def setup(self) -> None:
+        c = self.config
+        self.frame_index = 0
+        if c["backend"] == "yolo":
+            if not c["model"]:
+                raise StageError("detect.backend yolo needs detect.model, a .onnx or TorchScript file")
+            try:
+                self.model = YoloModel(self.files["model"], c["layout"], c["imgsz"])
+            except ModelError as exc:
+                raise StageError(f"detect.model {c['model']}: {exc}") from None
+            if c["names"]:
+                self.model.names = parse_names(self.files["names"].decode("utf-8", "replace"))
+            wanted = [n.strip() for n in c["classes"].split(",") if n.strip()]
+            unknown = [n for n in wanted if n not in self.model.names]
+            if unknown:
+                raise StageError(f"detect.classes: {', '.join(unknown)} not among the model's classes")
+            self.keep = {self.model.names.index(n) for n in wanted} if wanted else None
+
+    # ---- per frame ------------------------------------------------------------------
+    def process(self, frame: Frame) -> list[Output]:
+        return self.process_batch([frame])[0]
+
+    def process_batch(self, frames: list[Frame]) -> list[list[Output]]:
+        c = self.config
+        todo = []
+        for f in frames:
+            if self.frame_index % c["every"] == 0:
+                todo.append(f)
+            self.frame_index += 1
+        if c["backend"] == "yolo":
+            found = self._yolo(todo)
+        else:
+            found = [self._depth(f) for f in todo]
+        results = {id(f): r for f, r in zip(todo, found)}
+        out = []
+        for f in frames:
+            if id(f) not in results:
+                out.append([])
+                continue
+            header = f.messages[c["rgb_topic"]].header
+            out.append([Output(DETECTIONS, detection_array(header, *results[id(f)]))])
+        return out
+
+    def _yolo(self, frames: list[Frame]):
+        c = self.config
+        shape, fixed = self.model.input_shape()
+        results = []
+        for start in range(0, len(frames), c["batch"]):
+            chunk = frames[start:start + c["batch"]]
+            imgs, metas = [], []
+            for f in chunk:
+                rgb = image_array(f.messages[c["rgb_topic"]])
+                img, r, pad = letterbox(rgb, shape, fixed)
+                imgs.append(img)
+                metas.append((r, pad, rgb.shape[:2]))
+            if not fixed and len({i.shape for i in imgs}) > 1:  # rectangular inputs of different sizes
+                groups = [[i] for i in range(len(imgs))]
+            else:
+                groups = [list(range(len(imgs)))]
+            outs = {}
+            for g in groups:
+                batch = np.stack([imgs[i] for i in g]).transpose(0, 3, 1, 2).astype(np.float32) / 255.0
+                raw = self.model.infer(np.ascontiguousarray(batch))
+                for k, i in enumerate(g):
+                    outs[i] = raw[k]
+            for i, (r, pad, hw) in enumerate(metas):
+                try:
+                    boxes, scores, cls = self.model.decode(outs[i][None], c["conf"], c["iou"], c["max_det"], self.keep,
+                                                           r, pad, hw)
+                except ModelError as exc:
+                    raise StageError(f"detect.model {c['model']}: {exc}") from None
+                names = [self.model.names[k] if k < len(self.model.names) else str(k) for k in cls]
+                results.append((boxes, scores, names))
+        return results
+
+    def _depth(self, f: Frame):
+        c = self.config
+        rgb = image_array(f.messages[c["rgb_topic"]])
+        depth = image_array(f.messages[c["depth_topic"]])
+        info = f.messages[c["info_topic"]]
+        boxes, scores = depth_proposals(rgb, depth, np.asarray(info.k, dtype=np.float64), c)
+        return boxes, scores, ["object"] * len(boxes)
+
+
+# ---- the depth backend ------------------------------------------------------------------
+
+def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dict, seed: int = 0):
+    """Boxes (x1, y1, x2, y2) and scores of object proposals from one RGB-D frame."""
+    s = c["stride"]
+    raw = depth_mm[::s, ::s].astype(np.float32) / 1000.0
+    col = rgb[::s, ::s].astype(np.float32) / 255.0
+    h, w = raw.shape
+    fx, fy, cx, cy = K[0] / s, K[4] / s, K[2] / s, K[5] / s
+    valid = raw > 0
+    # average valid depth over 5 x 5 pixels (normalised convolution): 5x less noise for the plane
+    # tests, so a plane's noise band no longer swallows what stands on it a few metres away
+    weight = ndimage.uniform_filter(valid.astype(np.float32), 5)
+    z = np.where(valid, ndimage.uniform_filter(raw, 5) / np.maximum(weight, 1e-6), 0.0).astype(np.float32)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    pts = np.stack([(u + 0.5 - cx) / fx * z, (v + 0.5 - cy) / fy * z, z], -1)
+    rng = np.random.default_rng(seed)
+    planes = _remove_planes(pts, valid, c["max_planes"], c["plane_fraction"], rng)
+    plane_any = np.any(planes, axis=0) if planes else np.zeros_like(valid)
+    # depth discontinuities cut the surface into pieces: neighbours differing by > 4 % of depth
+    edge = np.zeros_like(valid)
+    jump_x = np.abs(np.diff(z, axis=1)) > 0.04 * np.minimum(z[:, 1:], z[:, :-1]) + 0.01
+    jump_y = np.abs(np.diff(z, axis=0)) > 0.04 * np.minimum(z[1:, :], z[:-1, :]) + 0.01
+    edge[:, 1:] |= jump_x
+    edge[:, :-1] |= jump_x
+    edge[1:, :] |= jump_y
+    edge[:-1, :] |= jump_y
+    min_area = max(4, c["min_area"] // (s * s))
+    props: list[tuple[np.ndarray, float]] = []
+    surface = valid & ~plane_any & ~edge
+    surface = ndimage.binary_opening(surface, iterations=1)
+    fits = [_fit_plane(pts[m]) for m in planes]
+    floor = next(((n, d) for n, d, centre in fits if abs(n[1]) > 0.85 and centre[1] > 0.1), None)
+    props += _components(surface, min_area, 1.0, pts=pts, floor=floor, camera=(fx, fy, cx, cy),
+                         planes=[(n, d) for n, d, _ in fits])
+    for mask in planes:  # things flush with a plane, told apart by colour
+        props += _components(_colour_departures(col, mask, c["colour_threshold"]), min_area, 0.8)
+    holes = ~valid & ~ndimage.binary_dilation(edge, iterations=2)
+    holes = ndimage.binary_opening(holes, iterations=2)
+    props += [p for p in _components(holes, min_area, 0.5) if not _touches_border(p[0], w, h)]
+    if not props:
+        return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
+    boxes = np.array([p[0] for p in props], np.float32) * s
+    scores = np.array([p[1] for p in props], np.float32)
+    keep = nms(boxes, scores, 0.7)
+    return boxes[keep], scores[keep]
+
+
+def plane_tolerance(z):
+    """Distance from a plane still counted on it: 2.5 sigma of D435 noise after the 5 x 5 average, plus 1 cm."""
+    return 0.01 + 0.003 * z**2
+
+
+def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60):
+    """Masks of the dominant planes, largest first (RANSAC, then a least-squares refit)."""
+    found = []
+    remaining = valid.copy()
+    n_valid = int(valid.sum())
+    z = pts[..., 2]
+    tol_map = plane_tolerance(z)
+    for _ in range(max_planes + 2):
+        idx = np.flatnonzero(remaining)
+        if len(idx) < max(50, min_fraction * n_valid):
+            break
+        flat = pts.reshape(-1, 3)
+        sample = flat[idx[rng.integers(0, len(idx), (iterations, 3))]]  # K x 3 x 3
+        normal = np.cross(sample[:, 1] - sample[:, 0], sample[:, 2] - sample[:, 0])
+        norm = np.linalg.norm(normal, axis=1)
+        good = norm > 1e-9
+        if not good.any():
+            break
+        normal = normal[good] / norm[good, None]
+        d = -np.einsum("kj,kj->k", normal, sample[good, 0])
+        probe = idx[rng.integers(0, len(idx), min(len(idx), 3000))]
+        dist = np.abs(flat[probe] @ normal.T + d)
+        inl = (dist < tol_map.reshape(-1)[probe, None]).sum(0)
+        best = int(np.argmax(inl))
+        n, dd = normal[best], d[best]
+        for _refit in range(2):
+            inliers = remaining.reshape(-1) & (np.abs(flat @ n + dd) < tol_map.reshape(-1))
+            sel = flat[inliers]
+            if len(sel) < 3:
+                break
+            centre = sel.mean(0)
+            n = np.linalg.svd(sel - centre, full_matrices=False)[2][-1]
+            dd = -float(n @ centre)
+        mask = (remaining.reshape(-1) & (np.abs(flat @ n + dd) < tol_map.reshape(-1))).reshape(valid.shape)
+        if mask.sum() < min_fraction * n_valid:
+            break
+        remaining &= ~mask
+        found.append((mask, n, dd, flat[mask.reshape(-1)].mean(0), int(mask.sum())))
+    # of parallel planes a few centimetres apart, the largest is the background; the others are
+    # slabs standing proud of it (a door on its wall, a board) and stay as object surface
+    masks = []
+    for mask, n, dd, centre, size in found:
+        if not any(size2 > size and abs(n @ n2) > 0.97 and abs(n2 @ centre + d2) < 0.15
+                   for _, n2, d2, _, size2 in found):
+            masks.append(mask)
+    return masks
+
+
+def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float) -> np.ndarray:
+    """Plane pixels whose colour departs from the plane's own (robust quadratic colour model)."""
+    v, u = np.nonzero(mask)
+    if len(u) < 50:
+        return np.zeros_like(mask)
+    h, w = mask.shape
+    x, y = u / w - 0.5, v / h - 0.5
+    A = np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], 1)
+    target = ndimage.uniform_filter(col, size=(3, 3, 1))[v, u]
+    # start from the plane's dominant colour (the mode of a coarse colour histogram), so a door
+    # covering a third of its wall is what departs from the wall, not what the wall is fitted to
+    q = np.clip((target * 8).astype(np.int64), 0, 7)
+    code = q[:, 0] * 64 + q[:, 1] * 8 + q[:, 2]
+    mode = (np.array(np.unravel_index(np.bincount(code, minlength=512).argmax(), (8, 8, 8))) + 0.5) / 8
+    inlier = np.linalg.norm(target - mode, axis=1) < 0.15
+    for _ in range(3):
+        if inlier.sum() < 12:
+            return np.zeros_like(mask)
+        coef, *_ = np.linalg.lstsq(A[inlier], target[inlier], rcond=None)
+        resid = np.linalg.norm(target - A @ coef, axis=1)
+        inlier = resid < threshold
+    out = np.zeros_like(mask)
+    out[v, u] = resid > threshold
+    # close first: a texture (wood grain, print) crosses the plane's colour and would split a region
+    return ndimage.binary_opening(ndimage.binary_closing(out, iterations=3) & mask, iterations=1)
+
+
+def _fit_plane(sel: np.ndarray):
+    """(unit normal facing up or towards the camera, d, centroid) of a least-squares plane."""
+    centre = sel.mean(0)
+    n = np.linalg.svd(sel[:: max(1, len(sel) // 2000)] - centre, full_matrices=False)[2][-1]
+    if (abs(n[1]) > 0.85 and n[1] > 0) or (abs(n[1]) <= 0.85 and n @ centre > 0):
+        n = -n  # the floor's normal points up (optical y is down); a wall's towards the camera
+    return n, -float(n @ centre), centre
+
+
+def _components(mask: np.ndarray, min_area: int, base_score: float, pts=None, floor=None, camera=None,
+                planes=()):
+    """Boxes and scores of connected components.
+
+    With 3D points: a component lying mostly within the noise band of a removed plane is what
+    the plane's fit left over (strips along wall corners), not an object, and is dropped; a
+    component within 15 cm of the floor is extended down to its footprint there, since the
+    bottom of things standing on the floor is lost in the floor's noise band."""
+    labels, n = ndimage.label(mask)
+    if n == 0:
+        return []
+    areas = np.bincount(labels.reshape(-1), minlength=n + 1)
+    out = []
+    h, w = mask.shape
+    for i, sl in enumerate(ndimage.find_objects(labels), start=1):
+        if sl is None or areas[i] < min_area:
+            continue
+        ys, xs = sl
+        x0, y0, x1, y1 = xs.start, ys.start, xs.stop, ys.stop
+        box_area = (y1 - y0) * (x1 - x0)
+        if pts is not None:
+            comp = pts[sl][labels[sl] == i]
+            tol = 1.3 * plane_tolerance(comp[:, 2])
+            if any(np.mean(np.abs(comp @ n + d) < tol) > 0.7 for n, d in planes):
+                continue
+            if floor is not None:
+                normal, d = floor
+                height = comp @ normal + d
+                if np.percentile(height, 5) < 0.15:
+                    foot = comp - height[:, None] * normal  # dropped onto the floor
+                    fx, fy, cx, cy = camera
+                    front = foot[:, 2] > 0.05
+                    if front.sum() > 10:
+                        v = foot[front, 1] / foot[front, 2] * fy + cy
+                        y1 = int(min(h, max(y1, np.ceil(np.percentile(v, 97)))))
+        if min(x1 - x0, y1 - y0) * 8 < max(x1 - x0, y1 - y0) and min(x1 - x0, y1 - y0) < 12:
+            continue  # a sliver along a crease or a shading edge
+        fill = areas[i] / box_area
+        score = base_score * (0.4 + 0.6 * fill) * (1 - np.exp(-areas[i] / (4 * min_area)))
+        out.append(([x0, y0, x1, y1], float(np.clip(score, 0.01, 1.0))))
+    return out
+
+
+def _touches_border(box, w, h) -> bool:
+    return box[0] <= 0 or box[1] <= 0 or box[2] >= w or box[3] >= h
+
+
+# ---- messages ---------------------------------------------------------------------------
+
+def image_array(img) -> np.ndarray:
+    """H x W x C (or H x W) view of a sensor_msgs/Image (rgb8, bgr8, mono8, 16UC1, mono16)."""
+    enc = img.encoding.lower()
+    if enc in ("16uc1", "mono16"):
+        return np.asarray(img.data).view(np.uint16).reshape(img.height, img.step // 2)[:, :img.width]
+    channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}.get(enc)
+    if channels is None:
+        raise StageError(f"image encoding {img.encoding!r} is not supported (rgb8, bgr8, mono8, 16UC1)")
+    arr = np.asarray(img.data).reshape(img.height, img.step)[:, :img.width * channels].reshape(img.height, img.width, channels)
+    if enc.startswith("bgr"):
+        arr = arr[..., [2, 1, 0]]
+    return arr[..., 0] if channels == 1 else arr[..., :3]
+
+
+def detection_array(header, boxes: np.ndarray, scores: np.ndarray, names: list[str]):
+    dets = []
+    for k, (box, score, name) in enumerate(zip(boxes, scores, names)):
+        x1, y1, x2, y2 = (float(v) for v in box)
+        hyp = REGISTRY.new("vision_msgs/msg/ObjectHypothesisWithPose",
+                           hypothesis=REGISTRY.new("vision_msgs/msg/ObjectHypothesis", class_id=name, score=float(score)))
+        bbox = REGISTRY.new("vision_msgs/msg/BoundingBox2D",
+                            center=REGISTRY.new("vision_msgs/msg/Pose2D", position=REGISTRY.new(
+                                "vision_msgs/msg/Point2D", x=(x1 + x2) / 2, y=(y1 + y2) / 2)),
+                            size_x=x2 - x1, size_y=y2 - y1)
+        dets.append(REGISTRY.new("vision_msgs/msg/Detection2D", header=header, results=[hyp], bbox=bbox, id=str(k)))
+    return REGISTRY.new("vision_msgs/msg/Detection2DArray", header=header, detections=dets)

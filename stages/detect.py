@@ -122,9 +122,13 @@ class Detect(Stage):
             else:
                 groups = [list(range(len(imgs)))]
             outs = {}
+            if self.model.max_batch == 1:  # exported with a fixed batch of one
+                groups = [[i] for g in groups for i in g]
             for g in groups:
                 batch = np.stack([imgs[i] for i in g]).transpose(0, 3, 1, 2).astype(np.float32) / 255.0
                 raw = self.model.infer(np.ascontiguousarray(batch))
+                if raw.shape[0] != len(g):  # a model that ignores the batch size: one image at a time
+                    raw = np.concatenate([self.model.infer(np.ascontiguousarray(b[None])) for b in batch])
                 for k, i in enumerate(g):
                     outs[i] = raw[k]
             for i, (r, pad, hw) in enumerate(metas):

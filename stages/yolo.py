@@ -89,6 +89,7 @@ class YoloModel:
     def __init__(self, data: bytes, layout: str = "auto", imgsz: int = 640):
         self.layout_hint, self.names = layout, []
         self.fixed_shape: tuple[int, int] | None = None
+        self.max_batch: int | None = None
         self.imgsz = imgsz
         if data[:2] == b"PK":  # a zip archive: TorchScript
             self._load_torchscript(data)
@@ -109,6 +110,8 @@ class YoloModel:
         dims = inp.shape
         if len(dims) == 4 and all(isinstance(d, int) for d in dims[2:]):
             self.fixed_shape = (dims[2], dims[3])
+        if dims and isinstance(dims[0], int):
+            self.max_batch = dims[0]
         meta = self.session.get_modelmeta().custom_metadata_map
         if "names" in meta:
             self.names = parse_names(meta["names"])

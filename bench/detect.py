@@ -1,0 +1,102 @@
+"""Detect stage speed against the backend's bare call on the same frames (target ratio >= 0.9).
+
+For the depth backend the bare call is `depth_proposals` on already decoded arrays; for a YOLO
+model it is letterbox + the model's inference + decoding. The stage adds reading, decoding,
+message building, the timing channel and writing. `--model F` times a model of yours; without
+it a small convolutional network of YOLOv8 shape (random weights, 8400 candidates at 640) is
+exported to ONNX here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from flows.flowdef import load_flow  # noqa: E402
+from flows.mcaplog import LogReader  # noqa: E402
+from flows.runner import run_flow  # noqa: E402
+from flows.session import Session  # noqa: E402
+from flows.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate  # noqa: E402
+from stages.detect import Detect, depth_proposals, image_array  # noqa: E402
+from stages.yolo import YoloModel, letterbox  # noqa: E402
+
+FRAMES = 100
+
+
+class TinyYolo(torch.nn.Module):
+    """Strided convolutions to 80x80, 40x40 and 20x20 grids and a (4 + C) x N head, like YOLOv8."""
+
+    def __init__(self, classes: int = 10):
+        super().__init__()
+        ch = [3, 16, 32, 64, 64, 64]
+        self.stem = torch.nn.Sequential(*[torch.nn.Sequential(torch.nn.Conv2d(a, b, 3, 2, 1), torch.nn.SiLU())
+                                          for a, b in zip(ch[:3], ch[1:4])])
+        self.down = torch.nn.ModuleList([torch.nn.Conv2d(64, 64, 3, 2, 1) for _ in range(2)])
+        self.head = torch.nn.Conv2d(64, 4 + classes, 1)
+
+    def forward(self, x):
+        f = self.stem(x)
+        outs = [f]
+        for d in self.down:
+            f = d(f)
+            outs.append(f)
+        preds = torch.cat([self.head(o).flatten(2) for o in outs], 2)
+        return torch.cat([preds[:, :4].sigmoid() * 640, preds[:, 4:].sigmoid() * 0.3], 1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model", help="a YOLO .onnx or TorchScript file to time")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "s"
+        simulate(root, "office", FRAMES, seed=3, quiet=True)
+        session = Session.open(root)
+        model = Path(args.model) if args.model else Path(tmp) / "tiny_yolo.onnx"
+        if not args.model:  # (the legacy exporter: no onnxscript needed)
+            torch.manual_seed(0)
+            torch.onnx.export(TinyYolo().eval(), torch.zeros(1, 3, 640, 640), str(model), dynamo=False,
+                              input_names=["images"], output_names=["output0"])
+        frames = {}
+        for m, obj in LogReader([session.mcap]).decoded(topics=[TOPIC_RGB, TOPIC_DEPTH, TOPIC_INFO]):
+            frames.setdefault(m.log_time, {})[m.topic] = obj
+        frames = [frames[t] for t in sorted(frames)]
+        print(f"detect: {FRAMES} frames 640x480, office room")
+        for backend in ("depth", "yolo"):
+            stage = Detect(backend=backend, model=str(model) if backend == "yolo" else "")
+            c = stage.config
+            if backend == "depth":
+                arrays = [(image_array(f[TOPIC_RGB]), image_array(f[TOPIC_DEPTH]), np.asarray(f[TOPIC_INFO].k)) for f in frames]
+                t0 = time.perf_counter()
+                for rgb, depth, k in arrays:
+                    depth_proposals(rgb, depth, k, c)
+            else:
+                yolo = YoloModel(model.read_bytes())
+                shape, fixed = yolo.input_shape()
+                images = [image_array(f[TOPIC_RGB]) for f in frames]
+                t0 = time.perf_counter()
+                for rgb in images:
+                    img, r, pad = letterbox(rgb, shape, fixed)
+                    raw = yolo.infer(np.ascontiguousarray(img.transpose(2, 0, 1)[None], dtype=np.float32) / 255.0)
+                    yolo.decode(raw, c["conf"], c["iou"], c["max_det"], None, r, pad, rgb.shape[:2])
+            bare = time.perf_counter() - t0
+            flow = Path(tmp) / f"{backend}.toml"
+            flow.write_text(f'[stages.detect]\nbackend = "{backend}"\n' + (f'model = "{model}"\n' if backend == "yolo" else ""))
+            t0 = time.perf_counter()
+            run_flow(session, load_flow(str(flow)), backend, force=True, quiet=True)
+            staged = time.perf_counter() - t0
+            name = backend if backend == "depth" else f"yolo ({model.name})"
+            print(f"{name:<24} stage {FRAMES / staged:6.1f} frames/s   bare call {FRAMES / bare:6.1f} frames/s   "
+                  f"ratio {bare / staged:.2f} (target >= 0.9)   overhead {(staged - bare) / FRAMES * 1000:.1f} ms/frame")
+
+
+if __name__ == "__main__":
+    main()

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .flowdef import load_flow
 from .mcaplog import summarize
-from .session import SESSION_FILE
+from .runner import run_flow
+from .session import SESSION_FILE, Session
 from .simulate import simulate
 
 DEMO_ROOM, DEMO_FRAMES, DEMO_SEED = "conference", 300, 0
@@ -18,5 +20,10 @@ def demo(out: Path) -> int:
         print(f"using the existing session {out} (delete it to simulate afresh)")
     else:
         simulate(out, DEMO_ROOM, DEMO_FRAMES, DEMO_SEED)
-    print_summary(summarize(out / SESSION_FILE))
+    session = Session.open(out)
+    report = run_flow(session, load_flow("default"), "default", workers=2)
+    for name, st in report["stages"].items():
+        print(f"  {name}: {st['status']}, {st['frames']} frames")
+    for path in session.log("default"):
+        print_summary(summarize(path))
     return 0

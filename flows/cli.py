@@ -140,6 +140,33 @@ def cmd_runs(args) -> int:
     return 0
 
 
+def cmd_view(args) -> int:
+    from .view import view
+
+    target = Path(args.target)
+    out = Path(args.output) if args.output else None
+    if out is None and not (args.spawn or args.web):
+        if target.is_file():
+            out = target.with_suffix(".rrd")
+        else:
+            base = Session.open(target)
+            out = (base.run_dir(args.run[-1]) if args.run else base.root) / ("-".join(args.run or ["session"]) + ".rrd")
+    result = view(str(target), args.run, out, args.spawn, args.web, args.port, args.topics, args.start, args.end)
+    for topic, why in sorted(result["skipped"].items()):
+        print(f"  not shown: {topic} ({why})")
+    if out is not None and not (args.spawn or args.web):
+        print(f"wrote {out}; open it with: .venv/bin/rerun {out}")
+    elif args.web:
+        import time
+
+        try:
+            while True:
+                time.sleep(1)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import demo
 
@@ -175,6 +202,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("session")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_runs)
+
+    p = sub.add_parser("view", help="a session, its runs or any .mcap as a Rerun recording")
+    p.add_argument("target", help="a session folder or an .mcap file")
+    p.add_argument("--run", action="append", default=[], help="a run to show (twice: side by side)")
+    p.add_argument("-o", "--output", help="the .rrd to write (default: next to the run or session)")
+    p.add_argument("--spawn", action="store_true", help="open a Rerun viewer instead of writing a file")
+    p.add_argument("--web", action="store_true", help="serve the web viewer")
+    p.add_argument("--port", type=int, default=9090)
+    p.add_argument("--topics", help="only topics matching this regular expression")
+    p.add_argument("--start", type=float, help="seconds from the start of the log")
+    p.add_argument("--end", type=float, help="seconds from the start of the log")
+    p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("info", help="channels, types, counts, rates, span and provenance of logs")
     p.add_argument("logs", nargs="+", metavar="LOG", help="an .mcap file, a session folder or a run folder")

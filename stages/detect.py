@@ -169,24 +169,26 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
     rng = np.random.default_rng(seed)
     planes = _remove_planes(pts, valid, c["max_planes"], c["plane_fraction"], rng)
     plane_any = np.any(planes, axis=0) if planes else np.zeros_like(valid)
-    # depth discontinuities cut the surface into pieces: neighbours differing by > 4 % of depth
+    # depth discontinuities cut the surface into pieces: where neighbours differ by > 4 % of depth,
+    # the far pixel (the occluded side) becomes boundary, so thin things in front (legs) survive
     edge = np.zeros_like(valid)
-    jump_x = np.abs(np.diff(z, axis=1)) > 0.04 * np.minimum(z[:, 1:], z[:, :-1]) + 0.01
-    jump_y = np.abs(np.diff(z, axis=0)) > 0.04 * np.minimum(z[1:, :], z[:-1, :]) + 0.01
-    edge[:, 1:] |= jump_x
-    edge[:, :-1] |= jump_x
-    edge[1:, :] |= jump_y
-    edge[:-1, :] |= jump_y
+    dx, dy = np.diff(z, axis=1), np.diff(z, axis=0)
+    jump_x = np.abs(dx) > 0.04 * np.minimum(z[:, 1:], z[:, :-1]) + 0.01
+    jump_y = np.abs(dy) > 0.04 * np.minimum(z[1:, :], z[:-1, :]) + 0.01
+    edge[:, 1:] |= jump_x & (dx > 0)
+    edge[:, :-1] |= jump_x & (dx < 0)
+    edge[1:, :] |= jump_y & (dy > 0)
+    edge[:-1, :] |= jump_y & (dy < 0)
     min_area = max(4, c["min_area"] // (s * s))
     props: list[tuple[np.ndarray, float]] = []
     surface = valid & ~plane_any & ~edge
-    surface = ndimage.binary_opening(surface, iterations=1)
     fits = [_fit_plane(pts[m]) for m in planes]
     floor = next(((n, d) for n, d, centre in fits if abs(n[1]) > 0.85 and centre[1] > 0.1), None)
     props += _components(surface, min_area, 1.0, pts=pts, floor=floor, camera=(fx, fy, cx, cy),
                          planes=[(n, d) for n, d, _ in fits])
     for mask in planes:  # things flush with a plane, told apart by colour
-        props += _components(_colour_departures(col, mask, c["colour_threshold"]), min_area, 0.8)
+        for departs in _colour_departures(col, mask, c["colour_threshold"]):
+            props += _components(departs, min_area, 0.8)
     holes = ~valid & ~ndimage.binary_dilation(edge, iterations=2)
     holes = ndimage.binary_opening(holes, iterations=2)
     props += [p for p in _components(holes, min_area, 0.5) if not _touches_border(p[0], w, h)]
@@ -240,42 +242,52 @@ def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60):
         if mask.sum() < min_fraction * n_valid:
             break
         remaining &= ~mask
-        found.append((mask, n, dd, flat[mask.reshape(-1)].mean(0), int(mask.sum())))
-    # of parallel planes a few centimetres apart, the largest is the background; the others are
-    # slabs standing proud of it (a door on its wall, a board) and stay as object surface
-    masks = []
-    for mask, n, dd, centre, size in found:
-        if not any(size2 > size and abs(n @ n2) > 0.97 and abs(n2 @ centre + d2) < 0.15
-                   for _, n2, d2, _, size2 in found):
-            masks.append(mask)
-    return masks
+        centre = flat[mask.reshape(-1)].mean(0)
+        if (abs(n[1]) > 0.85 and n[1] > 0) or (abs(n[1]) <= 0.85 and n @ centre > 0):
+            n, dd = -n, -dd  # up for floors, towards the camera for walls: d is then how far back it lies
+        found.append((mask, n, dd))
+    # Of parallel planes less than 60 cm apart, the farthest back (the wall, the floor) is the
+    # background; the nearer ones are slabs standing proud of it (a door, a cupboard's front, a
+    # box's top) and stay object surface, however much of the view they fill.
+    return [mask for mask, n, dd in found
+            if not any(abs(n @ n2) > 0.97 and d2 > dd and d2 - dd < 0.6 for _, n2, d2 in found)]
 
 
-def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float) -> np.ndarray:
-    """Plane pixels whose colour departs from the plane's own (robust quadratic colour model)."""
+def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float) -> list[np.ndarray]:
+    """Plane pixels whose colour departs from the plane's own (robust quadratic colour model).
+
+    The model starts from the plane's commonest colour. A plane can be two-coloured (a door
+    filling half of the view beside its wall fits the same plane within the noise): when the
+    first model explains less than 60 % of it, the rest gets a model of its own, and the
+    departures from each are returned."""
     v, u = np.nonzero(mask)
     if len(u) < 50:
-        return np.zeros_like(mask)
+        return []
     h, w = mask.shape
     x, y = u / w - 0.5, v / h - 0.5
     A = np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], 1)
     target = ndimage.uniform_filter(col, size=(3, 3, 1))[v, u]
-    # start from the plane's dominant colour (the mode of a coarse colour histogram), so a door
-    # covering a third of its wall is what departs from the wall, not what the wall is fitted to
-    q = np.clip((target * 8).astype(np.int64), 0, 7)
-    code = q[:, 0] * 64 + q[:, 1] * 8 + q[:, 2]
-    mode = (np.array(np.unravel_index(np.bincount(code, minlength=512).argmax(), (8, 8, 8))) + 0.5) / 8
-    inlier = np.linalg.norm(target - mode, axis=1) < 0.15
-    for _ in range(3):
-        if inlier.sum() < 12:
-            return np.zeros_like(mask)
-        coef, *_ = np.linalg.lstsq(A[inlier], target[inlier], rcond=None)
-        resid = np.linalg.norm(target - A @ coef, axis=1)
-        inlier = resid < threshold
-    out = np.zeros_like(mask)
-    out[v, u] = resid > threshold
-    # close first: a texture (wood grain, print) crosses the plane's colour and would split a region
-    return ndimage.binary_opening(ndimage.binary_closing(out, iterations=3) & mask, iterations=1)
+    todo = np.ones(len(u), bool)
+    out = []
+    for _ in range(2):
+        q = np.clip((target[todo] * 8).astype(np.int64), 0, 7)
+        code = q[:, 0] * 64 + q[:, 1] * 8 + q[:, 2]
+        mode = (np.array(np.unravel_index(np.bincount(code, minlength=512).argmax(), (8, 8, 8))) + 0.5) / 8
+        inlier = todo & (np.linalg.norm(target - mode, axis=1) < 0.15)
+        for _ in range(3):
+            if inlier.sum() < 12:
+                return out
+            coef, *_ = np.linalg.lstsq(A[inlier], target[inlier], rcond=None)
+            resid = np.linalg.norm(target - A @ coef, axis=1)
+            inlier = resid < threshold
+        departs = np.zeros_like(mask)
+        departs[v, u] = ~inlier
+        # close first: a texture (wood grain, print) crosses the plane's colour and would split a region
+        out.append(ndimage.binary_opening(ndimage.binary_closing(departs, iterations=3) & mask, iterations=1))
+        if inlier.mean() >= 0.6:
+            break
+        todo = ~inlier
+    return out
 
 
 def _fit_plane(sel: np.ndarray):
@@ -299,7 +311,7 @@ def _components(mask: np.ndarray, min_area: int, base_score: float, pts=None, fl
     if n == 0:
         return []
     areas = np.bincount(labels.reshape(-1), minlength=n + 1)
-    out = []
+    out, extents = [], []
     h, w = mask.shape
     for i, sl in enumerate(ndimage.find_objects(labels), start=1):
         if sl is None or areas[i] < min_area:
@@ -322,11 +334,39 @@ def _components(mask: np.ndarray, min_area: int, base_score: float, pts=None, fl
                     if front.sum() > 10:
                         v = foot[front, 1] / foot[front, 2] * fy + cy
                         y1 = int(min(h, max(y1, np.ceil(np.percentile(v, 97)))))
-        if min(x1 - x0, y1 - y0) * 8 < max(x1 - x0, y1 - y0) and min(x1 - x0, y1 - y0) < 12:
-            continue  # a sliver along a crease or a shading edge
+        elif min(x1 - x0, y1 - y0) * 8 < max(x1 - x0, y1 - y0) and min(x1 - x0, y1 - y0) < 12:
+            continue  # without depth, a thin sliver is a crease or a shading edge, not a thing
         fill = areas[i] / box_area
         score = base_score * (0.4 + 0.6 * fill) * (1 - np.exp(-areas[i] / (4 * min_area)))
         out.append(([x0, y0, x1, y1], float(np.clip(score, 0.01, 1.0))))
+        if pts is not None:
+            extents.append((np.percentile(comp, 2, axis=0), np.percentile(comp, 98, axis=0)))
+    return out + _merged(out, extents)
+
+
+def _merged(props: list, extents: list, gap: float = 0.08) -> list:
+    """Union boxes of parts that touch in 3D (a desk's legs and top, a chair's seat and back),
+    proposed beside the parts themselves."""
+    n = len(props)
+    if n < 2 or len(extents) != n:  # (components without depth have no 3D extent)
+        return []
+    lo = np.array([e[0] for e in extents])
+    hi = np.array([e[1] for e in extents])
+    touch = ((lo[:, None] <= hi[None] + gap) & (lo[None] <= hi[:, None] + gap)).all(-1)
+    group = np.arange(n)
+    for i in range(n):  # union-find over touching pairs
+        for j in np.flatnonzero(touch[i]):
+            a, b = group[i], group[j]
+            if a != b:
+                group[group == b] = a
+    out = []
+    for g in np.unique(group):
+        members = np.flatnonzero(group == g)
+        if len(members) < 2:
+            continue
+        boxes = np.array([props[k][0] for k in members])
+        out.append(([boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max()],
+                    0.9 * max(props[k][1] for k in members)))
     return out
 
 

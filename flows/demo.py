@@ -1,4 +1,5 @@
-"""`make demo`: the longest end-to-end path that exists, on the built-in synthetic session."""
+"""`make demo`: the longest end-to-end path that exists, on the built-in synthetic session:
+simulate -> run the default flow -> info -> a Rerun recording to open."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from .mcaplog import summarize
 from .runner import run_flow
 from .session import SESSION_FILE, Session
 from .simulate import simulate
+from .view import view
 
 DEMO_ROOM, DEMO_FRAMES, DEMO_SEED = "conference", 300, 0
 
@@ -26,4 +28,7 @@ def demo(out: Path) -> int:
         print(f"  {name}: {st['status']}, {st['frames']} frames")
     for path in session.log("default"):
         print_summary(summarize(path))
+    rrd = session.run_dir("default") / "demo.rrd"
+    view(str(out), ["default"], rrd)
+    print(f"\nwrote the Rerun recording {rrd}\nopen it with:  .venv/bin/rerun {rrd}")
     return 0

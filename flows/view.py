@@ -72,7 +72,7 @@ class Viewer:
         self.skipped: dict[str, str] = {}
         self.frames_logged: dict[str, int] = {}
         self.image_entity: dict[str, str] = {}  # source name -> entity of its colour image
-        self.imported: set[str] = set()
+        self.depth_entity: dict[str, str] = {}
         for s in sources:
             for f in s.files:
                 s.topics.update(_types_of(f))
@@ -98,7 +98,7 @@ class Viewer:
 
         for path in source.files:
             types = _types_of(path)
-            topics = [t for t, ty in types.items() if ty in STANDARD and self._wanted(t)]
+            topics = [t for t, ty in types.items() if ty in STANDARD and self._wanted(t) and not _is_depth(t, ty)]
             for t, ty in types.items():
                 if ty not in STANDARD and ty not in SEMANTIC:
                     self.skipped[t] = f"{ty or 'no schema'}: no view for this type"
@@ -114,13 +114,16 @@ class Viewer:
                     chunk = chunk.with_entity_path(source.prefix + entity)
                 self.rr.send_chunks(chunk, recording=rec)
             for t in topics:
-                self.imported.add(t)
                 if types[t] == "sensor_msgs/msg/Image" and "color" in t and source.name not in self.image_entity:
                     self.image_entity[source.name] = source.prefix + t
 
     def _log_semantic(self, source: Source, rec) -> None:
         rr = self.rr
-        topics = [t for t, ty in source.topics.items() if ty in SEMANTIC and self._wanted(t)]
+        topics = [t for t, ty in source.topics.items() if (ty in SEMANTIC or _is_depth(t, ty)) and self._wanted(t)]
+        info_topic = next((t for t, ty in source.topics.items() if ty == "sensor_msgs/msg/CameraInfo" and "depth" in t), None) \
+            or next((t for t, ty in source.topics.items() if ty == "sensor_msgs/msg/CameraInfo"), None)
+        if info_topic and any(_is_depth(t, source.topics[t]) for t in topics):
+            topics.append(info_topic)
         if not topics:
             return
         pose_topic = next((t for t in POSE_PREFERENCE if t in source.topics), None)
@@ -129,11 +132,26 @@ class Viewer:
         trajectories: dict[str, list] = {}
         series: dict[str, tuple[list, list]] = {}
         image_frame = _image_frame(source)
+        depth_pinhole = False
         for msg, obj in LogReader(source.files).decoded(topics=topics, start=self.start, end=self.end):
             entity = source.prefix + msg.topic
             rr.set_time(TIMELINE, timestamp=np.datetime64(msg.log_time, "ns"), recording=rec)
             ty = msg.type
-            if ty == "vision_msgs/msg/Detection2DArray":
+            if ty == "sensor_msgs/msg/CameraInfo":
+                if not depth_pinhole:  # the depth gets an image plane of its own, off the colour's
+                    depth_pinhole = True
+                    rr.log(source.prefix + "/depth_camera", rr.Pinhole(
+                        image_from_camera=np.asarray(obj.k).reshape(3, 3), resolution=[obj.width, obj.height],
+                        parent_frame=_prefixed(source, obj.header.frame_id or "camera_color_optical_frame"),
+                        child_frame=_prefixed(source, "depth_image_plane"), image_plane_distance=0.3),
+                        static=True, recording=rec)
+            elif _is_depth(msg.topic, ty):
+                depth = np.asarray(obj.data).view(np.uint16).reshape(obj.height, obj.step // 2)[:, :obj.width]
+                rr.log(entity, rr.DepthImage(depth, meter=1000.0, colormap="turbo"),
+                       rr.CoordinateFrame(_prefixed(source, "depth_image_plane")), recording=rec)
+                self._count(entity)
+                self.depth_entity.setdefault(source.name, entity)
+            elif ty == "vision_msgs/msg/Detection2DArray":
                 pending.setdefault(msg.log_time, [None, None])[0] = (entity, obj)
                 self._flush(pending, msg.log_time, image_frame, rec)
                 _append(series, source.prefix + "/stats/detections", msg.log_time, len(obj.detections))
@@ -161,6 +179,10 @@ class Viewer:
             elif ty == "matlens_msgs/msg/VoxelLabels":
                 ijk = np.asarray(obj.ijk, dtype=np.float32).reshape(-1, 3)
                 labels = np.asarray(obj.labels)
+                if msg.topic.startswith("/groundtruth/"):  # the truth's walls would hide the objects
+                    keep = labels != 255
+                    ijk, labels = ijk[keep], labels[keep]
+                    obj.rgb = np.asarray(obj.rgb).reshape(-1, 3)[keep]
                 names = list(obj.classes)
                 class_ids = np.array([LABELS.index(names[v]) if v < len(names) and names[v] in LABELS else 255
                                       for v in range(256)], np.uint16)[labels]
@@ -236,8 +258,7 @@ class Viewer:
             two_d = [image] if image else []
             two_d += [s.prefix + t for t, ty in s.topics.items()
                       if ty in ("vision_msgs/msg/Detection2DArray", "matlens_msgs/msg/LabeledBox2DArray")]
-            depth = next((s.prefix + t for t, ty in s.topics.items() if ty == "sensor_msgs/msg/Image" and "depth" in t
-                          and t in self.imported), None)
+            depth = self.depth_entity.get(s.name)
             views = []
             if image:
                 views.append(rrb.Spatial2DView(name=f"{s.name}: colour", origin=image, contents=two_d))
@@ -246,9 +267,12 @@ class Viewer:
             views.append(rrb.Spatial3DView(name=f"{s.name}: 3D", origin="/",
                                            contents=[f"{s.prefix or ''}/**", "- /legend"]))
             columns.append(rrb.Vertical(*views))
-        series = rrb.Vertical(rrb.TimeSeriesView(name="latency ms", origin="/", contents=["/**/timing/**"]),
-                              rrb.TimeSeriesView(name="detections per frame", contents=["/**/stats/**"]),
-                              rrb.TextDocumentView(name="materials", origin="/legend"))
+        prefixes = [s.prefix for s in self.sources]
+        series = rrb.Vertical(
+            rrb.TimeSeriesView(name="latency ms", origin="/", contents=[f"{p}/timing/**" for p in prefixes]),
+            rrb.TimeSeriesView(name="detections per frame", origin="/",
+                               contents=[f"{p}/stats/**" for p in prefixes] + [f"{p}/matlens/slam/state" for p in prefixes]),
+            rrb.TextDocumentView(name="materials", origin="/legend"))
         return rrb.Blueprint(rrb.Horizontal(*columns, series), collapse_panels=False)
 
 
@@ -275,6 +299,11 @@ def _mounting(source: Source) -> tuple[np.ndarray, str]:
         T = M @ T
         frame = parent
     return (T, leaf) if frame == "base_link" else (_EYE, leaf or "camera_color_optical_frame")
+
+
+def _is_depth(topic: str, type_name: str) -> bool:
+    """Depth images are drawn by matlens (on their own image plane), not by the MCAP importer."""
+    return type_name == "sensor_msgs/msg/Image" and "depth" in topic
 
 
 def _image_frame(source: Source) -> str:

@@ -1,0 +1,46 @@
+"""Viewer speed: seconds to write the .rrd of a 300-frame 640x480 session with its run, against
+`rerun mcap convert` of the same session.mcap (target ratio >= 0.5: matlens logs more)."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from flows.flowdef import load_flow  # noqa: E402
+from flows.runner import run_flow  # noqa: E402
+from flows.session import Session  # noqa: E402
+from flows.simulate import simulate  # noqa: E402
+from flows.view import view  # noqa: E402
+
+FRAMES = 300
+
+
+def main() -> None:
+    rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "s"
+        simulate(root, "conference", FRAMES, seed=0, quiet=True)
+        session = Session.open(root)
+        run_flow(session, load_flow("default"), "default", workers=2, quiet=True)
+        t0 = time.perf_counter()
+        subprocess.run([rerun, "mcap", "convert", str(session.mcap), "-o", str(Path(tmp) / "convert.rrd")],
+                       check=True, capture_output=True)
+        convert = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        view(str(root), ["default"], Path(tmp) / "view.rrd")
+        ours = time.perf_counter() - t0
+        sizes = [(Path(tmp) / n).stat().st_size / 1e6 for n in ("convert.rrd", "view.rrd")]
+    print(f"view: {FRAMES} frames 640x480 with a detect run")
+    print(f"rerun mcap convert  {convert:6.2f} s  ({sizes[0]:.0f} MB)")
+    print(f"matlens view        {ours:6.2f} s  ({sizes[1]:.0f} MB)   ratio {convert / ours:.2f} (target >= 0.5)")
+
+
+if __name__ == "__main__":
+    main()

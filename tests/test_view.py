@@ -1,0 +1,124 @@
+"""matlens view: .rrd recordings of sessions, runs and foreign MCAP files, read back and checked."""
+
+from __future__ import annotations
+
+import collections
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+import rerun.chunk as rc
+
+from flows.flowdef import load_flow
+from flows.runner import run_flow
+from flows.session import Session
+from flows.simulate import simulate
+from flows.view import view
+from tests.conftest import ROOT, run_cli
+
+FRAMES = 12
+
+
+def _read_rrd(path):
+    """Rows per entity on the log-time timeline, their timestamps, and the static entities."""
+    rows, times, static = collections.Counter(), collections.defaultdict(set), set()
+    for chunk in rc.RrdReader(path).stream():
+        entity = str(chunk.entity_path)
+        batch = chunk.to_record_batch()
+        if "message_log_time" in batch.schema.names:
+            col = batch.column("message_log_time").cast("int64").to_pylist()
+            rows[entity] += len(col)
+            times[entity].update(col)
+        else:
+            static.add(entity)
+    return rows, times, static
+
+
+def _verify(path):
+    rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
+    proc = subprocess.run([rerun, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    root = tmp_path_factory.mktemp("view") / "s"
+    simulate(root, "office", frames=FRAMES, seed=3, width=160, height=120, quiet=True)
+    s = Session.open(root)
+    run_flow(s, load_flow("default"), "a", quiet=True)
+    run_flow(s, load_flow("default", ["detect.min_area=2000"]), "b", quiet=True)
+    return s
+
+
+def test_session_with_a_run(session, tmp_path):
+    out = tmp_path / "a.rrd"
+    proc = run_cli("view", str(session.root), "--run", "a", "-o", str(out), check=True)
+    assert "rerun" in proc.stdout and out.is_file()
+    _verify(out)
+    rows, times, static = _read_rrd(out)
+    image, depth = "/camera/camera/color/image_raw", "/camera/camera/aligned_depth_to_color/image_raw"
+    for entity in (image, depth, "/matlens/detections", "/groundtruth/boxes", "/rover", "/timing/detect",
+                   "/stats/detections"):
+        assert rows[entity] == FRAMES, entity
+    assert rows["/groundtruth/objects"] == 1 and rows["/groundtruth/voxels"] == 1
+    assert {"/legend", "/groundtruth/pose"} <= static  # the legend and the whole trajectory
+    assert times["/matlens/detections"] == times[image] == times["/groundtruth/boxes"]
+
+
+def test_two_runs_side_by_side(session, tmp_path):
+    out = tmp_path / "ab.rrd"
+    run_cli("view", str(session.root), "--run", "a", "--run", "b", "-o", str(out), check=True)
+    _verify(out)
+    rows, times, _ = _read_rrd(out)
+    assert rows["/matlens/detections"] == rows["/runs/b/matlens/detections"] == FRAMES
+    assert times["/runs/b/matlens/detections"] == times["/camera/camera/color/image_raw"]
+    assert rows["/runs/b/timing/detect"] == FRAMES
+
+
+def test_default_output_goes_next_to_the_run(session):
+    proc = run_cli("view", str(session.root), "--run", "a", check=True)
+    assert (session.run_dir("a") / "a.rrd").is_file() and "a.rrd" in proc.stdout
+
+
+def test_a_foreign_ros2_mcap(tmp_path):
+    """Written by mcap_ros2's own writer: an image, a pose and a type matlens has no view for."""
+    from mcap_ros2.writer import Writer
+
+    path = tmp_path / "foreign.mcap"
+    image_def = "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data\n" \
+                "================================================================================\nMSG: std_msgs/Header\n" \
+                "builtin_interfaces/Time stamp\nstring frame_id\n" \
+                "================================================================================\nMSG: builtin_interfaces/Time\n" \
+                "int32 sec\nuint32 nanosec\n"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        img_schema = w.register_msgdef("sensor_msgs/msg/Image", image_def)
+        str_schema = w.register_msgdef("std_msgs/msg/String", "string data\n")
+        for i in range(5):
+            t = 1_000_000_000 + i * 100_000_000
+            w.write_message("/cam/color/image_raw", img_schema, {
+                "header": {"stamp": {"sec": 1, "nanosec": i * 100_000_000}, "frame_id": "cam"},
+                "height": 4, "width": 6, "encoding": "rgb8", "is_bigendian": 0, "step": 18,
+                "data": bytes(np.arange(72, dtype=np.uint8))}, log_time=t, publish_time=t)
+            w.write_message("/chatter", str_schema, {"data": f"hello {i}"}, log_time=t, publish_time=t)
+        w.finish()
+    out = tmp_path / "foreign.rrd"
+    proc = run_cli("view", str(path), "-o", str(out), check=True)
+    assert "not shown: /chatter" in proc.stdout
+    _verify(out)
+    rows, _, _ = _read_rrd(out)
+    assert rows["/cam/color/image_raw"] == 5
+
+
+def test_time_range_and_topic_filter(session, tmp_path):
+    out = tmp_path / "part.rrd"
+    result = view(str(session.root), ["a"], out, topics="detections|color/image_raw", start=0.0, end=0.2)
+    rows, _, _ = _read_rrd(out)
+    assert rows["/matlens/detections"] == rows["/camera/camera/color/image_raw"] == 6  # frames 0..5 at 30 fps
+    assert "/groundtruth/boxes" not in rows and result["frames"]["/matlens/detections"] == 6
+
+
+def test_bad_targets_exit_2(tmp_path):
+    proc = run_cli("view", str(tmp_path / "missing"))
+    assert proc.returncode == 2 and "does not exist" in proc.stderr

@@ -307,7 +307,11 @@ def _is_depth(topic: str, type_name: str) -> bool:
 
 
 def _image_frame(source: Source) -> str:
-    return "camera_color_optical_frame_image_plane"
+    """The frame Rerun's importer gives the colour image: its header's frame_id + `_image_plane`."""
+    topic = next((t for t, ty in source.topics.items() if ty == "sensor_msgs/msg/Image" and "color" in t), None)
+    first = next(LogReader(source.files).decoded(topics=[topic]), None) if topic else None
+    frame = first[1].header.frame_id if first and first[1].header.frame_id else "camera_color_optical_frame"
+    return f"{frame}_image_plane"
 
 
 def _append(series: dict, entity: str, t: int, value: float) -> None:

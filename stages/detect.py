@@ -42,6 +42,8 @@ class Detect(Stage):
         Param("max_det", int, 300, "most boxes per frame", min=1),
         Param("classes", str, "", "comma-separated class names to keep (empty: all)"),
         Param("every", int, 1, "detect on every n-th frame only", min=1),
+        Param("keyframes", bool, False, "detect on SLAM keyframes only (the slam stage then runs first)"),
+        Param("state_topic", str, "/matlens/slam/state", "tracking states that mark keyframes"),
         Param("batch", int, 1, "frames per YOLO inference call", min=1),
         Param("rgb_topic", str, RGB), Param("depth_topic", str, DEPTH), Param("info_topic", str, INFO),
         # depth backend
@@ -57,6 +59,8 @@ class Detect(Stage):
         ins = [Input(c["rgb_topic"], trigger=True)]
         if c["backend"] == "depth":
             ins += [Input(c["depth_topic"]), Input(c["info_topic"], latched=True)]
+        if c["keyframes"]:
+            ins.append(Input(c["state_topic"]))
         return ins
 
     def outputs(self) -> dict[str, str]:
@@ -88,7 +92,8 @@ class Detect(Stage):
         c = self.config
         todo = []
         for f in frames:
-            if self.frame_index % c["every"] == 0:
+            keyframe = not c["keyframes"] or bool(f.messages[c["state_topic"]].keyframe)
+            if keyframe and self.frame_index % c["every"] == 0:
                 todo.append(f)
             self.frame_index += 1
         if c["backend"] == "yolo":

@@ -87,3 +87,24 @@ class NeedsPoses(Stage):
 
     def outputs(self):
         return {"/test/none": "vision_msgs/msg/Detection2DArray"}
+
+
+class EveryThirdKeyframe(Stage):
+    """Stands in for SLAM's tracking states: every third frame is a keyframe."""
+
+    name = "keyframes"
+
+    def setup(self):
+        self.n = 0
+
+    def inputs(self):
+        return [Input(RGB, trigger=True)]
+
+    def outputs(self):
+        return {"/matlens/slam/state": "matlens_msgs/msg/TrackingState"}
+
+    def process(self, frame: Frame):
+        state = REGISTRY.new("matlens_msgs/msg/TrackingState", header=frame.messages[RGB].header, state=1,
+                             keyframe=self.n % 3 == 0, keyframe_id=self.n // 3)
+        self.n += 1
+        return [Output("/matlens/slam/state", state)]

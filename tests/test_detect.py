@@ -141,6 +141,23 @@ def test_yolo_in_a_run_with_batches(tmp_path):
     assert [d.id for d in arrays[0].detections] == ["0", "1", "2"]
 
 
+def test_every_nth_frame_and_keyframes_only(tmp_path):
+    simulate(tmp_path / "s", "swarm", frames=9, seed=0, width=96, height=72, quiet=True)
+    flow = tmp_path / "k.toml"
+    flow.write_text('[stages.detect]\nkeyframes = true\n[stages.slam]\nuses = "tests.stagekit:EveryThirdKeyframe"\n')
+    report = run_flow(Session.open(tmp_path / "s"), load_flow(str(flow)), "k", quiet=True)
+    assert list(report["stages"]) == ["slam", "detect"]  # ordered by inputs, not by the file
+    side = Session.open(tmp_path / "s").run_dir("k") / "detect.mcap"
+    times = [m.log_time for m in LogReader([side]).messages(topics=[DETECTIONS])]
+    frames = [m.log_time for m in LogReader([tmp_path / "s" / "session.mcap"]).messages(
+        topics=["/camera/camera/color/image_raw"])]
+    assert times == frames[::3]
+    run_flow(Session.open(tmp_path / "s"), load_flow(str(flow), ["detect.keyframes=false", "detect.every=4"]), "e",
+             quiet=True)
+    side = Session.open(tmp_path / "s").run_dir("e") / "detect.mcap"
+    assert [m.log_time for m in LogReader([side]).messages(topics=[DETECTIONS])] == frames[::4]
+
+
 @pytest.mark.parametrize("case", ["missing", "not_a_model", "wrong_shape"])
 def test_bad_model_files_are_one_sentence_and_exit_2(tmp_path, case):
     simulate(tmp_path / "s", "swarm", frames=2, seed=0, width=64, height=48, quiet=True)

@@ -10,7 +10,7 @@ import pytest
 from flows.mcaplog import PROVENANCE, LogReader, LogWriter, summarize
 from flows.session import Session
 from schemas import REGISTRY
-from tests.conftest import fill, run_cli
+from tests.conftest import run_cli
 
 T0 = 1_700_000_000_000_000_000
 FRAME = 33_333_333

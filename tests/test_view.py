@@ -122,3 +122,45 @@ def test_time_range_and_topic_filter(session, tmp_path):
 def test_bad_targets_exit_2(tmp_path):
     proc = run_cli("view", str(tmp_path / "missing"))
     assert proc.returncode == 2 and "does not exist" in proc.stderr
+
+
+def test_web_viewer_renders_the_recording_in_headless_chromium(session, tmp_path):
+    """Serve an .rrd with Rerun's web viewer and screenshot it: the layout must have drawn
+    (not the dark loading screen). Software rendering is slow to start, so it gets four tries."""
+    import socket
+    import time
+
+    import cv2
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    assert chromium, "chromium is installed by `make setup`"
+    out = tmp_path / "web.rrd"
+    view(str(session.root), ["a"], out)
+    ports = []
+    for _ in range(2):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
+    server = subprocess.Popen([rerun, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(ports[0]),
+                               "--port", str(ports[1]), str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(4)
+        url = f"http://127.0.0.1:{ports[0]}/?url=rerun%2Bhttp://127.0.0.1:{ports[1]}/proxy"
+        shot = tmp_path / "shot.png"
+        for attempt in range(4):
+            subprocess.run([chromium, "--headless=new", "--no-sandbox", "--disable-quic", "--no-first-run",
+                            "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                            f"--user-data-dir={tmp_path / f'profile{attempt}'}", "--use-gl=angle",
+                            "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist",
+                            "--window-size=1600,900", "--virtual-time-budget=120000", f"--screenshot={shot}", url],
+                           capture_output=True, timeout=180)
+            img = cv2.imread(str(shot)) if shot.exists() else None
+            if img is not None and len(np.unique(img.reshape(-1, 3), axis=0)) > 500:
+                break
+        assert img is not None, "chromium wrote no screenshot"
+        colours = len(np.unique(img.reshape(-1, 3), axis=0))
+        assert colours > 500, f"the viewer drew only {colours} colours (still loading?)"
+    finally:
+        server.terminate()
+        server.wait(timeout=10)

@@ -135,6 +135,8 @@ class Viewer:
         depth_pinhole = False
         for msg, obj in LogReader(source.files).decoded(topics=topics, start=self.start, end=self.end):
             entity = source.prefix + msg.topic
+            for t in [t for t in pending if t < msg.log_time]:  # frames whose materials never came
+                pending.pop(t)
             rr.set_time(TIMELINE, timestamp=np.datetime64(msg.log_time, "ns"), recording=rec)
             ty = msg.type
             if ty == "sensor_msgs/msg/CameraInfo":

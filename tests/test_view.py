@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import collections
+import os
 import shutil
+import signal
 import subprocess
 
 import numpy as np
@@ -142,8 +144,10 @@ def test_web_viewer_renders_the_recording_in_headless_chromium(session, tmp_path
             s.bind(("127.0.0.1", 0))
             ports.append(s.getsockname()[1])
     rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
+    # its own process group: the `rerun` script starts the viewer binary as a child, and both must go
     server = subprocess.Popen([rerun, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(ports[0]),
-                               "--port", str(ports[1]), str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               "--port", str(ports[1]), str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
     try:
         time.sleep(4)
         url = f"http://127.0.0.1:{ports[0]}/?url=rerun%2Bhttp://127.0.0.1:{ports[1]}/proxy"
@@ -162,5 +166,5 @@ def test_web_viewer_renders_the_recording_in_headless_chromium(session, tmp_path
         colours = len(np.unique(img.reshape(-1, 3), axis=0))
         assert colours > 500, f"the viewer drew only {colours} colours (still loading?)"
     finally:
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)

@@ -167,6 +167,15 @@ def cmd_view(args) -> int:
     return 0
 
 
+def cmd_import(args) -> int:
+    from .ingest import import_source
+
+    result = import_source(Path(args.src), Path(args.out), args.intrinsics)
+    extra = f", {result['frames_without_pose']} without ground-truth pose" if result["frames_without_pose"] else ""
+    print(f"wrote {result['path']}: {result['frames']} frame pairs{extra}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import demo
 
@@ -188,6 +197,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--voxel-size", type=float, default=0.05, help="ground-truth voxel size, metres")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("import", help="a TUM RGB-D folder as a session")
+    p.add_argument("src")
+    p.add_argument("out", help="session folder to create")
+    p.add_argument("--intrinsics", help="fx,fy,cx,cy when the folder name does not tell the TUM camera")
+    p.set_defaults(func=cmd_import)
 
     p = sub.add_parser("run", help="execute a flow over a session, writing one sidecar per stage")
     p.add_argument("session")

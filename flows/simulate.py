@@ -24,6 +24,7 @@ from scipy import ndimage
 
 from schemas import REGISTRY
 from schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
+from stages.geometry import matrix_to_quat
 
 from .errors import UserError
 from .mcaplog import QOS_DEFAULT, LogWriter
@@ -126,18 +127,8 @@ def _header(t_ns: int, frame_id: str):
                         stamp=REGISTRY.new("builtin_interfaces/msg/Time", sec=t_ns // 10**9, nanosec=t_ns % 10**9))
 
 
-def quaternion(R: np.ndarray) -> np.ndarray:
-    """(x, y, z, w) of a rotation matrix, w >= 0."""
-    w = math.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = math.copysign(math.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
-    y = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
-    z = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
-    q = np.array([x, y, z, w])
-    return q / np.linalg.norm(q)
-
-
 def _pose(T: np.ndarray):
-    q = quaternion(T[:3, :3])
+    q = matrix_to_quat(T[:3, :3])
     return REGISTRY.new("geometry_msgs/msg/Pose",
                         position=REGISTRY.new("geometry_msgs/msg/Point", x=T[0, 3], y=T[1, 3], z=T[2, 3]),
                         orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=q[0], y=q[1], z=q[2], w=q[3]))
@@ -332,7 +323,7 @@ def _static_tf(t_ns: int):
     link_to_optical[:3, :3] = R_LINK_OPTICAL
     transforms = []
     for parent, child, M in (("base_link", "camera_link", link), ("camera_link", OPTICAL, link_to_optical)):
-        q = quaternion(M[:3, :3])
+        q = matrix_to_quat(M[:3, :3])
         transforms.append(REGISTRY.new(
             "geometry_msgs/msg/TransformStamped", header=_header(t_ns, parent), child_frame_id=child,
             transform=REGISTRY.new("geometry_msgs/msg/Transform",

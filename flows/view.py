@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
+from stages.geometry import matrix_to_quat, pose_matrix
 
 from .errors import UserError
 from .mcaplog import LogReader, summarize
@@ -199,11 +200,11 @@ class Viewer:
             elif ty == "matlens_msgs/msg/StageTiming":
                 _append(series, source.prefix + f"/timing/{obj.stage}", msg.log_time, obj.seconds * 1000)
             elif ty == "geometry_msgs/msg/PoseStamped":
-                T = _pose_matrix(obj.pose)
+                T = pose_matrix(obj.pose.position, obj.pose.orientation)
                 trajectories.setdefault(entity, []).append(T[:3, 3])
                 if msg.topic == pose_topic:
                     base = T @ np.linalg.inv(T_base_cam)
-                    q = _quaternion(base[:3, :3])
+                    q = matrix_to_quat(base[:3, :3]).tolist()
                     rr.log(source.prefix + "/rover", rr.Transform3D(
                         translation=base[:3, 3], quaternion=q, parent_frame="world",
                         child_frame=_prefixed(source, "base_link" if T_base_cam is not _EYE else cam_frame)),
@@ -293,7 +294,8 @@ def _mounting(source: Source) -> tuple[np.ndarray, str]:
     first = next(msgs, None)
     if first is None:
         return _EYE, "camera_color_optical_frame"
-    edges = {t.child_frame_id: (t.header.frame_id, _transform_matrix(t.transform)) for t in first[1].transforms}
+    edges = {t.child_frame_id: (t.header.frame_id, pose_matrix(t.transform.translation, t.transform.rotation))
+             for t in first[1].transforms}
     leaf = next((c for c in edges if c not in {p for p, _ in edges.values()}), None)
     T, frame = np.eye(4), leaf
     while frame in edges:
@@ -325,32 +327,6 @@ def _append(series: dict, entity: str, t: int, value: float) -> None:
 def _xyxy(bbox) -> list[float]:
     c = bbox.center.position
     return [c.x - bbox.size_x / 2, c.y - bbox.size_y / 2, c.x + bbox.size_x / 2, c.y + bbox.size_y / 2]
-
-
-def _quat_matrix(x, y, z, w) -> np.ndarray:
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def _pose_matrix(pose) -> np.ndarray:
-    q, p = pose.orientation, pose.position
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = _quat_matrix(q.x, q.y, q.z, q.w), (p.x, p.y, p.z)
-    return T
-
-
-def _transform_matrix(tf) -> np.ndarray:
-    q, p = tf.rotation, tf.translation
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = _quat_matrix(q.x, q.y, q.z, q.w), (p.x, p.y, p.z)
-    return T
-
-
-def _quaternion(R: np.ndarray) -> list[float]:
-    from .simulate import quaternion
-
-    return quaternion(R).tolist()
 
 
 def _legend() -> str:

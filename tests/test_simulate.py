@@ -17,6 +17,7 @@ from flows.simrender import BASELINE, DISPARITY_SIGMA, STEREO_F, SUBPIXEL, part_
 from flows.simroom import INVENTORIES, ROOMS, build_room
 from flows.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate
 from schemas.topics import MATERIALS, OTHER
+from stages.geometry import pose_matrix
 from tests.conftest import ROOT, run_cli
 
 W, H = 320, 240
@@ -48,14 +49,7 @@ def _array(img, dtype):
 
 
 def _pose_matrix(pose) -> np.ndarray:
-    q = pose.orientation
-    x, y, z, w = q.x, q.y, q.z, q.w
-    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, (pose.position.x, pose.position.y, pose.position.z)
-    return T
+    return pose_matrix(pose.position, pose.orientation)
 
 
 def test_same_seed_same_bytes_in_one_or_two_processes(tmp_path):

@@ -1,0 +1,178 @@
+"""`matlens import SRC OUT`: recordings made elsewhere become sessions in matlens' layout.
+
+TUM RGB-D folders (rgb.txt, depth.txt, optional groundtruth.txt): colour and depth are paired
+by nearest timestamp (at most 20 ms apart, each depth used once, as the TUM tools do), depth
+at scale 5000 becomes millimetres, the Kinect intrinsics of freiburg 1/2/3 come from the
+folder name (or `--intrinsics`), and the ground truth becomes /groundtruth/pose, interpolated
+at each colour frame (linear in position, slerp in rotation). The log time of a frame is its
+colour timestamp. Topics and frame ids are those of a realsense-ros 4.x session, so flows run
+on an imported session unchanged.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from schemas import REGISTRY
+from stages.geometry import quat_to_matrix
+
+from .errors import UserError
+from .mcaplog import LogWriter
+from .progress import Progress
+from .session import SESSION_FILE
+from .simulate import OPTICAL, TOPIC_DEPTH, TOPIC_DEPTH_INFO, TOPIC_INFO, TOPIC_RGB, _header, _pose, image
+
+MAX_PAIR_GAP = 0.02  # seconds
+# Kinect intrinsics (fx, fy, cx, cy) and RGB distortion (k1, k2, p1, p2, k3) of the TUM sequences.
+TUM_CAMERAS = {
+    "freiburg1": ((517.3, 516.5, 318.6, 255.3), (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)),
+    "freiburg2": ((520.9, 521.0, 325.1, 249.7), (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)),
+    "freiburg3": ((535.4, 539.2, 320.1, 247.6), (0.0, 0.0, 0.0, 0.0, 0.0)),
+}
+
+
+def is_tum_folder(path: Path) -> bool:
+    return path.is_dir() and (path / "rgb.txt").is_file() and (path / "depth.txt").is_file()
+
+
+def read_list(path: Path) -> list[tuple[float, list[str]]]:
+    """`timestamp value...` lines of a TUM text file, comments skipped."""
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        try:
+            rows.append((float(parts[0]), parts[1:]))
+        except (ValueError, IndexError):
+            raise UserError(f"{path} line {n} is not `timestamp value...`: {line[:60]!r}.") from None
+    return rows
+
+
+def associate(first: list[float], second: list[float], max_gap: float = MAX_PAIR_GAP) -> list[tuple[int, int]]:
+    """Index pairs of nearest timestamps, closest pairs first, each index used once."""
+    b = np.asarray(second)
+    candidates = []
+    for i, t in enumerate(first):
+        near = np.flatnonzero(np.abs(b - t) < max_gap)
+        candidates += [(abs(b[j] - t), i, int(j)) for j in near]
+    used_a, used_b, pairs = set(), set(), []
+    for _, i, j in sorted(candidates):
+        if i not in used_a and j not in used_b:
+            used_a.add(i)
+            used_b.add(j)
+            pairs.append((i, j))
+    return sorted(pairs)
+
+
+def interpolate_poses(times: np.ndarray, gt: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and unit quaternions (x, y, z, w) at `query` times; NaN outside the ground truth."""
+    pos = np.full((len(query), 3), np.nan)
+    quat = np.full((len(query), 4), np.nan)
+    for k, t in enumerate(query):
+        i = int(np.searchsorted(times, t))
+        if i == 0 or i >= len(times):
+            if i < len(times) and times[i] == t:
+                pos[k], quat[k] = gt[i, :3], gt[i, 3:] / np.linalg.norm(gt[i, 3:])
+            continue
+        a = (t - times[i - 1]) / (times[i] - times[i - 1])
+        pos[k] = (1 - a) * gt[i - 1, :3] + a * gt[i, :3]
+        quat[k] = slerp(gt[i - 1, 3:], gt[i, 3:], a)
+    return pos, quat
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
+    q0, q1 = q0 / np.linalg.norm(q0), q1 / np.linalg.norm(q1)
+    dot = float(q0 @ q1)
+    if dot < 0:
+        q1, dot = -q1, -dot
+    if dot > 0.9995:
+        q = q0 + a * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(dot)
+    return (np.sin((1 - a) * theta) * q0 + np.sin(a * theta) * q1) / np.sin(theta)
+
+
+def tum_camera(folder: Path, intrinsics: str | None):
+    if intrinsics:
+        try:
+            fx, fy, cx, cy = (float(v) for v in intrinsics.split(","))
+        except ValueError:
+            raise UserError(f"--intrinsics {intrinsics!r} must be fx,fy,cx,cy.") from None
+        return (fx, fy, cx, cy), (0.0,) * 5
+    name = folder.resolve().name.lower()
+    m = re.search(r"(?:freiburg|fr)([123])", name)
+    if not m:
+        raise UserError(f"cannot tell the TUM camera from the folder name {folder.name!r}; "
+                        "give --intrinsics fx,fy,cx,cy.")
+    return TUM_CAMERAS[f"freiburg{m.group(1)}"]
+
+
+def import_tum(src: Path, out: Path, intrinsics: str | None = None, quiet: bool = False) -> dict:
+    path = out / SESSION_FILE
+    if path.exists():
+        raise UserError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
+    (fx, fy, cx, cy), dist = tum_camera(src, intrinsics)
+    rgb, depth = read_list(src / "rgb.txt"), read_list(src / "depth.txt")
+    pairs = associate([t for t, _ in rgb], [t for t, _ in depth])
+    if not pairs:
+        raise UserError(f"{src}: no colour and depth images lie within {MAX_PAIR_GAP * 1000:.0f} ms of each other.")
+    gt_file = src / "groundtruth.txt"
+    poses = None
+    if gt_file.is_file():
+        rows = read_list(gt_file)
+        gt = np.array([[float(v) for v in vals[:7]] for _, vals in rows])
+        poses = interpolate_poses(np.array([t for t, _ in rows]), gt, np.array([rgb[i][0] for i, _ in pairs]))
+    progress = None if quiet else Progress("import TUM", len(pairs))
+    missing_pose = 0
+    with LogWriter(path) as w:
+        for k, (i, j) in enumerate(pairs):
+            t_rgb = rgb[i][0]
+            t = int(round(t_rgb * 1e9))
+            colour = cv2.imread(str(src / rgb[i][1][0]), cv2.IMREAD_COLOR)
+            raw = cv2.imread(str(src / depth[j][1][0]), cv2.IMREAD_UNCHANGED)
+            if colour is None or raw is None or raw.dtype != np.uint16:
+                raise UserError(f"{src}: cannot read {rgb[i][1][0]} as colour and {depth[j][1][0]} as 16-bit depth.")
+            hdr = _header(t, OPTICAL)
+            w.write(TOPIC_RGB, "sensor_msgs/msg/Image", image(hdr, cv2.cvtColor(colour, cv2.COLOR_BGR2RGB), "rgb8"), t, t)
+            mm = np.round(raw.astype(np.float32) / 5.0).astype(np.uint16)  # depth scale 5000 -> 1 mm
+            w.write(TOPIC_DEPTH, "sensor_msgs/msg/Image", image(hdr, mm, "16UC1"), t, t)
+            h_img, w_img = colour.shape[:2]
+            info = REGISTRY.new("sensor_msgs/msg/CameraInfo", header=hdr, height=h_img, width=w_img,
+                                distortion_model="plumb_bob", d=np.array(dist), k=[fx, 0, cx, 0, fy, cy, 0, 0, 1],
+                                r=[1, 0, 0, 0, 1, 0, 0, 0, 1], p=[fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0])
+            w.write(TOPIC_INFO, "sensor_msgs/msg/CameraInfo", info, t, t)
+            w.write(TOPIC_DEPTH_INFO, "sensor_msgs/msg/CameraInfo", info, t, t)
+            if poses is not None:
+                p, q = poses[0][k], poses[1][k]
+                if np.isnan(p).any():
+                    missing_pose += 1
+                else:
+                    T = np.eye(4)
+                    T[:3, :3] = quat_to_matrix(*q)
+                    T[:3, 3] = p
+                    w.write("/groundtruth/pose", "geometry_msgs/msg/PoseStamped",
+                            REGISTRY.new("geometry_msgs/msg/PoseStamped", header=_header(t, "world"), pose=_pose(T)), t, t)
+            if progress:
+                progress.update()
+        w.add_metadata("matlens.import", {"source": str(src.resolve()), "kind": "tum", "frames": str(len(pairs)),
+                                          "intrinsics": f"{fx},{fy},{cx},{cy}", "frames_without_pose": str(missing_pose)})
+    if progress:
+        progress.close()
+    return {"frames": len(pairs), "unpaired_rgb": len(rgb) - len(pairs), "frames_without_pose": missing_pose,
+            "path": path}
+
+
+def import_source(src: Path, out: Path, intrinsics: str | None = None, quiet: bool = False) -> dict:
+    """Detect what `src` is and import it."""
+    if not src.exists():
+        raise UserError(f"{src} does not exist.")
+    if is_tum_folder(src):
+        return import_tum(src, out, intrinsics, quiet)
+    raise UserError(f"{src} is not a source matlens can import yet: a TUM RGB-D folder has rgb.txt and depth.txt "
+                    "(ROS bags and MCAP recordings are not supported yet).")

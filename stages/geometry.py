@@ -1,0 +1,33 @@
+"""Rotations and poses: quaternions (x, y, z, w) and 4 x 4 homogeneous matrices."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def quat_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) of a rotation matrix, w >= 0."""
+    w = math.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = math.copysign(math.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
+    y = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
+    z = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
+    q = np.array([x, y, z, w])
+    return q / np.linalg.norm(q)
+
+
+def pose_matrix(position, orientation) -> np.ndarray:
+    """4 x 4 matrix from geometry_msgs Point/Vector3 and Quaternion (a Pose or a Transform)."""
+    T = np.eye(4)
+    T[:3, :3] = quat_to_matrix(orientation.x, orientation.y, orientation.z, orientation.w)
+    T[:3, 3] = (position.x, position.y, position.z)
+    return T

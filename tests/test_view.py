@@ -128,7 +128,7 @@ def test_bad_targets_exit_2(tmp_path):
 
 def test_web_viewer_renders_the_recording_in_headless_chromium(session, tmp_path):
     """Serve an .rrd with Rerun's web viewer and screenshot it: the layout must have drawn
-    (not the dark loading screen). Software rendering is slow to start, so it gets six tries."""
+    (not the dark loading screen). Software rendering is slow to start, so it gets eight tries."""
     import socket
     import time
 
@@ -152,7 +152,7 @@ def test_web_viewer_renders_the_recording_in_headless_chromium(session, tmp_path
         time.sleep(4)
         url = f"http://127.0.0.1:{ports[0]}/?url=rerun%2Bhttp://127.0.0.1:{ports[1]}/proxy"
         shot = tmp_path / "shot.png"
-        for attempt in range(6):
+        for attempt in range(8):
             subprocess.run([chromium, "--headless=new", "--no-sandbox", "--disable-quic", "--no-first-run",
                             "--disable-background-networking", "--disable-component-update", "--disable-sync",
                             f"--user-data-dir={tmp_path / f'profile{attempt}'}", "--use-gl=angle",
@@ -166,7 +166,7 @@ def test_web_viewer_renders_the_recording_in_headless_chromium(session, tmp_path
         colours = len(np.unique(img.reshape(-1, 3), axis=0))
         if colours <= 500 and img.mean() < 40:
             # Rerun's dark "Loading application bundle" page: the wasm did not start within
-            # chromium's time budget on this machine, six times over; not a fault of the recording
+            # chromium's time budget on this machine, eight times over; not a fault of the recording
             pytest.skip("the web viewer was still loading in headless chromium")
         assert colours > 500, f"the viewer drew only {colours} colours"
     finally:

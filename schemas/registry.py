@@ -85,6 +85,7 @@ class Registry:
         self._defs: dict[str, MsgDef] = {}
         self._bodies: dict[str, str] = {}
         self._classes: dict[str, type] = {}
+        self._field_index: dict[str, dict] = {}
         self._codec = cdr.Codec(self._defs, self._classes)
         for path in sorted(msg_dir.glob("*/*.msg")):
             self.add(f"{path.parent.name}/msg/{path.stem}", path.read_text())
@@ -99,6 +100,7 @@ class Registry:
             return
         msgdef = parse_msg(type_name, body)
         self._defs[type_name] = msgdef
+        self._field_index[type_name] = {f.name: f for f in msgdef.fields}
         self._bodies[type_name] = body.strip() + "\n"
         attrs = {"__slots__": tuple(f.name for f in msgdef.fields), "_type": type_name,
                  "_fields": tuple(f.name for f in msgdef.fields), "_registry": self}
@@ -164,7 +166,7 @@ class Registry:
         return self._codec.decode(self._name(type_name), data)
 
     def _default(self, type_name: str, field_name: str):
-        f = next(f for f in self._defs[type_name].fields if f.name == field_name)
+        f = self._field_index[type_name][field_name]
         if f.array is not None:
             if f.is_primitive:
                 return np.zeros(max(f.array, 0), dtype=cdr._DTYPES[f.type])

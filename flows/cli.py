@@ -170,7 +170,8 @@ def cmd_view(args) -> int:
 def cmd_import(args) -> int:
     from .ingest import import_source
 
-    result = import_source(Path(args.src), Path(args.out), args.intrinsics)
+    result = import_source(Path(args.src), Path(args.out), args.intrinsics, colour_topic=args.color_topic,
+                           depth_topic=args.depth_topic, info_topic=args.info_topic)
     extra = f", {result['frames_without_pose']} without ground-truth pose" if result["frames_without_pose"] else ""
     print(f"wrote {result['path']}: {result['frames']} frame pairs{extra}")
     return 0
@@ -198,10 +199,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--voxel-size", type=float, default=0.05, help="ground-truth voxel size, metres")
     p.set_defaults(func=cmd_simulate)
 
-    p = sub.add_parser("import", help="a TUM RGB-D folder as a session")
+    p = sub.add_parser("import", help="a TUM RGB-D folder or a ROS 1/2 bag or MCAP recording as a session")
     p.add_argument("src")
     p.add_argument("out", help="session folder to create")
     p.add_argument("--intrinsics", help="fx,fy,cx,cy when the folder name does not tell the TUM camera")
+    p.add_argument("--color-topic", help="colour image topic of a bag (found automatically for realsense-ros)")
+    p.add_argument("--depth-topic", help="depth aligned to colour")
+    p.add_argument("--info-topic", help="colour camera info")
     p.set_defaults(func=cmd_import)
 
     p = sub.add_parser("run", help="execute a flow over a session, writing one sidecar per stage")

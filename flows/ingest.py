@@ -168,11 +168,154 @@ def import_tum(src: Path, out: Path, intrinsics: str | None = None, quiet: bool 
             "path": path}
 
 
-def import_source(src: Path, out: Path, intrinsics: str | None = None, quiet: bool = False) -> dict:
+# realsense-ros 4.x, then older realsense-ros: (colour, aligned depth, colour camera info)
+BAG_LAYOUTS = [
+    ("/camera/camera/color/image_raw", "/camera/camera/aligned_depth_to_color/image_raw", "/camera/camera/color/camera_info"),
+    ("/camera/color/image_raw", "/camera/aligned_depth_to_color/image_raw", "/camera/color/camera_info"),
+]
+BAG_PAIR_GAP = 0.06  # seconds: two frames at 30 fps, so a dropped frame does not lose its partner
+
+
+def is_bag(path: Path) -> bool:
+    return (path.is_file() and path.suffix in (".bag", ".mcap", ".db3")) or (path / "metadata.yaml").is_file()
+
+
+def _pick(topics: dict[str, str], wanted: str | None, defaults: list[str], what: str) -> str:
+    if wanted:
+        if wanted not in topics:
+            raise UserError(f"the source has no topic {wanted}; its image topics: {_image_topics(topics)}.")
+        return wanted
+    for t in defaults:
+        for candidate in (t, t + "/compressed", t.replace("image_raw", "image_raw/compressedDepth")):
+            if candidate in topics:
+                return candidate
+    raise UserError(f"no {what} topic found among the source's image topics ({_image_topics(topics)}); "
+                    f"name one with --{what}-topic.")
+
+
+def _image_topics(topics: dict[str, str]) -> str:
+    found = [t for t, ty in topics.items() if ty.endswith(("/Image", "/CompressedImage"))]
+    return ", ".join(sorted(found)) or "none"
+
+
+def _image_array(msg, kind: str) -> np.ndarray:
+    """Pixels of a rosbags-deserialised Image or CompressedImage: colour as RGB, depth as uint16 mm."""
+    if hasattr(msg, "format"):  # CompressedImage
+        data = np.frombuffer(bytes(msg.data), np.uint8)
+        if "compresseddepth" in msg.format.lower():
+            data = data[12:]  # the compressedDepth header (format, depth quantisation) precedes the PNG
+        arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        if arr is None:
+            raise UserError(f"cannot decode a compressed image of format {msg.format!r}.")
+        if kind == "colour":
+            return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB) if arr.ndim == 3 else cv2.cvtColor(arr, cv2.COLOR_GRAY2RGB)
+        return arr.astype(np.uint16)
+    enc = msg.encoding.lower()
+    raw = np.frombuffer(bytes(msg.data), np.uint8)
+    if kind == "colour":
+        channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}.get(enc)
+        if channels is None:
+            raise UserError(f"colour encoding {msg.encoding!r} is not supported (rgb8, bgr8, rgba8, bgra8, mono8).")
+        arr = raw.reshape(msg.height, msg.step)[:, :msg.width * channels].reshape(msg.height, msg.width, channels)
+        if channels == 1:
+            return np.repeat(arr, 3, axis=2)
+        return arr[..., [2, 1, 0]] if enc.startswith("bgr") else arr[..., :3]
+    if enc in ("16uc1", "mono16"):
+        return raw.view(np.dtype(">u2" if msg.is_bigendian else "<u2")).reshape(msg.height, msg.step // 2)[:, :msg.width].astype(np.uint16)
+    if enc == "32fc1":  # metres as float
+        m = raw.view(np.float32).reshape(msg.height, msg.step // 4)[:, :msg.width]
+        return np.where(np.isfinite(m), np.round(m * 1000), 0).clip(0, 65535).astype(np.uint16)
+    raise UserError(f"depth encoding {msg.encoding!r} is not supported (16UC1, mono16, 32FC1).")
+
+
+def _camera_info(msg, header):
+    k = np.asarray(getattr(msg, "k", getattr(msg, "K", None)), dtype=np.float64)
+    d = np.asarray(getattr(msg, "d", getattr(msg, "D", [])), dtype=np.float64)
+    r = np.asarray(getattr(msg, "r", getattr(msg, "R", np.eye(3).reshape(-1))), dtype=np.float64)
+    p = np.asarray(getattr(msg, "p", getattr(msg, "P", np.zeros(12))), dtype=np.float64)
+    return REGISTRY.new("sensor_msgs/msg/CameraInfo", header=header, height=msg.height, width=msg.width,
+                        distortion_model=msg.distortion_model or "plumb_bob", d=d, k=k, r=r, p=p)
+
+
+def _stamp_ns(msg, fallback: int) -> int:
+    st = msg.header.stamp
+    ns = int(st.sec) * 10**9 + int(getattr(st, "nanosec", getattr(st, "nsec", 0)))
+    return ns or fallback
+
+
+def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topic: str | None = None,
+               info_topic: str | None = None, quiet: bool = False) -> dict:
+    """A ROS 1 bag, a ROS 2 bag (folder, .db3 or .mcap) from a realsense-ros camera, as a session.
+
+    Frames are colour images paired with the nearest aligned depth (header stamps, at most
+    60 ms apart); the log time of a frame is its colour header stamp."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    path = out / SESSION_FILE
+    if path.exists():
+        raise UserError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
+    try:
+        reader = AnyReader([src], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        reader.open()
+    except Exception as exc:
+        raise UserError(f"{src} cannot be read as a ROS bag or MCAP recording ({type(exc).__name__}: {exc}).") from None
+    try:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        colour_t = _pick(topics, colour_topic, [c for c, _, _ in BAG_LAYOUTS], "color")
+        depth_t = _pick(topics, depth_topic, [d for _, d, _ in BAG_LAYOUTS], "depth")
+        info_t = info_topic or next((i for _, _, i in BAG_LAYOUTS if i in topics), None)
+        if info_t is None or info_t not in topics:
+            raise UserError(f"no colour camera info topic found; name one with --info-topic (topics: {', '.join(sorted(topics))}).")
+        colours, depths, info = [], [], None
+        wanted = [c for c in reader.connections if c.topic in (colour_t, depth_t, info_t)]
+        for conn, t, raw in reader.messages(connections=wanted):
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == info_t:
+                info = info or msg
+            elif conn.topic == colour_t:
+                colours.append((_stamp_ns(msg, t), msg))
+            else:
+                depths.append((_stamp_ns(msg, t), msg))
+    finally:
+        reader.close()
+    if info is None or not colours or not depths:
+        raise UserError(f"{src} lacks colour ({len(colours)}), depth ({len(depths)}) or camera info messages on "
+                        f"{colour_t}, {depth_t}, {info_t}.")
+    pairs = associate([t / 1e9 for t, _ in colours], [t / 1e9 for t, _ in depths], BAG_PAIR_GAP)
+    progress = None if quiet else Progress("import bag", len(pairs))
+    with LogWriter(path) as w:
+        for i, j in pairs:
+            t, cmsg = colours[i]
+            hdr = _header(t, OPTICAL)
+            rgb = _image_array(cmsg, "colour")
+            depth = _image_array(depths[j][1], "depth")
+            if depth.shape != rgb.shape[:2]:
+                raise UserError(f"depth on {depth_t} is {depth.shape[1]}x{depth.shape[0]} but colour is "
+                                f"{rgb.shape[1]}x{rgb.shape[0]}: it is not aligned to colour; record the aligned "
+                                "depth topic (align_depth.enable:=true) or name it with --depth-topic.")
+            w.write(TOPIC_RGB, "sensor_msgs/msg/Image", image(hdr, rgb, "rgb8"), t, t)
+            w.write(TOPIC_DEPTH, "sensor_msgs/msg/Image", image(hdr, depth, "16UC1"), t, t)
+            cam = _camera_info(info, hdr)
+            w.write(TOPIC_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
+            w.write(TOPIC_DEPTH_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
+            if progress:
+                progress.update()
+        w.add_metadata("matlens.import", {"source": str(src.resolve()), "kind": "bag", "frames": str(len(pairs)),
+                                          "colour_topic": colour_t, "depth_topic": depth_t, "info_topic": info_t})
+    if progress:
+        progress.close()
+    return {"frames": len(pairs), "frames_without_pose": 0, "path": path}
+
+
+def import_source(src: Path, out: Path, intrinsics: str | None = None, quiet: bool = False,
+                  colour_topic: str | None = None, depth_topic: str | None = None, info_topic: str | None = None) -> dict:
     """Detect what `src` is and import it."""
     if not src.exists():
         raise UserError(f"{src} does not exist.")
     if is_tum_folder(src):
         return import_tum(src, out, intrinsics, quiet)
-    raise UserError(f"{src} is not a source matlens can import yet: a TUM RGB-D folder has rgb.txt and depth.txt "
-                    "(ROS bags and MCAP recordings are not supported yet).")
+    if is_bag(src):
+        return import_bag(src, out, colour_topic, depth_topic, info_topic, quiet)
+    raise UserError(f"{src} is not a source matlens can import: give a TUM RGB-D folder (rgb.txt, depth.txt), "
+                    "a ROS 1 .bag, a ROS 2 bag folder, or a .mcap/.db3 recording.")

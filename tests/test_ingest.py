@@ -20,7 +20,7 @@ from stages.geometry import quat_to_matrix
 from tests.conftest import ROOT, SHARED_DATA, run_cli
 
 TUM = SHARED_DATA / "tum_fr1_rpy_head30"
-pytestmark = pytest.mark.skipif(not TUM.is_dir(), reason="../shared/data is not beside the checkout")
+needs_tum = pytest.mark.skipif(not TUM.is_dir(), reason="../shared/data is not beside the checkout")
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +39,7 @@ def frames(session):
     return by_time
 
 
+@needs_tum
 def test_thirty_pairs_at_the_colour_timestamps(frames):
     rgb = read_list(TUM / "rgb.txt")
     assert len(frames) == 30
@@ -48,6 +49,7 @@ def test_thirty_pairs_at_the_colour_timestamps(frames):
                           "/camera/camera/color/camera_info", "/groundtruth/pose"}
 
 
+@needs_tum
 def test_images_and_depth_are_the_files(frames):
     rgb, depth = read_list(TUM / "rgb.txt"), read_list(TUM / "depth.txt")
     pairs = associate([t for t, _ in rgb], [t for t, _ in depth])
@@ -64,6 +66,7 @@ def test_images_and_depth_are_the_files(frames):
     assert list(k[[0, 4, 2, 5]]) == [517.3, 516.5, 318.6, 255.3]
 
 
+@needs_tum
 def test_poses_are_the_ground_truth_interpolated(frames):
     gt = read_list(TUM / "groundtruth.txt")
     times = np.array([t for t, _ in gt])
@@ -86,6 +89,7 @@ def test_poses_are_the_ground_truth_interpolated(frames):
         assert angle(R0, R) == pytest.approx(a * angle(R0, R1), abs=1e-6)
 
 
+@needs_tum
 def test_imported_session_is_valid_for_other_tools_and_runs(session):
     rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
     check = subprocess.run([rerun, "mcap", "check", str(session.mcap)], capture_output=True, text=True, timeout=300)
@@ -99,6 +103,7 @@ def test_imported_session_is_valid_for_other_tools_and_runs(session):
     assert report["stages"]["detect"]["frames"] == 30
 
 
+@needs_tum
 def test_unknown_sources_and_cameras_are_one_sentence(tmp_path):
     proc = run_cli("import", str(tmp_path), str(tmp_path / "out"))
     assert proc.returncode == 2 and "not a source" in proc.stderr
@@ -107,3 +112,88 @@ def test_unknown_sources_and_cameras_are_one_sentence(tmp_path):
     proc = run_cli("import", str(odd), str(tmp_path / "o2"))
     assert proc.returncode == 2 and "--intrinsics" in proc.stderr
     run_cli("import", str(odd), str(tmp_path / "o3"), "--intrinsics", "500,500,320,240", check=True)
+
+
+def _bag_frames(n=4, w=32, h=24):
+    rng = np.random.default_rng(0)
+    return [(1_700_000_000_000_000_000 + i * 33_333_333, rng.integers(0, 255, (h, w, 3), dtype=np.uint8),
+             rng.integers(300, 5000, (h, w), dtype=np.uint16)) for i in range(n)]
+
+
+def _write_bag(path, ros1: bool, layout: str, compressed: bool):
+    """A realsense-ros style bag written with rosbags' own writers."""
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    T = store.types
+    cam = "/camera/camera" if layout == "ros4" else "/camera"
+    frames = _bag_frames()
+
+    def header(t):
+        stamp = T["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9)
+        kw = {"seq": 0} if ros1 else {}
+        return T["std_msgs/msg/Header"](stamp=stamp, frame_id="camera_color_optical_frame", **kw)
+
+    if ros1:
+        from rosbags.rosbag1 import Writer
+        writer, ser = Writer(path), store.serialize_ros1
+    else:
+        from rosbags.rosbag2 import Writer
+        writer, ser = Writer(path, version=8), store.serialize_cdr
+    with writer:
+        colour_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
+        colour_topic = f"{cam}/color/image_raw" + ("/compressed" if compressed else "")
+        c_col = writer.add_connection(colour_topic, colour_type, typestore=store)
+        c_dep = writer.add_connection(f"{cam}/aligned_depth_to_color/image_raw", "sensor_msgs/msg/Image", typestore=store)
+        c_inf = writer.add_connection(f"{cam}/color/camera_info", "sensor_msgs/msg/CameraInfo", typestore=store)
+        for t, rgb, depth in frames:
+            h, w = depth.shape
+            if compressed:
+                ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+                colour = T["sensor_msgs/msg/CompressedImage"](header=header(t), format="rgb8; png compressed bgr8",
+                                                              data=np.frombuffer(png.tobytes(), np.uint8))
+            else:
+                colour = T["sensor_msgs/msg/Image"](header=header(t), height=h, width=w, encoding="bgr8", is_bigendian=0,
+                                                    step=w * 3, data=rgb[..., ::-1].copy().reshape(-1))
+            dep = T["sensor_msgs/msg/Image"](header=header(t + 2_000_000), height=h, width=w, encoding="16UC1",
+                                             is_bigendian=0, step=w * 2, data=depth.view(np.uint8).reshape(-1))
+            k = np.array([30.0, 0, 16, 0, 30, 12, 0, 0, 1])
+            roi = T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+            info_kw = dict(header=header(t), height=h, width=w, distortion_model="plumb_bob", binning_x=0, binning_y=0, roi=roi)
+            if ros1:
+                info = T["sensor_msgs/msg/CameraInfo"](D=np.zeros(5), K=k, R=np.eye(3).reshape(-1), P=np.zeros(12), **info_kw)
+            else:
+                info = T["sensor_msgs/msg/CameraInfo"](d=np.zeros(5), k=k, r=np.eye(3).reshape(-1), p=np.zeros(12), **info_kw)
+            for conn, msg, typ in ((c_col, colour, colour_type), (c_dep, dep, "sensor_msgs/msg/Image"),
+                                   (c_inf, info, "sensor_msgs/msg/CameraInfo")):
+                writer.write(conn, t, ser(msg, typ))
+    return frames
+
+
+@pytest.mark.parametrize("ros1, layout, compressed", [(True, "old", False), (False, "ros4", True), (False, "ros4", False)])
+def test_bags_import_losslessly(tmp_path, ros1, layout, compressed):
+    src = tmp_path / ("in.bag" if ros1 else "in_bag")
+    frames = _write_bag(src, ros1, layout, compressed)
+    out = tmp_path / "s"
+    proc = run_cli("import", str(src), str(out), check=True)
+    assert f"{len(frames)} frame pairs" in proc.stdout
+    got = {}
+    for m, obj in LogReader([out / "session.mcap"]).decoded():
+        got.setdefault(m.log_time, {})[m.topic] = obj
+    assert sorted(got) == [t for t, _, _ in frames]
+    for t, rgb, depth in frames:
+        f = got[t]
+        img = f["/camera/camera/color/image_raw"]
+        assert np.array_equal(img.data.reshape(rgb.shape), rgb)
+        d = f["/camera/camera/aligned_depth_to_color/image_raw"]
+        assert np.array_equal(d.data.view(np.uint16).reshape(depth.shape), depth)
+        assert list(f["/camera/camera/color/camera_info"].k[[0, 2, 4, 5]]) == [30.0, 16.0, 30.0, 12.0]
+    rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
+    assert subprocess.run([rerun, "mcap", "check", str(out / "session.mcap")], capture_output=True).returncode == 0
+
+
+def test_bag_without_the_topics_names_what_it_has(tmp_path):
+    src = tmp_path / "in.bag"
+    _write_bag(src, True, "old", False)
+    proc = run_cli("import", str(src), str(tmp_path / "s"), "--color-topic", "/nope")
+    assert proc.returncode == 2 and "/camera/color/image_raw" in proc.stderr

@@ -25,7 +25,8 @@ from flows.mcaplog import LogReader  # noqa: E402
 from flows.runner import run_flow  # noqa: E402
 from flows.session import Session  # noqa: E402
 from flows.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate  # noqa: E402
-from stages.detect import Detect, depth_proposals, image_array  # noqa: E402
+from stages.detect import Detect, depth_proposals  # noqa: E402
+from stages.images import image_array  # noqa: E402
 from stages.yolo import YoloModel, letterbox  # noqa: E402
 
 FRAMES = 100

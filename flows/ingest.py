@@ -18,7 +18,9 @@ import cv2
 import numpy as np
 
 from schemas import REGISTRY
+from stages.base import StageError
 from stages.geometry import quat_to_matrix
+from stages.images import image_array
 
 from .errors import UserError
 from .mcaplog import LogWriter
@@ -210,22 +212,19 @@ def _image_array(msg, kind: str) -> np.ndarray:
         if kind == "colour":
             return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB) if arr.ndim == 3 else cv2.cvtColor(arr, cv2.COLOR_GRAY2RGB)
         return arr.astype(np.uint16)
-    enc = msg.encoding.lower()
-    raw = np.frombuffer(bytes(msg.data), np.uint8)
+    try:
+        arr = image_array(msg)
+    except StageError as exc:
+        raise UserError(f"{exc}.") from None
     if kind == "colour":
-        channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}.get(enc)
-        if channels is None:
-            raise UserError(f"colour encoding {msg.encoding!r} is not supported (rgb8, bgr8, rgba8, bgra8, mono8).")
-        arr = raw.reshape(msg.height, msg.step)[:, :msg.width * channels].reshape(msg.height, msg.width, channels)
-        if channels == 1:
-            return np.repeat(arr, 3, axis=2)
-        return arr[..., [2, 1, 0]] if enc.startswith("bgr") else arr[..., :3]
-    if enc in ("16uc1", "mono16"):
-        return raw.view(np.dtype(">u2" if msg.is_bigendian else "<u2")).reshape(msg.height, msg.step // 2)[:, :msg.width].astype(np.uint16)
-    if enc == "32fc1":  # metres as float
-        m = raw.view(np.float32).reshape(msg.height, msg.step // 4)[:, :msg.width]
-        return np.where(np.isfinite(m), np.round(m * 1000), 0).clip(0, 65535).astype(np.uint16)
-    raise UserError(f"depth encoding {msg.encoding!r} is not supported (16UC1, mono16, 32FC1).")
+        if arr.ndim != 3:
+            raise UserError(f"{msg.encoding!r} is a depth encoding, not colour; name the colour topic with --color-topic.")
+        return arr
+    if arr.ndim != 2:
+        raise UserError(f"{msg.encoding!r} is a colour encoding, not depth; name the depth topic with --depth-topic.")
+    if arr.dtype == np.float32:  # metres
+        return np.where(np.isfinite(arr), np.round(arr * 1000), 0).clip(0, 65535).astype(np.uint16)
+    return arr
 
 
 def _camera_info(msg, header):

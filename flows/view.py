@@ -24,6 +24,7 @@ import numpy as np
 
 from schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
 from stages.geometry import matrix_to_quat, pose_matrix
+from stages.images import image_array
 
 from .errors import UserError
 from .mcaplog import LogReader, summarize
@@ -149,7 +150,7 @@ class Viewer:
                         child_frame=_prefixed(source, "depth_image_plane"), image_plane_distance=0.3),
                         static=True, recording=rec)
             elif _is_depth(msg.topic, ty):
-                depth = np.asarray(obj.data).view(np.uint16).reshape(obj.height, obj.step // 2)[:, :obj.width]
+                depth = image_array(obj)
                 rr.log(entity, rr.DepthImage(depth, meter=1000.0, colormap="turbo"),
                        rr.CoordinateFrame(_prefixed(source, "depth_image_plane")), recording=rec)
                 self._count(entity)

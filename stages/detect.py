@@ -19,6 +19,7 @@ from scipy import ndimage
 from schemas import REGISTRY
 
 from .base import Frame, Input, Output, Param, Stage, StageError
+from .images import image_array
 from .yolo import ModelError, YoloModel, letterbox, nms, parse_names
 
 RGB = "/camera/camera/color/image_raw"
@@ -380,20 +381,6 @@ def _touches_border(box, w, h) -> bool:
 
 
 # ---- messages ---------------------------------------------------------------------------
-
-def image_array(img) -> np.ndarray:
-    """H x W x C (or H x W) view of a sensor_msgs/Image (rgb8, bgr8, mono8, 16UC1, mono16)."""
-    enc = img.encoding.lower()
-    if enc in ("16uc1", "mono16"):
-        return np.asarray(img.data).view(np.uint16).reshape(img.height, img.step // 2)[:, :img.width]
-    channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}.get(enc)
-    if channels is None:
-        raise StageError(f"image encoding {img.encoding!r} is not supported (rgb8, bgr8, mono8, 16UC1)")
-    arr = np.asarray(img.data).reshape(img.height, img.step)[:, :img.width * channels].reshape(img.height, img.width, channels)
-    if enc.startswith("bgr"):
-        arr = arr[..., [2, 1, 0]]
-    return arr[..., 0] if channels == 1 else arr[..., :3]
-
 
 def detection_array(header, boxes: np.ndarray, scores: np.ndarray, names: list[str]):
     dets = []

@@ -75,6 +75,7 @@ class Viewer:
         self.frames_logged: dict[str, int] = {}
         self.image_entity: dict[str, str] = {}  # source name -> entity of its colour image
         self.depth_entity: dict[str, str] = {}
+        self.extra_series: list[str] = []
         for s in sources:
             for f in s.files:
                 s.topics.update(_types_of(f))
@@ -216,9 +217,13 @@ class Viewer:
                                                                         else (0, 200, 255)], radii=0.01),
                    rr.CoordinateFrame("world"), static=True, recording=rec)
         for entity, (times, values) in series.items():
-            rr.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE, timestamp=np.array(times, dtype="datetime64[ns]"))],
-                            columns=rr.Scalars.columns(scalars=np.array(values, dtype=np.float64)), recording=rec)
-            self.frames_logged[entity] = len(times)
+            self.log_series(entity, times, values, rec)
+
+    def log_series(self, entity: str, times: list[int], values: list[float], rec) -> None:
+        rr = self.rr
+        rr.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE, timestamp=np.array(times, dtype="datetime64[ns]"))],
+                        columns=rr.Scalars.columns(scalars=np.array(values, dtype=np.float64)), recording=rec)
+        self.frames_logged[entity] = len(times)
 
     def _flush(self, pending: dict, log_time: int, image_frame: str, rec) -> None:
         """Detections of a frame, labelled with their materials when the frame has them."""
@@ -276,6 +281,7 @@ class Viewer:
             rrb.TimeSeriesView(name="latency ms", origin="/", contents=[f"{p}/timing/**" for p in prefixes]),
             rrb.TimeSeriesView(name="detections per frame", origin="/",
                                contents=[f"{p}/stats/**" for p in prefixes] + [f"{p}/matlens/slam/state" for p in prefixes]),
+            *([rrb.TimeSeriesView(name="disagreement", origin="/", contents=self.extra_series)] if self.extra_series else []),
             rrb.TextDocumentView(name="materials", origin="/legend"))
         return rrb.Blueprint(rrb.Horizontal(*columns, series), collapse_panels=False)
 
@@ -359,7 +365,9 @@ def sources_for(target: str, runs: list[str]) -> list[Source]:
 
 
 def view(target: str, runs: list[str], out: Path | None = None, spawn: bool = False, web: bool = False,
-         port: int = 9090, topics: str | None = None, start: float | None = None, end: float | None = None) -> dict:
+         port: int = 9090, topics: str | None = None, start: float | None = None, end: float | None = None,
+         series: dict | None = None) -> dict:
+    """`series` adds time series ({entity: (log times ns, values)}), e.g. a diff's disagreement."""
     import rerun as rr
 
     sources = sources_for(target, runs)
@@ -378,6 +386,9 @@ def view(target: str, runs: list[str], out: Path | None = None, spawn: bool = Fa
         out.parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(out) + ".partial")
     result = viewer.write(rec)
+    for entity, (times, values) in (series or {}).items():
+        viewer.log_series(entity, times, values, rec)
+        viewer.extra_series.append(entity)
     rec.send_blueprint(viewer.blueprint(), make_active=True)
     rec.flush()
     if out is not None and not (spawn or web):

@@ -128,6 +128,10 @@ class Stage:
 BUILTIN = {
     "relay": "stages.relay:Relay",
     "detect": "stages.detect:Detect",
+    "oracle": "stages.oracle:Oracle",
+    "material": "stages.material:Material",
+    "slam": "stages.slam:Slam",
+    "map": "stages.map:Map",
 }
 
 

@@ -1,0 +1,353 @@
+"""`matlens diff SESSION RUN_A RUN_B`: what changed between two pipeline versions over one log.
+
+Stage by stage, A is the reference:
+
+- flow: stages only in one run, parameters and versions that differ, and which stages were
+  shared (the same cache key: the same sidecar, so their outputs are identical by construction).
+- detections: per frame, boxes matched greedily by IoU >= 0.5 (A's highest scores first);
+  boxes only in A, only in B, matched boxes whose class changed; per class totals.
+- materials: over matched boxes that both runs classified, the agreement rate, the A x B
+  confusion and the boxes whose label changed.
+- poses: ATE and RPE of B against A (SE(3)-aligned), and the largest per-frame deviation.
+- map: voxel labels over voxels in both final maps, voxels in one only; objects added,
+  removed or relabelled (matched by 3D box overlap).
+- timing: per stage ms/frame of A and B and the ratio B/A.
+
+`--fail-on 'material.agreement < 0.95'` turns any metric of the JSON report into a gate: the
+expression is `path op number` (op one of < <= > >= == !=), several joined by `or`; when one
+holds, the command exits with status 1 (2 stays reserved for bad input).
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from schemas.topics import MATERIALS, OTHER
+
+from .errors import UserError
+from .eval import confusion_png, confusion_text, table, timing_row
+from .runlog import RunLog, greedy_match, iou_matrix, read_run
+from .session import Session
+
+IOU = 0.5
+LABELS = list(MATERIALS) + [OTHER]
+SAME_OBJECT_IOU = 0.25  # 3D box IoU above which two map objects are the same object
+
+
+def diff_runs(session_path: str | Path, run_a: str, run_b: str) -> tuple[dict, dict]:
+    """The report and the per-frame disagreement series (name -> (log times, values))."""
+    session = Session.open(session_path)
+    for r in (run_a, run_b):
+        if r not in session.runs():
+            raise UserError(f"session {session.name} has no run {r!r} (runs: {', '.join(session.runs()) or 'none yet'}).")
+    a, b = read_run(session, run_a), read_run(session, run_b)
+    series: dict = {}
+    report = {"session": session.name, "a": run_a, "b": run_b,
+              "flow": diff_flows(session, run_a, run_b)}
+    report["detections"], pairs = diff_detections(a, b, series)
+    report["materials"] = diff_materials(a, b, pairs, series)
+    report["poses"] = diff_poses(a, b, series)
+    report["map"] = diff_maps(a, b)
+    report["timing"] = diff_timing(a, b)
+    return report, series
+
+
+def _flow(session: Session, run: str) -> tuple[dict, dict]:
+    d = session.run_dir(run)
+    try:
+        flow = tomllib.loads((d / "flow.toml").read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise UserError(f"run {run} has no readable flow.toml ({exc}); rerun it with `matlens run`.") from None
+    try:
+        import json
+        report = json.loads((d / "report.json").read_text())
+    except (OSError, ValueError):
+        report = {}
+    return flow, report
+
+
+def diff_flows(session: Session, run_a: str, run_b: str) -> dict:
+    (fa, ra), (fb, rb) = _flow(session, run_a), _flow(session, run_b)
+    sa, sb = fa.get("stages", {}), fb.get("stages", {})
+    keys_a = {k: v.get("key") for k, v in ra.get("stages", {}).items()}
+    keys_b = {k: v.get("key") for k, v in rb.get("stages", {}).items()}
+    changed = {}
+    for name in sorted(set(sa) & set(sb)):
+        pa, pb = sa[name], sb[name]
+        delta = {k: [pa.get(k), pb.get(k)] for k in sorted(set(pa) | set(pb)) if pa.get(k) != pb.get(k)}
+        if delta:
+            changed[name] = delta
+    shared = sorted(n for n in set(sa) & set(sb) if keys_a.get(n) and keys_a.get(n) == keys_b.get(n))
+    return {"only_a": sorted(set(sa) - set(sb)), "only_b": sorted(set(sb) - set(sa)), "changed": changed,
+            "shared": shared, "recomputed": sorted(n for n in set(sa) & set(sb) if n not in shared),
+            "code_version": [fa.get("code_version"), fb.get("code_version")]}
+
+
+def diff_detections(a: RunLog, b: RunLog, series: dict) -> tuple[dict, dict]:
+    if not a.detections and not b.detections:
+        return {"skipped": "neither run has /matlens/detections"}, {}
+    only_a = only_b = matched = class_changes = 0
+    per_class: dict[str, list[int]] = {}
+    pairs: dict[int, list[tuple[int, int]]] = {}
+    times = sorted(set(a.detections) | set(b.detections))
+    disagree = []
+    for t in times:
+        da, db = a.detections.get(t), b.detections.get(t)
+        na = len(da.ids) if da else 0
+        nb = len(db.ids) if db else 0
+        for d, k in ((da, 0), (db, 1)):
+            for c in (d.classes if d else []):
+                per_class.setdefault(c, [0, 0])[k] += 1
+        p = greedy_match(iou_matrix(da.xyxy, db.xyxy), IOU, np.argsort(-da.scores, kind="stable")) if na and nb else []
+        pairs[t] = p
+        changes = sum(da.classes[i] != db.classes[j] for i, j in p)
+        only_a += na - len(p)
+        only_b += nb - len(p)
+        matched += len(p)
+        class_changes += changes
+        disagree.append(na - len(p) + nb - len(p) + changes)
+    series["detections_disagreement"] = (times, disagree)
+    total = matched + only_a + only_b
+    return {"frames": len(times), "matched": matched, "only_a": only_a, "only_b": only_b,
+            "class_changes": class_changes, "agreement": matched / total if total else 1.0,
+            "per_class": {c: {"a": v[0], "b": v[1]} for c, v in sorted(per_class.items())},
+            "frames_differing": int(np.count_nonzero(disagree))}, pairs
+
+
+def diff_materials(a: RunLog, b: RunLog, pairs: dict, series: dict) -> dict:
+    if not a.materials or not b.materials:
+        return {"skipped": "a run lacks /matlens/materials"}
+    confusion = np.zeros((len(LABELS), len(LABELS)), int)
+    changed, times, disagree = [], [], []
+    same = total = 0
+    for t, p in pairs.items():
+        ma, mb = a.materials.get(t), b.materials.get(t)
+        if ma is None or mb is None:
+            continue
+        n = 0
+        for i, j in p:
+            la = ma.get(a.detections[t].ids[i])
+            lb = mb.get(b.detections[t].ids[j])
+            if la is None or lb is None:
+                continue
+            total += 1
+            if la[0] == lb[0]:
+                same += 1
+            else:
+                n += 1
+                changed.append({"log_time": t, "a_id": a.detections[t].ids[i], "b_id": b.detections[t].ids[j],
+                                "a": la[0], "b": lb[0]})
+            if la[0] in LABELS and lb[0] in LABELS:
+                confusion[LABELS.index(la[0]), LABELS.index(lb[0])] += 1
+        times.append(t)
+        disagree.append(n)
+    series["materials_disagreement"] = (times, disagree)
+    if total == 0:
+        return {"skipped": "no matched box has a material in both runs"}
+    return {"compared": total, "agreement": same / total, "changed": len(changed), "changes": changed[:200],
+            "confusion": {"labels": LABELS, "matrix": confusion.tolist()}}
+
+
+def diff_poses(a: RunLog, b: RunLog, series: dict) -> dict:
+    from . import trajectory
+
+    ta, tb = a.pose_topic(), b.pose_topic()
+    if ta is None or tb is None:
+        return {"skipped": "a run has no poses"}
+    pa, pb = a.poses[ta], b.poses[tb]
+    common = sorted(set(pa) & set(pb))
+    if len(common) < 3:
+        return {"skipped": f"the runs share only {len(common)} posed frames"}
+    ref = np.stack([pa[t] for t in common])
+    est = np.stack([pb[t] for t in common])
+    stamps = np.array(common) / 1e9
+    stats = trajectory.evaluate(stamps, est, stamps, ref)
+    aligned = np.asarray(stats["alignment"]) @ est
+    dev = np.linalg.norm(aligned[:, :3, 3] - ref[:, :3, 3], axis=1)
+    worst = int(np.argmax(dev))
+    series["pose_deviation_m"] = (common, dev.tolist())
+    result = {"a_topic": ta, "b_topic": tb, "frames_both": len(common), "frames_only_a": len(set(pa) - set(pb)),
+              "frames_only_b": len(set(pb) - set(pa)), "max_deviation_m": float(dev[worst]),
+              "max_deviation_log_time": int(common[worst]),
+              "max_deviation_s": float((common[worst] - common[0]) / 1e9)}
+    result.update({k: v for k, v in stats.items() if k != "alignment"})
+    return result
+
+
+def _voxel_dict(v) -> dict[tuple, int]:
+    ijk = np.asarray(v.ijk).reshape(-1, 3)
+    return dict(zip(map(tuple, ijk.tolist()), np.asarray(v.labels).tolist()))
+
+
+def diff_maps(a: RunLog, b: RunLog) -> dict:
+    if a.voxels is None or b.voxels is None:
+        return {"skipped": "a run has no /matlens/map/voxels"}
+    if abs(a.voxels.voxel_size - b.voxels.voxel_size) > 1e-9:
+        return {"skipped": f"voxel sizes differ ({a.voxels.voxel_size} m and {b.voxels.voxel_size} m)"}
+    ca, cb = list(a.voxels.classes), list(b.voxels.classes)
+    va, vb = _voxel_dict(a.voxels), _voxel_dict(b.voxels)
+    both = va.keys() & vb.keys()
+    name = lambda classes, k: "unlabelled" if k == 255 or k >= len(classes) else classes[k]
+    agree = sum(name(ca, va[k]) == name(cb, vb[k]) for k in both)
+    result = {"voxels_a": len(va), "voxels_b": len(vb), "voxels_both": len(both),
+              "only_a": len(va) - len(both), "only_b": len(vb) - len(both),
+              "label_agreement": agree / len(both) if both else None}
+    result.update(diff_objects(a.objects, b.objects))
+    return result
+
+
+def _box(o) -> tuple[np.ndarray, np.ndarray]:
+    c = o.bbox.center.position
+    s = o.bbox.size
+    centre, half = np.array([c.x, c.y, c.z]), np.array([s.x, s.y, s.z]) / 2
+    return centre - half, centre + half
+
+
+def box_iou_3d(a, b) -> float:
+    """IoU of two axis-aligned boxes (the map's object boxes are axis-aligned in the map frame)."""
+    (la, ha), (lb, hb) = a, b
+    inter = np.prod(np.clip(np.minimum(ha, hb) - np.maximum(la, lb), 0, None))
+    union = np.prod(ha - la) + np.prod(hb - lb) - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def diff_objects(oa, ob) -> dict:
+    if oa is None or ob is None:
+        return {"objects": {"skipped": "a run has no /matlens/objects"}}
+    A, B = list(oa.objects), list(ob.objects)
+    iou = np.array([[box_iou_3d(_box(x), _box(y)) for y in B] for x in A]).reshape(len(A), len(B))
+    pairs = greedy_match(iou, SAME_OBJECT_IOU, np.argsort(-iou.max(axis=1)) if len(B) else None)
+    relabelled = [{"a_id": int(A[i].id), "b_id": int(B[j].id), "a": A[i].material, "b": B[j].material}
+                  for i, j in pairs if A[i].material != B[j].material]
+    return {"objects": {"a": len(A), "b": len(B), "matched": len(pairs), "removed": len(A) - len(pairs),
+                        "added": len(B) - len(pairs), "relabelled": len(relabelled), "relabelled_objects": relabelled}}
+
+
+def diff_timing(a: RunLog, b: RunLog) -> dict:
+    out = {}
+    for stage in sorted(set(a.timing) | set(b.timing)):
+        ra = timing_row(a.timing[stage]) if stage in a.timing else None
+        rb = timing_row(b.timing[stage]) if stage in b.timing else None
+        out[stage] = {"a_ms": ra and ra["ms_mean"], "b_ms": rb and rb["ms_mean"],
+                      "ratio": rb["ms_mean"] / ra["ms_mean"] if ra and rb and ra["ms_mean"] > 0 else None}
+    return out
+
+
+# ---- gate ------------------------------------------------------------------------------
+
+_CLAUSE = re.compile(r"^\s*([A-Za-z_][\w.]*)\s*(<=|>=|==|!=|<|>)\s*(-?[\d.]+(?:e-?\d+)?)\s*$")
+_OPS = {"<": np.less, "<=": np.less_equal, ">": np.greater, ">=": np.greater_equal, "==": np.equal, "!=": np.not_equal}
+
+
+def flatten(d: dict, prefix: str = "") -> dict[str, float]:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            out[key] = float(v)
+    return out
+
+
+def failing(report: dict, expression: str) -> list[str]:
+    """The clauses of `expression` that hold for `report` (a clause naming no metric is an error)."""
+    values = flatten(report)
+    held = []
+    for clause in re.split(r"\s+or\s+", expression.strip()):
+        m = _CLAUSE.match(clause)
+        if not m:
+            raise UserError(f"--fail-on clause {clause!r} is not `metric op number`, e.g. 'material.agreement < 0.95'.")
+        path, op, number = m.groups()
+        if path not in values:
+            near = sorted(k for k in values if k.split(".")[0] == path.split(".")[0])[:12]
+            raise UserError(f"--fail-on names {path!r}, which the diff does not report "
+                            f"(metrics there: {', '.join(near) or ', '.join(sorted(values)[:12])}).")
+        if _OPS[op](values[path], float(number)):
+            held.append(f"{path} = {values[path]:.4g} {op} {number}")
+    return held
+
+
+# ---- reports ---------------------------------------------------------------------------
+
+def format_diff(r: dict, markdown: bool = False) -> str:
+    h = (lambda s: f"\n## {s}\n") if markdown else (lambda s: f"\n{s}\n{'=' * len(s)}")
+    title = f"diff of runs {r['a']} (A) and {r['b']} (B) on session {r['session']}"
+    out = [f"# {title}" if markdown else title]
+    f = r["flow"]
+    out.append(h("Flow"))
+    out.append(f"shared stages (same cache key): {', '.join(f['shared']) or 'none'}; "
+               f"recomputed: {', '.join(f['recomputed']) or 'none'}")
+    if f["only_a"] or f["only_b"]:
+        out.append(f"only in A: {', '.join(f['only_a']) or '-'}; only in B: {', '.join(f['only_b']) or '-'}")
+    rows = [[f"{s}.{k}", va, vb] for s, d in f["changed"].items() for k, (va, vb) in d.items()]
+    out.append(table(["parameter", "A", "B"], rows, markdown) if rows else "no parameter differs")
+    for name, text in (("Detections", _section(r["detections"], markdown, ("per_class",))),
+                       ("Materials", _section(r["materials"], markdown, ("changes", "confusion"))),
+                       ("Poses", _section(r["poses"], markdown, ())),
+                       ("Map", _section(r["map"], markdown, ("objects",)))):
+        out.append(h(name))
+        out.append(text)
+        if name == "Detections" and "per_class" in r["detections"]:
+            out.append("")
+            out.append(table(["class", "A", "B"], [[c, v["a"], v["b"]] for c, v in r["detections"]["per_class"].items()],
+                             markdown))
+        if name == "Materials" and "confusion" in r["materials"]:
+            out.append("\nA (rows) x B (columns):")
+            out.append(confusion_text(r["materials"]["confusion"], markdown))
+        if name == "Map" and isinstance(r["map"].get("objects"), dict):
+            o = r["map"]["objects"]
+            out.append("\nobjects: " + ", ".join(f"{k} {v}" for k, v in o.items() if not isinstance(v, list)))
+            for x in o.get("relabelled_objects", [])[:20]:
+                out.append(f"  object A#{x['a_id']} / B#{x['b_id']}: {x['a']} -> {x['b']}")
+    out.append(h("Timing (ms/frame)"))
+    rows = [[s, v["a_ms"], v["b_ms"], v["ratio"]] for s, v in r["timing"].items()]
+    out.append(table(["stage", "A", "B", "B/A"], rows, markdown) if rows else "no timing channels")
+    return "\n".join(out) + "\n"
+
+
+def _section(d: dict, markdown: bool, nested: tuple) -> str:
+    if "skipped" in d:
+        return f"skipped: {d['skipped']}"
+    rows = [[k, v] for k, v in d.items() if k not in nested and not isinstance(v, (dict, list))]
+    rows += [[f"{k}.{kk}", vv] for k, v in d.items() if isinstance(v, dict) and k not in nested
+             for kk, vv in v.items() if not isinstance(vv, (dict, list))]
+    return table(["metric", "value"], rows, markdown)
+
+
+def diff_plots(report: dict, md: Path, series: dict) -> str:
+    """PNG plots beside the Markdown report: per-frame disagreement and the A x B confusion."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    body = ""
+    if series:
+        png = md.with_name(md.stem + "-disagreement.png")
+        fig, axes = plt.subplots(len(series), 1, figsize=(8, 2.2 * len(series)), squeeze=False)
+        t0 = min(min(t) for t, _ in series.values() if t)
+        for ax, (name, (t, v)) in zip(axes[:, 0], sorted(series.items())):
+            ax.plot((np.asarray(t) - t0) / 1e9, v, lw=1)
+            ax.set_ylabel(name.replace("_", " "), fontsize=8)
+        axes[-1, 0].set_xlabel("seconds")
+        fig.tight_layout()
+        fig.savefig(png, dpi=90)
+        plt.close(fig)
+        body += f"\n![per-frame disagreement]({png.name})\n"
+    if "confusion" in report.get("materials", {}):
+        png = md.with_name(md.stem + "-materials.png")
+        confusion_png(report["materials"]["confusion"], png, "materials, A x B", xlabel="B", ylabel="A")
+        body += f"\n![materials A x B]({png.name})\n"
+    return body
+
+
+def diff_rrd(session_path: str, run_a: str, run_b: str, out: Path, series: dict) -> dict:
+    """Both runs side by side in one recording, with the per-frame disagreement on the timeline."""
+    from .view import view
+
+    return view(session_path, [run_a, run_b], out=out, series={f"/diff/{k}": v for k, v in series.items()})
+

@@ -1,0 +1,163 @@
+"""What `eval` and `diff` need from a log, read in one pass: boxes, materials, poses, maps, timing.
+
+Images are never decoded here; the channels read are small, so a whole run fits in memory.
+Boxes are kept as numpy arrays (x0, y0, x1, y1) per frame, keyed by the frame's log time,
+which every stage output shares with its frame (DESIGN.md, "Time").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from stages.geometry import pose_matrix
+
+from .mcaplog import LogReader
+from .session import Session
+
+GT_BOXES = "/groundtruth/boxes"
+GT_POSE = "/groundtruth/pose"
+GT_OBJECTS = "/groundtruth/objects"
+GT_VOXELS = "/groundtruth/voxels"
+DETECTIONS = "/matlens/detections"
+MATERIALS = "/matlens/materials"
+OBJECTS = "/matlens/objects"
+VOXELS = "/matlens/map/voxels"
+STATE = "/matlens/slam/state"
+POSE_TOPICS = ("/matlens/slam/trajectory", "/matlens/slam/pose")  # the optimised trajectory first
+TIMING_SUFFIX = "/timing"
+
+
+@dataclass
+class Boxes:
+    """The boxes of one frame: ids, corners (n x 4), classes, scores."""
+
+    ids: list[str]
+    xyxy: np.ndarray
+    classes: list[str]
+    scores: np.ndarray
+    materials: list[str] = field(default_factory=list)   # ground truth only
+    visible: np.ndarray | None = None                     # ground truth only
+
+
+@dataclass
+class RunLog:
+    gt_boxes: dict[int, Boxes] = field(default_factory=dict)
+    detections: dict[int, Boxes] = field(default_factory=dict)
+    materials: dict[int, dict[str, tuple[str, np.ndarray]]] = field(default_factory=dict)  # t -> id -> (label, probs)
+    material_classes: list[str] = field(default_factory=list)
+    poses: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)  # topic -> t -> 4x4
+    states: dict[int, int] = field(default_factory=dict)
+    objects: object = None        # last /matlens/objects (ObjectArray)
+    voxels: object = None         # final /matlens/map/voxels (VoxelLabels)
+    voxel_snapshots: int = 0
+    gt_objects: object = None
+    gt_voxels: object = None
+    timing: dict[str, list[float]] = field(default_factory=dict)  # stage -> seconds per frame
+    frames: list[int] = field(default_factory=list)              # log times of the frames (colour images)
+    topics: set[str] = field(default_factory=set)
+
+    def pose_topic(self) -> str | None:
+        return next((t for t in POSE_TOPICS if self.poses.get(t)), None)
+
+
+def _corners(bbox) -> tuple[float, float, float, float]:
+    c = bbox.center.position
+    return (c.x - bbox.size_x / 2, c.y - bbox.size_y / 2, c.x + bbox.size_x / 2, c.y + bbox.size_y / 2)
+
+
+def _detection_boxes(msg) -> Boxes:
+    ids, xyxy, classes, scores = [], [], [], []
+    for d in msg.detections:
+        ids.append(d.id)
+        xyxy.append(_corners(d.bbox))
+        best = max(d.results, key=lambda r: r.hypothesis.score) if d.results else None
+        classes.append(best.hypothesis.class_id if best else "")
+        scores.append(best.hypothesis.score if best else 0.0)
+    return Boxes(ids, np.array(xyxy, float).reshape(-1, 4), classes, np.array(scores, float))
+
+
+def _gt_boxes(msg) -> Boxes:
+    b = msg.boxes
+    return Boxes([x.id for x in b], np.array([_corners(x.bbox) for x in b], float).reshape(-1, 4),
+                 [x.class_id for x in b], np.ones(len(b)), [x.material for x in b],
+                 np.array([x.visible_fraction for x in b], float))
+
+
+def read_run(session: Session, run: str | None, colour_topic: str = "/camera/camera/color/image_raw") -> RunLog:
+    """The evaluable channels of session.mcap plus the sidecars of `run` (None: the session alone)."""
+    files = session.log(run)
+    return read_files(files, colour_topic)
+
+
+def read_files(files: list[Path], colour_topic: str = "/camera/camera/color/image_raw") -> RunLog:
+    log = RunLog()
+    reader = LogReader(files)
+    # colour frames give the frame list without decoding a pixel
+    for m in reader.messages():
+        log.topics.add(m.topic)
+        if m.topic == colour_topic:
+            log.frames.append(m.log_time)
+            continue
+        if not _wanted(m.topic):
+            continue
+        msg = m.decode(reader.registry)
+        t = m.log_time
+        if m.topic == GT_BOXES:
+            log.gt_boxes[t] = _gt_boxes(msg)
+        elif m.topic == DETECTIONS:
+            log.detections[t] = _detection_boxes(msg)
+        elif m.topic == MATERIALS:
+            log.material_classes = list(msg.classes)
+            log.materials[t] = {x.detection_id: (x.label, np.asarray(x.probabilities, float)) for x in msg.materials}
+        elif m.topic in POSE_TOPICS or m.topic == GT_POSE:
+            log.poses.setdefault(m.topic, {})[t] = pose_matrix(msg.pose.position, msg.pose.orientation)
+        elif m.topic == STATE:
+            log.states[t] = int(msg.state)
+        elif m.topic == OBJECTS:
+            log.objects = msg
+        elif m.topic == VOXELS:
+            log.voxel_snapshots += 1
+            if msg.final or log.voxels is None or not log.voxels.final:
+                log.voxels = msg
+        elif m.topic == GT_OBJECTS:
+            log.gt_objects = msg
+        elif m.topic == GT_VOXELS:
+            log.gt_voxels = msg
+        elif m.topic.endswith(TIMING_SUFFIX):
+            log.timing.setdefault(msg.stage, []).append(float(msg.seconds))
+    return log
+
+
+def _wanted(topic: str) -> bool:
+    return topic in (GT_BOXES, DETECTIONS, MATERIALS, GT_POSE, STATE, OBJECTS, VOXELS, GT_OBJECTS, GT_VOXELS) \
+        or topic in POSE_TOPICS or (topic.startswith("/matlens/") and topic.endswith(TIMING_SUFFIX))
+
+
+def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of every box of `a` (n x 4 corners) with every box of `b` (m x 4)."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)))
+    lo = np.maximum(a[:, None, :2], b[None, :, :2])
+    hi = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(hi - lo, 0, None), axis=2)
+    area_a = np.prod(a[:, 2:] - a[:, :2], axis=1)
+    area_b = np.prod(b[:, 2:] - b[:, :2], axis=1)
+    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
+
+
+def greedy_match(iou: np.ndarray, threshold: float, order: np.ndarray | None = None,
+                 allowed: np.ndarray | None = None) -> list[tuple[int, int]]:
+    """Rows taken in `order` (e.g. by score), each to its best free column with IoU >= threshold."""
+    pairs, taken = [], np.zeros(iou.shape[1], bool)
+    for i in (order if order is not None else range(iou.shape[0])):
+        row = np.where(taken | (iou[i] < threshold), -1.0, iou[i])
+        if allowed is not None:
+            row = np.where(allowed[i], row, -1.0)
+        j = int(np.argmax(row)) if row.size else -1
+        if j >= 0 and row[j] >= threshold:
+            taken[j] = True
+            pairs.append((int(i), j))
+    return pairs

@@ -7,11 +7,29 @@ folder name (or `--intrinsics`), and the ground truth becomes /groundtruth/pose,
 at each colour frame (linear in position, slerp in rotation). The log time of a frame is its
 colour timestamp. Topics and frame ids are those of a realsense-ros 4.x session, so flows run
 on an imported session unchanged.
+
+Bags (ROS 1, ROS 2 folders, .db3, .mcap) are read twice: once for the header stamps alone
+(read from the message bytes, so a bag larger than memory imports), once to write each pair
+as soon as both halves are read. realsense-ros layouts carry depth already aligned to colour;
+the RealSense SDK's own layout (`/device_0/...`, see flows/realsense.py) carries raw depth,
+which is registered to the colour camera with both intrinsics and the recorded extrinsics,
+converted from its "Depth Units" to millimetres, paired by nearest stamp within one frame
+period, and put on host time by the first colour frame's "Time Of Arrival".
+
+`matlens import-trajectory` turns an external SLAM's TUM or KITTI file into a pose sidecar
+of a run (`runs/<run>/trajectory.mcap`, topic /external/trajectory, frame_id "map": the
+external system's world), which the runner then reads as part of that run's log.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import re
+import struct
+import time
+from datetime import datetime, timezone
+from decimal import Decimal
 from pathlib import Path
 
 import cv2
@@ -23,8 +41,9 @@ from stages.geometry import quat_to_matrix
 from stages.images import image_array
 
 from .errors import UserError
-from .mcaplog import LogWriter
+from .mcaplog import LogReader, LogWriter
 from .progress import Progress
+from .realsense import depth_to_colour, register_depth, sdk_option, sdk_streams
 from .session import SESSION_FILE
 from .simulate import OPTICAL, TOPIC_DEPTH, TOPIC_DEPTH_INFO, TOPIC_INFO, TOPIC_RGB, _header, _pose, image
 
@@ -228,26 +247,32 @@ def _image_array(msg, kind: str) -> np.ndarray:
 
 
 def _camera_info(msg, header):
-    k = np.asarray(getattr(msg, "k", getattr(msg, "K", None)), dtype=np.float64)
+    """A CameraInfo in ROS 2 form; the SDK's zero R and P become identity and K, "Brown Conrady" plumb_bob."""
+    k = _k(msg)
     d = np.asarray(getattr(msg, "d", getattr(msg, "D", [])), dtype=np.float64)
     r = np.asarray(getattr(msg, "r", getattr(msg, "R", np.eye(3).reshape(-1))), dtype=np.float64)
     p = np.asarray(getattr(msg, "p", getattr(msg, "P", np.zeros(12))), dtype=np.float64)
+    if not r.any():
+        r = np.eye(3).reshape(-1)
+    if not p.any():
+        p = np.concatenate([k.reshape(3, 3), np.zeros((3, 1))], axis=1).reshape(-1)
+    model = msg.distortion_model or "plumb_bob"
     return REGISTRY.new("sensor_msgs/msg/CameraInfo", header=header, height=msg.height, width=msg.width,
-                        distortion_model=msg.distortion_model or "plumb_bob", d=d, k=k, r=r, p=p)
+                        distortion_model="plumb_bob" if model.lower() == "brown conrady" else model, d=d, k=k, r=r, p=p)
 
 
-def _stamp_ns(msg, fallback: int) -> int:
-    st = msg.header.stamp
-    ns = int(st.sec) * 10**9 + int(getattr(st, "nanosec", getattr(st, "nsec", 0)))
-    return ns or fallback
+def _k(msg) -> np.ndarray:
+    return np.asarray(getattr(msg, "k", getattr(msg, "K", None)), dtype=np.float64)
 
 
 def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topic: str | None = None,
                info_topic: str | None = None, quiet: bool = False) -> dict:
-    """A ROS 1 bag, a ROS 2 bag (folder, .db3 or .mcap) from a realsense-ros camera, as a session.
+    """A ROS 1 bag, a ROS 2 bag (folder, .db3 or .mcap) from a realsense-ros camera or the
+    RealSense SDK's recorder, as a session.
 
-    Frames are colour images paired with the nearest aligned depth (header stamps, at most
-    60 ms apart); the log time of a frame is its colour header stamp."""
+    Frames are colour images paired with the nearest depth (header stamps, at most 60 ms or one
+    frame period apart); the log time of a frame is its colour header stamp, for SDK bags mapped
+    to host time (see `_sdk_clock`). Depth of an SDK bag is registered to the colour camera."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
@@ -261,50 +286,128 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
         raise UserError(f"{src} cannot be read as a ROS bag or MCAP recording ({type(exc).__name__}: {exc}).") from None
     try:
         topics = {c.topic: c.msgtype for c in reader.connections}
-        colour_t = _pick(topics, colour_topic, [c for c, _, _ in BAG_LAYOUTS], "color")
-        depth_t = _pick(topics, depth_topic, [d for _, d, _ in BAG_LAYOUTS], "depth")
-        info_t = info_topic or next((i for _, _, i in BAG_LAYOUTS if i in topics), None)
+        sdk = sdk_streams(topics) if not (colour_topic or depth_topic) else {}
+        sdk_extra: dict[str, str] = {}
+        if {"color", "depth"} <= set(sdk):
+            colour_t, depth_t = sdk["color"] + "/image/data", sdk["depth"] + "/image/data"
+            info_t = info_topic or sdk["color"] + "/info/camera_info"
+            sdk_extra = {"depth_info": sdk["depth"] + "/info/camera_info", "depth_tf": sdk["depth"] + "/tf/0",
+                         "colour_tf": sdk["color"] + "/tf/0", "colour_stream": sdk["color"] + "/info",
+                         "units": sdk_option(topics, sdk["depth"], "Depth Units") or "",
+                         "colour_meta": sdk["color"] + "/image/metadata"}
+        else:
+            colour_t = _pick(topics, colour_topic, [c for c, _, _ in BAG_LAYOUTS], "color")
+            depth_t = _pick(topics, depth_topic, [d for _, d, _ in BAG_LAYOUTS], "depth")
+            info_t = info_topic or next((i for _, _, i in BAG_LAYOUTS if i in topics), None)
         if info_t is None or info_t not in topics:
             raise UserError(f"no colour camera info topic found; name one with --info-topic (topics: {', '.join(sorted(topics))}).")
-        colours, depths, info = [], [], None
-        wanted = [c for c in reader.connections if c.topic in (colour_t, depth_t, info_t)]
+        colours, depths, info, first = [], [], None, {}
+        by_topic = {v: k for k, v in sdk_extra.items() if v}
+        wanted = [c for c in reader.connections if c.topic in (colour_t, depth_t, info_t) or c.topic in by_topic]
         for conn, t, raw in reader.messages(connections=wanted):
+            if conn.topic in (colour_t, depth_t):  # pass 1 keeps stamps only: a bag may not fit in memory
+                (colours if conn.topic == colour_t else depths).append(_raw_stamp(raw, reader.is2) or t)
+                continue
             msg = reader.deserialize(raw, conn.msgtype)
             if conn.topic == info_t:
                 info = info or msg
-            elif conn.topic == colour_t:
-                colours.append((_stamp_ns(msg, t), msg))
+            elif by_topic[conn.topic] == "colour_meta":
+                first.setdefault(f"meta:{msg.key}", msg.value)
             else:
-                depths.append((_stamp_ns(msg, t), msg))
+                first.setdefault(by_topic[conn.topic], msg)
+        if info is None or not colours or not depths:
+            raise UserError(f"{src} lacks colour ({len(colours)}), depth ({len(depths)}) or camera info messages on "
+                            f"{colour_t}, {depth_t}, {info_t}.")
+        register = _sdk_registration(src, first) if sdk_extra else None
+        offset = _sdk_clock(first, colours[0]) if sdk_extra else 0
+        gap = BAG_PAIR_GAP
+        if sdk_extra and getattr(first.get("colour_stream"), "fps", 0):
+            gap = max(gap, 1.0 / first["colour_stream"].fps)
+        pairs = associate([t / 1e9 for t in colours], [t / 1e9 for t in depths], gap)
+        progress = None if quiet else Progress("import bag", len(pairs))
+        partner_c, partner_d = dict(pairs), {j: i for i, j in pairs}
+        held_c, held_d, seen = {}, {}, {colour_t: 0, depth_t: 0}
+        images = [c for c in wanted if c.topic in (colour_t, depth_t)]
+        with LogWriter(path) as w:
+            for conn, _, raw in reader.messages(connections=images):  # pass 2: each pair written once both are read
+                k = seen[conn.topic]
+                seen[conn.topic] += 1
+                if conn.topic == colour_t and k in partner_c:
+                    held_c[k] = reader.deserialize(raw, conn.msgtype)
+                    i, j = k, partner_c[k]
+                elif conn.topic == depth_t and k in partner_d:
+                    held_d[k] = reader.deserialize(raw, conn.msgtype)
+                    i, j = partner_d[k], k
+                else:
+                    continue
+                if i in held_c and j in held_d:
+                    _write_frame(w, colours[i] + offset, held_c.pop(i), held_d.pop(j), info, register, depth_t)
+                    if progress:
+                        progress.update()
+            w.add_metadata("matlens.import", {"source": str(src.resolve()), "kind": "realsense-sdk" if sdk_extra else "bag",
+                                              "frames": str(len(pairs)), "colour_topic": colour_t, "depth_topic": depth_t,
+                                              "info_topic": info_t, "clock_offset_ns": str(offset)})
     finally:
         reader.close()
-    if info is None or not colours or not depths:
-        raise UserError(f"{src} lacks colour ({len(colours)}), depth ({len(depths)}) or camera info messages on "
-                        f"{colour_t}, {depth_t}, {info_t}.")
-    pairs = associate([t / 1e9 for t, _ in colours], [t / 1e9 for t, _ in depths], BAG_PAIR_GAP)
-    progress = None if quiet else Progress("import bag", len(pairs))
-    with LogWriter(path) as w:
-        for i, j in pairs:
-            t, cmsg = colours[i]
-            hdr = _header(t, OPTICAL)
-            rgb = _image_array(cmsg, "colour")
-            depth = _image_array(depths[j][1], "depth")
-            if depth.shape != rgb.shape[:2]:
-                raise UserError(f"depth on {depth_t} is {depth.shape[1]}x{depth.shape[0]} but colour is "
-                                f"{rgb.shape[1]}x{rgb.shape[0]}: it is not aligned to colour; record the aligned "
-                                "depth topic (align_depth.enable:=true) or name it with --depth-topic.")
-            w.write(TOPIC_RGB, "sensor_msgs/msg/Image", image(hdr, rgb, "rgb8"), t, t)
-            w.write(TOPIC_DEPTH, "sensor_msgs/msg/Image", image(hdr, depth, "16UC1"), t, t)
-            cam = _camera_info(info, hdr)
-            w.write(TOPIC_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
-            w.write(TOPIC_DEPTH_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
-            if progress:
-                progress.update()
-        w.add_metadata("matlens.import", {"source": str(src.resolve()), "kind": "bag", "frames": str(len(pairs)),
-                                          "colour_topic": colour_t, "depth_topic": depth_t, "info_topic": info_t})
     if progress:
         progress.close()
     return {"frames": len(pairs), "frames_without_pose": 0, "path": path}
+
+
+def _write_frame(w: LogWriter, t: int, cmsg, dmsg, info, register, depth_t: str) -> None:
+    hdr = _header(t, OPTICAL)
+    rgb = _image_array(cmsg, "colour")
+    depth = _image_array(dmsg, "depth")
+    if register is not None:
+        depth = register(depth, info, rgb.shape[:2])
+    if depth.shape != rgb.shape[:2]:
+        raise UserError(f"depth on {depth_t} is {depth.shape[1]}x{depth.shape[0]} but colour is "
+                        f"{rgb.shape[1]}x{rgb.shape[0]}: it is not aligned to colour; record the aligned "
+                        "depth topic (align_depth.enable:=true) or name it with --depth-topic.")
+    w.write(TOPIC_RGB, "sensor_msgs/msg/Image", image(hdr, rgb, "rgb8"), t, t)
+    w.write(TOPIC_DEPTH, "sensor_msgs/msg/Image", image(hdr, depth, "16UC1"), t, t)
+    cam = _camera_info(info, hdr)
+    w.write(TOPIC_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
+    w.write(TOPIC_DEPTH_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
+
+
+def _raw_stamp(raw: bytes, cdr: bool) -> int:
+    """header.stamp (ns) read from the bytes of a message that starts with a std_msgs/Header:
+    after CDR's 4-byte encapsulation, or after ROS 1's uint32 seq; both put sec, nsec next."""
+    order = ">" if cdr and raw[1] == 0 else "<"
+    sec, nsec = struct.unpack_from(order + ("iI" if cdr else "II"), raw, 4)
+    return sec * 10**9 + nsec
+
+
+def _sdk_registration(src: Path, first: dict):
+    """depth (raw units) -> uint16 mm registered to colour, from an SDK bag's streams."""
+    missing = [k for k in ("depth_info", "depth_tf", "colour_tf") if k not in first]
+    if missing:
+        raise UserError(f"{src} has the RealSense SDK layout but lacks {', '.join(missing)} of its depth and colour "
+                        "streams, so its depth cannot be registered to colour.")
+    units = float(first["units"].data) if "units" in first else 0.001  # metres per depth unit; SDK default
+    kd = _k(first["depth_info"])
+    T = depth_to_colour(first["depth_tf"], first["colour_tf"])
+
+    def register(depth: np.ndarray, colour_info, shape) -> np.ndarray:
+        if abs(units - 0.001) > 1e-9:
+            depth = np.round(depth.astype(np.float64) * (units * 1000)).clip(0, 65535).astype(np.uint16)
+        return register_depth(depth, kd, _k(colour_info), T, shape)
+
+    return register
+
+
+def _sdk_clock(first: dict, first_stamp: int) -> int:
+    """Nanoseconds to add to an SDK bag's stamps to get host time.
+
+    A hardware-clock stamp counts from the camera's power-on; the frame metadata's "Time Of
+    Arrival" (host ms) of the first colour frame anchors it, one offset for the whole session.
+    Global- and system-time stamps are host time already."""
+    domain = str(first.get("meta:timestamp_domain", "")).lower()
+    arrival = first.get("meta:Time Of Arrival")
+    if "hardware" not in domain or arrival is None:
+        return 0
+    return int(Decimal(str(arrival)) * 10**6) - first_stamp  # exact: a float has no nanoseconds left at 1e18
 
 
 def import_source(src: Path, out: Path, intrinsics: str | None = None, quiet: bool = False,
@@ -318,3 +421,71 @@ def import_source(src: Path, out: Path, intrinsics: str | None = None, quiet: bo
         return import_bag(src, out, colour_topic, depth_topic, info_topic, quiet)
     raise UserError(f"{src} is not a source matlens can import: give a TUM RGB-D folder (rgb.txt, depth.txt), "
                     "a ROS 1 .bag, a ROS 2 bag folder, or a .mcap/.db3 recording.")
+
+
+# ---- external trajectories -------------------------------------------------------------
+
+EXTERNAL_TOPIC = "/external/trajectory"
+EXTERNAL_SIDECAR = "trajectory"
+
+
+def read_trajectory(path: Path, fmt: str) -> tuple[np.ndarray | None, np.ndarray]:
+    """(stamps in s, or None for KITTI, N x 4 x 4 camera poses) of a trajectory file."""
+    from .trajectory import read_kitti, read_tum
+
+    try:
+        stamps, poses = read_tum(path) if fmt == "tum" else (None, read_kitti(path))
+    except ValueError as exc:
+        raise UserError(f"{path} is not a {fmt.upper()} trajectory ({exc}).") from None
+    if not len(poses):
+        raise UserError(f"{path} holds no poses.")
+    return stamps, poses
+
+
+def import_trajectory(session, run: str, file: Path, fmt: str, max_gap: float = MAX_PAIR_GAP) -> dict:
+    """An external SLAM trajectory as `runs/<run>/trajectory.mcap`, one PoseStamped per session frame.
+
+    TUM files are matched to the session's colour frames by nearest stamp (at most `max_gap`
+    apart, each pose used once); frames without a pose get none. KITTI files have no stamps:
+    line i is frame i, and the counts must agree. The sidecar's provenance says it is external
+    and carries a key made of the file's digest, the session's and the parameters; the runner
+    counts its topic as a source of the run and puts that key into the keys of stages that read it.
+    Importing again replaces the run's trajectory (and so reruns the stages that read it)."""
+    from .runner import session_key
+    from .session import file_digest
+
+    if not run or "/" in run or run.startswith("."):
+        raise UserError(f"run name {run!r} must be a plain folder name.")
+    if not file.is_file():
+        raise UserError(f"{file} does not exist; give a trajectory file.")
+    stamps, poses = read_trajectory(file, fmt)
+    frames = [m.log_time for m in LogReader([session.mcap]).messages(topics=[TOPIC_INFO])]
+    if not frames:
+        raise UserError(f"session {session.name} has no {TOPIC_INFO} messages, so its frames are unknown.")
+    if stamps is None:
+        if len(poses) != len(frames):
+            raise UserError(f"{file} has {len(poses)} poses but session {session.name} has {len(frames)} frames; "
+                            "a KITTI trajectory needs one line per frame.")
+        matched = list(enumerate(range(len(frames))))
+    else:
+        matched = associate([t / 1e9 for t in frames], list(stamps), max_gap)
+        if not matched:
+            raise UserError(f"no pose of {file} lies within {max_gap * 1000:.0f} ms of a frame of session "
+                            f"{session.name} (poses {stamps[0]:.3f}..{stamps[-1]:.3f} s, frames "
+                            f"{frames[0] / 1e9:.3f}..{frames[-1] / 1e9:.3f} s).")
+    started = time.time()
+    params = {"format": fmt, "max_gap": max_gap, "file": file.name}
+    inputs = {"file": file_digest(file), "session": session_key(session)}
+    key = "external:" + hashlib.blake2b(json.dumps({"params": params, "inputs": inputs}, sort_keys=True).encode(),
+                                        digest_size=16).hexdigest()
+    path = session.run_dir(run) / f"{EXTERNAL_SIDECAR}.mcap"
+    with LogWriter(path) as w:
+        for i, j in matched:
+            t = frames[i]
+            w.write(EXTERNAL_TOPIC, "geometry_msgs/msg/PoseStamped",
+                    REGISTRY.new("geometry_msgs/msg/PoseStamped", header=_header(t, "map"), pose=_pose(poses[j])), t, t)
+        w.close(provenance={"stage": "import-trajectory", "stage_version": "1", "external": True, "key": key,
+                            "params": params, "inputs": inputs, "source": str(file.resolve()),
+                            "frames": len(matched), "started": datetime.fromtimestamp(started, timezone.utc).isoformat(),
+                            "seconds": round(time.time() - started, 3)})
+    return {"path": path, "poses": len(matched), "unmatched": len(frames) - len(matched), "topic": EXTERNAL_TOPIC}

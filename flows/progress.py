@@ -13,9 +13,13 @@ class Progress:
         self.start = time.perf_counter()
         self._last = 0.0
         self._tty = getattr(stream, "isatty", lambda: False)()
+        self.note = ""
 
-    def update(self, n: int = 1) -> None:
+    def update(self, n: int = 1, note: str | None = None) -> None:
+        """Count `n` more; `note` (e.g. dropped frames, MB written) is shown after the rate."""
         self.done += n
+        if note is not None:
+            self.note = note
         now = time.perf_counter()
         if now - self._last >= (0.2 if self._tty else 5.0) or self.done == self.total:
             self._last = now
@@ -30,6 +34,8 @@ class Progress:
             text += f"/{self.total} {self.unit}  {rate:.1f}/s  " + (f"{elapsed:.1f} s" if final else f"ETA {left:.0f} s")
         else:
             text += f" {self.unit}  {rate:.1f}/s"
+        if self.note:
+            text += f"  {self.note}"
         end = "\n" if final or not self._tty else ""
         print(("\r" if self._tty else "") + text, end=end, file=self.stream, flush=True)
 

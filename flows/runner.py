@@ -7,6 +7,11 @@ session with the same key is reused (linked into the run), otherwise the stage r
 inputs are read from the session and the upstream sidecars as one log, joined per frame,
 and its outputs plus a per-frame timing channel go into `<stage>.mcap` (written as `.partial`
 and renamed when whole, so an interrupted run leaves nothing that looks complete).
+
+External sidecars (`matlens import-trajectory`, provenance `"external": true`) in the target
+run's folder are part of that run's log: their topics are sources when planning (after the
+flow's own outputs and the session), and their provenance key stands for them in the keys of
+the stages that read them, so importing another trajectory reruns exactly those stages.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from .session import Session, code_version, file_digest
 
 TIMING_TYPE = "matlens_msgs/msg/StageTiming"
 BATCH = 8  # frames per task for parallel workers
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
 
 
 def timing_topic(stage_name: str) -> str:
@@ -53,8 +59,12 @@ class Planned:
 
 # ---- planning ---------------------------------------------------------------------------
 
-def plan(flow: Flow, session_topics: set[str]) -> list[Planned]:
-    """Order the stages by their inputs; fail with one sentence if an input has no source."""
+def plan(flow: Flow, session_topics: set[str], external: dict[str, str] | None = None) -> list[Planned]:
+    """Order the stages by their inputs; fail with one sentence if an input has no source.
+
+    `external` maps the topics of the run's external sidecars to the sidecar's name: they are
+    sources like the session, after the flow's own stages."""
+    external = external or {}
     produced: dict[str, str] = {}
     for spec in flow.stages:
         for topic in list(spec.stage.outputs()) + [timing_topic(spec.name)]:
@@ -69,12 +79,18 @@ def plan(flow: Flow, session_topics: set[str]) -> list[Planned]:
                 providers[inp.topic] = produced[inp.topic]
             elif inp.topic in session_topics:
                 providers[inp.topic] = "session"
+            elif inp.topic in external:
+                providers[inp.topic] = external[inp.topic]
             elif inp.required:
                 raise UserError(f"stage {spec.name} needs {inp.topic}, which neither the session nor any stage of "
                                 f"flow {flow.name} provides ({_who_writes(inp.topic)}).")
         nodes[spec.name] = Planned(spec, providers)
+    clash = set(nodes) & set(external.values())
+    if clash:
+        raise UserError(f"flow {flow.name} has a stage named {', '.join(sorted(clash))}, like an external sidecar of "
+                        "the run; rename the stage or use another run.")
     ordered: list[Planned] = []
-    done: set[str] = set()
+    done: set[str] = set(external.values())
     while len(ordered) < len(nodes):
         ready = [n for n in nodes.values() if n.spec.name not in done
                  and all(p == "session" or p in done for p in n.providers.values())]
@@ -86,6 +102,18 @@ def plan(flow: Flow, session_topics: set[str]) -> list[Planned]:
     return ordered
 
 
+def external_sidecars(run_dir: Path) -> dict[str, dict]:
+    """The sidecars of a run that no stage wrote (`matlens import-trajectory`): name -> key, topics, counts."""
+    found = {}
+    for path in sorted(run_dir.glob("*.mcap")) if run_dir.is_dir() else []:
+        prov = read_provenance(path)
+        if not prov or prov.get("external") is not True:
+            continue
+        counts = channel_counts(path) or {}
+        found[path.stem] = {"key": prov.get("key") or file_digest(path), "topics": counts, "path": path}
+    return found
+
+
 def _who_writes(topic: str) -> str:
     for t in TOPICS:
         if t.name == topic:
@@ -93,11 +121,20 @@ def _who_writes(topic: str) -> str:
     return "no part of matlens writes it; check the topic name"
 
 
+def file_path(value: str) -> Path:
+    """A file parameter's path: as given, or, when relative and absent from the cwd, in the
+    project root (so the shipped models/ are found from anywhere)."""
+    path = Path(value).expanduser()
+    if not path.is_absolute() and not path.exists() and (PROJECT_ROOT / path).is_file():
+        return PROJECT_ROOT / path
+    return path
+
+
 def file_digests(spec: StageSpec) -> dict[str, str]:
     """Digests of the files a stage's parameters name (models), checked before any work."""
     out = {}
     for name in spec.stage.file_params():
-        path = Path(spec.stage.config[name]).expanduser()
+        path = file_path(spec.stage.config[name])
         if not path.is_file():
             raise UserError(f"{spec.name}.{name}: {path} does not exist; give the path of the file.")
         out[name] = file_digest(path)
@@ -107,7 +144,7 @@ def file_digests(spec: StageSpec) -> dict[str, str]:
 def load_files(stage: Stage) -> None:
     """Read the files named by a stage's parameters: stages get bytes, never paths to open."""
     for name in stage.file_params():
-        stage.files[name] = Path(stage.config[name]).expanduser().read_bytes()
+        stage.files[name] = file_path(stage.config[name]).read_bytes()
 
 
 def stage_key(node: Planned, keys: dict[str, str]) -> str:
@@ -173,16 +210,17 @@ def run_flow(session: Session, flow: Flow, run: str, force: bool = False, worker
     if topic_counts is None:
         raise UserError(f"{session.mcap} has no summary (was its recorder killed?); "
                         "`matlens repair` writes a valid copy to run on.")
-    nodes = plan(flow, set(topic_counts))
     run_dir = session.run_dir(run)
+    external = external_sidecars(run_dir)
+    nodes = plan(flow, set(topic_counts), {t: name for name, x in external.items() for t in x["topics"]})
     run_dir.mkdir(parents=True, exist_ok=True)
-    keys = {"session": session_key(session)}
+    keys = {"session": session_key(session), **{name: x["key"] for name, x in external.items()}}
     for node in nodes:
         node.files = file_digests(node.spec)
         node.key = keys[node.spec.name] = stage_key(node, keys)
     _write_atomic(run_dir / "flow.toml", flow.to_toml({"code_version": code_version(), "session": session.name}))
     started = time.time()
-    frames_of: dict[str, int] = {}
+    frames_of: dict[str, int] = {name: max(x["topics"].values(), default=0) for name, x in external.items()}
     for node in nodes:
         name = node.spec.name
         target = run_dir / f"{name}.mcap"
@@ -204,7 +242,8 @@ def run_flow(session: Session, flow: Flow, run: str, force: bool = False, worker
         frames_of[name] = int(node.report.get("frames") or 0)
     report = {"session": session.name, "run": run, "flow": flow.name, "code_version": code_version(),
               "started": _iso(started), "finished": _iso(time.time()), "seconds": round(time.time() - started, 3),
-              "stages": {n.spec.name: {"key": n.key, **n.report} for n in nodes}}
+              "stages": {n.spec.name: {"key": n.key, **n.report} for n in nodes},
+              "external": {name: {"key": x["key"], "topics": sorted(x["topics"])} for name, x in external.items()}}
     _write_atomic(run_dir / "report.json", json.dumps(report, indent=2) + "\n")
     return report
 

@@ -41,6 +41,8 @@ TOPICS = [
           "base_link -> camera_link -> camera_color_optical_frame mounting, latched"),
     Topic("/groundtruth/pose", "geometry_msgs/msg/PoseStamped", "simulate, import (TUM)",
           "slam (pass-through), eval, view", "pose of camera_color_optical_frame in the world frame, per frame"),
+    Topic("/external/trajectory", "geometry_msgs/msg/PoseStamped", "import-trajectory (runs/<run>/trajectory.mcap)",
+          "slam (pass-through), map, eval", "an external SLAM's camera pose per matched frame, frame_id map"),
     Topic("/groundtruth/boxes", "matlens_msgs/msg/LabeledBox2DArray", "simulate", "eval, view",
           "2D box, class and material of every visible object per frame"),
     Topic("/groundtruth/instances", "sensor_msgs/msg/Image", "simulate", "eval",

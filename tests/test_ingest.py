@@ -90,7 +90,7 @@ def test_poses_are_the_ground_truth_interpolated(frames):
 
 
 @needs_tum
-def test_imported_session_is_valid_for_other_tools_and_runs(session):
+def test_imported_session_is_valid_for_other_tools_and_runs(session, tmp_path):
     rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
     check = subprocess.run([rerun, "mcap", "check", str(session.mcap)], capture_output=True, text=True, timeout=300)
     assert check.returncode == 0, check.stdout
@@ -99,7 +99,9 @@ def test_imported_session_is_valid_for_other_tools_and_runs(session):
         n = sum(1 for schema, channel, msg in make_reader(f).iter_messages()
                 if factory.decoder_for(channel.message_encoding, schema)(msg.data) is not None)
     assert n == 30 * 5
-    report = run_flow(session, load_flow("default"), "default", quiet=True)
+    flow_file = tmp_path / "detect.toml"  # the detect stage alone: the default flow grows with the project
+    flow_file.write_text('[stages.detect]\nbackend = "depth"\n')
+    report = run_flow(session, load_flow(str(flow_file)), "detect", quiet=True)
     assert report["stages"]["detect"]["frames"] == 30
 
 
@@ -197,3 +199,224 @@ def test_bag_without_the_topics_names_what_it_has(tmp_path):
     _write_bag(src, True, "old", False)
     proc = run_cli("import", str(src), str(tmp_path / "s"), "--color-topic", "/nope")
     assert proc.returncode == 2 and "/camera/color/image_raw" in proc.stderr
+
+
+# ---- the RealSense SDK's own bag layout -------------------------------------------------
+
+REAL_BAG = SHARED_DATA / "realsense" / "single_depth_color_640x480.bag"
+needs_bag = pytest.mark.skipif(not REAL_BAG.is_file(), reason="../shared/data is not beside the checkout")
+SDK_DEPTH, SDK_COLOUR = "/device_0/sensor_0/Depth_0", "/device_0/sensor_1/Color_0"
+
+
+@pytest.fixture(scope="module")
+def sdk_bag():
+    """The real D435 bag read with rosbags ({topic: [messages]}) and, when pyrealsense2 is there,
+    rs.align's output and the raw depth of the frameset librealsense plays."""
+    from rosbags.highlevel import AnyReader
+
+    msgs = {}
+    with AnyReader([REAL_BAG]) as r:
+        for conn, _, raw in r.messages():
+            msgs.setdefault(conn.topic, []).append(r.deserialize(raw, conn.msgtype))
+    rs = pytest.importorskip("pyrealsense2")
+    pipe, cfg = rs.pipeline(), rs.config()
+    cfg.enable_device_from_file(str(REAL_BAG), repeat_playback=False)
+    pipe.start(cfg).get_device().as_playback().set_real_time(False)
+    frames = pipe.wait_for_frames(5000)
+    raw_depth = np.asanyarray(frames.get_depth_frame().get_data()).copy()
+    number = frames.get_depth_frame().get_frame_number()
+    aligned = np.asanyarray(rs.align(rs.stream.color).process(frames).get_depth_frame().get_data()).copy()
+    pipe.stop()
+    return msgs, raw_depth, number, aligned
+
+
+def _registered(msgs, depth, inverse=False):
+    from flows.realsense import depth_to_colour, register_depth
+
+    T = depth_to_colour(msgs[f"{SDK_DEPTH}/tf/0"][0], msgs[f"{SDK_COLOUR}/tf/0"][0])
+    return register_depth(depth, msgs[f"{SDK_DEPTH}/info/camera_info"][0].K, msgs[f"{SDK_COLOUR}/info/camera_info"][0].K,
+                          np.linalg.inv(T) if inverse else T, (480, 640)).astype(np.float64)
+
+
+@needs_bag
+def test_registration_matches_rs_align_and_the_inverse_transform_does_not(sdk_bag):
+    """The tf/0 direction, measured: librealsense's own rs.align is the oracle on the same frames."""
+    from stages.images import image_array
+
+    msgs, raw_depth, number, aligned = sdk_bag
+    by_seq = {m.header.seq: image_array(m) for m in msgs[f"{SDK_DEPTH}/image/data"]}
+    assert np.array_equal(by_seq[number], raw_depth)  # rosbags and librealsense read the same depth frame
+    ref = aligned.astype(np.float64)
+    agree = {}
+    for inverse in (False, True):
+        ours = _registered(msgs, raw_depth, inverse)
+        both = (ours > 0) & (ref > 0)
+        agree[inverse] = ((np.abs(ours - ref)[both] <= 1).mean(), (np.abs(ours - ref)[both] / ref[both] <= 0.01).mean(),
+                          ((ours > 0) == (ref > 0)).mean())
+    assert agree[False][0] > 0.99 and agree[False][1] > 0.999 and agree[False][2] > 0.99
+    assert agree[True][1] < 0.5  # the other direction puts depth on the wrong pixels
+
+
+@pytest.fixture(scope="module")
+def sdk_session(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sdk") / "d435"
+    proc = run_cli("import", str(REAL_BAG), str(out), check=True)
+    assert "1 frame pairs" in proc.stdout
+    return out / "session.mcap"
+
+
+@needs_bag
+def test_sdk_bag_imports_as_colour_with_registered_depth(sdk_session, sdk_bag):
+    from stages.images import image_array
+
+    msgs = sdk_bag[0]
+    (t, f), = [(t, f) for t, f in _frames(sdk_session).items()]
+    colour = msgs[f"{SDK_COLOUR}/image/data"][0]
+    assert t == 1534232519786 * 10**6  # hardware clock anchored at the frame's time of arrival (2018-08-14)
+    assert np.array_equal(f["/camera/camera/color/image_raw"].data.reshape(480, 640, 3), image_array(colour))
+    info = f["/camera/camera/color/camera_info"]
+    assert np.allclose(info.k, msgs[f"{SDK_COLOUR}/info/camera_info"][0].K) and info.distortion_model == "plumb_bob"
+    assert np.allclose(info.p[[0, 2, 5, 6]], info.k[[0, 2, 4, 5]]) and np.allclose(info.r, np.eye(3).reshape(-1))
+    depth = f["/camera/camera/aligned_depth_to_color/image_raw"].data.view(np.uint16).reshape(480, 640)
+    # paired with the nearest depth frame (#169, 102 ms before the colour frame), registered
+    nearest = next(m for m in msgs[f"{SDK_DEPTH}/image/data"] if m.header.seq == 169)
+    assert np.array_equal(depth, _registered(msgs, image_array(nearest)))
+    assert (depth > 0).mean() > 0.95 and 300 < np.median(depth[depth > 0]) < 10000  # millimetres
+    rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
+    assert subprocess.run([rerun, "mcap", "check", str(sdk_session)], capture_output=True).returncode == 0
+    factory = DecoderFactory()
+    with open(sdk_session, "rb") as fh:
+        assert sum(factory.decoder_for(c.message_encoding, s)(m.data) is not None
+                   for s, c, m in make_reader(fh).iter_messages()) == 4
+
+
+def _frames(path):
+    by_time = {}
+    for m, obj in LogReader([path]).decoded():
+        by_time.setdefault(m.log_time, {})[m.topic] = obj
+    return by_time
+
+
+# ---- external trajectories --------------------------------------------------------------
+
+RELAY_POSES = """
+[stages.poses]
+uses = "relay"
+source = "/external/trajectory"
+target = "/matlens/relay/pose"
+type = "geometry_msgs/msg/PoseStamped"
+"""
+
+
+def _external_world_poses(session):
+    """The session's ground truth as an external SLAM would report it: in a world of its own."""
+    from flows.trajectory import from_pose_messages
+
+    msgs = [(m.log_time, obj) for m, obj in LogReader([session.mcap]).decoded(topics=["/groundtruth/pose"])]
+    _, poses = from_pose_messages([o for _, o in msgs])
+    A = np.eye(4)
+    A[:3, :3] = quat_to_matrix(0.1, -0.2, 0.3, 0.9)
+    A[:3, 3] = (1.0, -2.0, 0.5)
+    return np.array([t for t, _ in msgs]), A @ poses
+
+
+def _poses_of(path, topic="/external/trajectory"):
+    from flows.trajectory import from_pose_messages
+
+    got = [(m.log_time, obj) for m, obj in LogReader([path]).decoded(topics=[topic])]
+    stamps, poses = from_pose_messages([o for _, o in got])
+    return [t for t, _ in got], stamps, poses, [o.header.frame_id for _, o in got]
+
+
+@needs_tum
+def test_tum_trajectory_becomes_a_pose_sidecar_of_the_run(session, tmp_path):
+    from flows.runner import read_provenance
+    from flows.session import file_digest
+    from flows.trajectory import write_tum
+
+    times, poses = _external_world_poses(session)
+    keep = [i for i in range(len(times)) if i != 5]  # the SLAM lost frame 5
+    jitter = np.where(np.arange(len(keep)) % 2, 0.004, -0.003)  # stamps of its own, a few ms off
+    traj = tmp_path / "CameraTrajectory.txt"
+    write_tum(traj, times[keep] / 1e9 + jitter, poses[keep])
+    proc = run_cli("import-trajectory", str(session.root), "orb", str(traj), "--format", "tum", check=True)
+    assert "29 poses" in proc.stdout and "1 session frames without a pose" in proc.stdout
+    sidecar = session.run_dir("orb") / "trajectory.mcap"
+    log_times, stamps, got, frame_ids = _poses_of(sidecar)
+    assert log_times == list(times[keep]) and np.allclose(stamps, times[keep] / 1e9)  # on the frames' timeline
+    assert np.allclose(got, poses[keep], atol=1e-6) and set(frame_ids) == {"map"}
+    prov = read_provenance(sidecar)
+    assert prov["stage"] == "import-trajectory" and prov["external"] is True
+    assert prov["inputs"]["file"] == file_digest(traj) and prov["key"].startswith("external:")
+    rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
+    assert subprocess.run([rerun, "mcap", "check", str(sidecar)], capture_output=True).returncode == 0
+
+
+@needs_tum
+def test_runner_reads_the_external_sidecar_and_keys_stages_by_it(session, tmp_path):
+    from flows.errors import UserError
+    from flows.flowdef import load_flow
+    from flows.trajectory import write_kitti
+
+    flow_file = tmp_path / "relay.toml"
+    flow_file.write_text(RELAY_POSES)
+    flow = load_flow(str(flow_file))
+    with pytest.raises(UserError, match="import-trajectory"):
+        run_flow(session, flow, "no-trajectory", quiet=True)
+    times, poses = _external_world_poses(session)
+    traj = tmp_path / "poses.kitti"
+    write_kitti(traj, poses)
+    run_cli("import-trajectory", str(session.root), "kitti", str(traj), "--format", "kitti", check=True)
+    first = run_flow(session, flow, "kitti", quiet=True)
+    assert first["stages"]["poses"]["status"] == "run" and first["stages"]["poses"]["frames"] == 30
+    log_times, _, got, _ = _poses_of(session.run_dir("kitti") / "poses.mcap", "/matlens/relay/pose")
+    assert log_times == list(times) and np.allclose(got, poses, atol=1e-6)
+    assert run_flow(session, flow, "kitti", quiet=True)["stages"]["poses"]["status"] == "reused"
+    moved = poses.copy()
+    moved[:, 0, 3] += 0.5
+    traj2 = tmp_path / "other.kitti"
+    write_kitti(traj2, moved)
+    run_cli("import-trajectory", str(session.root), "kitti", str(traj2), "--format", "kitti", check=True)
+    again = run_flow(session, flow, "kitti", quiet=True)
+    assert again["stages"]["poses"]["status"] == "run" and again["stages"]["poses"]["key"] != first["stages"]["poses"]["key"]
+    assert again["external"]["trajectory"]["topics"] == ["/external/trajectory"]
+    _, _, got, _ = _poses_of(session.run_dir("kitti") / "poses.mcap", "/matlens/relay/pose")
+    assert np.allclose(got, moved, atol=1e-6)
+
+
+@needs_tum
+def test_slam_passthrough_takes_poses_from_the_external_trajectory(session, tmp_path):
+    pytest.importorskip("stages.slam")
+    from flows.flowdef import load_flow
+    from flows.trajectory import write_tum
+
+    times, poses = _external_world_poses(session)
+    traj = tmp_path / "t.txt"
+    write_tum(traj, times / 1e9, poses)
+    run_cli("import-trajectory", str(session.root), "ext-slam", str(traj), "--format", "tum", check=True)
+    flow_file = tmp_path / "slam.toml"
+    flow_file.write_text('[stages.slam]\nmode = "passthrough"\npose_topic = "/external/trajectory"\n')
+    report = run_flow(session, load_flow(str(flow_file)), "ext-slam", quiet=True)
+    assert report["stages"]["slam"]["frames"] == 30
+    _, _, got, _ = _poses_of(session.run_dir("ext-slam") / "slam.mcap", "/matlens/slam/pose")
+    assert np.allclose(got, poses, atol=1e-6)
+
+
+@needs_tum
+def test_bad_trajectories_are_one_sentence(session, tmp_path):
+    from flows.trajectory import write_kitti
+
+    _, poses = _external_world_poses(session)
+    short = tmp_path / "short.kitti"
+    write_kitti(short, poses[:-1])
+    proc = run_cli("import-trajectory", str(session.root), "bad", str(short), "--format", "kitti")
+    assert proc.returncode == 2 and "29 poses" in proc.stderr and "30 frames" in proc.stderr
+    garbage = tmp_path / "garbage.txt"
+    garbage.write_text("1.0 2.0 3.0\n")
+    proc = run_cli("import-trajectory", str(session.root), "bad", str(garbage), "--format", "tum")
+    assert proc.returncode == 2 and "not a TUM trajectory" in proc.stderr
+    far = tmp_path / "far.txt"
+    far.write_text("5.0 0 0 0 0 0 0 1\n")
+    proc = run_cli("import-trajectory", str(session.root), "bad", str(far), "--format", "tum")
+    assert proc.returncode == 2 and "within 20 ms" in proc.stderr
+    assert not (session.run_dir("bad") / "trajectory.mcap").exists()

@@ -1,0 +1,249 @@
+"""`matlens record OUT`: a D435 (or a RealSense .bag/.db3 played as one) straight into a session.
+
+The capture thread (the main one) only waits for framesets, aligns depth to colour with
+`rs.align`, copies the pixels and hands them to a bounded queue; a writer thread turns them
+into messages and writes the MCAP (whose chunks compress on threads of their own). When the
+queue is full the frame is dropped and counted, so capture never waits on the disk. A file
+played with `--from-file` is not a live source: there the capture waits for the writer
+instead, and nothing is dropped, unless `--real-time` plays it at its recorded pace, which
+behaves like the camera (dropping when the writer falls behind).
+
+Decisions:
+- Topics, frame ids and messages are those of `matlens import` (realsense-ros 4.x names,
+  rgb8 colour, 16UC1 depth in millimetres, colour CameraInfo on both info topics), so a
+  recorded session and an imported one of the same bag hold the same frame.
+- Log time of a frame = its colour frame's device timestamp, mapped to host time with one
+  offset per session: global- and system-time stamps are host time already; hardware-clock
+  stamps are anchored at the first colour frame's "time of arrival" metadata (host ms; the
+  wall clock when the camera lacks it). `matlens import` maps an SDK bag's stamps the same way.
+- Dropped frames: `dropped_queue` (the writer fell behind) plus `dropped_camera` (gaps in
+  the colour frame counter: frames the camera or USB lost before they reached us).
+- Ctrl-C and SIGTERM stop the capture; what is queued is written and the file is closed.
+  A killed recorder leaves `session.mcap.partial`, every complete chunk of which
+  `matlens repair OUT/session.mcap.partial -o OUT/session.mcap` recovers; a new recording into
+  that folder refuses to start until that is done, so the remains are never overwritten.
+- Lens distortion: the SDK's Brown-Conrady variants become "plumb_bob" with the SDK's five
+  coefficients (zero on the D435's colour stream).
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from schemas import REGISTRY
+
+from .errors import UserError
+from .mcaplog import LogWriter
+from .progress import Progress
+from .session import SESSION_FILE
+from .simulate import OPTICAL, TOPIC_DEPTH, TOPIC_DEPTH_INFO, TOPIC_INFO, TOPIC_RGB, _header, image
+
+QUEUE_FRAMES = 64  # about 2 s at 30 fps, 100 MB of 640 x 480 colour + depth
+NO_FRAMES_S = 5.0  # a live camera silent this long has stopped
+
+
+def record(out: Path, serial: str | None = None, duration: float | None = None, width: int = 640, height: int = 480,
+           fps: int = 30, from_file: Path | None = None, real_time: bool = False, quiet: bool = False) -> dict:
+    path = Path(out) / SESSION_FILE
+    if path.exists():
+        raise UserError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
+    partial = path.with_name(path.name + ".partial")
+    if partial.exists():
+        raise UserError(f"{partial} is left from a recorder that was stopped hard; recover it with `matlens repair "
+                        f"{partial} -o {path}` or move it away before recording into {path.parent}.")
+    try:
+        import pyrealsense2 as rs
+    except ImportError:
+        raise UserError("pyrealsense2 is not installed (PyPI has it for x86-64 Linux and Windows; elsewhere build "
+                        "librealsense with its Python bindings), so matlens cannot record.") from None
+
+    pipeline, config = rs.pipeline(), rs.config()
+    if from_file is not None:
+        from_file = Path(from_file)
+        if not from_file.is_file():
+            raise UserError(f"{from_file} does not exist; give a RealSense recording (.bag or .db3).")
+        config.enable_device_from_file(str(from_file), repeat_playback=False)
+    else:
+        serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
+        if not serials:
+            raise UserError("no RealSense camera is connected; plug in the D435 or play a recording with --from-file FILE.")
+        if serial and serial not in serials:
+            raise UserError(f"no RealSense camera with serial {serial} is connected (connected: {', '.join(serials)}).")
+        if serial:
+            config.enable_device(serial)
+        config.enable_stream(rs.stream.depth, width, height, rs.format.z16, fps)
+        config.enable_stream(rs.stream.color, width, height, rs.format.rgb8, fps)
+    try:
+        profile = pipeline.start(config)
+    except RuntimeError as exc:
+        what = f"{from_file} cannot be played" if from_file else f"the camera cannot stream {width}x{height} at {fps} fps"
+        raise UserError(f"{what} ({exc}).") from None
+    try:
+        device = profile.get_device()
+        playback = device.as_playback() if from_file is not None else None
+        if playback is not None:
+            playback.set_real_time(real_time)
+        depth_scale = device.first_depth_sensor().get_depth_scale()
+        colour = profile.get_stream(rs.stream.color).as_video_stream_profile()
+        profile.get_stream(rs.stream.depth)
+    except RuntimeError as exc:
+        pipeline.stop()
+        raise UserError(f"the {'recording' if from_file else 'camera'} lacks a colour or depth stream ({exc}).") from None
+    info = _camera_info(rs, colour.get_intrinsics())
+    about = {"source": str(from_file.resolve()) if from_file else "camera", "depth_scale": repr(depth_scale)}
+    for key in ("name", "serial_number", "firmware_version"):
+        if device.supports(getattr(rs.camera_info, key)):
+            about[key] = device.get_info(getattr(rs.camera_info, key))
+
+    sink = _Writer(path, info, depth_scale, about)
+    stop = threading.Event()
+    main = threading.current_thread() is threading.main_thread()  # signal handlers live in the main thread only
+    handlers = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    progress = None if quiet else Progress("record", None)
+    counts = {"frames": 0, "dropped_queue": 0, "dropped_camera": 0}
+    try:
+        _capture(rs, pipeline, rs.align(rs.stream.color), playback, sink, stop, duration, counts, progress,
+                 live=from_file is None or real_time)
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        pipeline.stop()
+        result = sink.finish(counts)
+    if progress:
+        progress.close()
+    return result
+
+
+def _capture(rs, pipeline, align, playback, sink: _Writer, stop: threading.Event, duration: float | None,
+             counts: dict, progress, live: bool) -> None:
+    clock, first_t, last_n, silent_since = None, None, None, time.monotonic()
+    while not stop.is_set() and sink.error is None:
+        ok, frames = pipeline.try_wait_for_frames(200)
+        if not ok:
+            if playback is not None:
+                if playback.current_status() == rs.playback_status.stopped:
+                    return
+            elif time.monotonic() - silent_since > NO_FRAMES_S:
+                raise UserError(f"the camera sent no frames for {NO_FRAMES_S:.0f} s; check its USB 3 connection.")
+            continue
+        silent_since = time.monotonic()
+        aligned = align.process(frames)
+        c, d = aligned.get_color_frame(), aligned.get_depth_frame()
+        if not c or not d:
+            continue
+        n = c.get_frame_number()
+        if last_n is not None:
+            if n <= last_n:
+                continue  # the same colour frame again
+            counts["dropped_camera"] += n - last_n - 1
+        last_n = n
+        if clock is None:
+            clock = _clock_offset(rs, c)
+        t = int(round(c.get_timestamp() * 1e6)) + clock
+        first_t = t if first_t is None else first_t
+        if duration is not None and t - first_t >= duration * 1e9:
+            return
+        item = (t, np.asanyarray(c.get_data()).copy(), np.asanyarray(d.get_data()).copy())
+        if not live:
+            sink.queue.put(item)
+        else:
+            try:
+                sink.queue.put_nowait(item)
+            except queue.Full:
+                counts["dropped_queue"] += 1
+                continue
+        counts["frames"] += 1
+        if progress:
+            dropped = counts["dropped_queue"] + counts["dropped_camera"]
+            progress.update(1, f"{dropped} dropped  {sink.bytes_written() / 1e6:.1f} MB written")
+
+
+def _clock_offset(rs, frame) -> int:
+    """Nanoseconds to add to this camera's timestamps to get host time (see the module docstring)."""
+    if frame.get_frame_timestamp_domain() != rs.timestamp_domain.hardware_clock:
+        return 0
+    arrival = rs.frame_metadata_value.time_of_arrival
+    host_ns = frame.get_frame_metadata(arrival) * 10**6 if frame.supports_frame_metadata(arrival) else time.time_ns()
+    return int(host_ns) - int(round(frame.get_timestamp() * 1e6))
+
+
+def _camera_info(rs, intr):
+    k = [intr.fx, 0.0, intr.ppx, 0.0, intr.fy, intr.ppy, 0.0, 0.0, 1.0]
+    brown = (rs.distortion.brown_conrady, rs.distortion.inverse_brown_conrady, rs.distortion.modified_brown_conrady,
+             rs.distortion.none)
+    return REGISTRY.new("sensor_msgs/msg/CameraInfo", height=intr.height, width=intr.width,
+                        distortion_model="plumb_bob" if intr.model in brown else str(intr.model).split(".")[-1],
+                        d=np.array(intr.coeffs, np.float64), k=k, r=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
+                        p=[intr.fx, 0.0, intr.ppx, 0.0, 0.0, intr.fy, intr.ppy, 0.0, 0.0, 0.0, 1.0, 0.0])
+
+
+class _Writer:
+    """The writer thread: queued (log time, colour, raw depth) become session messages."""
+
+    def __init__(self, path: Path, info, depth_scale: float, about: dict):
+        self.log = LogWriter(path)
+        self.info, self.about = info, about
+        self.mm = depth_scale * 1000.0
+        self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
+        self.error: BaseException | None = None
+        self.first = self.last = None
+        self._thread = threading.Thread(target=self._run, name="matlens-record-writer", daemon=True)
+        self._thread.start()
+
+    def bytes_written(self) -> int:
+        try:
+            return os.path.getsize(self.log.partial)
+        except OSError:
+            return 0
+
+    def _run(self) -> None:
+        written = 0
+        while True:
+            item = self.queue.get()
+            if item is None:
+                return
+            if self.error is not None:
+                continue  # keep draining so the capture never blocks on a dead writer
+            try:
+                self._write(*item)
+                written += 1
+                if written % 30 == 0:
+                    self.log.flush()
+            except BaseException as exc:  # disk full, ...: stop the capture, keep what was written
+                self.error = exc
+
+    def _write(self, t: int, rgb: np.ndarray, raw: np.ndarray) -> None:
+        depth = raw if abs(self.mm - 1.0) < 1e-6 else np.round(raw * self.mm).clip(0, 65535).astype(np.uint16)
+        hdr = _header(t, OPTICAL)
+        self.info.header = hdr
+        w = self.log
+        w.write(TOPIC_RGB, "sensor_msgs/msg/Image", image(hdr, rgb, "rgb8"), t, t)
+        w.write(TOPIC_DEPTH, "sensor_msgs/msg/Image", image(hdr, depth, "16UC1"), t, t)
+        w.write(TOPIC_INFO, "sensor_msgs/msg/CameraInfo", self.info, t, t)
+        w.write(TOPIC_DEPTH_INFO, "sensor_msgs/msg/CameraInfo", self.info, t, t)
+        self.first = t if self.first is None else self.first
+        self.last = t
+
+    def finish(self, counts: dict) -> dict:
+        """Write what is queued, then close the file (or keep it `.partial` if writing failed)."""
+        self.queue.put(None)
+        self._thread.join()
+        if self.error is not None:
+            self.log.abort()
+            raise UserError(f"writing {self.log.path} failed ({type(self.error).__name__}: {self.error}); "
+                            f"what was written is in {self.log.partial}.")
+        if counts["frames"] == 0:
+            self.log.abort()
+            os.unlink(self.log.partial)
+            raise UserError("no complete colour and depth frameset arrived, so nothing was recorded.")
+        self.log.add_metadata("matlens.record", {**self.about, **{k: str(v) for k, v in counts.items()}})
+        path = self.log.close()
+        span = (self.last - self.first) / 1e9
+        return {**counts, "path": path, "seconds": span, "bytes": path.stat().st_size}

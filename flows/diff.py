@@ -29,7 +29,7 @@ import numpy as np
 from schemas.topics import MATERIALS, OTHER
 
 from .errors import UserError
-from .eval import confusion_png, confusion_text, table, timing_row
+from .eval import aligned_paths, confusion_png, confusion_text, pose_errors, table, timing_row, trajectory_png
 from .runlog import RunLog, greedy_match, iou_matrix, read_run
 from .session import Session
 
@@ -38,8 +38,10 @@ LABELS = list(MATERIALS) + [OTHER]
 SAME_OBJECT_IOU = 0.25  # 3D box IoU above which two map objects are the same object
 
 
-def diff_runs(session_path: str | Path, run_a: str, run_b: str) -> tuple[dict, dict]:
-    """The report and the per-frame disagreement series (name -> (log times, values))."""
+def diff_runs(session_path: str | Path, run_a: str, run_b: str, plots: dict | None = None) -> tuple[dict, dict]:
+    """The report and the per-frame disagreement series (name -> (log times, values));
+    `plots`, when given, receives the trajectories for the Markdown overlay."""
+    plots = {} if plots is None else plots
     session = Session.open(session_path)
     for r in (run_a, run_b):
         if r not in session.runs():
@@ -50,7 +52,7 @@ def diff_runs(session_path: str | Path, run_a: str, run_b: str) -> tuple[dict, d
               "flow": diff_flows(session, run_a, run_b)}
     report["detections"], pairs = diff_detections(a, b, series)
     report["materials"] = diff_materials(a, b, pairs, series)
-    report["poses"] = diff_poses(a, b, series)
+    report["poses"] = diff_poses(a, b, series, plots)
     report["map"] = diff_maps(a, b)
     report["timing"] = diff_timing(a, b)
     return report, series
@@ -152,9 +154,7 @@ def diff_materials(a: RunLog, b: RunLog, pairs: dict, series: dict) -> dict:
             "confusion": {"labels": LABELS, "matrix": confusion.tolist()}}
 
 
-def diff_poses(a: RunLog, b: RunLog, series: dict) -> dict:
-    from . import trajectory
-
+def diff_poses(a: RunLog, b: RunLog, series: dict, plots: dict) -> dict:
     ta, tb = a.pose_topic(), b.pose_topic()
     if ta is None or tb is None:
         return {"skipped": "a run has no poses"}
@@ -162,20 +162,15 @@ def diff_poses(a: RunLog, b: RunLog, series: dict) -> dict:
     common = sorted(set(pa) & set(pb))
     if len(common) < 3:
         return {"skipped": f"the runs share only {len(common)} posed frames"}
-    ref = np.stack([pa[t] for t in common])
-    est = np.stack([pb[t] for t in common])
-    stamps = np.array(common) / 1e9
-    stats = trajectory.evaluate(stamps, est, stamps, ref)
-    aligned = np.asarray(stats["alignment"]) @ est
-    dev = np.linalg.norm(aligned[:, :3, 3] - ref[:, :3, 3], axis=1)
-    worst = int(np.argmax(dev))
-    series["pose_deviation_m"] = (common, dev.tolist())
+    stats, alignment, deviation = pose_errors(pb, pa)
+    if alignment is not None:
+        plots["trajectory"] = aligned_paths(pa, pb, alignment)
     result = {"a_topic": ta, "b_topic": tb, "frames_both": len(common), "frames_only_a": len(set(pa) - set(pb)),
-              "frames_only_b": len(set(pb) - set(pa)), "max_deviation_m": float(dev[worst]),
-              "max_deviation_log_time": int(common[worst]),
-              "max_deviation_s": float((common[worst] - common[0]) / 1e9)}
-    result.update({k: v for k, v in stats.items() if k != "alignment"})
+              "frames_only_b": len(set(pb) - set(pa))}
+    result.update(stats)
+    series["pose_deviation_m"] = deviation
     return result
+
 
 
 def _voxel_dict(v) -> dict[tuple, int]:
@@ -319,8 +314,9 @@ def _section(d: dict, markdown: bool, nested: tuple) -> str:
     return table(["metric", "value"], rows, markdown)
 
 
-def diff_plots(report: dict, md: Path, series: dict) -> str:
-    """PNG plots beside the Markdown report: per-frame disagreement and the A x B confusion."""
+def diff_plots(report: dict, md: Path, series: dict, plots: dict) -> str:
+    """PNG plots beside the Markdown report: per-frame disagreement, the A x B confusion and
+    the trajectory overlay."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -342,6 +338,10 @@ def diff_plots(report: dict, md: Path, series: dict) -> str:
         png = md.with_name(md.stem + "-materials.png")
         confusion_png(report["materials"]["confusion"], png, "materials, A x B", xlabel="B", ylabel="A")
         body += f"\n![materials A x B]({png.name})\n"
+    if "trajectory" in plots:
+        png = md.with_name(md.stem + "-trajectory.png")
+        trajectory_png(*plots["trajectory"], png, (report["a"], report["b"]))
+        body += f"\n![trajectories]({png.name})\n"
     return body
 
 

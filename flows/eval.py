@@ -181,20 +181,41 @@ def eval_poses(log: RunLog) -> tuple[dict, np.ndarray | None]:
         return {"skipped": "the session has no /groundtruth/pose"}, None
     if topic is None:
         return {"skipped": "the run has no poses (run the slam stage)"}, None
-    from . import trajectory
-
     est = log.poses[topic]
-    t_est = np.array(sorted(est))
-    t_gt = np.array(sorted(gt))
-    stats = trajectory.evaluate(t_est / 1e9, np.stack([est[t] for t in t_est]),
-                                t_gt / 1e9, np.stack([gt[t] for t in t_gt]))
     result = {"topic": topic, "frames": len(log.frames) or len(gt), "posed": len(est),
               "posed_fraction": len(est) / max(len(log.frames) or len(gt), 1)}
     if log.states:
-        states = np.array(list(log.states.values()))
-        result["lost_frames"] = int(np.sum(states == 2))
-    result.update({k: v for k, v in stats.items() if k != "alignment"})
-    return result, np.asarray(stats["alignment"])
+        result["lost_frames"] = int(np.sum(np.array(list(log.states.values())) == 2))
+    stats, alignment, _ = pose_errors(est, gt)
+    result.update(stats)
+    return result, alignment
+
+
+def pose_errors(est: dict[int, np.ndarray], ref: dict[int, np.ndarray]) -> tuple[dict, np.ndarray | None, tuple]:
+    """ATE (SE(3)-aligned) and RPE over 1 frame and 1 s of `est` against `ref`, both keyed by log
+    time (every channel carries its frame's log time, so frames pair exactly); the 4x4 that
+    moves `est`'s frame onto `ref`'s; the per-frame deviation after alignment (times, metres)."""
+    from . import trajectory
+
+    common = sorted(set(est) & set(ref))
+    if len(common) < 3:
+        return {"skipped": f"only {len(common)} frames have both poses"}, None, ([], [])
+    stamps = np.array(common, dtype=np.float64) / 1e9
+    E = np.stack([est[t] for t in common])
+    Q = np.stack([ref[t] for t in common])
+    R, tr, _ = trajectory.umeyama(E[:, :3, 3], Q[:, :3, 3])
+    alignment = np.eye(4)
+    alignment[:3, :3], alignment[:3, 3] = R, tr
+    out = {"ate_m": trajectory.ate(stamps, Q, stamps, E, max_diff=1e-4),
+           "rpe_frame": trajectory.rpe(stamps, Q, stamps, E, delta=1, max_diff=1e-4)}
+    if stamps[-1] - stamps[0] > 1.0:
+        out["rpe_1s"] = trajectory.rpe(stamps, Q, stamps, E, delta=1.0, delta_unit="s", max_diff=1e-4)
+    aligned = alignment @ E
+    dev = np.linalg.norm(aligned[:, :3, 3] - Q[:, :3, 3], axis=1)
+    worst = int(np.argmax(dev))
+    out["max_deviation"] = {"m": float(dev[worst]), "log_time": int(common[worst]),
+                            "s": float((common[worst] - common[0]) / 1e9)}
+    return out, alignment, (common, dev.tolist())
 
 
 def eval_map(log: RunLog, alignment: np.ndarray | None) -> dict:
@@ -218,7 +239,8 @@ def timing_row(seconds: list[float]) -> dict:
             "ms_p95": float(np.percentile(ms, 95))}
 
 
-def evaluate(session_path: str | Path, run: str) -> dict:
+def evaluate(session_path: str | Path, run: str, plots: dict | None = None) -> dict:
+    """The report; `plots`, when given, receives what the Markdown plots need (trajectories)."""
     session = Session.open(session_path)
     if run not in session.runs():
         raise UserError(f"session {session.name} has no run {run!r} (runs: {', '.join(session.runs()) or 'none yet'}).")
@@ -235,6 +257,9 @@ def evaluate(session_path: str | Path, run: str) -> dict:
         report["material"] = eval_material(log, matches) if log.materials else \
             {"skipped": "the run has no /matlens/materials (run the material stage)"}
     report["poses"], alignment = eval_poses(log)
+    if plots is not None and alignment is not None:
+        est, gt = log.poses[log.pose_topic()], log.poses[GT_POSE]
+        plots["trajectory"] = aligned_paths(gt, est, alignment)
     report["map"] = eval_map(log, alignment)
     report["timing"] = eval_timing(log)
     return report
@@ -368,14 +393,44 @@ def _jsonable(o):
     raise TypeError(type(o))
 
 
-def material_plot(report: dict, md: Path) -> str:
-    """A confusion-matrix PNG beside the Markdown file; returns the Markdown that shows it."""
+def aligned_paths(ref: dict, est: dict, alignment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of the reference and of the aligned estimate, each in log-time order."""
+    r = np.array([ref[t][:3, 3] for t in sorted(ref)])
+    e = np.array([(alignment @ est[t])[:3, 3] for t in sorted(est)])
+    return r, e
+
+
+def eval_plots(report: dict, md: Path, plots: dict) -> str:
+    """PNGs beside the Markdown file (material confusion, trajectory overlay); their Markdown."""
+    body = ""
     m = report.get("material", {})
-    if "confusion" not in m:
-        return ""
-    png = md.with_name(md.stem + "-confusion.png")
-    confusion_png(m["confusion"], png, f"material confusion, run {report['run']}")
-    return f"\n![material confusion]({png.name})\n"
+    if "confusion" in m:
+        png = md.with_name(md.stem + "-confusion.png")
+        confusion_png(m["confusion"], png, f"material confusion, run {report['run']}")
+        body += f"\n![material confusion]({png.name})\n"
+    if "trajectory" in plots:
+        png = md.with_name(md.stem + "-trajectory.png")
+        trajectory_png(*plots["trajectory"], png, ("ground truth", report["run"]))
+        body += f"\n![trajectory]({png.name})\n"
+    return body
+
+
+def trajectory_png(ref: np.ndarray, est: np.ndarray, png: Path, names: tuple[str, str]) -> None:
+    """Top view (x, y of the reference frame; z is up in the world and SLAM map frames)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 5))
+    ax.plot(ref[:, 0], ref[:, 1], lw=2, label=names[0], color="#f0a000")
+    ax.plot(est[:, 0], est[:, 1], lw=1, label=names[1], color="#0090e0")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=90)
+    plt.close(fig)
 
 
 def confusion_png(conf: dict, png: Path, title: str, xlabel: str = "predicted", ylabel: str = "truth") -> None:

@@ -80,6 +80,7 @@ def test_diff_cli_reports_gate_and_recording(oracle_session, tmp_path):
     expect_fail = report["map"]["label_agreement"] < 1.0 or report["map"]["only_b"] > 0
     assert proc.returncode == (1 if expect_fail else 0)
     assert "## Flow" in md.read_text() and (tmp_path / "d-disagreement.png").stat().st_size > 1000
+    assert (tmp_path / "d-trajectory.png").is_file()
     verify = subprocess.run([str(ROOT / ".venv/bin/rerun"), "rrd", "verify", str(rrd)], capture_output=True, text=True,
                             timeout=120, start_new_session=True)
     assert verify.returncode == 0, verify.stderr
@@ -95,7 +96,7 @@ def test_eval_cli_writes_json_and_markdown(oracle_session, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "AP@0.5" in proc.stdout and "ate_m.rmse" in proc.stdout
     assert json.loads((tmp_path / "e.json").read_text())["detection"]["all"]["recall"] == 1.0
-    assert (tmp_path / "e-confusion.png").stat().st_size > 1000
+    assert (tmp_path / "e-confusion.png").stat().st_size > 1000 and (tmp_path / "e-trajectory.png").is_file()
     missing = run_cli("eval", str(oracle_session.root), "nosuchrun")
     assert missing.returncode == 2 and "no run 'nosuchrun'" in missing.stderr
 

@@ -29,7 +29,8 @@ import numpy as np
 from schemas.topics import MATERIALS, OTHER
 
 from .errors import UserError
-from .eval import aligned_paths, confusion_png, confusion_text, pose_errors, table, timing_row, trajectory_png
+from .eval import (aligned_paths, confusion_png, confusion_text, metric_rows, pose_errors, pose_text, table,
+                   timing_row, trajectory_png)
 from .runlog import RunLog, greedy_match, iou_matrix, read_run
 from .session import Session
 
@@ -283,7 +284,8 @@ def format_diff(r: dict, markdown: bool = False) -> str:
     out.append(table(["parameter", "A", "B"], rows, markdown) if rows else "no parameter differs")
     for name, text in (("Detections", _section(r["detections"], markdown, ("per_class",))),
                        ("Materials", _section(r["materials"], markdown, ("changes", "confusion"))),
-                       ("Poses", _section(r["poses"], markdown, ())),
+                       ("Poses", r["poses"].get("skipped") and f"skipped: {r['poses']['skipped']}"
+                        or pose_text(r["poses"], markdown)),
                        ("Map", _section(r["map"], markdown, ("objects",)))):
         out.append(h(name))
         out.append(text)
@@ -293,7 +295,7 @@ def format_diff(r: dict, markdown: bool = False) -> str:
                              markdown))
         if name == "Materials" and "confusion" in r["materials"]:
             out.append("\nA (rows) x B (columns):")
-            out.append(confusion_text(r["materials"]["confusion"], markdown))
+            out.append(confusion_text(r["materials"]["confusion"], markdown, "A \\ B"))
         if name == "Map" and isinstance(r["map"].get("objects"), dict):
             o = r["map"]["objects"]
             out.append("\nobjects: " + ", ".join(f"{k} {v}" for k, v in o.items() if not isinstance(v, list)))
@@ -308,10 +310,7 @@ def format_diff(r: dict, markdown: bool = False) -> str:
 def _section(d: dict, markdown: bool, nested: tuple) -> str:
     if "skipped" in d:
         return f"skipped: {d['skipped']}"
-    rows = [[k, v] for k, v in d.items() if k not in nested and not isinstance(v, (dict, list))]
-    rows += [[f"{k}.{kk}", vv] for k, v in d.items() if isinstance(v, dict) and k not in nested
-             for kk, vv in v.items() if not isinstance(vv, (dict, list))]
-    return table(["metric", "value"], rows, markdown)
+    return table(["metric", "value"], metric_rows({k: v for k, v in d.items() if k not in nested}), markdown)
 
 
 def diff_plots(report: dict, md: Path, series: dict, plots: dict) -> str:

@@ -338,9 +338,7 @@ def format_report(r: dict, markdown: bool = False) -> str:
     if "skipped" in p:
         out.append(f"skipped: {p['skipped']}")
     else:
-        rows = [[k, v] for k, v in p.items() if not isinstance(v, dict)]
-        rows += [[f"{k}.{kk}", vv] for k, v in p.items() if isinstance(v, dict) for kk, vv in v.items()]
-        out.append(table(["metric", "value"], rows, markdown))
+        out.append(pose_text(p, markdown))
     mp = r["map"]
     out.append(h("Map"))
     if "skipped" in mp:
@@ -357,21 +355,52 @@ def format_report(r: dict, markdown: bool = False) -> str:
     return "\n".join(out) + "\n"
 
 
-def map_text(mp: dict, markdown: bool) -> str:
-    scalars = [[k, v] for k, v in mp.items() if not isinstance(v, (dict, list))]
-    text = table(["metric", "value"], scalars, markdown)
-    objects = mp.get("objects")
-    if objects:
-        keys = [k for k in objects[0] if not isinstance(objects[0][k], (dict, list))]
-        text += "\n\n" + table(keys, [[o.get(k) for k in keys] for o in objects], markdown)
+def pose_text(p: dict, markdown: bool) -> str:
+    """One line of the pose counts, then ATE and RPE as rows of rmse, mean, median, max."""
+    head = ", ".join(f"{k} {_cell(p[k])}" for k in ("topic", "frames", "posed", "posed_fraction", "lost_frames") if k in p)
+    rows = []
+    for name, unit, d in (("ATE", "m", p.get("ate_m")),
+                          ("RPE 1 frame", "m", p.get("rpe_frame", {}).get("trans")),
+                          ("RPE 1 frame", "deg", p.get("rpe_frame", {}).get("rot")),
+                          ("RPE 1 s", "m", p.get("rpe_1s", {}).get("trans")),
+                          ("RPE 1 s", "deg", p.get("rpe_1s", {}).get("rot"))):
+        if d:
+            rows.append([name, unit, d["rmse"], d["mean"], d["median"], d["max"]])
+    text = head + "\n" + table(["error", "unit", "rmse", "mean", "median", "max"], rows, markdown)
+    if "max_deviation" in p:
+        dev = p["max_deviation"]
+        text += f"\nlargest deviation {dev['m']:.3f} m at {dev['s']:.2f} s"
     return text
 
 
-def confusion_text(conf: dict, markdown: bool) -> str:
+def metric_rows(d: dict, prefix: str = "") -> list[list]:
+    """[dotted name, value] of every scalar in nested dicts (lists are left to their own tables)."""
+    rows = []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            rows += metric_rows(v, f"{prefix}{k}.")
+        elif not isinstance(v, list):
+            rows.append([f"{prefix}{k}", v])
+    return rows
+
+
+def map_text(mp: dict, markdown: bool) -> str:
+    text = table(["metric", "value"], metric_rows(mp), markdown)
+    objects = mp.get("objects")
+    if objects:
+        seen = [o for o in objects if o.get("observed", True)]
+        keys = [k for k in objects[0] if not isinstance(objects[0][k], (dict, list))]
+        text += "\n\n" + table(keys, [[o.get(k) for k in keys] for o in seen], markdown)
+        if len(seen) < len(objects):
+            text += f"\n({len(objects) - len(seen)} ground-truth objects the map never observed are in the JSON report)"
+    return text
+
+
+def confusion_text(conf: dict, markdown: bool, corner: str = "truth \\ pred") -> str:
     labels, mat = conf["labels"], np.asarray(conf["matrix"])
     used = [i for i in range(len(labels)) if mat[i].sum() or mat[:, i].sum()]
     short = [labels[i][:5] for i in used]
-    return table(["truth \\ pred"] + short, [[labels[i]] + [int(mat[i, j]) for j in used] for i in used], markdown)
+    return table([corner] + short, [[labels[i]] + [int(mat[i, j]) for j in used] for i in used], markdown)
 
 
 def write_reports(report: dict, text_fn, json_path: str | None, markdown_path: str | None, plots_fn=None) -> None:

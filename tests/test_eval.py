@@ -94,7 +94,7 @@ def test_eval_cli_writes_json_and_markdown(oracle_session, tmp_path):
     proc = run_cli("eval", str(oracle_session.root), "oracle", "--json", str(tmp_path / "e.json"),
                    "--markdown", str(tmp_path / "e.md"))
     assert proc.returncode == 0, proc.stderr
-    assert "AP@0.5" in proc.stdout and "ate_m.rmse" in proc.stdout
+    assert "AP@0.5" in proc.stdout and "ATE" in proc.stdout
     assert json.loads((tmp_path / "e.json").read_text())["detection"]["all"]["recall"] == 1.0
     assert (tmp_path / "e-confusion.png").stat().st_size > 1000 and (tmp_path / "e-trajectory.png").is_file()
     missing = run_cli("eval", str(oracle_session.root), "nosuchrun")

@@ -1,10 +1,12 @@
-"""`make demo`: the longest end-to-end path that exists, on the built-in synthetic session:
-simulate -> run the default flow -> info -> a Rerun recording to open."""
+"""`make demo`: the main job end to end on the built-in synthetic session: simulate -> run the
+default flow (detect -> material -> slam -> map) -> info -> eval against the ground truth ->
+a Rerun recording to open."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from .eval import evaluate, format_report
 from .flowdef import load_flow
 from .mcaplog import summarize
 from .runner import run_flow
@@ -28,6 +30,7 @@ def demo(out: Path) -> int:
         print(f"  {name}: {st['status']}, {st['frames']} frames")
     for path in session.log("default"):
         print_summary(summarize(path))
+    print(format_report(evaluate(out, "default")))
     rrd = session.run_dir("default") / "demo.rrd"
     view(str(out), ["default"], rrd)
     print(f"\nwrote the Rerun recording {rrd}\nopen it with:  .venv/bin/rerun {rrd}")

@@ -1,0 +1,87 @@
+"""Map stage speed: points integrated per second into the voxel hash, against open3d's
+`voxel_down_sample` of the same points (the anchor: a C++ voxel grid without the map's
+observation counts, colours and persistence), and MSCC seconds for one million occupied voxels.
+
+Points: the depth of a simulated office session (640x480, every 2nd pixel, smoothed as the
+stage does), back-projected with the ground-truth poses into the map frame. MSCC: the
+surfaces of a lattice of 20-voxel hollow cubes two voxels apart (they merge at the coarse
+scale and split at the fine one), 4 cm voxels, scales 4, 2, 1.
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+import open3d as o3d  # noqa: E402
+
+from flows.mcaplog import LogReader  # noqa: E402
+from flows.simulate import TOPIC_DEPTH, TOPIC_INFO, simulate  # noqa: E402
+from stages.geometry import pose_matrix  # noqa: E402
+from stages.images import image_array  # noqa: E402
+from stages.map import smooth_depth  # noqa: E402
+from stages.voxels import VoxelMap, mscc  # noqa: E402
+
+FRAMES = 30
+VOXEL = 0.04
+
+
+def frame_points(session: Path) -> list[np.ndarray]:
+    msgs: dict[int, dict] = {}
+    for m, obj in LogReader([session]).decoded(topics=[TOPIC_DEPTH, TOPIC_INFO, "/groundtruth/pose"]):
+        msgs.setdefault(m.log_time, {})[m.topic] = obj
+    out = []
+    for t in sorted(msgs):
+        f = msgs[t]
+        K = np.asarray(f[TOPIC_INFO].k)
+        z = smooth_depth(image_array(f[TOPIC_DEPTH]).astype(np.float32) / 1000, 5, 0.0045)[::2, ::2]
+        v, u = np.mgrid[0:480:2, 0:640:2]
+        ok = (z > 0.1) & (z < 4.5)
+        z, u, v = z[ok], u[ok], v[ok]
+        cam = np.stack([(u + 0.5 - K[2]) / K[0] * z, (v + 0.5 - K[5]) / K[4] * z, z], 1)
+        p = f["/groundtruth/pose"].pose
+        T = pose_matrix(p.position, p.orientation)
+        out.append(cam @ T[:3, :3].T + T[:3, 3])
+    return out
+
+
+def lattice(target: int = 1_000_000, side: int = 20, gap: int = 2) -> np.ndarray:
+    g = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    shell = g[(g == 0).any(1) | (g == side - 1).any(1)]
+    n = int(np.ceil((target / len(shell)) ** (1 / 3)))
+    origins = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3) * (side + gap)
+    return (origins[:, None, :] + shell[None]).reshape(-1, 3)[:target]
+
+
+def main() -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        simulate(Path(tmp) / "s", "office", FRAMES, seed=3, quiet=True)
+        clouds = frame_points(Path(tmp) / "s" / "session.mcap")
+    total = sum(len(c) for c in clouds)
+    vm = VoxelMap(VOXEL, 3_000_000)
+    t0 = time.perf_counter()
+    for i, pts in enumerate(clouds):
+        vm.integrate(pts, None, i)
+    ours = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for pts in clouds:
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(VOXEL)
+    anchor = time.perf_counter() - t0
+    print(f"map: {FRAMES} frames, {total / FRAMES:.0f} points each, {len(vm)} voxels of {VOXEL * 100:.0f} cm")
+    print(f"integrate            {total / ours / 1e6:6.2f} M points/s   open3d voxel_down_sample "
+          f"{total / anchor / 1e6:6.2f} M points/s   ratio {anchor / ours:.2f}")
+    ijk = lattice()
+    t0 = time.perf_counter()
+    seg = mscc(ijk, (4, 2, 1), 20)
+    secs = time.perf_counter() - t0
+    print(f"mscc                 {secs:6.2f} s for {len(ijk) / 1e6:.1f} M occupied voxels (scales 4, 2, 1), "
+          f"{len(np.unique(seg))} segments")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,173 @@
+"""Map quality against ground truth: voxel label accuracy, per-object material accuracy and 3D IoU.
+
+Everything is measured on the ground-truth voxel grid (/groundtruth/voxels): each predicted
+voxel centre is moved into the ground-truth world frame by `T_world_map` (4 x 4; identity
+when the map was built on ground-truth poses; the Umeyama alignment of the SLAM trajectory
+otherwise) and falls into one ground-truth cell. Labels are compared by class name.
+
+- Voxel label accuracy: over the ground-truth object voxels (object id != 0) that hold at
+  least one predicted voxel centre (the observed ones), the share whose predicted label (the
+  commonest among the predicted voxels in the cell; UNLABELLED counts as wrong) is the true
+  material. `coverage` is the share of ground-truth object voxels observed at all.
+- Object IoU (surface voxel IoU with one cell of tolerance, over what the map observed): a
+  surface map cannot see the back or the underside of a thing, so the ground-truth object's
+  voxels count only where the map has a voxel centre in the cell (observed). With P the cells
+  of a predicted object and G those observed cells of the ground-truth object:
+  TP = cells of G with a cell of P within one cell, FN = |G| - TP, FP = cells of P with no
+  cell of the ground-truth object (observed or not) within one cell; IoU = TP / (TP + FN + FP).
+- Matching: predicted and ground-truth objects are paired one to one by the Hungarian method
+  on that IoU; a ground-truth object with observed voxels (at least `min_observed`) and no
+  partner scores IoU 0 and a wrong material; unobserved ones are listed but left out of means.
+- Box IoU, as the thesis reports it, is given too: the predicted object's axis-aligned box
+  in the world frame against the true oriented box, by sampling (it penalises the unseen
+  backs of things, so it reads lower than the voxel IoU on a surface map).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from stages.geometry import quat_to_matrix
+from stages.voxels import pack
+
+_NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], np.int64)
+
+
+def _ijk(msg) -> np.ndarray:
+    return np.asarray(msg.ijk, np.int64).reshape(-1, 3)
+
+
+def predicted_cells(pred, gt_voxel_size: float, T_world_map=None) -> np.ndarray:
+    """Ground-truth cell (i, j, k) of each predicted voxel centre."""
+    centres = (_ijk(pred) + 0.5) * float(pred.voxel_size)
+    if T_world_map is not None:
+        T = np.asarray(T_world_map, np.float64)
+        centres = centres @ T[:3, :3].T + T[:3, 3]
+    return np.floor(centres / gt_voxel_size).astype(np.int64)
+
+
+def _dilate(keys_ijk: np.ndarray) -> np.ndarray:
+    """Packed keys of the cells within one cell of any of these (sorted, unique)."""
+    if not len(keys_ijk):
+        return np.zeros(0, np.int64)
+    return np.unique(pack((keys_ijk[:, None, :] + _NEIGHBOURS[None]).reshape(-1, 3)))
+
+
+def _names(msg, labels: np.ndarray) -> np.ndarray:
+    classes = list(msg.classes) + ["?"] * 256
+    lut = np.array([classes[i] if i < len(msg.classes) else "unlabelled" for i in range(256)], dtype=object)
+    return lut[labels]
+
+
+def voxel_accuracy(pred, gt, T_world_map=None) -> dict:
+    gt_ijk = _ijk(gt)
+    gt_obj = np.asarray(gt.objects, np.int64)
+    cells = predicted_cells(pred, float(gt.voxel_size), T_world_map)
+    keys = pack(cells)
+    plab = np.asarray(pred.labels, np.int64)
+    # commonest predicted label per cell
+    order = np.lexsort((plab, keys))
+    k2, l2 = keys[order], plab[order]
+    pair_start = np.flatnonzero(np.r_[True, (k2[1:] != k2[:-1]) | (l2[1:] != l2[:-1])])
+    pair_count = np.diff(np.r_[pair_start, len(k2)])
+    pk, pl = k2[pair_start], l2[pair_start]
+    best = np.lexsort((-pair_count, pk))
+    first = best[np.r_[True, pk[best][1:] != pk[best][:-1]]]
+    cell_keys, cell_label = pk[first], pl[first]
+    obj = gt_obj != 0
+    gkeys = pack(gt_ijk[obj])
+    pos = np.minimum(np.searchsorted(cell_keys, gkeys), max(len(cell_keys) - 1, 0))
+    covered = cell_keys[pos] == gkeys if len(cell_keys) else np.zeros(len(gkeys), bool)
+    truth = _names(gt, np.asarray(gt.labels, np.int64)[obj][covered])
+    guess = _names(pred, cell_label[pos[covered]])
+    n = int(covered.sum())
+    correct = int((truth == guess).sum())
+    return {"accuracy": correct / n if n else 0.0, "correct": correct, "observed": n, "gt_object_voxels": int(obj.sum()),
+            "coverage": n / int(obj.sum()) if obj.any() else 0.0}
+
+
+def object_scores(pred, pred_objects, gt, gt_objects, T_world_map=None, min_observed: int = 10) -> dict:
+    """Per ground-truth object: matched prediction, voxel IoU, box IoU, material right or wrong."""
+    gs = float(gt.voxel_size)
+    cells = predicted_cells(pred, gs, T_world_map)
+    seen = np.unique(pack(cells))                     # cells holding a map voxel
+    pids = np.asarray(pred.objects, np.int64)
+    gt_ijk, gt_obj = _ijk(gt), np.asarray(gt.objects, np.int64)
+    gt_ids = [int(o.id) for o in gt_objects.objects]
+    pred_ids = sorted(set(pids[pids > 0].tolist()))
+    pred_cells = {p: np.unique(cells[pids == p], axis=0) for p in pred_ids}
+    pred_near = {p: _dilate(c) for p, c in pred_cells.items()}
+    gt_all, gt_seen = {}, {}
+    for g in gt_ids:
+        ijk = gt_ijk[gt_obj == g]
+        k = pack(ijk)
+        gt_all[g] = _dilate(ijk)
+        gt_seen[g] = k[np.isin(k, seen)]
+    iou = np.zeros((len(gt_ids), len(pred_ids)))
+    for a, g in enumerate(gt_ids):
+        G = gt_seen[g]
+        if not len(G):
+            continue
+        for b, p in enumerate(pred_ids):
+            tp = int(np.isin(G, pred_near[p]).sum())
+            if not tp:
+                continue
+            fp = int((~np.isin(pack(pred_cells[p]), gt_all[g])).sum())
+            iou[a, b] = tp / (len(G) + fp)
+    rows, cols = linear_sum_assignment(-iou) if iou.size else (np.zeros(0, int), np.zeros(0, int))
+    partner = {gt_ids[r]: pred_ids[c] for r, c in zip(rows, cols) if iou[r, c] > 0}
+    by_id = {int(o.id): o for o in pred_objects.objects} if pred_objects is not None else {}
+    per = []
+    for a, g in enumerate(gt_ids):
+        gobj = gt_objects.objects[a]
+        p = partner.get(g)
+        observed = len(gt_seen[g]) >= min_observed
+        entry = {"id": g, "class": gobj.class_id, "material": gobj.material, "observed": observed,
+                 "matched": p, "iou": float(iou[a, pred_ids.index(p)]) if p else 0.0, "box_iou": 0.0,
+                 "predicted_material": None, "material_correct": False}
+        if p:
+            pmat = _voxel_material(pred, pids == p)
+            if p in by_id:
+                pmat = by_id[p].material
+            entry["predicted_material"] = pmat
+            entry["material_correct"] = pmat == gobj.material
+            entry["box_iou"] = box_iou(pred_cells[p], gs, gobj)
+        per.append(entry)
+    scored = [e for e in per if e["observed"]]
+
+    def mean(k: str) -> float:
+        return float(np.mean([e[k] for e in scored])) if scored else 0.0
+    return {"objects": per, "observed_objects": len(scored), "mean_iou": mean("iou"), "mean_box_iou": mean("box_iou"),
+            "material_accuracy": mean("material_correct"),
+            "unmatched_predictions": len(pred_ids) - len(partner)}
+
+
+def _voxel_material(pred, mask: np.ndarray) -> str | None:
+    labels = np.asarray(pred.labels, np.int64)[mask]
+    labels = labels[labels < len(pred.classes)]
+    return pred.classes[int(np.bincount(labels).argmax())] if len(labels) else None
+
+
+def box_iou(cells: np.ndarray, cell_size: float, gt_obj, samples: int = 40) -> float:
+    """IoU of the axis-aligned box around predicted cells and a ground-truth oriented box (grid sampling)."""
+    lo, hi = cells.min(0) * cell_size, (cells.max(0) + 1) * cell_size
+    b = gt_obj.bbox
+    R = quat_to_matrix(b.center.orientation.x, b.center.orientation.y, b.center.orientation.z, b.center.orientation.w)
+    c = np.array([b.center.position.x, b.center.position.y, b.center.position.z])
+    half = np.array([b.size.x, b.size.y, b.size.z]) / 2
+    corners = (np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half) @ R.T + c
+    ulo, uhi = np.minimum(lo, corners.min(0)), np.maximum(hi, corners.max(0))
+    axes = [np.linspace(ulo[i], uhi[i], samples) for i in range(3)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    in_pred = np.all((pts >= lo) & (pts <= hi), 1)
+    local = (pts - c) @ R
+    in_gt = np.all(np.abs(local) <= half, 1)
+    union = int((in_pred | in_gt).sum())
+    return int((in_pred & in_gt).sum()) / union if union else 0.0
+
+
+def evaluate(pred_voxels, pred_objects, gt_voxels, gt_objects, T_world_map=None) -> dict:
+    """All map figures at once, as `matlens eval` reports them."""
+    return {"voxels": voxel_accuracy(pred_voxels, gt_voxels, T_world_map),
+            **object_scores(pred_voxels, pred_objects, gt_voxels, gt_objects, T_world_map)}

@@ -1,0 +1,527 @@
+"""map: depth, poses, boxes and materials become a 3D material map (thesis §3.5, done densely).
+
+Per processed frame: every `every`-th frame with a pose (frames SLAM reports LOST are skipped),
+or with `keyframes_only` the SLAM keyframes of /matlens/slam/state. Every 3rd frame is the
+default because SLAM keyframes are picked for tracking, not mapping: 8 in 300 frames of the
+simulated rover, too few views for carving and material fusion.
+
+- Dense cloud: the depth, averaged over `smooth` x `smooth` pixels in inverse depth (see
+  smooth_depth: without it D435 noise at 3 m smears every surface over a 20 cm thick shell),
+  every `stride`-th pixel up to `max_depth`, is back-projected with the frame's pose into the
+  voxel hash of stages/voxels.py (colour, observation counts, bounded by `max_voxels`).
+- Structure: points within `floor_clearance` of the floor and points on the frame's dominant
+  vertical planes (walls, see _walls) are structure; each voxel counts the frames it was.
+- Lifting: structure points inside a detection's box are dropped, unless the box holds almost
+  nothing else (85 %) and they lie on one kind of structure, floor or wall (90 %): a poster, a
+  door, a mat, where the object is that patch of plane (a desk seen through its legs shows
+  both floor and wall). The
+  rest is cut at depth gaps (larger than `gap`, or 3 % of the depth) and the nearest cluster
+  holding a quarter of the points is the object; background seen around and through it is the
+  rest. Structure points in voxels touching the object's are added back: its foot on the
+  floor, its back against the wall (such a voxel holds both surfaces; the object's claim wins).
+- Objects over time: a detection joins the persistent object of the same class whose voxels
+  it overlaps most (at least `assoc_overlap` of its voxels), or failing that the nearest one
+  within `assoc_distance`; otherwise it starts a new object. Each object counts, per voxel, the
+  frames it was detected in that saw the voxel (`seen`) and those whose lifted points fell in
+  it (`hits`); its voxels are those with hits / seen >= `member_ratio`. This carves away
+  what only some views put inside the box (floor in the box's corners, wall beside it). An
+  object mostly made of another's voxels and seen less often is a duplicate and not shown.
+- Materials: log-probability Bayesian fusion (Kimera-Semantics): each observation adds
+  log((1 - a) p + a / K), a = 0.1 (an observation is right at most 90 % of the time, so one
+  confident wrong frame cannot outvote many right ones); the label is the fused argmax, or
+  `other` below `other_threshold`. Objects without any material message stay `other`.
+- Segmentation (MSCC, stages/voxels.py) over the voxels seen in `min_voxel_obs` frames at
+  `scales` x voxel_size, coarse to fine. The floor and the walls join everything standing on
+  or against them, so structure voxels (structure in at least half their frames) are left out
+  of the segmentation: they take a label only as an object's own voxels.
+- Propagation: a voxel claimed by objects takes the material of the one claiming it most
+  surely. A segment whose voxels are at least `fill_ratio` claimed is one object: its
+  unclaimed voxels take the material of the nearest claiming object's centroid (the thesis's
+  rule, restricted to objects the segment overlaps). A segment mostly unclaimed keeps its
+  unclaimed voxels UNLABELLED (255), not `other`; so does everything no object claims.
+
+Up and floor: when the poses' frame is gravity aligned (the cameras' mean up, -y of the optical
+frame, within 30 degrees of +z, as for ground truth and SLAM maps anchored at base_link), up is
++z; otherwise it is the first camera's -y. The floor is the commonest height (1 cm bins) of the
+points more than 15 cm below the cameras' mean height, when that bin holds at least 5 times the
+median bin (a level plane, not a wall's even spread of heights); without one, no floor handling.
+
+Outputs: /matlens/objects at each processed frame; /matlens/map/voxels every `snapshot_every`
+processed frames and a final map from finish() at the last frame's log time.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from schemas import REGISTRY
+from schemas.topics import MATERIALS, OTHER
+
+from .base import Frame, Input, Output, Param, Stage, StageError
+from .geometry import pose_matrix
+from .images import image_array
+from .voxels import NEIGHBOUR_STEPS as _NEIGHBOUR_STEPS
+from .voxels import VoxelMap, mscc, unpack
+
+DEPTH = "/camera/camera/aligned_depth_to_color/image_raw"
+RGB = "/camera/camera/color/image_raw"
+INFO = "/camera/camera/color/camera_info"
+DETECTIONS = "/matlens/detections"
+MATERIALS_TOPIC = "/matlens/materials"
+OBJECTS = "/matlens/objects"
+VOXELS = "/matlens/map/voxels"
+CLASSES = list(MATERIALS) + [OTHER]
+UNLABELLED = 255
+ALPHA = 0.1  # share of an observation's probability spread uniformly (measurement model)
+HEIGHT_BIN = 0.01
+LOST = 2  # TrackingState.LOST
+
+
+def smooth_depth(z: np.ndarray, n: int, sigma: float) -> np.ndarray:
+    """Depth averaged over n x n valid pixels, in inverse depth (stereo noise is Gaussian in
+    disparity and per pixel, and a plane's inverse depth is linear in the pixel coordinates, so
+    the mean is unbiased on surfaces however slanted, n x less noisy). A pixel that departs from
+    its window's mean by more than 4 sigma sits at a depth jump (the window mixes two surfaces)
+    and is dropped (0) rather than smeared into a flying pixel. (A test on the window's range
+    as well cut flying pixels further but lost small far objects; on balance it did not help.)"""
+    if n <= 1:
+        return z
+    valid = (z > 0) & np.isfinite(z)
+    inv = np.where(valid, 1.0 / np.where(valid, z, 1.0), 0.0).astype(np.float32)
+    weight = ndimage.uniform_filter(valid.astype(np.float32), n)
+    mean = ndimage.uniform_filter(inv, n) / np.maximum(weight, 1e-6)
+    keep = valid & (weight >= 0.5) & (np.abs(inv - mean) < 4 * sigma) & (mean > 0)
+    return np.where(keep, 1.0 / np.where(keep, mean, 1.0), 0.0).astype(np.float32)
+
+
+class MapObject:
+    """A persistent 3D object: per-voxel evidence and fused material log-probabilities."""
+
+    def __init__(self, oid: int, cls: str):
+        self.id, self.cls = oid, cls
+        self.keys = np.zeros(0, np.int64)     # sorted voxel keys ever hit
+        self.hits = np.zeros(0, np.uint32)
+        self.seen = np.zeros(0, np.uint32)
+        self.logp = np.zeros(len(MATERIALS))
+        self.materials = 0
+        self.observations = 0
+        self.centroid = np.zeros(3)
+
+    def add(self, det_keys: np.ndarray, frame_keys: np.ndarray, centroid: np.ndarray) -> None:
+        self.seen += np.isin(self.keys, frame_keys, assume_unique=True).astype(np.uint32)
+        self.hits += np.isin(self.keys, det_keys, assume_unique=True).astype(np.uint32)
+        new = np.setdiff1d(det_keys, self.keys, assume_unique=True)
+        if len(new):
+            keys = np.concatenate([self.keys, new])
+            order = np.argsort(keys, kind="stable")
+            self.keys = keys[order]
+            self.hits = np.concatenate([self.hits, np.ones(len(new), np.uint32)])[order]
+            self.seen = np.concatenate([self.seen, np.ones(len(new), np.uint32)])[order]
+        self.observations += 1
+        n = self.observations
+        self.centroid = centroid if n == 1 else self.centroid + (centroid - self.centroid) / n
+
+    def members(self, ratio: float, min_hits: int) -> tuple[np.ndarray, np.ndarray]:
+        """(keys, score) of the voxels that are this object."""
+        need = min(min_hits, self.observations)
+        share = self.hits / np.maximum(self.seen, 1)
+        ok = (self.hits >= need) & (share >= ratio)
+        return self.keys[ok], share[ok] + 1e-3 * np.minimum(self.hits[ok], 100)
+
+    def fuse(self, probabilities: np.ndarray) -> None:
+        p = (1 - ALPHA) * probabilities + ALPHA / len(MATERIALS)
+        self.logp += np.log(p)
+        self.materials += 1
+
+    def distribution(self) -> np.ndarray:
+        if not self.materials:
+            return np.full(len(MATERIALS), 1.0 / len(MATERIALS))
+        e = np.exp(self.logp - self.logp.max())
+        return e / e.sum()
+
+
+class Map(Stage):
+    name = "map"
+    version = "2"
+    params = (
+        Param("depth_topic", str, DEPTH), Param("rgb_topic", str, RGB, "colour for the voxels (optional)"),
+        Param("info_topic", str, INFO), Param("detections_topic", str, DETECTIONS),
+        Param("materials_topic", str, MATERIALS_TOPIC),
+        Param("pose_topic", str, "/matlens/slam/trajectory", "camera poses (PoseStamped of the optical frame)"),
+        Param("state_topic", str, "/matlens/slam/state", "tracking states with keyframe flags (optional)"),
+        Param("keyframes_only", bool, False, "map SLAM keyframes only (else every n-th frame)"),
+        Param("every", int, 3, "map every n-th frame (unless keyframes_only)", min=1),
+        Param("voxel_size", float, 0.04, "metres", min=0.005, max=1.0),
+        Param("stride", int, 2, "back-project every n-th pixel", min=1, max=16),
+        Param("smooth", int, 5, "depth averaged over n x n pixels (1: raw)", min=1, max=15),
+        Param("disparity_sigma", float, 0.0045, "depth noise in inverse metres (D435: 0.08 px / (383 px x 5 cm))",
+              min=1e-5),
+        Param("max_depth", float, 4.5, "farthest depth used, metres", min=0.2),
+        Param("max_voxels", int, 3_000_000, "voxels kept (memory bound)", min=1000),
+        Param("min_voxel_obs", int, 2, "keyframes a voxel must be seen in to be in the map", min=1),
+        Param("gap", float, 0.08, "smallest depth gap between an object and its background, metres", min=0.0),
+        Param("wall_fraction", float, 0.05, "share of a frame's points a wall must hold", min=0.0, max=1.0),
+        Param("floor_clearance", float, 0.03, "height above the floor that counts as floor, metres", min=0.0),
+        Param("assoc_overlap", float, 0.2, "share of a detection's voxels an object must hold", min=0.0, max=1.0),
+        Param("assoc_distance", float, 0.3, "farthest centroid for association without overlap, metres", min=0.0),
+        Param("member_ratio", float, 0.5, "hits / seen for a voxel to be an object's", min=0.0, max=1.0),
+        Param("min_hits", int, 1, "detections that must put a voxel in an object", min=1),
+        Param("scales", str, "4,2,1", "MSCC cell sizes in voxels, coarse to fine"),
+        Param("min_segment", int, 20, "voxels of a piece for MSCC to split a segment", min=1),
+        Param("fill_ratio", float, 0.5, "claimed share for a segment to become its object", min=0.0, max=1.0),
+        Param("other_threshold", float, 0.5, "fused probability below which an object is `other`", min=0.0, max=1.0),
+        Param("snapshot_every", int, 10, "voxel snapshot every n processed frames (0: final only)", min=0),
+    )
+
+    def inputs(self) -> list[Input]:
+        c = self.config
+        return [Input(c["depth_topic"], trigger=True), Input(c["pose_topic"]),
+                Input(c["info_topic"], latched=True), Input(c["rgb_topic"], required=False),
+                Input(c["detections_topic"], required=False), Input(c["materials_topic"], required=False),
+                Input(c["state_topic"], required=False)]
+
+    def outputs(self) -> dict[str, str]:
+        return {OBJECTS: "matlens_msgs/msg/ObjectArray", VOXELS: "matlens_msgs/msg/VoxelLabels"}
+
+    def setup(self) -> None:
+        c = self.config
+        try:
+            self.factors = tuple(int(x) for x in c["scales"].split(","))
+        except ValueError:
+            raise StageError(f"map.scales must be comma-separated whole numbers of voxels, not {c['scales']!r}") from None
+        if not self.factors or min(self.factors) < 1 or list(self.factors) != sorted(self.factors, reverse=True):
+            raise StageError(f"map.scales must be positive and coarse to fine (e.g. 4,2,1), not {c['scales']!r}")
+        self.vmap = VoxelMap(c["voxel_size"], c["max_voxels"])
+        self.objects: list[MapObject] = []
+        self.frame_index = -1
+        self.processed = 0
+        self.heights = np.zeros(4000, np.int64)  # point heights, 1 cm bins from -20 m
+        self.cam_up: list[np.ndarray] = []
+        self.cam_pos: list[np.ndarray] = []
+        self.up = None
+        self.last_header = None
+        self.last_time = None
+        self.frame_id = "map"
+
+    # ---- per frame ------------------------------------------------------------------
+    def process(self, frame: Frame) -> list[Output]:
+        c = self.config
+        self.frame_index += 1
+        pose = frame.messages[c["pose_topic"]]
+        self.frame_id = pose.header.frame_id or "map"
+        self.last_header = REGISTRY.new("std_msgs/msg/Header", stamp=frame.messages[c["depth_topic"]].header.stamp,
+                                        frame_id=self.frame_id)
+        self.last_time = frame.log_time  # the final map carries the last frame's time, mapped or not
+        state = frame.get(c["state_topic"])
+        if state is not None and (state.state == LOST or (c["keyframes_only"] and not state.keyframe)):
+            return []
+        if (state is None or not c["keyframes_only"]) and self.frame_index % c["every"]:
+            return []
+        T = pose_matrix(pose.pose.position, pose.pose.orientation)
+        self._observe_up(T)
+        pts, z, pu, pv, rgb = self._points(frame, T)
+        self.heights += np.bincount(self._height_bins(pts), minlength=len(self.heights))
+        floor = self.floor_height()
+        on_floor = pts @ self.up < floor + c["floor_clearance"] if floor is not None else np.zeros(len(pts), bool)
+        structure = on_floor | self._walls(pts, T[:3, 3], ~on_floor)
+        frame_keys, inverse = self.vmap.integrate(pts, rgb, self.processed, structure)
+        dets = frame.get(c["detections_topic"])
+        mats = frame.get(c["materials_topic"])
+        if dets is not None and len(pts):
+            self._objects_from(dets, mats, pts, z, pu, pv, structure, on_floor, frame_keys, inverse)
+        self.processed += 1
+        out = [Output(OBJECTS, self._object_array(self.last_header))]
+        if c["snapshot_every"] and self.processed % c["snapshot_every"] == 0:
+            out.append(Output(VOXELS, self.voxel_labels(self.last_header, final=False)))
+        return out
+
+    def finish(self) -> list[Output]:
+        if self.last_header is None or not self.processed:
+            return []
+        return [Output(OBJECTS, self._object_array(self.last_header), self.last_time),
+                Output(VOXELS, self.voxel_labels(self.last_header, final=True), self.last_time)]
+
+    def _points(self, frame: Frame, T: np.ndarray):
+        """Valid depth pixels as map-frame points, with depth, pixel coordinates and colour."""
+        c = self.config
+        s = c["stride"]
+        depth = image_array(frame.messages[c["depth_topic"]])
+        z = smooth_depth(depth.astype(np.float32) * (0.001 if depth.dtype == np.uint16 else 1.0), c["smooth"],
+                         c["disparity_sigma"])
+        z = z[::s, ::s]
+        K = np.asarray(frame.messages[c["info_topic"]].k, np.float64)
+        fx, fy, cx, cy = K[0], K[4], K[2], K[5]
+        if fx <= 0 or fy <= 0:
+            raise StageError(f"map: {c['info_topic']} has no intrinsics (K is zero)")
+        v, u = np.mgrid[0:depth.shape[0]:s, 0:depth.shape[1]:s]
+        ok = (z > 0.1) & (z < c["max_depth"]) & np.isfinite(z)
+        z, u, v = z[ok], u[ok], v[ok]
+        cam = np.stack([(u + 0.5 - cx) / fx * z, (v + 0.5 - cy) / fy * z, z], 1)
+        pts = cam @ T[:3, :3].T + T[:3, 3]
+        rgb_msg = frame.get(c["rgb_topic"])
+        rgb = None
+        if rgb_msg is not None:
+            img = image_array(rgb_msg)
+            if img.shape[:2] == depth.shape[:2]:
+                rgb = img[v, u].astype(np.float64)
+        return pts, z, u, v, rgb
+
+    def _observe_up(self, T: np.ndarray) -> None:
+        self.cam_up.append(-T[:3, 1])
+        self.cam_pos.append(T[:3, 3].copy())
+        mean = np.mean(self.cam_up, axis=0)
+        mean /= np.linalg.norm(mean)
+        up = np.array([0.0, 0.0, 1.0]) if mean[2] > np.cos(np.radians(30)) else self.cam_up[0]
+        if self.up is not None and not np.allclose(up, self.up):
+            self.heights[:] = 0  # the histogram was in another up direction
+        self.up = up
+
+    def _height_bins(self, pts: np.ndarray) -> np.ndarray:
+        b = np.floor(pts @ self.up / HEIGHT_BIN).astype(np.int64) + 2000
+        return np.clip(b, 0, len(self.heights) - 1)
+
+    def floor_height(self) -> float | None:
+        cam = float(np.mean(np.asarray(self.cam_pos) @ self.up))
+        top = int(np.floor((cam - 0.15) / HEIGHT_BIN)) + 2000
+        below = self.heights[:max(0, min(top, len(self.heights)))]
+        nonzero = below[below > 0]
+        if below.sum() < 200 or below.max() < 5 * np.median(nonzero):
+            return None  # no level surface below the cameras stands out: no floor handling
+        return (int(below.argmax()) - 2000 + 0.5) * HEIGHT_BIN
+
+    def _walls(self, pts: np.ndarray, cam: np.ndarray, candidates: np.ndarray, planes: int = 6,
+               iterations: int = 80) -> np.ndarray:
+        """Points on the frame's dominant vertical planes (walls, 2-point RANSAC about `up`),
+        each holding at least `wall_fraction` of the points and 1.2 m tall. Of parallel planes
+        less than 60 cm apart, only the farthest from the camera is a wall: a nearer one is the
+        front of something standing before it (a cupboard, a refrigerator)."""
+        c = self.config
+        flags = np.zeros(len(pts), bool)
+        idx = np.flatnonzero(candidates)
+        if len(idx) < 100:
+            return flags
+        up = self.up
+        e1 = np.cross(up, [1.0, 0, 0] if abs(up[0]) < 0.9 else [0, 1.0, 0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(up, e1)
+        flat = np.stack([pts @ e1, pts @ e2], 1)
+        height = pts @ up
+        dist_cam = np.linalg.norm(pts - cam, axis=1)
+        tol = 0.02 + 0.004 * dist_cam**2
+        rng = np.random.default_rng(self.processed)
+        found = []
+        remaining = idx
+        for _ in range(planes):
+            if len(remaining) < c["wall_fraction"] * len(pts):
+                break
+            probe = remaining[rng.integers(0, len(remaining), min(len(remaining), 2000))]
+            a, b = flat[probe[rng.integers(0, len(probe), (iterations, 2))]].transpose(1, 0, 2)
+            d = b - a
+            norm = np.linalg.norm(d, axis=1)
+            good = norm > 0.3
+            if not good.any():
+                break
+            n = np.stack([-d[good, 1], d[good, 0]], 1) / norm[good, None]
+            off = -(n * a[good]).sum(1)
+            score = (np.abs(flat[probe] @ n.T + off) < tol[probe, None]).sum(0)
+            n, off = n[score.argmax()], off[score.argmax()]
+            on = np.abs(flat[remaining] @ n + off) < tol[remaining]
+            sel = remaining[on]
+            if len(sel) < c["wall_fraction"] * len(pts):
+                break
+            if np.ptp(height[sel]) < 1.2:  # the side of something, not a wall: look further
+                remaining = remaining[~on]
+                continue
+            centre = flat[sel].mean(0)
+            n = np.linalg.svd(flat[sel] - centre, full_matrices=False)[2][-1]
+            off = -float(n @ centre)
+            cam2 = np.array([cam @ e1, cam @ e2])
+            if n @ cam2 + off < 0:
+                n, off = -n, -off  # the normal faces the camera: n.x + off is how far in front
+            on = np.abs(flat[remaining] @ n + off) < tol[remaining]
+            found.append((remaining[on], n, off, float(n @ cam2 + off)))
+            remaining = remaining[~on]
+        for sel, n, off, dist in found:
+            if not any(abs(n @ n2) > 0.97 and d2 > dist and d2 - dist < 0.6 for _, n2, _, d2 in found):
+                flags[sel] = True
+        return flags
+
+    # ---- lifting and association ----------------------------------------------------
+    def _lift(self, box, z, pu, pv, structure, on_floor, pkeys):
+        """Indices of the points of one detection that belong to the object (None: too few)."""
+        c = self.config
+        cxb, cyb = box.center.position.x, box.center.position.y
+        x1, x2 = cxb - box.size_x / 2, cxb + box.size_x / 2
+        y1, y2 = cyb - box.size_y / 2, cyb + box.size_y / 2
+        idx = np.flatnonzero((pu >= x1) & (pu < x2) & (pv >= y1) & (pv < y2))
+        if len(idx) < 8:
+            return None
+        flush = structure[idx]
+        floor_share = on_floor[idx][flush].mean() if flush.any() else 0.0
+        if flush.mean() > 0.85 and max(floor_share, 1 - floor_share) >= 0.9:
+            # nothing but one plane (a poster, a door, a mat): the object is that patch of plane;
+            # wall and floor both (a desk seen through its legs) is not a flush object
+            idx, contact = idx[flush], idx[:0]
+        else:
+            idx, contact = idx[~flush], idx[flush]
+        if len(idx) < 8:
+            return None
+        order = np.argsort(z[idx])
+        zs = z[idx][order]
+        cuts = np.flatnonzero(np.diff(zs) > np.maximum(c["gap"], 0.03 * zs[1:])) + 1
+        bounds = np.concatenate([[0], cuts, [len(zs)]])
+        sizes = np.diff(bounds)
+        big = np.flatnonzero(sizes >= 0.25 * len(zs))
+        k = int(big[0]) if len(big) else int(sizes.argmax())
+        idx = idx[order[bounds[k]:bounds[k + 1]]]
+        # wall or floor points in voxels touching the object's are its contact (its foot, its
+        # back against the wall): the voxel holds both surfaces, and the object's claim wins
+        near = np.unique((pkeys[idx][:, None] + _NEIGHBOUR_STEPS[None]).reshape(-1))
+        return np.concatenate([idx, contact[np.isin(pkeys[contact], near)]])
+
+    def _objects_from(self, dets, mats, pts, z, pu, pv, structure, on_floor, frame_keys, inverse) -> None:
+        c = self.config
+        probs = {}
+        if mats is not None:
+            where = [list(mats.classes).index(m) if m in mats.classes else -1 for m in MATERIALS]
+            for m in mats.materials:
+                p = np.asarray(m.probabilities, np.float64)
+                if len(p) == len(mats.classes):
+                    probs[m.detection_id] = np.array([p[i] if i >= 0 else 0.0 for i in where])
+        lifted = []
+        pkeys = frame_keys[inverse]
+        for det in dets.detections:
+            idx = self._lift(det.bbox, z, pu, pv, structure, on_floor, pkeys)
+            if idx is None:
+                continue
+            keys = frame_keys[np.unique(inverse[idx])]
+            cls = det.results[0].hypothesis.class_id if len(det.results) else ""
+            lifted.append((det.id, cls, keys, pts[idx].mean(0)))
+        # greedy association: best voxel overlap first, then nearest centroid
+        pairs = []
+        for d, (_, cls, keys, centre) in enumerate(lifted):
+            for o, obj in enumerate(self.objects):
+                if obj.cls != cls:
+                    continue
+                dist = float(np.linalg.norm(obj.centroid - centre))
+                if dist > 3.0:
+                    continue
+                overlap = float(np.isin(keys, obj.keys, assume_unique=True).mean())
+                if overlap >= c["assoc_overlap"]:
+                    pairs.append((-overlap, dist, d, o))
+                elif dist <= c["assoc_distance"]:
+                    pairs.append((0.0, dist, d, o))
+        pairs.sort()
+        match: dict[int, int] = {}
+        used: set[int] = set()
+        for _, _, d, o in pairs:
+            if d not in match and o not in used:
+                match[d] = o
+                used.add(o)
+        for d, (det_id, cls, keys, centre) in enumerate(lifted):
+            if d in match:
+                obj = self.objects[match[d]]
+            else:
+                obj = MapObject(len(self.objects) + 1, cls)
+                self.objects.append(obj)
+            obj.add(keys, frame_keys, centre)
+            if det_id in probs:
+                obj.fuse(probs[det_id])
+
+    # ---- the map ----------------------------------------------------------------------
+    def _label_of(self, obj: MapObject) -> tuple[str, np.ndarray]:
+        p = obj.distribution()
+        top = int(p.argmax())
+        return (MATERIALS[top] if p[top] >= self.config["other_threshold"] else OTHER), p
+
+    def labelled(self):
+        """Voxels of the map with (label, segment, object id) each; see the module docstring."""
+        c = self.config
+        vm = self.vmap
+        keep = np.flatnonzero(vm.obs >= c["min_voxel_obs"])
+        keys = vm.keys[keep]
+        order = np.argsort(keys)
+        keep, keys = keep[order], keys[order]
+        ijk = unpack(keys)
+        n = len(keys)
+        owner = np.full(n, -1, np.int64)
+        score = np.full(n, -1.0)
+        for o, (mk, ms) in self.confirmed().items():
+            pos = np.minimum(np.searchsorted(keys, mk), max(n - 1, 0))
+            found = (keys[pos] == mk) if n else np.zeros(len(mk), bool)
+            pos, ms = pos[found], ms[found]
+            better = ms > score[pos]
+            owner[pos[better]], score[pos[better]] = o, ms[better]
+        segments = np.zeros(n, np.uint32)
+        centres = (ijk + 0.5) * vm.voxel_size
+        free = vm.structure[keep] * 2 < vm.obs[keep]  # walls and floor are left out of the segments
+        if free.any():
+            segments[free] = mscc(ijk[free], self.factors, c["min_segment"])
+        self._propagate(segments, owner, centres)
+        labels = np.full(n, UNLABELLED, np.uint8)
+        ids = np.zeros(n, np.uint32)
+        for o, obj in enumerate(self.objects):
+            mine = owner == o
+            if mine.any():
+                labels[mine] = CLASSES.index(self._label_of(obj)[0])
+                ids[mine] = obj.id
+        return ijk, labels, segments, ids, vm.colours()[keep], owner
+
+    def confirmed(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """{object index: (member keys, scores)} of the objects the map shows. An object whose
+        voxels are for the most part (40 %) another's of the same class seen in more frames is
+        a duplicate (a detection lifted onto the wall behind, a view association missed) and
+        is left out rather than merged, so its stray voxels do not join the other."""
+        c = self.config
+        kept: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for o in sorted(range(len(self.objects)), key=lambda i: -self.objects[i].observations):
+            mk, ms = self.objects[o].members(c["member_ratio"], c["min_hits"])
+            if not len(mk):
+                continue
+            if any(self.objects[k].cls == self.objects[o].cls and np.isin(mk, km, assume_unique=True).mean() >= 0.4
+                   for k, (km, _) in kept.items()):
+                continue
+            kept[o] = (mk, ms)
+        return kept
+
+    def _propagate(self, segments, owner, centres) -> None:
+        """Fill mostly claimed segments with their nearest claiming object (in place on owner)."""
+        c = self.config
+        seg_claimed = np.bincount(segments[owner >= 0], minlength=int(segments.max()) + 1)
+        seg_size = np.bincount(segments, minlength=int(segments.max()) + 1)
+        fill = np.flatnonzero((seg_claimed >= c["fill_ratio"] * seg_size) & (seg_claimed > 0))
+        for s in fill[fill > 0]:
+            members = np.flatnonzero(segments == s)
+            gaps = members[owner[members] < 0]
+            if not len(gaps):
+                continue
+            claimants = np.unique(owner[members][owner[members] >= 0])
+            centre = centres[members].mean(0)
+            best = min(claimants, key=lambda o: np.linalg.norm(self.objects[o].centroid - centre))
+            owner[gaps] = best
+
+    def voxel_labels(self, header, final: bool):
+        ijk, labels, segments, ids, rgb, _ = self.labelled()
+        return REGISTRY.new("matlens_msgs/msg/VoxelLabels", header=header, voxel_size=self.vmap.voxel_size,
+                            classes=CLASSES, ijk=ijk.astype(np.int32).reshape(-1), labels=labels, segments=segments,
+                            objects=ids, rgb=rgb.reshape(-1), final=final)
+
+    def _object_array(self, header):
+        vs = self.vmap.voxel_size
+        objs = []
+        for o, (keys, _) in sorted(self.confirmed().items()):
+            obj = self.objects[o]
+            centres = (unpack(keys) + 0.5) * vs
+            lo, hi = centres.min(0) - vs / 2, centres.max(0) + vs / 2
+            mid, size, cen = (lo + hi) / 2, hi - lo, centres.mean(0)
+            label, p = self._label_of(obj)
+            bbox = REGISTRY.new("vision_msgs/msg/BoundingBox3D", center=REGISTRY.new(
+                "geometry_msgs/msg/Pose", position=REGISTRY.new("geometry_msgs/msg/Point", x=mid[0], y=mid[1], z=mid[2]),
+                orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)),
+                size=REGISTRY.new("geometry_msgs/msg/Vector3", x=size[0], y=size[1], z=size[2]))
+            objs.append(REGISTRY.new("matlens_msgs/msg/Object3D", id=obj.id, class_id=obj.cls, bbox=bbox,
+                                     centroid=REGISTRY.new("geometry_msgs/msg/Point", x=cen[0], y=cen[1], z=cen[2]),
+                                     probabilities=p.astype(np.float32), material=label,
+                                     observations=obj.observations))
+        return REGISTRY.new("matlens_msgs/msg/ObjectArray", header=header, classes=list(MATERIALS), objects=objs)

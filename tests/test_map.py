@@ -1,0 +1,278 @@
+"""The map stage, the oracle, MSCC, the map metrics and export-map, on simulated sessions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flows import mapmetrics
+from flows.flowdef import load_flow
+from flows.mcaplog import LogReader
+from flows.runner import run_flow
+from flows.session import Session
+from flows.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate
+from schemas import REGISTRY
+from schemas.topics import MATERIALS
+from stages.base import Frame, StageError
+from stages.map import UNLABELLED, Map
+from stages.oracle import Oracle, material_of
+from stages.voxels import VoxelMap, components, mscc
+from tests.conftest import run_cli
+
+FLOW = """
+[stages.oracle]
+[stages.map]
+pose_topic = "/groundtruth/pose"
+snapshot_every = 5
+"""
+GT = ["/groundtruth/voxels", "/groundtruth/objects"]
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    root = tmp_path_factory.mktemp("map")
+    simulate(root / "kitchen", "kitchen", frames=60, seed=3, width=320, height=240, quiet=True)
+    return Session.open(root / "kitchen")
+
+
+@pytest.fixture(scope="module")
+def run(session, tmp_path_factory):
+    flow = tmp_path_factory.mktemp("flow") / "oracle-map.toml"
+    flow.write_text(FLOW)
+    run_flow(session, load_flow(str(flow)), "oracle", quiet=True)
+    msgs = {}
+    for m in LogReader(session.log("oracle")).messages():
+        msgs.setdefault(m.topic, []).append((m.log_time, m))
+    return msgs
+
+
+def _last(msgs, topic):
+    return msgs[topic][-1][1].decode()
+
+
+def test_oracle_keeps_visible_boxes_with_sure_materials(session):
+    oracle = Oracle()
+    kept = seen = 0
+    for m in LogReader([session.mcap]).messages(topics=["/groundtruth/boxes"]):
+        gt = m.decode()
+        dets, mats = (o.msg for o in oracle.process(Frame(m.log_time, {"/groundtruth/boxes": gt})))
+        want = [b for b in gt.boxes if b.visible_fraction >= 0.5 and min(b.bbox.size_x, b.bbox.size_y) >= 32]
+        assert [d.id for d in dets.detections] == [b.id for b in want]
+        for b, d, mat in zip(want, dets.detections, mats.materials):
+            assert d.results[0].hypothesis.class_id == b.class_id and mat.detection_id == b.id
+            assert mat.label == b.material
+            if b.material in MATERIALS:
+                assert int(np.argmax(mat.probabilities)) == MATERIALS.index(b.material) and mat.confidence > 0.99
+            else:
+                assert np.allclose(mat.probabilities, 0.1)
+        kept += len(want)
+        seen += len(gt.boxes)
+    assert 0 < kept < seen  # some boxes are filtered, some kept
+
+
+def test_map_with_ground_truth_boxes_and_poses_matches_ground_truth(run):
+    depth_times = [t for t, _ in run[TOPIC_DEPTH]] if TOPIC_DEPTH in run else None
+    voxels = [(t, m.decode()) for t, m in run["/matlens/map/voxels"]]
+    assert [v.final for _, v in voxels] == [False] * (len(voxels) - 1) + [True] and len(voxels) >= 3
+    final_time, final = voxels[-1]
+    if depth_times:
+        assert final_time == max(depth_times)
+    assert list(final.classes) == list(MATERIALS) + ["other"] and final.voxel_size == pytest.approx(0.04)
+    assert len(final.ijk) == 3 * len(final.labels) == len(final.rgb) and len(final.segments) == len(final.labels)
+    labelled = np.asarray(final.labels) != UNLABELLED
+    assert 0.02 < labelled.mean() < 0.8  # objects are labelled, walls and floor are not
+    assert np.all(np.asarray(final.objects)[labelled] > 0)
+    res = mapmetrics.evaluate(final, _last(run, "/matlens/objects"), _last(run, GT[0]), _last(run, GT[1]))
+    assert res["observed_objects"] >= 2
+    assert res["voxels"]["accuracy"] >= 0.85, res["voxels"]
+    assert res["mean_iou"] >= 0.75, [(o["class"], o["iou"]) for o in res["objects"] if o["observed"]]
+    assert res["material_accuracy"] == 1.0
+    objects = _last(run, "/matlens/objects")
+    assert all(o.observations >= 1 and len(o.probabilities) == 10 for o in objects.objects)
+
+
+def _frames(session, perturb=None):
+    """The session's frames as the runner would give them to map, detections from the oracle."""
+    oracle = Oracle()
+    topics = [TOPIC_DEPTH, TOPIC_RGB, TOPIC_INFO, "/groundtruth/pose", "/groundtruth/boxes"]
+    group, t = {}, None
+    for m in list(LogReader([session.mcap]).messages(topics=topics)) + [None]:
+        if m is None or m.log_time != t:
+            if "/groundtruth/boxes" in group:
+                dets, mats = (o.msg for o in oracle.process(Frame(t, group)))
+                if perturb:
+                    perturb(mats)
+                yield Frame(t, {**group, "/matlens/detections": dets, "/matlens/materials": mats})
+            if m is None:
+                return
+            group, t = {k: v for k, v in group.items() if k == TOPIC_INFO}, m.log_time
+        group[m.topic] = m.decode()
+
+
+def test_noisy_materials_fuse_to_the_majority(session, run):
+    rng = np.random.default_rng(0)
+    flips = [0, 0]
+
+    def perturb(mats):
+        for i, mat in enumerate(mats.materials):
+            if mat.label not in MATERIALS:
+                continue
+            flips[1] += 1
+            if rng.uniform() < 0.4:  # a confident wrong answer, 40 % of the time
+                flips[0] += 1
+                wrong = rng.choice([m for m in MATERIALS if m != mat.label])
+                mats.materials[i] = material_of(mat.detection_id, wrong, 6.0)
+
+    stage = Map(pose_topic="/groundtruth/pose", every=1, snapshot_every=0)
+    stage.setup()
+    for frame in _frames(session, perturb):
+        stage.process(frame)
+    outs = {o.topic: o.msg for o in stage.finish()}
+    assert 0.3 < flips[0] / flips[1] < 0.5
+    res = mapmetrics.object_scores(outs["/matlens/map/voxels"], outs["/matlens/objects"], _last(run, GT[0]),
+                                   _last(run, GT[1]))
+    scored = [o for o in res["objects"] if o["observed"] and o["matched"] and o["material"] in MATERIALS]
+    assert len(scored) >= 2
+    assert all(o["predicted_material"] == o["material"] for o in scored), scored
+    by_id = {o.id: o for o in outs["/matlens/objects"].objects}
+    for o in scored:
+        fused = by_id[o["matched"]]
+        assert fused.observations >= 8 and max(fused.probabilities) > 0.9
+
+
+def _header(t):
+    return REGISTRY.new("std_msgs/msg/Header", frame_id="cam0",
+                        stamp=REGISTRY.new("builtin_interfaces/msg/Time", sec=t // 10**9, nanosec=t % 10**9))
+
+
+def _wall_and_box_frames(n=8, w=320, h=240, f=300.0):
+    """A wall 3 m away filling the view and a 0.4 m square face 2 m away, from n camera positions
+    sliding sideways; its 2D box has a 20 px margin of wall all round."""
+    cx, cy = w / 2, h / 2
+    info = REGISTRY.new("sensor_msgs/msg/CameraInfo", height=h, width=w, k=[f, 0, cx, 0, f, cy, 0, 0, 1])
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rng = np.random.default_rng(1)
+    for i in range(n):
+        t = 10**9 * (i + 1)
+        shift = -0.3 + 0.6 * i / (n - 1)           # camera x in the map frame
+        x, y = (u - cx) / f, (v - cy) / f          # ray directions at z = 1
+        z = np.full((h, w), 3.0)
+        on_box = (np.abs(x * 2.0 + shift) <= 0.2) & (np.abs(y * 2.0) <= 0.2)
+        z[on_box] = 2.0
+        z = z + rng.normal(0, 0.004, z.shape)
+        depth = np.round(z * 1000).astype(np.uint16)
+        cols = np.flatnonzero(on_box.any(0))
+        rows = np.flatnonzero(on_box.any(1))
+        x1, x2, y1, y2 = cols[0] - 20, cols[-1] + 21, rows[0] - 20, rows[-1] + 21
+        bbox = REGISTRY.new("vision_msgs/msg/BoundingBox2D", center=REGISTRY.new(
+            "vision_msgs/msg/Pose2D", position=REGISTRY.new("vision_msgs/msg/Point2D", x=(x1 + x2) / 2, y=(y1 + y2) / 2)),
+            size_x=float(x2 - x1), size_y=float(y2 - y1))
+        hyp = REGISTRY.new("vision_msgs/msg/ObjectHypothesisWithPose",
+                           hypothesis=REGISTRY.new("vision_msgs/msg/ObjectHypothesis", class_id="box", score=1.0))
+        dets = REGISTRY.new("vision_msgs/msg/Detection2DArray", header=_header(t), detections=[
+            REGISTRY.new("vision_msgs/msg/Detection2D", header=_header(t), results=[hyp], bbox=bbox, id="0")])
+        mats = REGISTRY.new("matlens_msgs/msg/MaterialArray", header=_header(t), classes=list(MATERIALS),
+                            materials=[material_of("0", "wood", 8.0)])
+        pose = REGISTRY.new("geometry_msgs/msg/PoseStamped", header=_header(t), pose=REGISTRY.new(
+            "geometry_msgs/msg/Pose", position=REGISTRY.new("geometry_msgs/msg/Point", x=-shift, y=0.0, z=0.0),
+            orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)))
+        img = REGISTRY.new("sensor_msgs/msg/Image", header=_header(t), height=h, width=w, encoding="16UC1", step=2 * w,
+                           data=depth.view(np.uint8).reshape(-1))
+        yield Frame(t, {TOPIC_DEPTH: img, TOPIC_INFO: info, "/matlens/slam/trajectory": pose,
+                        "/matlens/detections": dets, "/matlens/materials": mats})
+
+
+@pytest.mark.parametrize("walls", [True, False], ids=["with-wall-planes", "depth-cut-only"])
+def test_background_around_a_box_is_not_absorbed(walls):
+    stage = Map(every=1, snapshot_every=0, **({} if walls else {"wall_fraction": 1.0}))
+    stage.setup()
+    for frame in _wall_and_box_frames():
+        stage.process(frame)
+    vox = {o.topic: o.msg for o in stage.finish()}["/matlens/map/voxels"]
+    centres = (np.asarray(vox.ijk).reshape(-1, 3) + 0.5) * vox.voxel_size
+    labels = np.asarray(vox.labels)
+    wood = labels == MATERIALS.index("wood")
+    assert np.all(labels[centres[:, 2] > 2.5] == UNLABELLED)   # not one wall voxel taken
+    assert np.all(np.abs(centres[wood, 2] - 2.0) < 0.1)
+    face = (np.abs(centres[:, 2] - 2.0) < 0.1)
+    assert wood.sum() >= 0.9 * face.sum() and face.sum() >= 80  # the face: about (0.4 / 0.04)^2 voxels
+    assert set(np.unique(labels)) == {UNLABELLED, MATERIALS.index("wood")}
+
+
+def _cube(origin, n=10):
+    g = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    return g + np.asarray(origin)
+
+
+def test_mscc_splits_what_touches_only_at_the_coarse_scale():
+    a, b = _cube((0, 0, 0)), _cube((12, 0, 0))          # a gap of two voxels between them
+    crumb = np.array([[0, 0, 11], [0, 1, 11]])           # a fragment one voxel above cube a
+    ijk = np.concatenate([a, b, crumb])
+    assert len(np.unique(components(ijk // 4))) == 1     # one piece at the coarse scale
+    assert len(np.unique(components(ijk))) == 3          # three at the fine one
+    seg = mscc(ijk, (4, 2, 1), min_voxels=20)
+    assert len(np.unique(seg)) == 2
+    assert len(np.unique(seg[:len(a)])) == 1 and len(np.unique(seg[len(a):len(a) + len(b)])) == 1
+    assert seg[0] != seg[len(a)]
+    assert np.all(seg[-2:] == seg[0])                    # the crumb joins the nearest big piece
+    assert len(np.unique(mscc(ijk, (4,), min_voxels=20))) == 1
+
+
+def test_voxel_map_memory_is_bounded():
+    vm = VoxelMap(0.04, max_voxels=5000)
+    rng = np.random.default_rng(0)
+    steady = rng.uniform(0, 1, (2000, 3))                # seen in every keyframe
+    for i in range(20):
+        vm.integrate(np.concatenate([steady, rng.uniform(-20, 20, (1000, 3))]), None, i)
+        assert len(vm) <= 5000 and len(vm.index) == len(vm)
+    kept = set(vm.keys.tolist())
+    assert set(vm.keys_of(steady).tolist()) <= kept
+
+
+def test_metrics_score_ground_truth_as_perfect_under_a_transform(run):
+    gt_vox, gt_obj = _last(run, GT[0]), _last(run, GT[1])
+    shift = np.array([7, -3, 2])
+    pred = REGISTRY.new("matlens_msgs/msg/VoxelLabels", voxel_size=gt_vox.voxel_size, classes=list(gt_vox.classes),
+                        ijk=(np.asarray(gt_vox.ijk).reshape(-1, 3) + shift).reshape(-1), labels=gt_vox.labels,
+                        segments=gt_vox.segments, objects=gt_vox.objects, rgb=gt_vox.rgb, final=True)
+    T = np.eye(4)
+    T[:3, 3] = -shift * gt_vox.voxel_size
+    res = mapmetrics.evaluate(pred, gt_obj, gt_vox, gt_obj, T)
+    assert res["voxels"]["accuracy"] == 1.0 and res["voxels"]["coverage"] == 1.0
+    assert res["mean_iou"] == 1.0 and res["material_accuracy"] == 1.0
+    assert res["observed_objects"] == len([o for o in gt_obj.objects if (np.asarray(gt_vox.objects) == o.id).sum() >= 10])
+    # without the transform nothing lines up
+    off = mapmetrics.evaluate(pred, gt_obj, gt_vox, gt_obj)
+    assert off["mean_iou"] < 0.5 and off["voxels"]["accuracy"] < 0.9
+    # one object relabelled: accuracy drops by exactly its share of the object voxels
+    labels = np.asarray(gt_vox.labels).copy()
+    oid = np.asarray(gt_vox.objects)
+    first = int(oid[oid > 0][0])
+    labels[oid == first] = (labels[oid == first] + 1) % 10
+    wrong = REGISTRY.new("matlens_msgs/msg/VoxelLabels", voxel_size=gt_vox.voxel_size, classes=list(gt_vox.classes),
+                         ijk=gt_vox.ijk, labels=labels, segments=gt_vox.segments, objects=gt_vox.objects,
+                         rgb=gt_vox.rgb, final=True)
+    acc = mapmetrics.voxel_accuracy(wrong, gt_vox)["accuracy"]
+    assert acc == pytest.approx(1 - (oid == first).sum() / (oid > 0).sum())
+
+
+def test_export_map_writes_the_final_labelled_cloud(session, run, tmp_path):
+    out = tmp_path / "map.ply"
+    run_cli("export-map", str(session.root), "oracle", "-o", str(out), check=True)
+    data = out.read_bytes()
+    head, _, body = data.partition(b"end_header\n")
+    lines = head.decode().splitlines()
+    n = int(next(x for x in lines if x.startswith("element vertex")).split()[-1])
+    final = _last(run, "/matlens/map/voxels")
+    assert n == len(final.labels) and "comment label 3 glass" in lines and "property uchar label" in lines
+    vert = np.frombuffer(body, dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3), ("label", "u1"), ("object", "<u4"),
+                                      ("segment", "<u4")])
+    assert len(vert) == n and np.array_equal(vert["label"], np.asarray(final.labels))
+    wood = vert["label"] == MATERIALS.index("wood")
+    assert np.all(vert["rgb"][wood] == (140, 86, 75))
+    assert run_cli("export-map", str(session.root), "nope", "-o", str(out)).returncode == 2
+
+
+def test_bad_scales_are_refused():
+    with pytest.raises(StageError, match="coarse to fine"):
+        Map(scales="1,2,4").setup()

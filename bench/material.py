@@ -1,0 +1,75 @@
+"""Material classification speed of the shipped model: crops/s at batch 1 and batch 32.
+
+A crop's time is its encoding (crop, resize, depth normals) plus its share of the network
+call; the anchor is the network alone on already encoded crops at batch 32, so the ratio
+says how much of the time the encoding and small batches cost. Crops are the ground-truth
+boxes of a simulated office session (640x480). `--model F` times another model file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np
+import torch
+
+from flows.mcaplog import LogReader
+from flows.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate
+from stages.images import image_array
+from stages.materialnet import encode, load
+
+ROOT = Path(__file__).resolve().parent.parent
+CROPS = 256
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model", default=str(ROOT / "models" / "material.npz"))
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (the stage's default is 1)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    model = load(Path(args.model).read_bytes())
+    with tempfile.TemporaryDirectory() as tmp:
+        simulate(Path(tmp) / "s", "office", 16, seed=3, fps=2.0, quiet=True)
+        frames = {}
+        for m, obj in LogReader([Path(tmp) / "s" / "session.mcap"]).decoded(
+                topics=[TOPIC_RGB, TOPIC_DEPTH, TOPIC_INFO, "/groundtruth/boxes"]):
+            frames.setdefault(m.log_time, {})[m.topic] = obj
+    jobs = []
+    for f in frames.values():
+        rgb, depth, k = image_array(f[TOPIC_RGB]), image_array(f[TOPIC_DEPTH]), np.asarray(f[TOPIC_INFO].k)
+        for b in f["/groundtruth/boxes"].boxes:
+            x, y, w, h = b.bbox.center.position.x, b.bbox.center.position.y, b.bbox.size_x, b.bbox.size_y
+            jobs.append((rgb, depth, (k[0], k[4], k[2], k[5]), (x - w / 2, y - h / 2, x + w / 2, y + h / 2)))
+    jobs = (jobs * (CROPS // max(1, len(jobs)) + 1))[:CROPS]
+    print(f"material: {CROPS} crops of a 640x480 office session, {model.meta['arch']} {model.meta['backbone']} "
+          f"x{model.meta['width']} at {model.size} px, {torch.get_num_threads()} torch threads")
+
+    def run(batch: int) -> float:
+        t0 = time.perf_counter()
+        for s in range(0, CROPS, batch):
+            enc = [encode(*j, model.size, model.margin) for j in jobs[s:s + batch]]
+            model.logits(np.stack([e[0] for e in enc]), np.stack([e[1] for e in enc]))
+        return CROPS / (time.perf_counter() - t0)
+
+    enc = [encode(*j, model.size, model.margin) for j in jobs]
+    rgb, depth = np.stack([e[0] for e in enc]), np.stack([e[1] for e in enc])
+    run(32)  # warm up
+    t0 = time.perf_counter()
+    for s in range(0, CROPS, 32):
+        model.logits(rgb[s:s + 32], depth[s:s + 32])
+    anchor = CROPS / (time.perf_counter() - t0)
+    for batch in (1, 32):
+        rate = run(batch)
+        print(f"batch {batch:>2}: {rate:7.1f} crops/s   network alone at batch 32 {anchor:7.1f} crops/s   "
+              f"ratio {rate / anchor:.2f}")
+
+
+if __name__ == "__main__":
+    main()

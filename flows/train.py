@@ -1,0 +1,587 @@
+"""Material data sets, training and cross-validation (`matlens dataset crops`, `train material`, `eval material`).
+
+Data sets:
+- Crops exported from sessions with ground truth (`export_crops`): every `every`-th frame,
+  each /groundtruth/boxes box with visible_fraction >= 0.5, both sides >= 32 px and a material
+  among the ten classes (objects labelled `other`, such as fibre chairs, are left out: no
+  class to learn) is cut out with a 25 % context margin at full resolution: colour PNG,
+  depth PNG (16-bit millimetres) and a line of manifest.jsonl holding the material, the object
+  instance (`session/object id`), session, frame, log time, class, the box inside the crop
+  and the intrinsics in crop pixels. Training re-crops with its own margin (<= the export's).
+- The Washington RGB-D Object layout (`category/instance/*_crop.png` + `*_depthcrop.png`,
+  `*_loc.txt` for the crop's place in the 640 x 480 frame), grouped into materials by a TOML
+  map of category -> material (models/washington_materials.toml by default; unmapped
+  categories are skipped). Kinect intrinsics fx = fy = 570.3, centre (320, 240), as the
+  dataset's own tools use; every 5th frame of each instance by default.
+
+Training: AdamW with a cosine schedule, class-weighted cross-entropy (inverse class
+frequency, so doors and desks do not drown posters), mirror flips (normal x negated) and
+small shifts; validation split by object instance (never by frame: neighbouring frames of
+one object are near copies), the checkpoint with the best mean per-class validation accuracy
+is kept. Deterministic for a seed: torch.manual_seed, numpy Generator, one torch thread by
+default. Cross-validation assigns object instances to folds round-robin within each
+material after a seeded shuffle; per-class accuracy is the recall of each class in each test
+fold, reported as mean +- std over the folds where that class occurs; fold models (and the
+`--test` models, trained once on all of DATA and scored on held-out folders) keep their last
+epoch, as there is no validation set to choose by. Per-object accuracy: an object's material
+is the top class of the mean probability over all its crops.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import tomllib
+
+from schemas.topics import MATERIALS
+from stages.materialnet import (
+    ARCHS,
+    DEPTH_ENCODING,
+    MEAN,
+    NORMAL_X,
+    STD,
+    ModelError,
+    build,
+    crop_box,
+    encode,
+    load,
+    load_imagenet,
+    loss,
+    save,
+)
+
+from .errors import UserError
+from .progress import Progress
+from .session import Session
+
+MANIFEST = "manifest.jsonl"
+ROOT = Path(__file__).resolve().parent.parent
+WASHINGTON_MAP = ROOT / "models" / "washington_materials.toml"
+KINECT = (570.3, 570.3, 320.0, 240.0)
+CAM = "/camera/camera"
+RGB, DEPTH, INFO = f"{CAM}/color/image_raw", f"{CAM}/aligned_depth_to_color/image_raw", f"{CAM}/color/camera_info"
+BOXES = "/groundtruth/boxes"
+
+
+# ---- exporting crops --------------------------------------------------------------------
+
+def export_crops(sessions: list[str | Path], out: Path, every: int = 3, margin: float = 0.25, min_visible: float = 0.5,
+                 min_side: float = 32, quiet: bool = False) -> int:
+    """Write crops of every ground-truth box of `sessions` into `out`; returns how many."""
+    from stages.images import image_array
+
+    from .mcaplog import LogReader
+
+    out = Path(out)
+    if (out / MANIFEST).exists():
+        raise UserError(f"{out / MANIFEST} already exists; give a new folder for the crops.")
+    opened = [Session.open(s) for s in sessions]
+    out.mkdir(parents=True, exist_ok=True)
+    n = 0
+    with open(out / f"{MANIFEST}.partial", "w") as manifest:
+        for session in opened:
+            progress = None if quiet else Progress(f"crops {session.name}", None)
+            (out / session.name).mkdir(exist_ok=True)
+            frame, group, group_time = -1, {}, None
+            msgs = LogReader([session.mcap]).messages(topics=[RGB, DEPTH, INFO, BOXES])
+            seen_boxes = False
+            for m in itertools.chain(msgs, [None]):
+                if m is None or m.log_time != group_time:
+                    if BOXES in group:
+                        seen_boxes = True
+                        frame += 1
+                        if frame % every == 0 and RGB in group and DEPTH in group and INFO in group:
+                            n += _crop_frame(session.name, frame, group_time, group, out, manifest, margin,
+                                             min_visible, min_side, image_array)
+                            if progress:
+                                progress.update()
+                    if m is None:
+                        break
+                    keep_info = group.get(INFO)
+                    group, group_time = ({INFO: keep_info} if keep_info is not None else {}), m.log_time
+                group[m.topic] = m
+            if not seen_boxes:
+                raise UserError(f"session {session.name} has no {BOXES}; crops need a session with ground truth "
+                                "(`matlens simulate`).")
+            if progress:
+                progress.close()
+    (out / f"{MANIFEST}.partial").replace(out / MANIFEST)
+    return n
+
+
+def _crop_frame(session, frame, log_time, group, out, manifest, margin, min_visible, min_side, image_array) -> int:
+    boxes = group[BOXES].decode()
+    rgb = image_array(group[RGB].decode())
+    depth = image_array(group[DEPTH].decode())
+    k = np.asarray(group[INFO].decode().k, dtype=np.float64)
+    n = 0
+    for b in boxes.boxes:
+        sx, sy = b.bbox.size_x, b.bbox.size_y
+        if b.material not in MATERIALS or b.visible_fraction < min_visible or min(sx, sy) < min_side:
+            continue
+        cx, cy = b.bbox.center.position.x, b.bbox.center.position.y
+        box = (cx - sx / 2, cy - sy / 2, cx + sx / 2, cy + sy / 2)
+        a, t, c, d = crop_box(box, rgb.shape, margin)
+        stem = f"{session}/{frame:05d}_{b.id}"
+        cv2.imwrite(str(out / f"{stem}_rgb.png"), np.ascontiguousarray(rgb[t:d, a:c, ::-1]))
+        cv2.imwrite(str(out / f"{stem}_depth.png"), np.ascontiguousarray(depth[t:d, a:c]))
+        rec = {"rgb": f"{stem}_rgb.png", "depth": f"{stem}_depth.png", "material": b.material,
+               "instance": f"{session}/{b.id}", "session": session, "frame": frame, "log_time": log_time,
+               "class_id": b.class_id, "box": [box[0] - a, box[1] - t, box[2] - a, box[3] - t],
+               "K": [k[0], k[4], k[2] - a, k[5] - t]}
+        manifest.write(json.dumps(rec) + "\n")
+        n += 1
+    return n
+
+
+# ---- loading data sets ------------------------------------------------------------------
+
+@dataclass
+class Samples:
+    """Encoded crops, ready for the networks (float16 to halve the memory)."""
+
+    rgb: np.ndarray       # N x 3 x S x S
+    depth: np.ndarray     # N x 6 x S x S
+    label: np.ndarray     # N, index into MATERIALS
+    instance: np.ndarray  # N object instance names
+    size: int
+    margin: float
+
+    def __len__(self) -> int:
+        return len(self.label)
+
+    def subset(self, idx) -> Samples:
+        return Samples(self.rgb[idx], self.depth[idx], self.label[idx], self.instance[idx], self.size, self.margin)
+
+    def digest(self) -> str:
+        h = hashlib.blake2b(digest_size=16)
+        for a in (self.rgb, self.depth, self.label, self.instance.astype("U")):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()
+
+
+def load_samples(paths: list[str | Path], size: int = 64, margin: float = 0.15, materials_map: str | Path | None = None,
+                 every: int = 5, quiet: bool = False, jitter: int = 0, seed: int = 0) -> Samples:
+    """Crops from exported crop folders and Washington RGB-D Object folders, encoded.
+
+    `jitter` adds that many more encodings of each exported crop with its box's sides moved by
+    up to 10 % of its size (a detector's boxes are not the ground truth's)."""
+    records = []  # (rgb path, depth path, K, box or None, material, instance)
+    for p in paths:
+        p = Path(p)
+        if (p / MANIFEST).is_file():
+            for line in (p / MANIFEST).read_text().splitlines():
+                r = json.loads(line)
+                records.append((p / r["rgb"], p / r["depth"], r["K"], r["box"], r["material"], r["instance"]))
+        elif p.is_dir() and any(p.glob("*/*/*_crop.png")):
+            records += _washington(p, materials_map or WASHINGTON_MAP, every)
+        else:
+            raise UserError(f"{p} holds neither {MANIFEST} (from `matlens dataset crops`) nor the Washington RGB-D "
+                            "Object layout (category/instance/*_crop.png).")
+    if not records:
+        raise UserError(f"no crops found in {', '.join(map(str, paths))}.")
+    rng = np.random.default_rng(seed)
+    copies = 1 + jitter
+    n = len(records) * copies
+    rgb = np.zeros((n, 3, size, size), np.float16)
+    depth = np.zeros((n, 6, size, size), np.float16)
+    progress = None if quiet else Progress("encode crops", len(records), unit="crops")
+    for i, (rp, dp, K, box, _, _) in enumerate(records):
+        im = cv2.imread(str(rp), cv2.IMREAD_COLOR)
+        dm = cv2.imread(str(dp), cv2.IMREAD_UNCHANGED)
+        if im is None or dm is None or dm.dtype != np.uint16 or dm.shape != im.shape[:2]:
+            raise UserError(f"{rp} or its depth {dp} is missing or not a colour PNG with a 16-bit depth PNG of its size.")
+        im = im[..., ::-1]
+        # a Washington crop is the whole image, with no context around it to add
+        b0 = np.asarray(box if box is not None else (0, 0, im.shape[1], im.shape[0]), np.float64)
+        for k in range(copies):
+            b = b0 + (rng.uniform(-0.1, 0.1, 4) * np.tile(b0[2:] - b0[:2], 2) if k else 0.0)
+            rgb[i * copies + k], depth[i * copies + k] = encode(im, dm, K, b, size, margin if box is not None else 0.0)
+        if progress:
+            progress.update()
+    if progress:
+        progress.close()
+    label = np.repeat(np.array([MATERIALS.index(r[4]) for r in records], np.int64), copies)
+    inst = np.repeat(np.array([r[5] for r in records]), copies)
+    return Samples(rgb, depth, label, inst, size, margin)
+
+
+def read_materials_map(path: str | Path) -> dict[str, str]:
+    try:
+        table = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise UserError(f"cannot read the category -> material map {path}: {exc}.") from None
+    mapping = table.get("materials", table)
+    bad = {k: v for k, v in mapping.items() if v and v not in MATERIALS}
+    if bad:
+        k, v = next(iter(bad.items()))
+        raise UserError(f"{path}: category {k} maps to {v!r}, which is none of {', '.join(MATERIALS)} (or \"\" to skip).")
+    return {k: v for k, v in mapping.items() if v}
+
+
+def _washington(root: Path, map_path, every: int) -> list:
+    mapping = read_materials_map(map_path)
+    out = []
+    for cat in sorted(d for d in root.iterdir() if d.is_dir()):
+        if cat.name not in mapping:
+            continue
+        for inst in sorted(d for d in cat.iterdir() if d.is_dir()):
+            for k, rp in enumerate(sorted(inst.glob("*_crop.png"))):
+                if k % every:
+                    continue
+                dp = rp.with_name(rp.name[:-len("_crop.png")] + "_depthcrop.png")
+                loc = rp.with_name(rp.name[:-len("_crop.png")] + "_loc.txt")
+                x0 = y0 = None
+                if loc.is_file():
+                    try:
+                        x0, y0 = (float(v) for v in loc.read_text().replace(",", " ").split()[:2])
+                    except ValueError:
+                        x0 = y0 = None
+                if x0 is None:  # no location: assume the crop is centred in the frame
+                    h, w = (cv2.imread(str(rp), cv2.IMREAD_UNCHANGED).shape + (0,))[:2]
+                    x0, y0 = KINECT[2] - w / 2, KINECT[3] - h / 2
+                K = (KINECT[0], KINECT[1], KINECT[2] - x0, KINECT[3] - y0)
+                out.append((rp, dp, K, None, mapping[cat.name], f"{cat.name}/{inst.name}"))
+    return out
+
+
+# ---- splits -----------------------------------------------------------------------------
+
+def instance_folds(samples: Samples, folds: int, seed: int) -> np.ndarray:
+    """Fold number per sample: instances dealt round-robin within each material after a shuffle."""
+    rng = np.random.default_rng(seed)
+    fold_of = {}
+    for c in np.unique(samples.label):
+        insts = sorted(set(samples.instance[samples.label == c]))
+        rng.shuffle(insts)
+        start = int(rng.integers(folds))
+        for i, inst in enumerate(insts):
+            fold_of.setdefault(inst, (start + i) % folds)
+    return np.array([fold_of[i] for i in samples.instance])
+
+
+def validation_split(samples: Samples, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(train indices, validation indices), whole instances on one side."""
+    if fraction <= 0:
+        return np.arange(len(samples)), np.zeros(0, np.int64)
+    folds = max(2, round(1 / fraction))
+    f = instance_folds(samples, folds, seed)
+    v = int(np.bincount(f, minlength=folds).argmax()) if len(set(f)) < folds else 0  # few instances: a fold that has some
+    return np.flatnonzero(f != v), np.flatnonzero(f == v)
+
+
+# ---- training ---------------------------------------------------------------------------
+
+@dataclass
+class TrainConfig:
+    arch: str = "ca"
+    backbone: str = "resnet18"
+    width: float = 0.25
+    epochs: int = 8
+    batch: int = 64
+    lr: float = 3e-3
+    weight_decay: float = 5e-4
+    seed: int = 0
+    threads: int = 1
+    val_fraction: float = 0.2
+    imagenet: str | None = None
+    max_steps: int | None = None  # stop after this many steps (tests)
+
+
+def _batch(samples: Samples, idx, rng: np.random.Generator | None):
+    import torch
+
+    rgb = torch.from_numpy(samples.rgb[idx].astype(np.float32))
+    depth = torch.from_numpy(samples.depth[idx].astype(np.float32))
+    if rng is not None:  # augment: mirror half, shift by up to 4 px, jitter brightness and contrast
+        flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
+        rgb[flip] = rgb[flip].flip(-1)
+        depth[flip] = depth[flip].flip(-1)
+        depth[flip, NORMAL_X] = -depth[flip, NORMAL_X]
+        dx, dy = (int(v) for v in rng.integers(-4, 5, 2))
+        rgb, depth = torch.roll(rgb, (dy, dx), (2, 3)), torch.roll(depth, (dy, dx), (2, 3))
+        mean = torch.tensor(MEAN).view(1, 3, 1, 1)
+        std = torch.tensor(STD).view(1, 3, 1, 1)
+        gain = torch.from_numpy(rng.uniform(0.75, 1.25, (len(idx), 1, 1, 1)).astype(np.float32))
+        bias = torch.from_numpy(rng.uniform(-0.08, 0.08, (len(idx), 1, 1, 1)).astype(np.float32))
+        rgb = ((rgb * std + mean) * gain + bias - mean) / std
+    return rgb, depth, torch.from_numpy(samples.label[idx])
+
+
+def train(samples: Samples, cfg: TrainConfig, val: Samples | None = None, quiet: bool = False, label: str = ""):
+    """Train a network on `samples`; returns (net, history). With `val`, the best epoch's weights are kept."""
+    import torch
+
+    torch.manual_seed(cfg.seed)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    rng = np.random.default_rng(cfg.seed)
+    net = build(cfg.arch, cfg.backbone, cfg.width, len(MATERIALS))
+    if cfg.imagenet:
+        try:
+            load_imagenet(net, torch.load(cfg.imagenet, map_location="cpu", weights_only=True))
+        except (OSError, RuntimeError, ModelError, ValueError) as exc:
+            raise UserError(f"cannot use ImageNet weights {cfg.imagenet}: {str(exc).splitlines()[0]}.") from None
+    counts = np.bincount(samples.label, minlength=len(MATERIALS)).astype(np.float64)
+    weight = np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / max(1, (counts > 0).sum()), 0.0)
+    weight = torch.tensor(weight, dtype=torch.float32)
+    steps_per_epoch = max(1, int(np.ceil(len(samples) / cfg.batch)))
+    total = steps_per_epoch * cfg.epochs if cfg.max_steps is None else min(cfg.max_steps, steps_per_epoch * cfg.epochs)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(total, 2), pct_start=0.15)
+    history, best, best_state, step = [], -1.0, None, 0
+    for epoch in range(cfg.epochs):
+        net.train()
+        progress = None if quiet else Progress(f"{label or cfg.arch} epoch {epoch + 1}/{cfg.epochs}", steps_per_epoch,
+                                               unit="batches")
+        order = rng.permutation(len(samples))
+        losses = []
+        for s in range(steps_per_epoch):
+            if step >= total:
+                break
+            idx = order[s * cfg.batch:(s + 1) * cfg.batch]
+            rgb, depth, y = _batch(samples, idx, rng)
+            value = loss(cfg.arch, net(rgb, depth), y, weight)
+            opt.zero_grad()
+            value.backward()
+            opt.step()
+            sched.step()
+            losses.append(float(value.detach()))
+            step += 1
+            if progress:
+                progress.update()
+        if progress:
+            progress.close()
+        entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else None, "steps": step}
+        if val is not None and len(val):
+            scores = accuracy(val.label, predict(net, val).argmax(1))
+            entry["val_accuracy"], entry["val_mean_class"] = scores["accuracy"], scores["mean_class"]
+            if entry["val_mean_class"] > best:
+                best = entry["val_mean_class"]
+                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+                entry["best"] = True
+        history.append(entry)
+        if not quiet:
+            extra = (f"  val acc {entry['val_accuracy'] * 100:.1f} %  mean class {entry['val_mean_class'] * 100:.1f} %"
+                     if "val_accuracy" in entry else "")
+            print(f"{label or cfg.arch} epoch {epoch + 1}: loss {entry['loss']:.4f}{extra}", file=sys.stderr)
+        if step >= total:
+            break
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    return net.eval(), history
+
+
+def predict(net, samples: Samples, batch: int = 256) -> np.ndarray:
+    """N x classes logits (the network in eval mode)."""
+    import torch
+
+    net.eval()
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(samples), batch):
+            idx = np.arange(s, min(len(samples), s + batch))
+            rgb, depth, _ = _batch(samples, idx, None)
+            out.append(net(rgb, depth)[0].numpy())
+    return np.concatenate(out) if out else np.zeros((0, len(MATERIALS)), np.float32)
+
+
+# ---- scores -----------------------------------------------------------------------------
+
+def accuracy(truth: np.ndarray, pred: np.ndarray) -> dict:
+    """Overall accuracy, per-class recall (None where a class is absent), their mean, confusion."""
+    k = len(MATERIALS)
+    conf = np.zeros((k, k), np.int64)
+    np.add.at(conf, (truth, pred), 1)
+    rows = conf.sum(1)
+    per_class = [float(conf[i, i] / rows[i]) if rows[i] else None for i in range(k)]
+    present = [v for v in per_class if v is not None]
+    return {"accuracy": float(np.trace(conf) / max(1, conf.sum())), "per_class": per_class,
+            "mean_class": float(np.mean(present)) if present else 0.0, "confusion": conf.tolist(), "n": int(conf.sum())}
+
+
+def per_object(samples: Samples, logits: np.ndarray) -> dict:
+    """Accuracy over objects: an object's material is the top class of its crops' mean probability."""
+    p = np.exp(logits - logits.max(1, keepdims=True))
+    p /= p.sum(1, keepdims=True)
+    names = sorted(set(samples.instance))
+    truth, pred = [], []
+    for name in names:
+        m = samples.instance == name
+        truth.append(int(samples.label[m][0]))
+        pred.append(int(p[m].mean(0).argmax()))
+    scores = accuracy(np.array(truth, np.int64), np.array(pred, np.int64))
+    scores["wrong"] = [f"{n}: {MATERIALS[t]} as {MATERIALS[q]}" for n, t, q in zip(names, truth, pred) if t != q]
+    return scores
+
+
+def _summarise(folds: list[dict]) -> dict:
+    k = len(MATERIALS)
+    per_class = []
+    for i in range(k):
+        vals = [f["per_class"][i] for f in folds if f["per_class"][i] is not None]
+        per_class.append({"mean": float(np.mean(vals)), "std": float(np.std(vals)), "folds": len(vals)} if vals else None)
+    acc = [f["accuracy"] for f in folds]
+    mc = [f["mean_class"] for f in folds]
+    return {"per_class": dict(zip(MATERIALS, per_class)),
+            "accuracy": {"mean": float(np.mean(acc)), "std": float(np.std(acc))},
+            "mean_class": {"mean": float(np.mean(mc)), "std": float(np.std(mc))},
+            "confusion": np.sum([f["confusion"] for f in folds], axis=0).tolist(), "folds": folds}
+
+
+def cross_validate(data, folds: int = 5, archs=ARCHS, epochs: int = 6, size: int = 64, backbone: str = "resnet18",
+                   width: float = 0.25, seed: int = 0, batch: int = 64, lr: float = 3e-3, threads: int = 1,
+                   test=None, quiet: bool = False, max_steps: int | None = None) -> dict:
+    """Per-class accuracy mean +- std per arch over `folds` splits by object instance.
+
+    `data` is a Samples or a list of data folders. With `test` (Samples or folders), each arch is
+    instead trained once on all of `data` and scored on `test` (held-out seeds or rooms)."""
+    samples = data if isinstance(data, Samples) else load_samples(data, size, quiet=quiet)
+    held = None if test is None else (test if isinstance(test, Samples) else load_samples(test, size, quiet=quiet))
+    if folds < 2 and held is None:
+        raise UserError("--folds must be at least 2.")
+    fold_of = None if held is not None else instance_folds(samples, folds, seed)
+    if fold_of is not None and len(set(fold_of)) < folds:
+        raise UserError(f"the data hold too few object instances for {folds} folds.")
+    result = {"archs": {}, "classes": list(MATERIALS), "folds": folds if held is None else 0,
+              "samples": len(samples), "instances": len(set(samples.instance)),
+              "test_samples": len(held) if held is not None else None,
+              "test_instances": len(set(held.instance)) if held is not None else None,
+              "config": {"epochs": epochs, "size": size, "backbone": backbone, "width": width, "seed": seed,
+                         "batch": batch, "lr": lr}}
+    for arch in archs:
+        if arch not in ARCHS:
+            raise UserError(f"unknown arch {arch!r}; choose from {', '.join(ARCHS)}.")
+        cfg = TrainConfig(arch=arch, backbone=backbone, width=width, epochs=epochs, batch=batch, lr=lr, seed=seed,
+                          threads=threads, val_fraction=0.0, max_steps=max_steps)
+        scores, objects = [], []
+        splits = [(np.arange(len(samples)), None)] if held is not None else \
+            [(np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f)) for f in range(folds)]
+        started = time.time()
+        for f, (tr, te) in enumerate(splits):
+            net, _ = train(samples.subset(tr), cfg, quiet=quiet, label=f"{arch} fold {f + 1}/{len(splits)}")
+            target = held if held is not None else samples.subset(te)
+            logits = predict(net, target)
+            scores.append(accuracy(target.label, logits.argmax(1)))
+            objects.append(per_object(target, logits))
+        result["archs"][arch] = {**_summarise(scores), "objects": _summarise(objects)["accuracy"],
+                                 "seconds": round(time.time() - started, 1)}
+    return result
+
+
+def format_table(result: dict) -> str:
+    """Thesis-style table (4.4/4.5): per-class accuracy mean +- std for each arch, then confusions."""
+    archs = list(result["archs"])
+    if result["folds"]:
+        how = (f"{result['folds']}-fold cross-validation by object instance ({result['samples']} crops of "
+               f"{result['instances']} objects)")
+    else:
+        how = (f"trained on {result['samples']} crops of {result['instances']} objects, tested on "
+               f"{result.get('test_samples')} held-out crops of {result.get('test_instances')} objects")
+    lines = [f"material accuracy, {how}", ""]
+    lines.append(f"{'class':<11}" + "".join(f"{a:>16}" for a in archs))
+
+    def cell(v):
+        if v is None:
+            return f"{'-':>16}"
+        if not result["folds"]:  # one test set: no spread to show
+            return f"{v['mean'] * 100:>14.1f}  "
+        return f"{v['mean'] * 100:>8.1f} ± {v['std'] * 100:4.1f}" + "  "
+
+    for i, name in enumerate(result["classes"]):
+        lines.append(f"{name:<11}" + "".join(cell(result["archs"][a]["per_class"][name]) for a in archs))
+    for key, title in (("mean_class", "mean class"), ("accuracy", "overall"), ("objects", "per object")):
+        lines.append(f"{title:<11}" + "".join(cell(result["archs"][a][key]) for a in archs))
+    for a in archs:
+        lines += ["", f"confusion ({a}; rows: truth, columns: prediction)"]
+        conf = np.array(result["archs"][a]["confusion"])
+        short = [c[:5] for c in result["classes"]]
+        lines.append(f"{'':<11}" + "".join(f"{s:>6}" for s in short))
+        for name, row in zip(result["classes"], conf):
+            if row.sum():
+                lines.append(f"{name:<11}" + "".join(f"{v:>6}" for v in row))
+    return "\n".join(lines)
+
+
+# ---- shipped model ----------------------------------------------------------------------
+
+def evaluate_model(model_path: str | Path, data, quiet: bool = False) -> dict:
+    """Per-crop and per-object scores of a model file on data folders."""
+    try:
+        model = load(Path(model_path).read_bytes())
+    except OSError as exc:
+        raise UserError(f"cannot read model {model_path}: {exc.strerror}.") from None
+    except ModelError as exc:
+        raise UserError(f"model {model_path} {exc}.") from None
+    samples = load_samples(data, model.size, model.margin, quiet=quiet)
+    logits = predict(model.net, samples)
+    return {"crops": accuracy(samples.label, logits.argmax(1)), "objects": per_object(samples, logits)}
+
+
+# ---- command line -----------------------------------------------------------------------
+
+def train_material_main(args) -> int:
+    if args.epochs < 1 or args.size < 32 or args.width <= 0 or not 0 <= args.val_fraction < 1:
+        raise UserError("--epochs must be >= 1, --size >= 32, --width > 0 and --val-fraction in [0, 1).")
+    samples = load_samples(args.data, args.size, args.margin, args.materials_map, jitter=args.jitter, seed=args.seed)
+    tr, va = validation_split(samples, args.val_fraction, args.seed)
+    cfg = TrainConfig(arch=args.arch, backbone=args.backbone, width=args.width, epochs=args.epochs, batch=args.batch,
+                      lr=args.lr, seed=args.seed, threads=args.threads, val_fraction=args.val_fraction,
+                      imagenet=args.imagenet)
+    val = samples.subset(va) if len(va) else None
+    net, history = train(samples.subset(tr), cfg, val)
+    meta = {"arch": args.arch, "backbone": args.backbone, "width": args.width, "classes": list(MATERIALS),
+            "size": args.size, "margin": args.margin, "depth_encoding": DEPTH_ENCODING,
+            "normalisation": {"rgb_mean": MEAN, "rgb_std": STD, "depth": "see stages/materialnet.py"},
+            "command": "matlens " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
+            "data": [str(d) for d in args.data], "data_digest": samples.digest(), "samples": len(samples),
+            "instances": len(set(samples.instance)), "seed": args.seed, "jitter": args.jitter, "history": history}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save(out, net, meta)
+    best = max((h.get("val_mean_class", -1) for h in history), default=-1)
+    tail = f", best validation mean class accuracy {best * 100:.1f} %" if best >= 0 else ""
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, {args.arch} {args.backbone} x{args.width}{tail})")
+    return 0
+
+
+def dataset_crops_main(args) -> int:
+    if len(args.sessions) < 2:
+        raise UserError("give one or more sessions and then the output folder.")
+    *sessions, out = args.sessions
+    if args.every < 1 or args.margin < 0:
+        raise UserError("--every must be >= 1 and --margin >= 0.")
+    n = export_crops(sessions, Path(out), args.every, args.margin)
+    print(f"wrote {n} crops from {len(sessions)} sessions to {out}")
+    return 0
+
+
+def eval_material_main(args) -> int:
+    """`matlens eval material DATA --folds 5 [--arch ...] [--epochs ...] [--json F]`."""
+    data = [args.data] if isinstance(args.data, (str, Path)) else list(args.data)
+    if getattr(args, "model", None):
+        result = evaluate_model(args.model, data)
+        c, o = result["crops"], result["objects"]
+        print(f"{args.model}: {c['accuracy'] * 100:.1f} % of {c['n']} crops, {o['accuracy'] * 100:.1f} % of {o['n']} objects")
+        for w in o["wrong"]:
+            print(f"  wrong: {w}")
+    else:
+        archs = args.arch or list(ARCHS)
+        archs = [a.strip() for item in ([archs] if isinstance(archs, str) else archs) for a in item.split(",") if a.strip()]
+        result = cross_validate(data, folds=args.folds, archs=archs, epochs=args.epochs or 6,
+                                size=getattr(args, "size", 64), backbone=getattr(args, "backbone", "resnet18"),
+                                width=getattr(args, "width", 0.25), seed=getattr(args, "seed", 0),
+                                test=getattr(args, "test", None))
+        print(format_table(result))
+    if getattr(args, "json", None):
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    return 0

@@ -1,0 +1,372 @@
+"""Material networks, their inputs and their checkpoint file.
+
+Networks (all torch, written here):
+- `rgb`, `depth`: one ResNet stream on colour or on the depth encoding, pooled, one linear layer.
+- `late`: late feature fusion (thesis 3.3.1): both streams' pooled features concatenated and
+  classified by two fully connected layers.
+- `ca`: complementarity-aware fusion after Chen & Li, CVPR 2018 (thesis 3.3.2). Two symmetric
+  streams; after each of the four residual stages a fusion module takes both feature maps and
+  adds to each a learned transform of the other (the cross-modal residual: what a modality
+  lacks it takes from its counterpart; the transform's last BN starts at zero, so training
+  starts from the plain streams). The enhanced RGB and depth maps each get a side classifier
+  (modal-wise supervision) and are fused by a 1x1 convolution into a level classifier
+  (level-wise supervision). Levels are cascaded deep to shallow: the prediction of level i is
+  its own logits plus the prediction of level i+1, so each shallower level learns only the
+  complement of what the deeper ones already say. The objective sums every level's and every
+  side's cross-entropy (sides weighted 0.5); the network's output is the shallowest cascaded
+  prediction.
+
+Backbones: ResNet-18/34/50 with torchvision's parameter names inside each stream
+(`rgb.conv1.weight`, `depth.layer1.0.conv1.weight`, ..., `rgb.fc`), and a width multiplier
+(0.25 makes a CPU-sized model). At width 1 a torchvision ImageNet state-dict file loads into
+the streams; the depth stream's first convolution gets the mean of the RGB filters.
+
+Inputs: the box plus `margin` (a fraction of its size, each side, clipped at the image border)
+is cropped and resized to size x size without keeping the aspect (the squeeze keeps every
+pixel). Colour: RGB / 255 normalised with the ImageNet mean and std. Depth ("zrel-zabs-normals-
+valid", 6 channels): the depth relative to the crop's median valid depth (metres, clipped to
++-1), the median depth / 5 m (the crop's scale, as the resized crop has lost it), the camera-
+frame surface normal (3 channels, from the back-projected points with the intrinsics, by
+central differences on the resized grid), and a validity channel (1 where the depth sensor
+returned something). Invalid pixels (0, glass) are 0 in every other channel.
+
+Checkpoint: an .npz read with allow_pickle=False: every state-dict tensor as an array under its
+name, plus `__meta__`, the UTF-8 bytes of a JSON object (format, arch, backbone, width, classes,
+size, margin, depth encoding, normalisation, training command, data digest, figures).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+FORMAT = "matlens-material-1"
+ARCHS = ("rgb", "depth", "late", "ca")
+BACKBONES = {"resnet18": ("basic", (2, 2, 2, 2)), "resnet34": ("basic", (3, 4, 6, 3)),
+             "resnet50": ("bottleneck", (3, 4, 6, 3))}
+DEPTH_ENCODING = "zrel-zabs-normals-valid"
+DEPTH_CHANNELS = 6
+NORMAL_X = 2  # index of the normal's x component among the depth channels (negated by a mirror flip)
+MEAN = (0.485, 0.456, 0.406)
+STD = (0.229, 0.224, 0.225)
+
+
+class ModelError(ValueError):
+    """A model file that is not a usable matlens material model."""
+
+
+# ---- backbones ----------------------------------------------------------------------------
+
+class BasicBlock(nn.Module):
+    expansion = 1
+
+    def __init__(self, cin: int, planes: int, stride: int = 1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, planes, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.downsample = _shortcut(cin, planes, stride)
+
+    def forward(self, x):
+        y = F.relu(self.bn1(self.conv1(x)))
+        y = self.bn2(self.conv2(y))
+        return F.relu(y + (self.downsample(x) if self.downsample is not None else x))
+
+
+class Bottleneck(nn.Module):
+    expansion = 4
+
+    def __init__(self, cin: int, planes: int, stride: int = 1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, planes, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, stride, 1, bias=False)  # stride here, as torchvision
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.conv3 = nn.Conv2d(planes, planes * 4, 1, bias=False)
+        self.bn3 = nn.BatchNorm2d(planes * 4)
+        self.downsample = _shortcut(cin, planes * 4, stride)
+
+    def forward(self, x):
+        y = F.relu(self.bn1(self.conv1(x)))
+        y = F.relu(self.bn2(self.conv2(y)))
+        y = self.bn3(self.conv3(y))
+        return F.relu(y + (self.downsample(x) if self.downsample is not None else x))
+
+
+def _shortcut(cin: int, cout: int, stride: int):
+    if stride == 1 and cin == cout:
+        return None
+    return nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+
+class ResNet(nn.Module):
+    """A torchvision-layout ResNet; `levels(x)` returns the maps after layer1..layer4."""
+
+    def __init__(self, backbone: str, width: float, in_channels: int, classes: int):
+        super().__init__()
+        kind, depths = BACKBONES[backbone]
+        block = BasicBlock if kind == "basic" else Bottleneck
+        planes = [max(8, round(64 * width * 2**i)) for i in range(4)]
+        stem = planes[0]
+        self.conv1 = nn.Conv2d(in_channels, stem, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(stem)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        cin = stem
+        for i, (p, n) in enumerate(zip(planes, depths)):
+            blocks = []
+            for k in range(n):
+                blocks.append(block(cin, p, 2 if (k == 0 and i > 0) else 1))
+                cin = p * block.expansion
+            setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
+        self.channels = [p * block.expansion for p in planes]
+        self.fc = nn.Linear(cin, classes)
+
+    def levels(self, x) -> list[torch.Tensor]:
+        x = self.maxpool(F.relu(self.bn1(self.conv1(x))))
+        out = []
+        for i in range(4):
+            x = getattr(self, f"layer{i + 1}")(x)
+            out.append(x)
+        return out
+
+    def forward(self, x):
+        return self.fc(_pool(self.levels(x)[-1]))
+
+
+def _pool(x):
+    return torch.flatten(F.adaptive_avg_pool2d(x, 1), 1)
+
+
+# ---- networks -----------------------------------------------------------------------------
+
+class SingleNet(nn.Module):
+    def __init__(self, modality: str, backbone: str, width: float, classes: int):
+        super().__init__()
+        self.modality = modality
+        setattr(self, modality, ResNet(backbone, width, 3 if modality == "rgb" else DEPTH_CHANNELS, classes))
+
+    def forward(self, rgb, depth):
+        return [getattr(self, self.modality)(rgb if self.modality == "rgb" else depth)]
+
+
+class LateNet(nn.Module):
+    def __init__(self, backbone: str, width: float, classes: int):
+        super().__init__()
+        self.rgb = ResNet(backbone, width, 3, classes)
+        self.depth = ResNet(backbone, width, DEPTH_CHANNELS, classes)
+        c = self.rgb.channels[-1]
+        self.head = nn.Sequential(nn.Linear(2 * c, c), nn.ReLU(), nn.Dropout(0.2), nn.Linear(c, classes))
+
+    def forward(self, rgb, depth):
+        f = torch.cat([_pool(self.rgb.levels(rgb)[-1]), _pool(self.depth.levels(depth)[-1])], 1)
+        return [self.head(f)]
+
+
+class CAFuse(nn.Module):
+    """One level: cross-modal residuals, modal side classifiers, fused level classifier."""
+
+    def __init__(self, c: int, classes: int):
+        super().__init__()
+        self.d2r = nn.Sequential(nn.Conv2d(c, c, 1, bias=False), nn.BatchNorm2d(c))
+        self.r2d = nn.Sequential(nn.Conv2d(c, c, 1, bias=False), nn.BatchNorm2d(c))
+        for seq in (self.d2r, self.r2d):
+            nn.init.zeros_(seq[1].weight)
+        self.fuse = nn.Sequential(nn.Conv2d(2 * c, c, 1, bias=False), nn.BatchNorm2d(c), nn.ReLU())
+        self.side_rgb = nn.Linear(c, classes)
+        self.side_depth = nn.Linear(c, classes)
+        self.level = nn.Linear(c, classes)
+
+    def forward(self, fr, fd):
+        r = F.relu(fr + self.d2r(fd))
+        d = F.relu(fd + self.r2d(fr))
+        fused = self.fuse(torch.cat([r, d], 1))
+        return self.level(_pool(fused)), self.side_rgb(_pool(r)), self.side_depth(_pool(d))
+
+
+class CANet(nn.Module):
+    def __init__(self, backbone: str, width: float, classes: int):
+        super().__init__()
+        self.rgb = ResNet(backbone, width, 3, classes)
+        self.depth = ResNet(backbone, width, DEPTH_CHANNELS, classes)
+        self.fusion = nn.ModuleList(CAFuse(c, classes) for c in self.rgb.channels)
+
+    def forward(self, rgb, depth):
+        """[final (shallowest cascaded) prediction, deeper cascaded predictions..., side logits...]"""
+        fr, fd = self.rgb.levels(rgb), self.depth.levels(depth)
+        outs = [m(a, b) for m, a, b in zip(self.fusion, fr, fd)]
+        cascade, y = [], None
+        for level, _, _ in reversed(outs):  # deep to shallow
+            y = level if y is None else level + y
+            cascade.append(y)
+        sides = [s for _, sr, sd in outs for s in (sr, sd)]
+        return cascade[::-1] + sides
+
+
+def build(arch: str, backbone: str, width: float, classes: int) -> nn.Module:
+    if arch not in ARCHS:
+        raise ModelError(f"unknown arch {arch!r} (one of {', '.join(ARCHS)})")
+    if backbone not in BACKBONES:
+        raise ModelError(f"unknown backbone {backbone!r} (one of {', '.join(BACKBONES)})")
+    if arch in ("rgb", "depth"):
+        return SingleNet(arch, backbone, width, classes)
+    return LateNet(backbone, width, classes) if arch == "late" else CANet(backbone, width, classes)
+
+
+def loss(arch: str, outputs: list[torch.Tensor], target: torch.Tensor, weight=None) -> torch.Tensor:
+    """Cross-entropy of the prediction; for CA, of every level plus half of every side."""
+    if arch != "ca":
+        return F.cross_entropy(outputs[0], target, weight=weight)
+    levels, sides = outputs[:4], outputs[4:]
+    return (sum(F.cross_entropy(o, target, weight=weight) for o in levels)
+            + 0.5 * sum(F.cross_entropy(o, target, weight=weight) for o in sides))
+
+
+def load_imagenet(net: nn.Module, state: dict) -> list[str]:
+    """Copy a torchvision ImageNet ResNet state dict into every stream of `net` (fc excluded).
+
+    Returns the streams filled. Shapes must match (width 1 and the same depth of ResNet)."""
+    filled = []
+    for name in ("rgb", "depth"):
+        stream = getattr(net, name, None)
+        if stream is None:
+            continue
+        own = stream.state_dict()
+        new = {}
+        for k, v in state.items():
+            if k.startswith("fc.") or k not in own:
+                continue
+            v = torch.as_tensor(v)
+            if k == "conv1.weight" and own[k].shape[1] != v.shape[1]:
+                v = v.mean(1, keepdim=True).repeat(1, own[k].shape[1], 1, 1)
+            if v.shape != own[k].shape:
+                raise ModelError(f"ImageNet weight {k} has shape {tuple(v.shape)}, the network "
+                                 f"{tuple(own[k].shape)} (use width 1 and the same backbone)")
+            new[k] = v
+        if not new:
+            raise ModelError("the ImageNet file holds no ResNet weights with torchvision's names")
+        stream.load_state_dict(new, strict=False)
+        filled.append(name)
+    return filled
+
+
+# ---- inputs -------------------------------------------------------------------------------
+
+def crop_box(box, shape, margin: float) -> tuple[int, int, int, int]:
+    """Integer crop (x1, y1, x2, y2) of a box (x1, y1, x2, y2) grown by `margin` each side."""
+    x1, y1, x2, y2 = (float(v) for v in box)
+    mx, my = margin * (x2 - x1), margin * (y2 - y1)
+    h, w = shape[:2]
+    a, b = int(max(0, np.floor(x1 - mx))), int(max(0, np.floor(y1 - my)))
+    c, d = int(min(w, np.ceil(x2 + mx))), int(min(h, np.ceil(y2 + my)))
+    return a, b, max(c, a + 1), max(d, b + 1)
+
+
+def encode_rgb(rgb: np.ndarray, size: int) -> np.ndarray:
+    """3 x size x size float32, ImageNet-normalised."""
+    x = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    x = (x - np.array(MEAN, np.float32)) / np.array(STD, np.float32)
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+def encode_depth(depth_mm: np.ndarray, K: tuple[float, float, float, float], size: int) -> np.ndarray:
+    """DEPTH_CHANNELS x size x size float32 of a depth crop (millimetres, 0 = none); K = (fx, fy, cx, cy)
+    in the crop's own pixel coordinates."""
+    fx, fy, cx, cy = K
+    h, w = depth_mm.shape
+    # sample the crop on a size x size grid of pixel centres (nearest: never mixes invalid depth in)
+    us = np.minimum(((np.arange(size) + 0.5) * w / size).astype(np.int64), w - 1)
+    vs = np.minimum(((np.arange(size) + 0.5) * h / size).astype(np.int64), h - 1)
+    z = depth_mm[vs[:, None], us[None, :]].astype(np.float32) / 1000.0
+    valid = z > 0
+    out = np.zeros((DEPTH_CHANNELS, size, size), np.float32)
+    if valid.sum() < 4:
+        return out
+    med = float(np.median(z[valid]))
+    out[0] = np.where(valid, np.clip(z - med, -1.0, 1.0), 0.0)
+    out[1] = np.where(valid, med / 5.0, 0.0)
+    u = (us.astype(np.float32) + 0.5 - cx) / fx
+    v = (vs.astype(np.float32) + 0.5 - cy) / fy
+    p = np.stack([u[None, :] * z, v[:, None] * z, z], 0)  # 3 x size x size
+    pad = np.pad(p, ((0, 0), (1, 1), (1, 1)), mode="edge")
+    vpad = np.pad(valid, 1, mode="edge")
+    du = pad[:, 1:-1, 2:] - pad[:, 1:-1, :-2]
+    dv = pad[:, 2:, 1:-1] - pad[:, :-2, 1:-1]
+    n = np.cross(du, dv, axis=0)
+    norm = np.linalg.norm(n, axis=0)
+    ok = valid & vpad[1:-1, 2:] & vpad[1:-1, :-2] & vpad[2:, 1:-1] & vpad[:-2, 1:-1] & (norm > 1e-9)
+    n = np.where(ok, n / np.maximum(norm, 1e-9), 0.0)
+    n = np.where(n[2:3] > 0, -n, n)  # facing the camera
+    out[2:5] = n
+    out[5] = valid
+    return out
+
+
+def encode(rgb: np.ndarray, depth_mm: np.ndarray, K, box, size: int, margin: float):
+    """Both inputs of one box of a frame (K = (fx, fy, cx, cy) of the frame)."""
+    a, b, c, d = crop_box(box, rgb.shape, margin)
+    fx, fy, cx, cy = K
+    return (encode_rgb(rgb[b:d, a:c], size),
+            encode_depth(depth_mm[b:d, a:c], (fx, fy, cx - a, cy - b), size))
+
+
+# ---- checkpoints --------------------------------------------------------------------------
+
+def save(path, net: nn.Module, meta: dict) -> None:
+    arrays = {k: v.detach().cpu().numpy() for k, v in net.state_dict().items()}
+    blob = json.dumps({"format": FORMAT, **meta}, sort_keys=True).encode()
+    arrays["__meta__"] = np.frombuffer(blob, np.uint8)
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+class Model:
+    """A loaded material model: metadata plus the network in eval mode."""
+
+    def __init__(self, meta: dict, net: nn.Module):
+        self.meta, self.net = meta, net
+        self.classes = list(meta["classes"])
+        self.size, self.margin = int(meta["size"]), float(meta["margin"])
+
+    @torch.no_grad()
+    def logits(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """N x classes logits of N encoded crops (N x 3 x S x S, N x 6 x S x S)."""
+        if len(rgb) == 0:
+            return np.zeros((0, len(self.classes)), np.float32)
+        return self.net(torch.from_numpy(rgb), torch.from_numpy(depth))[0].numpy()
+
+
+def load(data: bytes) -> Model:
+    """A model from checkpoint bytes; anything wrong raises ModelError with one sentence."""
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise ModelError(f"is not a matlens material model (an .npz written by `matlens train material`): {exc}") from None
+    if "__meta__" not in arrays:
+        raise ModelError("is an .npz without matlens metadata, not a material model from `matlens train material`")
+    try:
+        meta = json.loads(arrays.pop("__meta__").tobytes().decode())
+    except (ValueError, UnicodeDecodeError):
+        raise ModelError("has unreadable metadata; the file is corrupt, retrain or re-download it") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ModelError(f"has format {meta.get('format') if isinstance(meta, dict) else None!r}, not {FORMAT}")
+    try:
+        net = build(meta["arch"], meta["backbone"], float(meta["width"]), len(meta["classes"]))
+        if meta.get("depth_encoding") != DEPTH_ENCODING:
+            raise ModelError(f"uses depth encoding {meta.get('depth_encoding')!r}; this matlens reads {DEPTH_ENCODING}")
+        net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in arrays.items()}, strict=True)
+        model = Model(meta, net.eval())
+    except KeyError as exc:
+        raise ModelError(f"lacks metadata field {exc}; the file is corrupt or from another tool") from None
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()
+        raise ModelError(f"does not fit its declared network ({first[1].strip() if len(first) > 1 else first[0]})") from None
+    return model

@@ -1,0 +1,254 @@
+"""The material stage, its networks, checkpoints, data sets, training and cross-validation,
+on crops of a small simulated session (a seed no shipped model was trained on)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from flows.flowdef import load_flow
+from flows.mcaplog import LogReader
+from flows.runner import run_flow
+from flows.session import Session
+from flows.simulate import simulate
+from flows.train import (
+    Samples,
+    TrainConfig,
+    cross_validate,
+    evaluate_model,
+    export_crops,
+    format_table,
+    instance_folds,
+    load_samples,
+    predict,
+    train,
+)
+from schemas.topics import MATERIALS, OTHER
+from stages.base import StageError
+from stages.material import Material
+from stages.materialnet import (
+    ARCHS,
+    ModelError,
+    build,
+    encode_depth,
+    load,
+    load_imagenet,
+    loss,
+    save,
+)
+from tests.conftest import ROOT
+
+SHIPPED = ROOT / "models" / "material.npz"
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """A 10-frame kitchen session (seed 41, held out from the shipped model's training) and its crops."""
+    root = tmp_path_factory.mktemp("material")
+    simulate(root / "kitchen", "kitchen", frames=10, seed=41, fps=1.0, quiet=True)
+    n = export_crops([root / "kitchen"], root / "crops", every=1, quiet=True)
+    return root, n
+
+
+@pytest.fixture(scope="module")
+def tiny(data):
+    return load_samples([data[0] / "crops"], size=32, quiet=True)
+
+
+def _train_loss(net, arch, s: Samples) -> float:
+    idx = np.arange(len(s))
+    rgb = torch.from_numpy(s.rgb[idx].astype(np.float32))
+    depth = torch.from_numpy(s.depth[idx].astype(np.float32))
+    net.train()
+    with torch.no_grad():
+        return float(loss(arch, net(rgb, depth), torch.from_numpy(s.label)))
+
+
+def test_crops_follow_the_ground_truth(data, tiny):
+    root, n = data
+    rows = [json.loads(line) for line in (root / "crops" / "manifest.jsonl").read_text().splitlines()]
+    assert n == len(rows) == len(tiny) > 20
+    assert {r["material"] for r in rows} <= set(MATERIALS) and len({r["material"] for r in rows}) >= 3
+    r = rows[0]
+    rgb = cv2.imread(str(root / "crops" / r["rgb"]))
+    depth = cv2.imread(str(root / "crops" / r["depth"]), cv2.IMREAD_UNCHANGED)
+    assert depth.dtype == np.uint16 and depth.shape == rgb.shape[:2]
+    x1, y1, x2, y2 = r["box"]
+    assert 0 <= x1 < x2 <= rgb.shape[1] + 1 and 0 <= y1 < y2 <= rgb.shape[0] + 1
+    assert tiny.rgb.shape[1:] == (3, 32, 32) and tiny.depth.shape[1:] == (6, 32, 32)
+    # folds never split an object instance
+    folds = instance_folds(tiny, 3, seed=0)
+    for inst in set(tiny.instance):
+        assert len(set(folds[tiny.instance == inst])) == 1
+
+
+def test_depth_encoding_normals_and_invalid_pixels():
+    """A plane tilted about the vertical axis: its normal is the plane's; a hole stays zero."""
+    fx = fy = 500.0
+    h = w = 40
+    u = (np.arange(w) + 0.5 - 20) / fx
+    z = 2.0 / (1 + 0.5 * u)  # the plane z + 0.5 x = 2
+    depth = np.tile((z * 1000).astype(np.uint16), (h, 1))
+    depth[10:20, 10:20] = 0
+    enc = encode_depth(depth, (fx, fy, 20.0, 20.0), 40)
+    n = enc[2:5, 30, 30]
+    expected = -np.array([0.5, 0.0, 1.0]) / np.linalg.norm([0.5, 0.0, 1.0])
+    assert np.allclose(n, expected, atol=0.02)
+    assert np.all(enc[:, 12:18, 12:18] == 0) and enc[5, 30, 30] == 1
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_each_arch_learns_and_reloads_exactly(arch, tiny, tmp_path):
+    cfg = TrainConfig(arch=arch, width=0.125, epochs=40, batch=16, lr=3e-3, seed=1, max_steps=25)
+    torch.manual_seed(0)
+    before = _train_loss(build(arch, "resnet18", 0.125, len(MATERIALS)), arch, tiny)
+    net, _ = train(tiny, cfg, quiet=True)
+    after = _train_loss(net, arch, tiny)
+    assert after < 0.7 * before, (before, after)
+    path = tmp_path / f"{arch}.npz"
+    save(path, net, {"arch": arch, "backbone": "resnet18", "width": 0.125, "classes": list(MATERIALS), "size": 32,
+                     "margin": 0.15, "depth_encoding": "zrel-zabs-normals-valid"})
+    model = load(path.read_bytes())
+    sub = tiny.subset(np.arange(8))
+    assert np.array_equal(model.logits(sub.rgb.astype(np.float32), sub.depth.astype(np.float32)), predict(net, sub))
+
+
+def test_training_is_deterministic(tiny):
+    cfg = TrainConfig(arch="ca", width=0.125, epochs=1, batch=16, seed=3, max_steps=3)
+    a, _ = train(tiny, cfg, quiet=True)
+    b, _ = train(tiny, cfg, quiet=True)
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+
+
+def test_torchvision_names_and_imagenet_import():
+    net = build("ca", "resnet50", 1.0, 10)
+    names = set(net.state_dict())
+    for name in ("rgb.conv1.weight", "rgb.bn1.running_mean", "rgb.layer1.0.conv3.weight",
+                 "depth.layer4.0.downsample.1.weight", "fusion.3.level.weight", "rgb.fc.bias"):
+        assert name in names
+    # a stand-in ImageNet file: the rgb stream's own weights under torchvision's names
+    src = build("rgb", "resnet18", 1.0, 1000).rgb.state_dict()
+    dst = build("late", "resnet18", 1.0, 10)
+    assert load_imagenet(dst, src) == ["rgb", "depth"]
+    assert torch.equal(dst.rgb.layer3[1].conv2.weight, src["layer3.1.conv2.weight"])
+    assert torch.allclose(dst.depth.conv1.weight[:, 4], src["conv1.weight"].mean(1))
+
+
+@pytest.mark.parametrize("blob", [b"", b"not a model at all", b"PK\x03\x04broken zip"])
+def test_corrupt_checkpoint_is_one_sentence(blob, tmp_path):
+    with pytest.raises(ModelError) as err:
+        load(blob)
+    assert "\n" not in str(err.value) and "material model" in str(err.value)
+    stage = Material(model=str(tmp_path / "m.npz"))
+    stage.files["model"] = blob
+    with pytest.raises(StageError, match="material.model"):
+        stage.setup()
+
+
+def test_checkpoint_never_unpickles_and_checks_its_network(tmp_path):
+    np.savez(tmp_path / "obj.npz", __meta__=np.array([{"x": 1}], dtype=object))
+    with pytest.raises(ModelError):
+        load((tmp_path / "obj.npz").read_bytes())
+    net = build("rgb", "resnet18", 0.125, 10)
+    save(tmp_path / "m.npz", net, {"arch": "rgb", "backbone": "resnet18", "width": 0.25, "classes": list(MATERIALS),
+                                   "size": 32, "margin": 0.1, "depth_encoding": "zrel-zabs-normals-valid"})
+    with pytest.raises(ModelError, match="does not fit its declared network"):
+        load((tmp_path / "m.npz").read_bytes())
+
+
+def test_stage_emits_one_material_per_detection(data, tiny, tmp_path):
+    root, _ = data
+    net, _ = train(tiny, TrainConfig(arch="late", width=0.125, epochs=1, batch=16, max_steps=2), quiet=True)
+    model = tmp_path / "tiny.npz"
+    save(model, net, {"arch": "late", "backbone": "resnet18", "width": 0.125, "classes": list(MATERIALS), "size": 32,
+                      "margin": 0.15, "depth_encoding": "zrel-zabs-normals-valid"})
+    flow = tmp_path / "f.toml"
+    flow.write_text(f'[stages.detect]\nbackend = "depth"\n[stages.material]\nmodel = "{model}"\nthreshold = 0.5\n'
+                    "batch = 4\n")
+    session = Session.open(root / "kitchen")
+    report = run_flow(session, load_flow(str(flow)), "m", quiet=True)
+    assert report["stages"]["material"]["frames"] == 10
+    run = session.run_dir("m")
+    dets = {m.log_time: msg for m, msg in LogReader([run / "detect.mcap"]).decoded(["/matlens/detections"])}
+    mats = {m.log_time: msg for m, msg in LogReader([run / "material.mcap"]).decoded(["/matlens/materials"])}
+    assert set(dets) == set(mats) and sum(len(d.detections) for d in dets.values()) > 10
+    for t, arr in mats.items():
+        assert arr.header.stamp.sec == dets[t].header.stamp.sec and list(arr.classes) == list(MATERIALS)
+        assert [m.detection_id for m in arr.materials] == [d.id for d in dets[t].detections]
+        for m in arr.materials:
+            p = np.asarray(m.probabilities)
+            assert len(m.logits) == 10 and abs(p.sum() - 1) < 1e-5 and abs(m.confidence - p.max()) < 1e-6
+            assert m.label == (MATERIALS[int(p.argmax())] if p.max() >= 0.5 else OTHER)
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped model yet")
+def test_shipped_model_on_a_held_out_seed(data):
+    scores = evaluate_model(SHIPPED, [data[0] / "crops"], quiet=True)
+    assert scores["crops"]["accuracy"] >= 0.8, scores["crops"]
+    meta = load(SHIPPED.read_bytes()).meta
+    assert meta["command"].startswith("matlens train material") and meta["data_digest"]
+    assert SHIPPED.stat().st_size <= 10e6
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped model yet")
+def test_default_model_resolves_from_any_cwd(data, tmp_path):
+    """`matlens run` from another folder finds models/material.npz (the stage's default)."""
+    root, _ = data
+    flow = tmp_path / "g.toml"
+    flow.write_text('[stages.detect]\nbackend = "depth"\n[stages.material]\n')
+    proc = subprocess.run([sys.executable, "-m", "flows.cli", "run", str(root / "kitchen"), "--flow", str(flow),
+                           "--run", "shipped"], check=False, capture_output=True, text=True, cwd=tmp_path,
+                          env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    assert proc.returncode == 0, proc.stderr
+    assert (root / "kitchen" / "runs" / "shipped" / "material.mcap").is_file()
+
+
+def test_cross_validation_table(tiny, tmp_path):
+    result = cross_validate(tiny, folds=2, archs=("rgb", "ca"), epochs=1, width=0.125, size=32, quiet=True,
+                            max_steps=2)
+    json.dumps(result)
+    for arch in ("rgb", "ca"):
+        r = result["archs"][arch]
+        assert len(r["folds"]) == 2 and 0 <= r["accuracy"]["mean"] <= 1
+        assert np.array(r["confusion"]).sum() == len(tiny)  # every crop is tested exactly once
+    text = format_table(result)
+    assert "2-fold cross-validation by object instance" in text and "±" in text
+    assert all(name in text for name in ("cardboard", "overall", "confusion (ca"))
+
+
+def test_washington_layout(tmp_path):
+    rng = np.random.default_rng(0)
+    for cat, inst in (("coffee_mug", 1), ("coffee_mug", 2), ("soda_can", 1), ("apple", 1)):
+        d = tmp_path / "w" / cat / f"{cat}_{inst}"
+        d.mkdir(parents=True)
+        for k in range(4):
+            stem = d / f"{cat}_{inst}_1_{k + 1}"
+            cv2.imwrite(f"{stem}_crop.png", rng.integers(0, 255, (50, 40, 3), dtype=np.uint8))
+            cv2.imwrite(f"{stem}_depthcrop.png", rng.integers(600, 900, (50, 40), dtype=np.uint16))
+            (tmp_path / f"{stem}_loc.txt").write_text("300,220\n")
+    s = load_samples([tmp_path / "w"], size=32, every=2, quiet=True)
+    # apple (produce) has no material in the default map; every 2nd frame of each instance
+    assert len(s) == 6
+    assert sorted(set(s.instance)) == ["coffee_mug/coffee_mug_1", "coffee_mug/coffee_mug_2", "soda_can/soda_can_1"]
+    assert {MATERIALS[i] for i in s.label} == {"ceramic", "metal"}
+    assert np.all(s.depth[:, 5] == 1)
+
+
+def test_cli_train_and_bad_data(data, tmp_path):
+    root, _ = data
+    proc = subprocess.run([sys.executable, "-m", "flows.cli", "train", "material", str(root / "crops"), "--arch", "rgb",
+                           "--epochs", "1", "--size", "32", "--width", "0.125", "--out", str(tmp_path / "m.npz")],
+                          check=False, capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    meta = load((tmp_path / "m.npz").read_bytes()).meta
+    assert meta["command"].startswith("matlens train material") and "--arch rgb" in meta["command"]
+    assert meta["arch"] == "rgb" and len(meta["data_digest"]) == 32 and meta["history"][0]["val_accuracy"] >= 0
+    bad = subprocess.run([sys.executable, "-m", "flows.cli", "train", "material", str(tmp_path), "--out",
+                          str(tmp_path / "x.npz")], check=False, capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "manifest.jsonl" in bad.stderr

@@ -177,6 +177,81 @@ def cmd_import(args) -> int:
     return 0
 
 
+def cmd_record(args) -> int:
+    from .record import record
+
+    r = record(Path(args.out), args.serial, args.duration, args.width, args.height, args.fps,
+               Path(args.from_file) if args.from_file else None, args.real_time)
+    print(f"wrote {r['path']}: {r['frames']} frames over {r['seconds']:.1f} s, {r['bytes'] / 1e6:.1f} MB, "
+          f"dropped {r['dropped_queue']} (writer behind) + {r['dropped_camera']} (camera)")
+    return 0
+
+
+def cmd_import_trajectory(args) -> int:
+    from .ingest import import_trajectory
+
+    r = import_trajectory(Session.open(args.session), args.run, Path(args.file), args.format, args.max_gap)
+    print(f"wrote {r['path']}: {r['poses']} poses on {r['topic']} ({r['unmatched']} session frames without a pose)")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    if args.target == "material":  # `matlens eval material DATA`: cross-validation of the networks
+        from .train import eval_material_main
+
+        if len(args.rest) != 1:
+            raise UserError("give one data folder: matlens eval material DATA [--folds N].")
+        args.data = args.rest[0]
+        return eval_material_main(args)
+    from .eval import eval_plots, evaluate, format_report, write_reports
+
+    if len(args.rest) != 1:
+        raise UserError("give a session and one run: matlens eval SESSION RUN (or matlens eval material DATA).")
+    plots: dict = {}
+    report = evaluate(args.target, args.rest[0], plots)
+    print(format_report(report), end="")
+    write_reports(report, format_report, args.json, args.markdown, lambda r, md: eval_plots(r, md, plots))
+    return 0
+
+
+def cmd_diff(args) -> int:
+    from .diff import diff_plots, diff_rrd, diff_runs, failing, format_diff
+    from .eval import write_reports
+
+    plots: dict = {}
+    report, series = diff_runs(args.session, args.run_a, args.run_b, plots)
+    held = failing(report, args.fail_on) if args.fail_on else []
+    print(format_diff(report), end="")
+    write_reports(report, format_diff, args.json, args.markdown, lambda r, md: diff_plots(r, md, series, plots))
+    if args.rrd:
+        diff_rrd(args.session, args.run_a, args.run_b, Path(args.rrd), series)
+        print(f"wrote {args.rrd}")
+    if held:
+        print(f"matlens diff: failing: {'; '.join(held)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_train(args) -> int:
+    from .train import train_material_main
+
+    return train_material_main(args)
+
+
+def cmd_dataset(args) -> int:
+    from .train import dataset_crops_main
+
+    return dataset_crops_main(args)
+
+
+def cmd_export_map(args) -> int:
+    from .exportmap import export_map
+
+    n = export_map(args.session, args.run, args.output)
+    print(f"wrote {args.output}: {n} voxels")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import demo
 
@@ -207,6 +282,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-topic", help="depth aligned to colour")
     p.add_argument("--info-topic", help="colour camera info")
     p.set_defaults(func=cmd_import)
+
+    p = sub.add_parser("record", help="a RealSense D435 (or a RealSense .bag/.db3 played as one) as a session")
+    p.add_argument("out", help="session folder to create")
+    p.add_argument("--serial", help="the camera's serial number (default: the only one connected)")
+    p.add_argument("--duration", type=float, help="seconds to record (default: until Ctrl-C)")
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--fps", type=int, default=30)
+    p.add_argument("--from-file", help="play a RealSense recording through the same pipeline instead of a camera")
+    p.add_argument("--real-time", action="store_true", help="play --from-file at its recorded pace, like a camera")
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("import-trajectory", help="an external SLAM trajectory (TUM or KITTI file) as a pose sidecar of a run")
+    p.add_argument("session")
+    p.add_argument("run")
+    p.add_argument("file")
+    p.add_argument("--format", choices=["tum", "kitti"], required=True)
+    p.add_argument("--max-gap", type=float, default=0.02, help="TUM: seconds between a pose and its frame, at most")
+    p.set_defaults(func=cmd_import_trajectory)
 
     p = sub.add_parser("run", help="execute a flow over a session, writing one sidecar per stage")
     p.add_argument("session")
@@ -239,6 +333,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=cmd_info)
 
+    p = sub.add_parser("export-map", help="the final labelled map of a run as a PLY point cloud")
+    p.add_argument("session")
+    p.add_argument("run")
+    p.add_argument("-o", "--output", required=True, help="the .ply file to write")
+    p.set_defaults(func=cmd_export_map)
+
     p = sub.add_parser("repair", help="recover every complete chunk of a cut MCAP file into a valid one")
     p.add_argument("src")
     p.add_argument("-o", "--output", required=True)
@@ -249,6 +349,57 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run")
     p.add_argument("-o", "--output", required=True)
     p.set_defaults(func=cmd_bundle)
+
+    p = sub.add_parser("eval", help="a run against the session's ground truth (or: eval material DATA)")
+    p.add_argument("target", metavar="SESSION", help="a session folder, or the word `material`")
+    p.add_argument("rest", nargs="*", metavar="RUN", help="the run (or, after `material`, the crops folder)")
+    p.add_argument("--json", metavar="F", help="also write the report as JSON")
+    p.add_argument("--markdown", metavar="F", help="also write the report as Markdown with PNG plots")
+    p.add_argument("--folds", type=int, default=5, help="eval material: cross-validation folds")
+    p.add_argument("--arch", action="append", help="eval material: architectures to compare (default all)")
+    p.add_argument("--epochs", type=int, help="eval material: training epochs per fold")
+    p.add_argument("--test", nargs="+", metavar="DATA", help="eval material: train once on DATA, score on these folders")
+    p.add_argument("--model", help="eval material: score this model file on DATA (per crop and per object)")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("diff", help="what changed between two runs over the same session")
+    p.add_argument("session")
+    p.add_argument("run_a")
+    p.add_argument("run_b")
+    p.add_argument("--json", metavar="F")
+    p.add_argument("--markdown", metavar="F", help="Markdown with PNG plots")
+    p.add_argument("--rrd", metavar="F", help="both runs side by side with the disagreement on the timeline")
+    p.add_argument("--fail-on", metavar="EXPR", help="exit 1 when e.g. 'material.agreement < 0.95' holds")
+    p.set_defaults(func=cmd_diff)
+
+    p = sub.add_parser("train", help="train a network: train material DATA... --out MODEL")
+    what = p.add_subparsers(dest="what", required=True, metavar="WHAT")
+    p = what.add_parser("material", help="a material classifier from crop folders or Washington RGB-D Object data")
+    p.add_argument("data", nargs="+", help="crop folders (`matlens dataset crops`) or Washington RGB-D Object folders")
+    p.add_argument("--out", required=True, help="model file to write (.npz)")
+    p.add_argument("--arch", default="ca", choices=("rgb", "depth", "late", "ca"))
+    p.add_argument("--backbone", default="resnet18", choices=("resnet18", "resnet34", "resnet50"))
+    p.add_argument("--width", type=float, default=0.25, help="channel width multiplier (1 = torchvision's)")
+    p.add_argument("--epochs", type=int, default=8)
+    p.add_argument("--size", type=int, default=64, help="crop side in pixels")
+    p.add_argument("--margin", type=float, default=0.15, help="context around the box, fraction of its size")
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--lr", type=float, default=3e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1: deterministic and polite)")
+    p.add_argument("--val-fraction", type=float, default=0.2, help="share of object instances held out for validation")
+    p.add_argument("--imagenet", help="a torchvision ImageNet ResNet state dict (.pth) to start from (width 1)")
+    p.add_argument("--materials-map", help="category -> material TOML for Washington data")
+    p.add_argument("--jitter", type=int, default=0, help="extra copies of each crop with its box moved by up to 10 %%")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("dataset", help="export training data: dataset crops SESSION... OUT")
+    what = p.add_subparsers(dest="what", required=True, metavar="WHAT")
+    p = what.add_parser("crops", help="colour + depth crops of every ground-truth box, with a manifest")
+    p.add_argument("sessions", nargs="+", metavar="SESSION", help="sessions with ground truth, then the output folder")
+    p.add_argument("--every", type=int, default=3, help="crop every n-th frame")
+    p.add_argument("--margin", type=float, default=0.25, help="context kept around each box, fraction of its size")
+    p.set_defaults(func=cmd_dataset)
 
     p = sub.add_parser("demo", help="the main job end to end on a synthetic session")
     p.add_argument("out", nargs="?", default="recordings/demo")

@@ -30,7 +30,7 @@ class Topic:
 _CAM = "/camera/camera"
 TOPICS = [
     Topic(f"{_CAM}/color/image_raw", "sensor_msgs/msg/Image", "simulate, record, import",
-          "detect, material, slam, view", "colour, rgb8"),
+          "detect, material, slam, map, view", "colour, rgb8"),
     Topic(f"{_CAM}/aligned_depth_to_color/image_raw", "sensor_msgs/msg/Image", "simulate, record, import",
           "detect, material, slam, map, view", "depth aligned to colour, 16UC1 millimetres, 0 = no return"),
     Topic(f"{_CAM}/color/camera_info", "sensor_msgs/msg/CameraInfo", "simulate, record, import",

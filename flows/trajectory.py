@@ -1,0 +1,220 @@
+"""Trajectories: timestamp association, Umeyama alignment, ATE and RPE, TUM and KITTI files.
+
+A trajectory here is always two numpy arrays: `stamps` (N, seconds, float64) and `poses`
+(N x 4 x 4, camera-to-world). Every function takes and returns plain arrays, floats and dicts,
+so `matlens eval`, importers and tests share one implementation.
+
+Definitions (those of Sturm et al. 2012 and of evo, which the tests check against):
+- ATE: the estimated positions are aligned to the reference by the least-squares rigid
+  transform (Umeyama 1991; `align="sim3"` also fits a scale, `"none"` skips alignment); the
+  error of each pose is the distance between aligned and reference positions.
+- RPE: for pose pairs (i, j) a `delta` apart, E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j) with Q the
+  reference and P the estimate; translation error |t(E)| in metres, rotation error the angle
+  of R(E) in degrees. Pairs are every i with its partner i + delta (`all_pairs`, the default)
+  or consecutive samples every delta (evo's default). A `delta_unit="s"` delta pairs each
+  pose with the first one at least delta seconds later.
+- Association: each estimated stamp is paired with the nearest reference stamp within
+  `max_diff` seconds, each reference stamp used at most once (closest pairs first), as the
+  TUM tools' associate.py does.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from stages.geometry import matrix_to_quat, quat_to_matrix
+
+
+# ---- association and alignment ----------------------------------------------------------
+
+def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff: float = 0.02,
+              offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Index arrays (ia, ib) of matched stamps, |a - (b + offset)| <= max_diff, sorted by ia."""
+    a = np.asarray(stamps_a, dtype=np.float64)
+    b = np.asarray(stamps_b, dtype=np.float64) + offset
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    order = np.argsort(b)
+    bs = b[order]
+    pos = np.searchsorted(bs, a)
+    cand = []  # each a stamp's nearest b neighbours on both sides
+    for k in (pos - 1, pos):
+        ok = (k >= 0) & (k < len(bs))
+        ia = np.flatnonzero(ok)
+        d = np.abs(a[ia] - bs[k[ok]])
+        keep = d <= max_diff
+        cand += list(zip(d[keep], ia[keep], order[k[ok]][keep]))
+    cand.sort()
+    used_a, used_b, pairs = set(), set(), []
+    for _, i, j in cand:
+        if i not in used_a and j not in used_b:
+            used_a.add(i)
+            used_b.add(j)
+            pairs.append((i, j))
+    pairs.sort()
+    if not pairs:
+        return np.zeros(0, int), np.zeros(0, int)
+    ia, ib = np.array(pairs, dtype=int).T
+    return ia, ib
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+    """(R, t, s) minimising sum |dst - (s R src + t)|^2 over N x 3 point sets (Umeyama 1991)."""
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    if len(src) < 3:
+        raise ValueError("alignment needs at least 3 associated poses")
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(D) @ S) / (xs ** 2).sum(1).mean()) if with_scale else 1.0
+    t = mu_d - s * R @ mu_s
+    return R, t, s
+
+
+def align(poses_est: np.ndarray, poses_ref: np.ndarray, mode: str = "se3") -> tuple[np.ndarray, float]:
+    """The estimate moved onto the reference ("se3", "sim3" or "none") and the fitted scale."""
+    poses_est = np.asarray(poses_est, float)
+    if mode == "none":
+        return poses_est.copy(), 1.0
+    if mode not in ("se3", "sim3"):
+        raise ValueError(f"alignment must be se3, sim3 or none, not {mode!r}")
+    R, t, s = umeyama(poses_est[:, :3, 3], np.asarray(poses_ref, float)[:, :3, 3], with_scale=mode == "sim3")
+    out = poses_est.copy()
+    out[:, :3, :3] = R @ poses_est[:, :3, :3]
+    out[:, :3, 3] = s * poses_est[:, :3, 3] @ R.T + t
+    return out, s
+
+
+def _stats(err: np.ndarray) -> dict:
+    return {"rmse": float(np.sqrt(np.mean(err ** 2))), "mean": float(err.mean()), "median": float(np.median(err)),
+            "std": float(err.std()), "min": float(err.min()), "max": float(err.max())}
+
+
+# ---- metrics ----------------------------------------------------------------------------
+
+def ate(ref_stamps: np.ndarray, ref_poses: np.ndarray, est_stamps: np.ndarray, est_poses: np.ndarray,
+        max_diff: float = 0.02, align_mode: str = "se3") -> dict:
+    """Absolute trajectory error of the positions (metres): rmse, mean, median, std, min, max,
+    plus `pairs` (associated poses) and `scale` (1 unless sim3)."""
+    ie, ir = associate(est_stamps, ref_stamps, max_diff)
+    if len(ie) < 3:
+        raise ValueError(f"only {len(ie)} poses could be associated within {max_diff} s; need 3")
+    ref = np.asarray(ref_poses, float)[ir]
+    est, scale = align(np.asarray(est_poses, float)[ie], ref, align_mode)
+    err = np.linalg.norm(est[:, :3, 3] - ref[:, :3, 3], axis=1)
+    return {**_stats(err), "pairs": int(len(err)), "scale": scale}
+
+
+def _rotation_deg(R: np.ndarray) -> np.ndarray:
+    c = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def rpe(ref_stamps: np.ndarray, ref_poses: np.ndarray, est_stamps: np.ndarray, est_poses: np.ndarray,
+        delta: float = 1, delta_unit: str = "frames", max_diff: float = 0.02, all_pairs: bool = True) -> dict:
+    """Relative pose error over `delta` frames or seconds: {"trans": stats in metres,
+    "rot": stats in degrees, "pairs": n}. Frames count associated poses."""
+    ie, ir = associate(est_stamps, ref_stamps, max_diff)
+    ref = np.asarray(ref_poses, float)[ir]
+    est = np.asarray(est_poses, float)[ie]
+    t = np.asarray(est_stamps, float)[ie]
+    n = len(ie)
+    if delta_unit == "frames":
+        step = int(delta)
+        if step < 1 or step != delta:
+            raise ValueError("a frame delta must be a positive whole number")
+        if all_pairs:
+            i = np.arange(0, max(0, n - step))
+            j = i + step
+        else:
+            ids = np.arange(0, n, step)
+            i, j = ids[:-1], ids[1:]
+    elif delta_unit == "s":
+        if delta <= 0:
+            raise ValueError("a time delta must be positive")
+        j_all = np.searchsorted(t, t + delta - 1e-9)
+        i = np.flatnonzero(j_all < n)
+        j = j_all[i]
+        if not all_pairs:  # consecutive: hop from each partner to the next
+            hops, k = [], 0
+            while k < n and j_all[k] < n:
+                hops.append(k)
+                k = j_all[k]
+            i = np.array(hops, int)
+            j = j_all[i]
+    else:
+        raise ValueError(f"delta_unit must be 'frames' or 's', not {delta_unit!r}")
+    if len(i) == 0:
+        raise ValueError(f"no pose pairs {delta} {delta_unit} apart among {n} associated poses")
+    inv = np.linalg.inv
+    E = inv(inv(ref[i]) @ ref[j]) @ (inv(est[i]) @ est[j])
+    return {"trans": _stats(np.linalg.norm(E[:, :3, 3], axis=1)), "rot": _stats(_rotation_deg(E[:, :3, :3])),
+            "pairs": int(len(i))}
+
+
+# ---- messages and files -----------------------------------------------------------------
+
+def from_pose_messages(msgs) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps in seconds from header.stamp, N x 4 x 4) of geometry_msgs/PoseStamped messages."""
+    stamps, poses = [], []
+    for m in msgs:
+        stamps.append(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)
+        p, q = m.pose.position, m.pose.orientation
+        T = np.eye(4)
+        T[:3, :3] = quat_to_matrix(q.x, q.y, q.z, q.w)
+        T[:3, 3] = (p.x, p.y, p.z)
+        poses.append(T)
+    return np.array(stamps, dtype=np.float64), np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
+
+
+def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A TUM trajectory file: `timestamp tx ty tz qx qy qz qw` per line, `#` comments."""
+    stamps, poses = [], []
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        vals = line.replace(",", " ").split()
+        if len(vals) != 8:
+            raise ValueError(f"{path}:{n}: a TUM line has 8 numbers (t tx ty tz qx qy qz qw), not {len(vals)}")
+        t, tx, ty, tz, qx, qy, qz, qw = (float(v) for v in vals)
+        T = np.eye(4)
+        T[:3, :3] = quat_to_matrix(qx, qy, qz, qw)
+        T[:3, 3] = (tx, ty, tz)
+        stamps.append(t)
+        poses.append(T)
+    return np.array(stamps, dtype=np.float64), np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
+
+
+def write_tum(path: str | Path, stamps: np.ndarray, poses: np.ndarray) -> None:
+    lines = []
+    for t, T in zip(stamps, poses):
+        q = matrix_to_quat(T[:3, :3])
+        lines.append(f"{t:.9f} " + " ".join(f"{v:.9g}" for v in (*T[:3, 3], *q)))
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def read_kitti(path: str | Path) -> np.ndarray:
+    """A KITTI odometry file: the top 3 x 4 of each pose, row-major, one pose per line (no stamps)."""
+    poses = []
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        vals = line.split()
+        if len(vals) != 12:
+            raise ValueError(f"{path}:{n}: a KITTI line has 12 numbers (3 x 4 row-major), not {len(vals)}")
+        T = np.eye(4)
+        T[:3] = np.array([float(v) for v in vals]).reshape(3, 4)
+        poses.append(T)
+    return np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
+
+
+def write_kitti(path: str | Path, poses: np.ndarray) -> None:
+    Path(path).write_text("".join(" ".join(f"{v:.9g}" for v in T[:3].reshape(-1)) + "\n" for T in poses))

@@ -1,0 +1,143 @@
+"""The slam stage: pass-through is exact; tracking follows the ground truth; a blackout is LOST, not drift."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flows.flowdef import load_flow
+from flows.mcaplog import LogReader, LogWriter
+from flows.runner import run_flow
+from flows.session import Session
+from flows.simulate import TOPIC_DEPTH, TOPIC_RGB, mount, simulate
+from flows.trajectory import ate, from_pose_messages
+from schemas import REGISTRY
+from stages.base import StageError
+from stages.slam import LOST, MAP_POINTS, POSE, RELOCALIZED, STATE, TRACKING, TRAJECTORY, Slam
+
+FRAMES, BLACK = 90, range(40, 50)
+
+
+@pytest.fixture(scope="module")
+def sessions(tmp_path_factory):
+    """A short simulated drive at 320 x 240 and a copy with colour and depth zeroed for 10 frames."""
+    root = tmp_path_factory.mktemp("slam")
+    simulate(root / "s", "kitchen", frames=FRAMES, seed=0, width=320, height=240, quiet=True)
+    times = sorted({m.log_time for m in LogReader([root / "s" / "session.mcap"]).messages(topics=[TOPIC_RGB])})
+    dark = {times[i] for i in BLACK}
+    with LogWriter(root / "b" / "session.mcap") as w:
+        for m in LogReader([root / "s" / "session.mcap"]).messages():
+            if m.topic in (TOPIC_RGB, TOPIC_DEPTH) and m.log_time in dark:
+                img = m.decode()
+                img.data = np.zeros_like(img.data)
+                w.write(m.topic, m.type, img, m.log_time, m.publish_time)
+            else:
+                w.copy(m)
+    return root, times
+
+
+def _run(tmp_path, session, name, **params):
+    text = "[stages.slam]\n" + "".join(f"{k} = {v!r}\n".replace("'", '"') for k, v in params.items())
+    flow = tmp_path / f"{name}.toml"
+    flow.write_text(text.replace("True", "true").replace("False", "false"))
+    run_flow(Session.open(session), load_flow(str(flow)), name, quiet=True)
+    side = Session.open(session).run_dir(name) / "slam.mcap"
+    out: dict[str, list] = {}
+    for m, obj in LogReader([side]).decoded():
+        out.setdefault(m.topic, []).append((m.log_time, obj))
+    return out
+
+
+def _truth(session):
+    return [(m.log_time, o) for m, o in LogReader([session / "session.mcap"]).decoded(topics=["/groundtruth/pose"])]
+
+
+def test_passthrough_reproduces_its_input(sessions, tmp_path):
+    root, times = sessions
+    out = _run(tmp_path, root / "s", "pt", mode="passthrough")
+    truth = _truth(root / "s")
+    assert out[POSE] == truth and out[TRAJECTORY] == truth  # same values, frame ids and log times
+    states = [s for _, s in out[STATE]]
+    assert [t for t, _ in out[STATE]] == times and all(s.state == TRACKING for s in states)
+    keys = [k for k, s in enumerate(states) if s.keyframe]
+    assert keys[0] == 0 and 2 <= len(keys) < FRAMES // 2  # the motion rule picks some, not all
+    assert MAP_POINTS not in out
+
+
+def test_tracking_follows_the_ground_truth(sessions, tmp_path):
+    root, times = sessions
+    out = _run(tmp_path, root / "s", "track", scale=1)
+    states = [s.state for _, s in out[STATE]]
+    assert states == [TRACKING] * FRAMES
+    assert [t for t, _ in out[POSE]] == times and [t for t, _ in out[TRAJECTORY]] == times
+    gs, gT = from_pose_messages([o for _, o in _truth(root / "s")])
+    ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
+    assert ate(gs, gT, ps, pT)["rmse"] < 0.03
+    # the map frame is base_link at the first frame: the first pose is the camera mount
+    first = out[POSE][0][1]
+    assert first.header.frame_id == "map"
+    assert np.allclose(pT[0], mount(), atol=1e-6)
+    # and the rest of the trajectory is the ground truth seen from there, without any alignment
+    expected = mount() @ np.linalg.inv(gT[0]) @ gT
+    assert np.max(np.linalg.norm(pT[:, :3, 3] - expected[:, :3, 3], axis=1)) < 0.1
+    cos = (np.trace(np.swapaxes(pT[:, :3, :3], 1, 2) @ expected[:, :3, :3], axis1=1, axis2=2) - 1) / 2
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 3.0
+    cloud = out[MAP_POINTS][-1][1]
+    assert cloud.width > 100 and cloud.point_step == 12 and [f.name for f in cloud.fields] == ["x", "y", "z"]
+    xyz = np.frombuffer(np.asarray(cloud.data, np.uint8).tobytes(), np.float32).reshape(-1, 3)
+    assert np.all(np.isfinite(xyz)) and 0.0 < np.median(xyz[:, 2]) < 2.8  # in the room, z up
+
+
+def test_loop_closure_lowers_the_error(sessions, tmp_path):
+    """The drive goes out and comes back: closing the loop onto the first keyframes pulls the
+    trajectory back onto the ground truth."""
+    root, _ = sessions
+    gs, gT = from_pose_messages([o for _, o in _truth(root / "s")])
+    errors = {}
+    for closing in (False, True):
+        out = _run(tmp_path, root / "s", f"loop{closing}", scale=1, kf_translation=0.08, loop_gap=4,
+                   loop_closure=closing)
+        ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
+        errors[closing] = ate(gs, gT, ps, pT)["rmse"]
+    assert errors[True] < 0.8 * errors[False] and errors[True] < 0.025, errors
+
+
+def test_blackout_is_lost_then_relocalised(sessions, tmp_path):
+    root, times = sessions
+    out = _run(tmp_path, root / "b", "dark", scale=1)
+    states = [s.state for _, s in out[STATE]]
+    assert len(states) == FRAMES
+    assert [states[i] for i in BLACK] == [LOST] * len(BLACK)
+    assert states[BLACK[-1] + 1] == RELOCALIZED and out[STATE][BLACK[-1] + 1][1].keyframe
+    assert all(s in (TRACKING, RELOCALIZED) for k, s in enumerate(states) if k not in BLACK)
+    dark = {times[i] for i in BLACK}
+    assert not dark & {t for t, _ in out[POSE]} and not dark & {t for t, _ in out[TRAJECTORY]}
+    gs, gT = from_pose_messages([o for _, o in _truth(root / "b")])
+    ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
+    assert len(ps) == FRAMES - len(BLACK) and ate(gs, gT, ps, pT)["rmse"] < 0.05  # no jump across the gap
+
+
+def test_bad_parameters_are_one_sentence():
+    with pytest.raises(StageError, match="slam.method must be one of"):
+        Slam(method="orb")
+    with pytest.raises(StageError, match="slam.mode"):
+        Slam(mode="track2")
+    assert REGISTRY  # (the registry knows every output type)
+    assert set(Slam().outputs()) == {POSE, STATE, TRAJECTORY, MAP_POINTS}
+
+
+def test_tum_freiburg1_within_two_centimetres(tmp_path):
+    """Real Kinect frames (30 of fr1/rpy, fast rotation) against their motion-capture ground truth."""
+    src = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr1_rpy_head30"
+    if not (src / "rgb.txt").is_file():
+        pytest.skip(f"{src} is not there")
+    from flows.ingest import import_tum
+
+    import_tum(src, tmp_path / "tum", quiet=True)
+    out = _run(tmp_path, tmp_path / "tum", "tum")
+    assert all(s.state in (TRACKING, RELOCALIZED) for _, s in out[STATE])
+    gs, gT = from_pose_messages([o for _, o in _truth(tmp_path / "tum")])
+    ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
+    assert len(ps) == len(gs) == 30 and ate(gs, gT, ps, pT)["rmse"] < 0.02

@@ -139,7 +139,7 @@ class Viewer:
         for msg, obj in LogReader(source.files).decoded(topics=topics, start=self.start, end=self.end):
             entity = source.prefix + msg.topic
             for t in [t for t in pending if t < msg.log_time]:  # frames whose materials never came
-                pending.pop(t)
+                self._flush(pending, t, image_frame, rec, final=True)
             rr.set_time(TIMELINE, timestamp=np.datetime64(msg.log_time, "ns"), recording=rec)
             ty = msg.type
             if ty == "sensor_msgs/msg/CameraInfo":
@@ -212,6 +212,8 @@ class Viewer:
                         child_frame=_prefixed(source, "base_link" if T_base_cam is not _EYE else cam_frame)),
                         recording=rec)
                     self._count(source.prefix + "/rover")
+        for t in list(pending):
+            self._flush(pending, t, image_frame, rec, final=True)
         for entity, points in trajectories.items():
             rr.log(entity, rr.LineStrips3D([np.array(points)], colors=[(255, 200, 0) if "groundtruth" in entity
                                                                         else (0, 200, 255)], radii=0.01),
@@ -225,12 +227,18 @@ class Viewer:
                         columns=rr.Scalars.columns(scalars=np.array(values, dtype=np.float64)), recording=rec)
         self.frames_logged[entity] = len(times)
 
-    def _flush(self, pending: dict, log_time: int, image_frame: str, rec) -> None:
-        """Detections of a frame, labelled with their materials when the frame has them."""
+    def _flush(self, pending: dict, log_time: int, image_frame: str, rec, final: bool = False) -> None:
+        """Detections of a frame, labelled with their materials: logged once, when both are in
+        (or the log has no materials, or the frame is over without them)."""
         rr = self.rr
         dets, materials = pending[log_time]
-        if dets is None:
+        has_materials = any(t.endswith("/materials") for t in self._all_topics())
+        if dets is None or (materials is None and has_materials and not final):
+            if final:
+                pending.pop(log_time)
             return
+        pending.pop(log_time)
+        rr.set_time(TIMELINE, timestamp=np.datetime64(log_time, "ns"), recording=rec)
         entity, arr = dets
         by_id = {m.detection_id: m for m in materials.materials} if materials is not None else {}
         labels, colors = [], []
@@ -246,8 +254,6 @@ class Viewer:
         rr.log(entity, rr.Boxes2D(array=np.array([_xyxy(d.bbox) for d in arr.detections]).reshape(-1, 4),
                                   array_format=rr.Box2DFormat.XYXY, labels=labels, colors=colors),
                rr.CoordinateFrame(image_frame), recording=rec)
-        if materials is not None or not any(t.endswith("/materials") for t in self._all_topics()):
-            pending.pop(log_time)
         self._count(entity)
 
     def _all_topics(self):

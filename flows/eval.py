@@ -357,7 +357,8 @@ def format_report(r: dict, markdown: bool = False) -> str:
 
 def pose_text(p: dict, markdown: bool) -> str:
     """One line of the pose counts, then ATE and RPE as rows of rmse, mean, median, max."""
-    head = ", ".join(f"{k} {_cell(p[k])}" for k in ("topic", "frames", "posed", "posed_fraction", "lost_frames") if k in p)
+    head = ", ".join(f"{k} {_cell(p[k])}" for k in ("topic", "frames", "posed", "posed_fraction", "lost_frames",
+                                                   "a_topic", "b_topic", "frames_both", "frames_only_a", "frames_only_b") if k in p)
     rows = []
     for name, unit, d in (("ATE", "m", p.get("ate_m")),
                           ("RPE 1 frame", "m", p.get("rpe_frame", {}).get("trans")),

@@ -13,6 +13,7 @@ import pytest
 import rerun.chunk as rc
 
 from flows.flowdef import load_flow
+from flows.mcaplog import channel_counts
 from flows.runner import run_flow
 from flows.session import Session
 from flows.simulate import simulate
@@ -60,9 +61,12 @@ def test_session_with_a_run(session, tmp_path):
     _verify(out)
     rows, times, static = _read_rrd(out)
     image, depth = "/camera/camera/color/image_raw", "/camera/camera/aligned_depth_to_color/image_raw"
-    for entity in (image, depth, "/matlens/detections", "/groundtruth/boxes", "/rover", "/timing/detect",
+    for entity in (image, depth, "/matlens/detections", "/groundtruth/boxes", "/timing/detect",
                    "/stats/detections"):
         assert rows[entity] == FRAMES, entity
+    # the rover follows the SLAM trajectory: one pose per tracked frame
+    tracked = channel_counts(session.run_dir("a") / "slam.mcap")["/matlens/slam/trajectory"]
+    assert 0 < rows["/rover"] == tracked <= FRAMES
     assert rows["/groundtruth/objects"] == 1 and rows["/groundtruth/voxels"] == 1
     assert {"/legend", "/groundtruth/pose"} <= static  # the legend and the whole trajectory
     assert times["/matlens/detections"] == times[image] == times["/groundtruth/boxes"]

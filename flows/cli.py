@@ -258,6 +258,13 @@ def cmd_demo(args) -> int:
     return demo(Path(args.out))
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, not {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="matlens", description="RGB-D material mapping as an MCAP dataflow.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -369,7 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="F")
     p.add_argument("--markdown", metavar="F", help="Markdown with PNG plots")
     p.add_argument("--rrd", metavar="F", help="both runs side by side with the disagreement on the timeline")
-    p.add_argument("--fail-on", metavar="EXPR", help="exit 1 when e.g. 'material.agreement < 0.95' holds")
+    p.add_argument("--fail-on", metavar="EXPR", help="exit 1 when e.g. 'material.agreement < 0.95' holds (or is not measured)")
     p.set_defaults(func=cmd_diff)
 
     p = sub.add_parser("train", help="train a network: train material DATA... --out MODEL")
@@ -383,7 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=8)
     p.add_argument("--size", type=int, default=64, help="crop side in pixels")
     p.add_argument("--margin", type=float, default=0.15, help="context around the box, fraction of its size")
-    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--batch", type=_positive_int, default=64)
     p.add_argument("--lr", type=float, default=3e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads (1: deterministic and polite)")

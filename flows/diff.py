@@ -51,10 +51,10 @@ def diff_runs(session_path: str | Path, run_a: str, run_b: str, plots: dict | No
     series: dict = {}
     report = {"session": session.name, "a": run_a, "b": run_b,
               "flow": diff_flows(session, run_a, run_b)}
-    report["detections"], pairs = diff_detections(a, b, series)
-    report["materials"] = diff_materials(a, b, pairs, series)
-    report["poses"] = diff_poses(a, b, series, plots)
-    report["map"] = diff_maps(a, b)
+    report["detection"], pairs = diff_detections(a, b, series)
+    report["material"] = diff_materials(a, b, pairs, series)
+    report["poses"], b_to_a = diff_poses(a, b, series, plots)
+    report["map"] = diff_maps(a, b, b_to_a)
     report["timing"] = diff_timing(a, b)
     return report, series
 
@@ -155,14 +155,15 @@ def diff_materials(a: RunLog, b: RunLog, pairs: dict, series: dict) -> dict:
             "confusion": {"labels": LABELS, "matrix": confusion.tolist()}}
 
 
-def diff_poses(a: RunLog, b: RunLog, series: dict, plots: dict) -> dict:
+def diff_poses(a: RunLog, b: RunLog, series: dict, plots: dict) -> tuple[dict, np.ndarray | None]:
+    """The pose differences and the 4x4 that moves B's map frame onto A's."""
     ta, tb = a.pose_topic(), b.pose_topic()
     if ta is None or tb is None:
-        return {"skipped": "a run has no poses"}
+        return {"skipped": "a run has no poses"}, None
     pa, pb = a.poses[ta], b.poses[tb]
     common = sorted(set(pa) & set(pb))
     if len(common) < 3:
-        return {"skipped": f"the runs share only {len(common)} posed frames"}
+        return {"skipped": f"the runs share only {len(common)} posed frames"}, None
     stats, alignment, deviation = pose_errors(pb, pa)
     if alignment is not None:
         plots["trajectory"] = aligned_paths(pa, pb, alignment)
@@ -170,36 +171,52 @@ def diff_poses(a: RunLog, b: RunLog, series: dict, plots: dict) -> dict:
               "frames_only_b": len(set(pb) - set(pa))}
     result.update(stats)
     series["pose_deviation_m"] = deviation
-    return result
+    return result, alignment
 
 
 
-def _voxel_dict(v) -> dict[tuple, int]:
+def _voxel_dict(v, T: np.ndarray | None = None) -> dict[tuple, int]:
+    """{ijk: label}; with T, the voxel centres are first moved by T and re-binned."""
     ijk = np.asarray(v.ijk).reshape(-1, 3)
+    if T is not None:
+        centres = (ijk + 0.5) * v.voxel_size @ T[:3, :3].T + T[:3, 3]
+        ijk = np.floor(centres / v.voxel_size).astype(np.int64)
     return dict(zip(map(tuple, ijk.tolist()), np.asarray(v.labels).tolist()))
 
 
-def diff_maps(a: RunLog, b: RunLog) -> dict:
+def _moved(T: np.ndarray | None) -> bool:
+    return T is not None and not np.allclose(T, np.eye(4), atol=1e-6)
+
+
+def diff_maps(a: RunLog, b: RunLog, b_to_a: np.ndarray | None = None) -> dict:
+    """Voxel labels and objects of the final maps; B's map is first moved into A's frame when
+    the runs' poses differ by more than noise (e.g. SLAM against ground-truth poses)."""
     if a.voxels is None or b.voxels is None:
         return {"skipped": "a run has no /matlens/map/voxels"}
     if abs(a.voxels.voxel_size - b.voxels.voxel_size) > 1e-9:
         return {"skipped": f"voxel sizes differ ({a.voxels.voxel_size} m and {b.voxels.voxel_size} m)"}
     ca, cb = list(a.voxels.classes), list(b.voxels.classes)
-    va, vb = _voxel_dict(a.voxels), _voxel_dict(b.voxels)
+    T = b_to_a if _moved(b_to_a) else None
+    va, vb = _voxel_dict(a.voxels), _voxel_dict(b.voxels, T)
     both = va.keys() & vb.keys()
     name = lambda classes, k: "unlabelled" if k == 255 or k >= len(classes) else classes[k]
     agree = sum(name(ca, va[k]) == name(cb, vb[k]) for k in both)
     result = {"voxels_a": len(va), "voxels_b": len(vb), "voxels_both": len(both),
               "only_a": len(va) - len(both), "only_b": len(vb) - len(both),
               "label_agreement": agree / len(both) if both else None}
-    result.update(diff_objects(a.objects, b.objects))
+    if T is not None:
+        result["b_moved_into_a_frame"] = True
+    result.update(diff_objects(a.objects, b.objects, T))
     return result
 
 
-def _box(o) -> tuple[np.ndarray, np.ndarray]:
+def _box(o, T: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of an object's axis-aligned box; with T, its centre moved by T (the size kept)."""
     c = o.bbox.center.position
     s = o.bbox.size
     centre, half = np.array([c.x, c.y, c.z]), np.array([s.x, s.y, s.z]) / 2
+    if T is not None:
+        centre = T[:3, :3] @ centre + T[:3, 3]
     return centre - half, centre + half
 
 
@@ -211,11 +228,11 @@ def box_iou_3d(a, b) -> float:
     return float(inter / union) if union > 0 else 0.0
 
 
-def diff_objects(oa, ob) -> dict:
+def diff_objects(oa, ob, T: np.ndarray | None = None) -> dict:
     if oa is None or ob is None:
         return {"objects": {"skipped": "a run has no /matlens/objects"}}
     A, B = list(oa.objects), list(ob.objects)
-    iou = np.array([[box_iou_3d(_box(x), _box(y)) for y in B] for x in A]).reshape(len(A), len(B))
+    iou = np.array([[box_iou_3d(_box(x), _box(y, T)) for y in B] for x in A]).reshape(len(A), len(B))
     pairs = greedy_match(iou, SAME_OBJECT_IOU, np.argsort(-iou.max(axis=1)) if len(B) else None)
     relabelled = [{"a_id": int(A[i].id), "b_id": int(B[j].id), "a": A[i].material, "b": B[j].material}
                   for i, j in pairs if A[i].material != B[j].material]
@@ -251,7 +268,9 @@ def flatten(d: dict, prefix: str = "") -> dict[str, float]:
 
 
 def failing(report: dict, expression: str) -> list[str]:
-    """The clauses of `expression` that hold for `report` (a clause naming no metric is an error)."""
+    """The clauses of `expression` that hold for `report`. A metric the diff could not compute
+    (its section skipped, or no value) holds too: a gate must not pass on missing evidence.
+    A clause naming no metric the report can have is bad input."""
     values = flatten(report)
     held = []
     for clause in re.split(r"\s+or\s+", expression.strip()):
@@ -259,13 +278,26 @@ def failing(report: dict, expression: str) -> list[str]:
         if not m:
             raise UserError(f"--fail-on clause {clause!r} is not `metric op number`, e.g. 'material.agreement < 0.95'.")
         path, op, number = m.groups()
+        section = report.get(path.split(".")[0])
         if path not in values:
+            if isinstance(section, dict) and ("skipped" in section or _is_none(report, path)):
+                held.append(f"{path} not measured ({section.get('skipped', 'no value')})")
+                continue
             near = sorted(k for k in values if k.split(".")[0] == path.split(".")[0])[:12]
             raise UserError(f"--fail-on names {path!r}, which the diff does not report "
                             f"(metrics there: {', '.join(near) or ', '.join(sorted(values)[:12])}).")
         if _OPS[op](values[path], float(number)):
             held.append(f"{path} = {values[path]:.4g} {op} {number}")
     return held
+
+
+def _is_none(report: dict, path: str) -> bool:
+    node = report
+    for part in path.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return False
+        node = node[part]
+    return node is None
 
 
 # ---- reports ---------------------------------------------------------------------------
@@ -282,20 +314,20 @@ def format_diff(r: dict, markdown: bool = False) -> str:
         out.append(f"only in A: {', '.join(f['only_a']) or '-'}; only in B: {', '.join(f['only_b']) or '-'}")
     rows = [[f"{s}.{k}", va, vb] for s, d in f["changed"].items() for k, (va, vb) in d.items()]
     out.append(table(["parameter", "A", "B"], rows, markdown) if rows else "no parameter differs")
-    for name, text in (("Detections", _section(r["detections"], markdown, ("per_class",))),
-                       ("Materials", _section(r["materials"], markdown, ("changes", "confusion"))),
+    for name, text in (("Detections", _section(r["detection"], markdown, ("per_class",))),
+                       ("Materials", _section(r["material"], markdown, ("changes", "confusion"))),
                        ("Poses", r["poses"].get("skipped") and f"skipped: {r['poses']['skipped']}"
                         or pose_text(r["poses"], markdown)),
                        ("Map", _section(r["map"], markdown, ("objects",)))):
         out.append(h(name))
         out.append(text)
-        if name == "Detections" and "per_class" in r["detections"]:
+        if name == "Detections" and "per_class" in r["detection"]:
             out.append("")
-            out.append(table(["class", "A", "B"], [[c, v["a"], v["b"]] for c, v in r["detections"]["per_class"].items()],
+            out.append(table(["class", "A", "B"], [[c, v["a"], v["b"]] for c, v in r["detection"]["per_class"].items()],
                              markdown))
-        if name == "Materials" and "confusion" in r["materials"]:
+        if name == "Materials" and "confusion" in r["material"]:
             out.append("\nA (rows) x B (columns):")
-            out.append(confusion_text(r["materials"]["confusion"], markdown, "A \\ B"))
+            out.append(confusion_text(r["material"]["confusion"], markdown, "A \\ B"))
         if name == "Map" and isinstance(r["map"].get("objects"), dict):
             o = r["map"]["objects"]
             out.append("\nobjects: " + ", ".join(f"{k} {v}" for k, v in o.items() if not isinstance(v, list)))
@@ -333,9 +365,9 @@ def diff_plots(report: dict, md: Path, series: dict, plots: dict) -> str:
         fig.savefig(png, dpi=90)
         plt.close(fig)
         body += f"\n![per-frame disagreement]({png.name})\n"
-    if "confusion" in report.get("materials", {}):
+    if "confusion" in report.get("material", {}):
         png = md.with_name(md.stem + "-materials.png")
-        confusion_png(report["materials"]["confusion"], png, "materials, A x B", xlabel="B", ylabel="A")
+        confusion_png(report["material"]["confusion"], png, "materials, A x B", xlabel="B", ylabel="A")
         body += f"\n![materials A x B]({png.name})\n"
     if "trajectory" in plots:
         png = md.with_name(md.stem + "-trajectory.png")

@@ -73,13 +73,13 @@ def eval_detection(log: RunLog) -> tuple[dict, dict]:
         return rows.setdefault(cls, {"gt": 0, "detections": 0, "tp": 0, "fp": 0, "ious": []})
 
     for t, gt in log.gt_boxes.items():
+        det = log.detections.get(t)
+        if det is None:  # a frame the detector skipped (detect.every, keyframes only) is not scored
+            continue
         ok = counts(gt)
         for cls, good in zip(gt.classes, ok):
             if good:
                 row(cls)["gt"] += 1
-        det = log.detections.get(t)
-        if det is None:
-            continue
         iou = iou_matrix(det.xyxy, gt.xyxy)
         order = np.argsort(-det.scores, kind="stable")
         same = None if agnostic else np.array([[d == g for g in gt.classes] for d in det.classes]).reshape(iou.shape)
@@ -203,9 +203,7 @@ def pose_errors(est: dict[int, np.ndarray], ref: dict[int, np.ndarray]) -> tuple
     stamps = np.array(common, dtype=np.float64) / 1e9
     E = np.stack([est[t] for t in common])
     Q = np.stack([ref[t] for t in common])
-    R, tr, _ = trajectory.umeyama(E[:, :3, 3], Q[:, :3, 3])
-    alignment = np.eye(4)
-    alignment[:3, :3], alignment[:3, 3] = R, tr
+    alignment = rigid_alignment(E, Q)
     out = {"ate_m": trajectory.ate(stamps, Q, stamps, E, max_diff=1e-4),
            "rpe_frame": trajectory.rpe(stamps, Q, stamps, E, delta=1, max_diff=1e-4)}
     if stamps[-1] - stamps[0] > 1.0:
@@ -218,9 +216,28 @@ def pose_errors(est: dict[int, np.ndarray], ref: dict[int, np.ndarray]) -> tuple
     return out, alignment, (common, dev.tolist())
 
 
+def rigid_alignment(E: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """The 4x4 moving poses E onto Q: Umeyama on the positions, unless they barely span a
+    plane's worth of directions (a straight drive, a rover turning on the spot), where the
+    rotation about the line is undetermined by positions; it then comes from the orientations
+    (the rotation nearest to the mean of Q_i E_i^T) and the translation from the centroids."""
+    from . import trajectory
+
+    P = E[:, :3, 3] - E[:, :3, 3].mean(0)
+    spread = np.linalg.svd(P, compute_uv=False)
+    T = np.eye(4)
+    if spread[1] > 1e-2 * max(spread[0], 1e-9) and spread[0] > 1e-3:
+        T[:3, :3], T[:3, 3], _ = trajectory.umeyama(E[:, :3, 3], Q[:, :3, 3])
+        return T
+    U, _, Vt = np.linalg.svd(np.einsum("nij,nkj->ik", Q[:, :3, :3], E[:, :3, :3]))
+    R = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    T[:3, :3], T[:3, 3] = R, Q[:, :3, 3].mean(0) - R @ E[:, :3, 3].mean(0)
+    return T
+
+
 def eval_map(log: RunLog, alignment: np.ndarray | None) -> dict:
-    if log.gt_voxels is None and log.gt_objects is None:
-        return {"skipped": "the session has no /groundtruth/voxels or /groundtruth/objects"}
+    if log.gt_voxels is None or log.gt_objects is None:
+        return {"skipped": "the session lacks /groundtruth/voxels or /groundtruth/objects"}
     if log.voxels is None:
         return {"skipped": "the run has no /matlens/map/voxels (run the map stage)"}
     from . import mapmetrics
@@ -405,14 +422,24 @@ def confusion_text(conf: dict, markdown: bool, corner: str = "truth \\ pred") ->
 
 
 def write_reports(report: dict, text_fn, json_path: str | None, markdown_path: str | None, plots_fn=None) -> None:
-    if json_path:
-        Path(json_path).write_text(json.dumps(report, indent=2, default=_jsonable) + "\n")
-    if markdown_path:
-        md = Path(markdown_path)
-        body = text_fn(report, markdown=True)
-        if plots_fn is not None:
-            body += plots_fn(report, md)
-        md.write_text(body)
+    try:
+        if json_path:
+            _write_atomic(Path(json_path), json.dumps(report, indent=2, default=_jsonable) + "\n")
+        if markdown_path:
+            md = Path(markdown_path)
+            body = text_fn(report, markdown=True)
+            if plots_fn is not None:
+                body += plots_fn(report, md)
+            _write_atomic(md, body)
+    except OSError as exc:
+        raise UserError(f"cannot write the report: {exc.strerror or exc} ({exc.filename or json_path or markdown_path}); "
+                        "give a path in a folder that exists and is writable.") from None
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(text)
+    tmp.replace(path)
 
 
 def _jsonable(o):

@@ -66,6 +66,9 @@ def voxel_accuracy(pred, gt, T_world_map=None) -> dict:
     cells = predicted_cells(pred, float(gt.voxel_size), T_world_map)
     keys = pack(cells)
     plab = np.asarray(pred.labels, np.int64)
+    if not len(keys):
+        n_obj = int(np.count_nonzero(gt_obj))
+        return {"accuracy": None, "correct": 0, "observed": 0, "gt_object_voxels": n_obj, "coverage": 0.0}
     # commonest predicted label per cell
     order = np.lexsort((plab, keys))
     k2, l2 = keys[order], plab[order]
@@ -83,7 +86,7 @@ def voxel_accuracy(pred, gt, T_world_map=None) -> dict:
     guess = _names(pred, cell_label[pos[covered]])
     n = int(covered.sum())
     correct = int((truth == guess).sum())
-    return {"accuracy": correct / n if n else 0.0, "correct": correct, "observed": n, "gt_object_voxels": int(obj.sum()),
+    return {"accuracy": correct / n if n else None, "correct": correct, "observed": n, "gt_object_voxels": int(obj.sum()),
             "coverage": n / int(obj.sum()) if obj.any() else 0.0}
 
 

@@ -56,7 +56,7 @@ from stages.materialnet import (
     load,
     load_imagenet,
     loss,
-    save,
+    to_bytes,
 )
 
 from .errors import UserError
@@ -67,6 +67,15 @@ MANIFEST = "manifest.jsonl"
 ROOT = Path(__file__).resolve().parent.parent
 WASHINGTON_MAP = ROOT / "models" / "washington_materials.toml"
 KINECT = (570.3, 570.3, 320.0, 240.0)
+
+
+def save(path, net, meta: dict) -> None:
+    """Write a checkpoint as `<path>.partial`, then rename: an interrupted training never
+    leaves a half model where the old one was."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_bytes(to_bytes(net, meta))
+    tmp.replace(path)
 CAM = "/camera/camera"
 RGB, DEPTH, INFO = f"{CAM}/color/image_raw", f"{CAM}/aligned_depth_to_color/image_raw", f"{CAM}/color/camera_info"
 BOXES = "/groundtruth/boxes"
@@ -275,6 +284,8 @@ def validation_split(samples: Samples, fraction: float, seed: int) -> tuple[np.n
         return np.arange(len(samples)), np.zeros(0, np.int64)
     folds = max(2, round(1 / fraction))
     f = instance_folds(samples, folds, seed)
+    if len(set(f.tolist())) < 2:
+        raise UserError("the data holds too few object instances to keep some for validation; add data or pass --val-fraction 0.")
     v = int(np.bincount(f, minlength=folds).argmax()) if len(set(f)) < folds else 0  # few instances: a fold that has some
     return np.flatnonzero(f != v), np.flatnonzero(f == v)
 
@@ -328,9 +339,10 @@ def train(samples: Samples, cfg: TrainConfig, val: Samples | None = None, quiet:
     net = build(cfg.arch, cfg.backbone, cfg.width, len(MATERIALS))
     if cfg.imagenet:
         try:
-            load_imagenet(net, torch.load(cfg.imagenet, map_location="cpu", weights_only=True))
-        except (OSError, RuntimeError, ModelError, ValueError) as exc:
-            raise UserError(f"cannot use ImageNet weights {cfg.imagenet}: {str(exc).splitlines()[0]}.") from None
+            state = torch.load(cfg.imagenet, map_location="cpu", weights_only=True)
+            load_imagenet(net, state)
+        except Exception as exc:  # torch.load's restricted unpickler raises many kinds for a foreign file
+            raise UserError(f"cannot use ImageNet weights {cfg.imagenet}: {(str(exc).splitlines() or [type(exc).__name__])[0]}.") from None
     counts = np.bincount(samples.label, minlength=len(MATERIALS)).astype(np.float64)
     weight = np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / max(1, (counts > 0).sum()), 0.0)
     weight = torch.tensor(weight, dtype=torch.float32)

@@ -161,7 +161,7 @@ class Map(Stage):
         Param("max_voxels", int, 3_000_000, "voxels kept (memory bound)", min=1000),
         Param("min_voxel_obs", int, 2, "keyframes a voxel must be seen in to be in the map", min=1),
         Param("gap", float, 0.08, "smallest depth gap between an object and its background, metres", min=0.0),
-        Param("wall_fraction", float, 0.05, "share of a frame's points a wall must hold", min=0.0, max=1.0),
+        Param("wall_fraction", float, 0.05, "share of a frame's points a wall must hold", min=0.001, max=1.0),
         Param("floor_clearance", float, 0.03, "height above the floor that counts as floor, metres", min=0.0),
         Param("assoc_overlap", float, 0.2, "share of a detection's voxels an object must hold", min=0.0, max=1.0),
         Param("assoc_distance", float, 0.3, "farthest centroid for association without overlap, metres", min=0.0),
@@ -488,8 +488,9 @@ class Map(Stage):
     def _propagate(self, segments, owner, centres) -> None:
         """Fill mostly claimed segments with their nearest claiming object (in place on owner)."""
         c = self.config
-        seg_claimed = np.bincount(segments[owner >= 0], minlength=int(segments.max()) + 1)
-        seg_size = np.bincount(segments, minlength=int(segments.max()) + 1)
+        top = int(segments.max(initial=0)) + 1  # an empty map (nothing seen twice yet) has no segments
+        seg_claimed = np.bincount(segments[owner >= 0], minlength=top)
+        seg_size = np.bincount(segments, minlength=top)
         fill = np.flatnonzero((seg_claimed >= c["fill_ratio"] * seg_size) & (seg_claimed > 0))
         for s in fill[fill > 0]:
             members = np.flatnonzero(segments == s)

@@ -319,12 +319,14 @@ def encode(rgb: np.ndarray, depth_mm: np.ndarray, K, box, size: int, margin: flo
 
 # ---- checkpoints --------------------------------------------------------------------------
 
-def save(path, net: nn.Module, meta: dict) -> None:
+def to_bytes(net: nn.Module, meta: dict) -> bytes:
+    """A checkpoint: the weights and the metadata blob in one .npz (the caller writes it)."""
     arrays = {k: v.detach().cpu().numpy() for k, v in net.state_dict().items()}
     blob = json.dumps({"format": FORMAT, **meta}, sort_keys=True).encode()
     arrays["__meta__"] = np.frombuffer(blob, np.uint8)
-    with open(path, "wb") as f:
-        np.savez(f, **arrays)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
 
 
 class Model:
@@ -362,10 +364,14 @@ def load(data: bytes) -> Model:
         net = build(meta["arch"], meta["backbone"], float(meta["width"]), len(meta["classes"]))
         if meta.get("depth_encoding") != DEPTH_ENCODING:
             raise ModelError(f"uses depth encoding {meta.get('depth_encoding')!r}; this matlens reads {DEPTH_ENCODING}")
+        if not all(isinstance(v, np.ndarray) and v.dtype.kind in "fiub" for v in arrays.values()):
+            raise ModelError("holds arrays that are not numeric weights; the file is corrupt or from another tool")
         net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in arrays.items()}, strict=True)
         model = Model(meta, net.eval())
     except KeyError as exc:
         raise ModelError(f"lacks metadata field {exc}; the file is corrupt or from another tool") from None
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise ModelError(f"has metadata of the wrong kind ({exc}); the file is corrupt or from another tool") from None
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()
         raise ModelError(f"does not fit its declared network ({first[1].strip() if len(first) > 1 else first[0]})") from None

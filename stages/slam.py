@@ -11,6 +11,23 @@ the view has structure, at a fraction of open3d's legacy odometry cost (legacy h
 and is a parameter. ORB is still used where appearance matters: keyframe descriptors for
 loop candidates and relocalisation.
 
+- Rover motion model (`motion_model`, auto: on when /tf_static gives the base_link mount, so
+  TUM's handheld frames stay free): a wheeled rover's base_link moves only along its own x
+  axis, so each tracked pose is moved to take no sideways or vertical step from the previous
+  frame (the simulated rover: 0.002 cm sideways, 0.06 cm vertical a frame). The move is the
+  least change in the point-to-plane metric of the keyframe's surface (its Gauss-Newton
+  Hessian, normals from a box-smoothed vertex map, since quantisation terraces of the D435
+  model fake structure), so it goes along the directions the surfaces leave free. Measured
+  first: on a wall-and-floor view the dense odometry from two seeds 3 cm apart ends up to
+  13 cm apart (a flat valley along the wall; the estimate slid sideways 1-4 cm a frame);
+  neither depth smoothing, other scales nor the hybrid term fixed it (hybrid drifted more),
+  and a Gaussian constant-velocity prior weighted by that Hessian moved it only halfway,
+  while the constraint took a 200-frame kitchen stretch from 14.3 to 1.2 cm ATE and a
+  conference stretch from 54 lost frames to none (0.4 cm). Holding base_link level and at
+  floor height as well was mixed (60-s loops without loop closure: conference 2.5 vs 2.9 cm,
+  kitchen 4.0 vs 6.1, office 10.1 vs 9.0) and made loop closure wreck two of the three (the
+  simulated rover rocks by up to 0.75 degrees, so a level map is wrong by that much). Loop
+  edges weighted by that Hessian instead of open3d's information matrix were worse still.
 - A pose counts as verified when the odometry converged with at least `min_fitness` of the
   pixels in correspondence, an inlier RMS residual of at most `max_residual`, no more than
   `max_jump` from the prediction, and a motion since the last verified frame within
@@ -45,7 +62,10 @@ loop candidates and relocalisation.
   consistency); verified ones become uncertain edges of an open3d PoseGraph solved by
   global_optimization (Levenberg-Marquardt; the line process may prune an edge, with a
   0.5 m correspondence scale so that a real metre-sized correction is not pruned as an
-  outlier). Frame poses are kept relative to their keyframe, so the optimised trajectory
+  outlier). A solution that bends a tracking edge by more than 10 cm or 5 degrees is undone
+  with its new loop edges (a true loop spreads the drift thinly along the chain; at 3 cm /
+  1.5 degrees the kitchen's one true loop, 6.1 -> 2.8 cm ATE, was refused too). Frame poses
+  are kept relative to their keyframe, so the optimised trajectory
   written by `finish()` moves every frame with its keyframe.
 - Frames: the map frame is base_link at the first frame (from /tf_static) or the first
   optical frame without it; poses are of camera_color_optical_frame, header.frame_id "map".
@@ -55,9 +75,9 @@ loop candidates and relocalisation.
   /matlens/slam/trajectory, with a TRACKING state whose keyframe flags follow the same
   translation/rotation rule.
 - Pixel coordinates follow the ROS camera model (pixel centres at integer u, v).
-- Known limit: views of far, plain walls (2-5 m, D435 depth noise of centimetres) leave the
-  dense odometry weakly constrained; drift there is centimetres per second and the
-  simulated 60-s loops end tens of centimetres off before loop closure.
+- Known limit: without the rover model (a handheld camera), views of far, plain walls
+  (2-5 m, D435 depth noise of centimetres) leave the dense odometry weakly constrained and
+  it drifts there by centimetres a second.
 """
 
 from __future__ import annotations
@@ -128,17 +148,18 @@ def mount_from_tf(tf, child: str = OPTICAL, root: str = "base_link") -> np.ndarr
 
 
 class Keyframe:
-    __slots__ = ("id", "frame", "image", "pose", "points", "descriptors", "uv", "fpfh")
+    __slots__ = ("descriptors", "fpfh", "frame", "hessian", "id", "image", "points", "pose", "uv")
 
     def __init__(self, kid, frame, image, pose, points, descriptors, uv):
         self.id, self.frame, self.image, self.pose = kid, frame, image, pose
         self.points, self.descriptors, self.uv = points, descriptors, uv  # ORB: 3D in the keyframe, N x 32, N x 2
         self.fpfh = None  # (cloud, FPFH features) for global registration
+        self.hessian = None  # 6 x 6 point-to-plane information of the keyframe's surface (rotation, translation)
 
 
 class Slam(Stage):
     name = "slam"
-    version = "1"
+    version = "2"
     stateless = False
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",
@@ -156,6 +177,8 @@ class Slam(Stage):
         Param("max_jump", float, 0.1, "largest departure from the constant-velocity prediction, metres", min=0.0),
         Param("max_speed", float, 2.0, "fastest plausible camera motion, m/s (the rover: 1.0)", min=0.0),
         Param("max_turn", float, 180.0, "fastest plausible camera rotation, degrees/s (the rover: 29)", min=0.0),
+        Param("motion_model", str, "auto", "rover: base_link steps only along its x axis (no sideways or vertical step); "
+              "free: any motion; auto: rover when /tf_static gives the base_link mount", choices=("auto", "rover", "free")),
         Param("consistency", float, 0.03, "relocalisation and loop edges must converge this close from two seeds, "
               "metres", min=0.0),
         Param("double_check", bool, False, "verify every tracked pose from a second seed too (twice the work)"),
@@ -255,7 +278,7 @@ class Slam(Stage):
             if kf is not None:
                 predicted = self.prev[0] @ self.velocity
                 guess = np.linalg.inv(kf.pose) @ predicted
-                result = self._verified(image, kf, guess)
+                result = self._verified(image, kf, guess, rover=self.rover)
                 if result is not None and c["double_check"] and not self._consistent(image, kf, result[1]):
                     result = None
             if result is None:
@@ -316,6 +339,7 @@ class Slam(Stage):
         Ks[:2] /= c["scale"]
         self.K_small = o3d.core.Tensor(Ks, o3d.core.float64)
         mount = mount_from_tf(frame.messages.get(c["tf_topic"]))
+        self.rover = c["motion_model"] == "rover" or (c["motion_model"] == "auto" and mount is not None)
         if mount is None:
             self.warn("no base_link -> camera_color_optical_frame chain in the static transforms; "
                       "the map frame is the first optical frame")
@@ -335,18 +359,83 @@ class Slam(Stage):
             return None
         return r.transformation.numpy(), float(r.fitness), float(r.inlier_rmse)
 
-    def _verified(self, image, kf: Keyframe, guess: np.ndarray, min_fitness: float | None = None, check_jump=True):
-        """(kf, T_kf_frame, fitness, rmse) when the odometry from `guess` passes every check."""
+    def _verified(self, image, kf: Keyframe, guess: np.ndarray, min_fitness: float | None = None, check_jump=True,
+                  rover=False):
+        """(kf, T_kf_frame, fitness, rmse) when the odometry from `guess` passes every check
+        (with `rover`, after moving it onto the rover's motion model from the last verified frame)."""
         c = self.config
         r = self._odometry(image, kf.image, guess)
         if r is None:
             return None
         T, fitness, rmse = r
+        if rover:
+            T = self._on_floor(kf, T, self.prev[0])
         if fitness < (c["min_fitness"] if min_fitness is None else min_fitness) or rmse > c["max_residual"]:
             return None
         if check_jump and np.linalg.norm(T[:3, 3] - guess[:3, 3]) > c["max_jump"]:
             return None
         return kf, T, fitness, rmse
+
+    def _on_floor(self, kf: Keyframe, T: np.ndarray, prev: np.ndarray) -> np.ndarray:
+        """T_kf_frame moved onto the rover's motion model (base_link steps along its own x axis
+        only, from the previous verified pose `prev`), by the least change in the point-to-plane
+        metric of the keyframe's surface: the correction goes along the directions the surfaces
+        leave free, which is where the odometry slid (two Gauss-Newton steps, numeric Jacobian)."""
+        if kf.hessian is None:
+            kf.hessian = self._hessian(kf.image.depth)
+        H = kf.hessian + np.eye(6) * (1e-4 * np.trace(kf.hessian) / 6)
+        Hi = np.linalg.inv(H)
+        M, Mi = self.mount, np.linalg.inv(self.mount)
+        Bp_inv = np.linalg.inv(M @ prev @ Mi)
+
+        def c(T_):  # the step since `prev` in its base_link frame: sideways and up
+            return (Bp_inv @ M @ kf.pose @ T_ @ Mi)[1:3, 3]
+
+        for _ in range(2):
+            c0 = c(T)
+            C = np.empty((len(c0), 6))
+            for k in range(6):
+                xi = np.zeros(6)
+                xi[k] = 1e-6
+                C[:, k] = (c(self._exp(xi) @ T) - c0) / 1e-6
+            T = self._exp(-Hi @ C.T @ np.linalg.solve(C @ Hi @ C.T, c0)) @ T
+        return T
+
+    @staticmethod
+    def _exp(xi: np.ndarray) -> np.ndarray:
+        E = np.eye(4)
+        E[:3, :3] = Rotation.from_rotvec(xi[:3]).as_matrix()
+        E[:3, 3] = xi[3:]
+        return E
+
+    def _hessian(self, depth) -> np.ndarray:
+        """Point-to-plane Gauss-Newton information sum(J J^T), J = (q x n, n), of a depth image's
+        surface: normals across 1/20 of the image width of a vertex map box-smoothed over as much
+        (D435 quantisation terraces would otherwise fake structure), every 2nd pixel counted
+        twice in each direction."""
+        c = self.config
+        z = depth.as_tensor().numpy()[..., 0].astype(np.float32) / 1000.0
+        valid = (z > 0) & (z < c["depth_max"])
+        zf = np.where(valid, z, 0).astype(np.float32)
+        h, w = z.shape
+        b, g = (w // 21) | 1, max(2, w // 40)
+        zs = cv2.blur(zf, (b, b)) / np.maximum(cv2.blur(valid.astype(np.float32), (b, b)), 1e-6)
+        K = self.K_small.numpy()
+        u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        X = np.stack([(u - K[0, 2]) / K[0, 0] * zs, (v - K[1, 2]) / K[1, 1] * zs, zs], -1)
+        q = X[g:-g:2, g:-g:2]
+        dx = X[g:-g:2, 2 * g::2] - X[g:-g:2, :-2 * g:2]
+        dy = X[2 * g::2, g:-g:2] - X[:-2 * g:2, g:-g:2]
+        n = np.cross(dx, dy)
+        norm = np.linalg.norm(n, axis=-1)
+        zc = q[..., 2]
+        ok = valid[g:-g:2, g:-g:2] & valid[g:-g:2, 2 * g::2] & valid[g:-g:2, :-2 * g:2] & valid[2 * g::2, g:-g:2] \
+            & valid[:-2 * g:2, g:-g:2] & (norm > 1e-9)
+        ok &= (np.abs(dx[..., 2]) < 0.1 * zc) & (np.abs(dy[..., 2]) < 0.1 * zc)  # no depth edges
+        n = n[ok] / norm[ok][:, None]
+        q = q[ok]
+        J = np.concatenate([np.cross(q, n), n], 1).astype(np.float64)
+        return 4.0 * J.T @ J
 
     def _consistent(self, image, kf: Keyframe, T: np.ndarray) -> bool:
         """Whether the odometry lands on the same pose from a seed 5 cm away: a registration
@@ -479,6 +568,7 @@ class Slam(Stage):
             if k.id not in seeds and np.linalg.norm(rel[:3, 3]) < 2.0 and rotation_deg(rel[:3, :3]) < 60:
                 seeds[k.id] = (k, [rel] + [_shifted(rel, d) for d in LOOP_SHIFTS] + [lambda k=k: self._global(kf, k)])
         best = sorted(seeds.values(), key=lambda ks: np.linalg.norm((np.linalg.inv(ks[0].pose) @ kf.pose)[:3, 3]))
+        before = reg.PoseGraph(self.graph)
         added = 0
         for k, tries in best[:4]:
             for seed in tries:
@@ -491,8 +581,26 @@ class Slam(Stage):
                     added += 1
                     break
         if added:
-            self.loops += added
             self._optimise()
+            if self._strained():  # a false loop: undo it
+                self.graph = before
+                for k, node in zip(self.keyframes, self.graph.nodes):
+                    k.pose = np.asarray(node.pose).copy()
+                self._follow_map()
+            else:
+                self.loops += added
+
+    def _strained(self) -> bool:
+        """Whether the optimised graph bends a tracking edge by more than 10 cm or 5 degrees: a
+        true loop spreads the drift thinly over the chain, a false one tears it somewhere."""
+        for e in self.graph.edges:
+            if e.uncertain or np.trace(np.asarray(e.information)) < 1.0:  # loops, and a restart's weak tie
+                continue
+            d = np.linalg.inv(np.asarray(e.transformation)) @ np.linalg.inv(
+                self.keyframes[e.target_node_id].pose) @ self.keyframes[e.source_node_id].pose
+            if np.linalg.norm(d[:3, 3]) > 0.1 or rotation_deg(d[:3, :3]) > 5.0:
+                return True
+        return False
 
     def _features(self, kf: Keyframe):
         """The keyframe's cloud, 5 cm voxels, with FPFH features (computed once, when first needed)."""
@@ -524,6 +632,9 @@ class Slam(Stage):
                                     reg.GlobalOptimizationConvergenceCriteria(), option)
         for k, node in zip(self.keyframes, self.graph.nodes):
             k.pose = np.asarray(node.pose).copy()
+        self._follow_map()
+
+    def _follow_map(self) -> None:
         last = self.frames[-1] if self.frames else None
         if last is not None and self.prev is not None:  # the prediction follows the corrected map
             self.prev = (self.keyframes[last[2]].pose @ last[3], self.prev[1])

@@ -54,8 +54,8 @@ def test_eval_of_ground_truth_boxes_and_poses_is_perfect(oracle_session):
 def test_diff_of_a_run_with_itself_shows_nothing(oracle_session):
     r, series = diff_runs(oracle_session.root, "oracle", "oracle")
     assert r["flow"]["changed"] == {} and r["flow"]["recomputed"] == []
-    assert r["detections"]["agreement"] == 1.0 and r["detections"]["frames_differing"] == 0
-    assert r["materials"]["agreement"] == 1.0 and r["materials"]["changed"] == 0
+    assert r["detection"]["agreement"] == 1.0 and r["detection"]["frames_differing"] == 0
+    assert r["material"]["agreement"] == 1.0 and r["material"]["changed"] == 0
     assert r["poses"]["ate_m"]["max"] < 1e-9
     assert r["map"]["label_agreement"] == 1.0 and r["map"]["only_a"] == r["map"]["only_b"] == 0
     assert r["map"]["objects"]["added"] == r["map"]["objects"]["removed"] == r["map"]["objects"]["relabelled"] == 0
@@ -66,7 +66,7 @@ def test_diff_with_one_changed_parameter_changes_only_that_stage(oracle_session)
     r, _ = diff_runs(oracle_session.root, "oracle", "oracle-hits3")
     assert r["flow"]["changed"] == {"map": {"min_hits": [MIN_HITS, MIN_HITS + 1]}}
     assert r["flow"]["shared"] == ["oracle", "slam"] and r["flow"]["recomputed"] == ["map"]
-    assert r["detections"]["agreement"] == 1.0 and r["materials"]["agreement"] == 1.0
+    assert r["detection"]["agreement"] == 1.0 and r["material"]["agreement"] == 1.0
     assert r["poses"]["ate_m"]["max"] < 1e-9
     assert r["map"]["voxels_a"] != r["map"]["voxels_b"] or r["map"]["label_agreement"] < 1.0
 
@@ -84,7 +84,7 @@ def test_diff_cli_reports_gate_and_recording(oracle_session, tmp_path):
     verify = subprocess.run([str(ROOT / ".venv/bin/rerun"), "rrd", "verify", str(rrd)], capture_output=True, text=True,
                             timeout=120, start_new_session=True)
     assert verify.returncode == 0, verify.stderr
-    ok = run_cli("diff", str(oracle_session.root), "oracle", "oracle", "--fail-on", "materials.agreement < 1.0")
+    ok = run_cli("diff", str(oracle_session.root), "oracle", "oracle", "--fail-on", "material.agreement < 1.0")
     assert ok.returncode == 0, ok.stderr
     bad = run_cli("diff", str(oracle_session.root), "oracle", "oracle", "--fail-on", "material.agreemnt < 1")
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "does not report" in bad.stderr
@@ -140,3 +140,8 @@ def test_fail_on_needs_a_known_metric():
     assert failing(report, "material.agreement < 0.5") == []
     with pytest.raises(UserError):
         failing(report, "material.agreement <")
+    with pytest.raises(UserError):
+        failing(report, "material.agreemnt < 1")
+    skipped = {"material": {"skipped": "a run lacks /matlens/materials"}, "map": {"label_agreement": None}}
+    assert failing(skipped, "material.agreement < 0.95")[0].startswith("material.agreement not measured")
+    assert failing(skipped, "map.label_agreement < 0.9") == ["map.label_agreement not measured (no value)"]

@@ -31,6 +31,7 @@ from flows.train import (
 )
 from schemas.topics import MATERIALS, OTHER
 from stages.base import StageError
+from flows.train import save
 from stages.material import Material
 from stages.materialnet import (
     ARCHS,
@@ -40,7 +41,6 @@ from stages.materialnet import (
     load,
     load_imagenet,
     loss,
-    save,
 )
 from tests.conftest import ROOT
 

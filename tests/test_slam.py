@@ -15,7 +15,16 @@ from flows.simulate import TOPIC_DEPTH, TOPIC_RGB, mount, simulate
 from flows.trajectory import ate, from_pose_messages
 from schemas import REGISTRY
 from stages.base import StageError
-from stages.slam import LOST, MAP_POINTS, POSE, RELOCALIZED, STATE, TRACKING, TRAJECTORY, Slam
+from stages.slam import (
+    LOST,
+    MAP_POINTS,
+    POSE,
+    RELOCALIZED,
+    STATE,
+    TRACKING,
+    TRAJECTORY,
+    Slam,
+)
 
 FRAMES, BLACK = 90, range(40, 50)
 
@@ -84,6 +93,10 @@ def test_tracking_follows_the_ground_truth(sessions, tmp_path):
     assert np.max(np.linalg.norm(pT[:, :3, 3] - expected[:, :3, 3], axis=1)) < 0.1
     cos = (np.trace(np.swapaxes(pT[:, :3, :3], 1, 2) @ expected[:, :3, :3], axis1=1, axis2=2) - 1) / 2
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 3.0
+    # the rover model (auto: the session has the base_link mount): base_link steps only along its x axis
+    base = pT @ np.linalg.inv(mount())
+    steps = np.linalg.inv(base[:-1]) @ base[1:]
+    assert np.abs(steps[:, 1:3, 3]).max() < 1e-5 and np.abs(steps[:, 0, 3]).max() > 1e-3
     cloud = out[MAP_POINTS][-1][1]
     assert cloud.width > 100 and cloud.point_step == 12 and [f.name for f in cloud.fields] == ["x", "y", "z"]
     xyz = np.frombuffer(np.asarray(cloud.data, np.uint8).tobytes(), np.float32).reshape(-1, 3)
@@ -92,13 +105,14 @@ def test_tracking_follows_the_ground_truth(sessions, tmp_path):
 
 def test_loop_closure_lowers_the_error(sessions, tmp_path):
     """The drive goes out and comes back: closing the loop onto the first keyframes pulls the
-    trajectory back onto the ground truth."""
+    trajectory back onto the ground truth (free motion, so that there is drift to remove in
+    90 frames; the rover model leaves little)."""
     root, _ = sessions
     gs, gT = from_pose_messages([o for _, o in _truth(root / "s")])
     errors = {}
     for closing in (False, True):
         out = _run(tmp_path, root / "s", f"loop{closing}", scale=1, kf_translation=0.08, loop_gap=4,
-                   loop_closure=closing)
+                   loop_closure=closing, motion_model="free")
         ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
         errors[closing] = ate(gs, gT, ps, pT)["rmse"]
     assert errors[True] < 0.8 * errors[False] and errors[True] < 0.025, errors
@@ -119,11 +133,26 @@ def test_blackout_is_lost_then_relocalised(sessions, tmp_path):
     assert len(ps) == FRAMES - len(BLACK) and ate(gs, gT, ps, pT)["rmse"] < 0.05  # no jump across the gap
 
 
+def test_free_motion_is_not_held_to_the_axis(sessions, tmp_path):
+    """With the model off, the same drive tracks but base_link steps sideways a little: the
+    constraint, not the data, is what holds it to its axis."""
+    root, _ = sessions
+    out = _run(tmp_path, root / "s", "free", scale=1, motion_model="free")
+    ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
+    base = pT @ np.linalg.inv(mount())
+    steps = np.linalg.inv(base[:-1]) @ base[1:]
+    assert np.abs(steps[:, 1:3, 3]).max() > 1e-4
+    gs, gT = from_pose_messages([o for _, o in _truth(root / "s")])
+    assert ate(gs, gT, ps, pT)["rmse"] < 0.03
+
+
 def test_bad_parameters_are_one_sentence():
     with pytest.raises(StageError, match="slam.method must be one of"):
         Slam(method="orb")
     with pytest.raises(StageError, match="slam.mode"):
         Slam(mode="track2")
+    with pytest.raises(StageError, match="slam.motion_model must be one of"):
+        Slam(motion_model="car")
     assert REGISTRY  # (the registry knows every output type)
     assert set(Slam().outputs()) == {POSE, STATE, TRAJECTORY, MAP_POINTS}
 

@@ -350,18 +350,9 @@ def format_report(r: dict, markdown: bool = False) -> str:
                          [[k, v["objects"], v["accuracy"]] for k, v in m["per_class"].items()], markdown))
         out.append("\nconfusion (rows truth, columns predicted):")
         out.append(confusion_text(m["confusion"], markdown))
-    p = r["poses"]
-    out.append(h("Poses"))
-    if "skipped" in p:
-        out.append(f"skipped: {p['skipped']}")
-    else:
-        out.append(pose_text(p, markdown))
-    mp = r["map"]
-    out.append(h("Map"))
-    if "skipped" in mp:
-        out.append(f"skipped: {mp['skipped']}")
-    else:
-        out.append(map_text(mp, markdown))
+    for title, section, text in (("Poses", r["poses"], pose_text), ("Map", r["map"], map_text)):
+        out.append(h(title))
+        out.append(f"skipped: {section['skipped']}" if "skipped" in section else text(section, markdown))
     out.append(h("Timing (ms/frame)"))
     if r["timing"]:
         out.append(table(["stage", "frames", "mean", "p50", "p95"],

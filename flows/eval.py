@@ -31,7 +31,7 @@ from schemas.topics import MATERIALS, OTHER
 
 from .errors import UserError
 from .runlog import GT_POSE, RunLog, greedy_match, iou_matrix, read_run
-from .session import Session
+from .session import Session, write_atomic
 
 IOU = 0.5
 MIN_VISIBLE = 0.5
@@ -415,22 +415,19 @@ def confusion_text(conf: dict, markdown: bool, corner: str = "truth \\ pred") ->
 def write_reports(report: dict, text_fn, json_path: str | None, markdown_path: str | None, plots_fn=None) -> None:
     try:
         if json_path:
-            _write_atomic(Path(json_path), json.dumps(report, indent=2, default=_jsonable) + "\n")
+            write_atomic(Path(json_path), json.dumps(report, indent=2, default=_jsonable) + "\n")
         if markdown_path:
             md = Path(markdown_path)
             body = text_fn(report, markdown=True)
             if plots_fn is not None:
                 body += plots_fn(report, md)
-            _write_atomic(md, body)
+            write_atomic(md, body)
     except OSError as exc:
         raise UserError(f"cannot write the report: {exc.strerror or exc} ({exc.filename or json_path or markdown_path}); "
                         "give a path in a folder that exists and is writable.") from None
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(text)
-    tmp.replace(path)
+
 
 
 def _jsonable(o):

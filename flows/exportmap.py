@@ -18,7 +18,7 @@ from schemas.topics import MATERIAL_COLORS
 
 from .errors import UserError
 from .mcaplog import LogReader
-from .session import Session
+from .session import Session, write_atomic
 
 VOXELS = "/matlens/map/voxels"
 
@@ -58,11 +58,7 @@ def write_ply(msg, path: Path) -> int:
     header += [f"element vertex {n}", "property float x", "property float y", "property float z",
                "property uchar red", "property uchar green", "property uchar blue", "property uchar label",
                "property uint object", "property uint segment", "end_header"]
-    tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(vertex.tobytes())
-    tmp.replace(path)
+    write_atomic(path, ("\n".join(header) + "\n").encode("ascii") + vertex.tobytes())
     return n
 
 

@@ -36,7 +36,7 @@ from .flowdef import Flow, StageSpec
 from .mcaplog import PROVENANCE, LogReader, LogWriter, channel_counts
 from .parallel import ordered_map
 from .progress import Progress
-from .session import Session, code_version, file_digest
+from .session import Session, code_version, file_digest, write_atomic
 
 TIMING_TYPE = "matlens_msgs/msg/StageTiming"
 BATCH = 8  # frames per task for parallel workers
@@ -218,7 +218,7 @@ def run_flow(session: Session, flow: Flow, run: str, force: bool = False, worker
     for node in nodes:
         node.files = file_digests(node.spec)
         node.key = keys[node.spec.name] = stage_key(node, keys)
-    _write_atomic(run_dir / "flow.toml", flow.to_toml({"code_version": code_version(), "session": session.name}))
+    write_atomic(run_dir / "flow.toml", flow.to_toml({"code_version": code_version(), "session": session.name}))
     started = time.time()
     frames_of: dict[str, int] = {name: max(x["topics"].values(), default=0) for name, x in external.items()}
     for node in nodes:
@@ -244,7 +244,7 @@ def run_flow(session: Session, flow: Flow, run: str, force: bool = False, worker
               "started": _iso(started), "finished": _iso(time.time()), "seconds": round(time.time() - started, 3),
               "stages": {n.spec.name: {"key": n.key, **n.report} for n in nodes},
               "external": {name: {"key": x["key"], "topics": sorted(x["topics"])} for name, x in external.items()}}
-    _write_atomic(run_dir / "report.json", json.dumps(report, indent=2) + "\n")
+    write_atomic(run_dir / "report.json", json.dumps(report, indent=2) + "\n")
     return report
 
 
@@ -444,12 +444,6 @@ def _link(src: Path, dst: Path) -> None:
     except OSError:
         shutil.copyfile(src, tmp)
     os.replace(tmp, dst)
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _iso(t: float) -> str:

@@ -82,6 +82,15 @@ def _installed() -> bool:
         return False
 
 
+def write_atomic(path: str | Path, data: str | bytes) -> None:
+    """Write `<path>.partial`, then rename it over `path`: an interrupted write never leaves a
+    half file where a whole one (or the previous version) was."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
+    tmp.replace(path)
+
+
 def file_digest(path: str | Path) -> str:
     """blake2b of a file's bytes: the identity of an input in provenance and cache keys."""
     h = hashlib.blake2b(digest_size=16)

@@ -61,7 +61,7 @@ from stages.materialnet import (
 
 from .errors import UserError
 from .progress import Progress
-from .session import Session
+from .session import Session, write_atomic
 
 MANIFEST = "manifest.jsonl"
 ROOT = Path(__file__).resolve().parent.parent
@@ -72,10 +72,7 @@ KINECT = (570.3, 570.3, 320.0, 240.0)
 def save(path, net, meta: dict) -> None:
     """Write a checkpoint as `<path>.partial`, then rename: an interrupted training never
     leaves a half model where the old one was."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_bytes(to_bytes(net, meta))
-    tmp.replace(path)
+    write_atomic(path, to_bytes(net, meta))
 CAM = "/camera/camera"
 RGB, DEPTH, INFO = f"{CAM}/color/image_raw", f"{CAM}/aligned_depth_to_color/image_raw", f"{CAM}/color/camera_info"
 BOXES = "/groundtruth/boxes"

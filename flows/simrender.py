@@ -29,6 +29,7 @@ SHINE = {"wood": (0.15, 20), "metal": (0.7, 40), "cardboard": (0.03, 8), "cloth"
          "plastic": (0.45, 60), "paper": (0.05, 10), "rubber": (0.08, 12), "sponge": (0.01, 4),
          "ceramic": (0.8, 90), "glass": (0.9, 120), "melamine": (0.5, 70), "fiber": (0.03, 6), "polyester": (0.08, 15),
          "wall": (0.03, 8), "floor": (0.08, 25), "ceiling": (0.0, 1)}
+SHEEN = {"plastic": 0.45}  # strength of the reflection of the ceiling in glossy plastic
 LIGHT = np.array([0.35, 0.25, 0.9], np.float32) / np.float32(np.linalg.norm([0.35, 0.25, 0.9]))
 PALETTE = np.array([[0.85, 0.15, 0.12], [0.12, 0.35, 0.8], [0.15, 0.6, 0.25], [0.95, 0.75, 0.1],
                     [0.92, 0.92, 0.9], [0.1, 0.1, 0.12], [0.55, 0.2, 0.6], [0.95, 0.45, 0.1]])
@@ -220,6 +221,7 @@ class Renderer:
         spec_k = np.zeros(n, np.float32)
         shininess = np.ones(n, np.float32)
         dark_shiny = np.zeros(n, bool)
+        sheen = np.zeros(n, np.float32)
         starts = np.concatenate([[0], np.flatnonzero(np.diff(sorted_gid)) + 1, [n]])
         for lo, hi in zip(starts[:-1], starts[1:]):
             g = sorted_gid[lo]
@@ -237,6 +239,7 @@ class Renderer:
             colour[lo:hi] = albedo
             ks, sh = SHINE.get(look, (0.1, 10))
             spec_k[lo:hi], shininess[lo:hi] = ks, sh
+            sheen[lo:hi] = SHEEN.get(look, 0.0)
             if ks >= 0.4:
                 dark_shiny[lo:hi] = albedo.mean(1) < 0.25
         light = LIGHT
@@ -247,6 +250,9 @@ class Renderer:
         half /= np.sqrt(np.einsum("ij,ij->i", half, half))[:, None]
         ndh = np.clip(np.einsum("ij,ij->i", N[shiny], half), 1e-6, 1)
         lit[shiny] += (0.7 * spec_k[shiny] * np.exp(shininess[shiny] * np.log(ndh)))[:, None]
+        glossy = np.nonzero(sheen)[0]  # moulded plastic: a soft mirror image of the lit ceiling
+        up = D[glossy, 2] - 2 * (D[glossy] * N[glossy]).sum(1) * N[glossy, 2]  # reflected ray, z
+        lit[glossy] += (sheen[glossy] * np.clip(up, 0, 1) ** 1.5)[:, None]
         back = np.empty_like(order)
         back[order] = np.arange(n)
         return np.take(lit, back, axis=0), np.take(dark_shiny, back)
@@ -290,8 +296,8 @@ class Renderer:
             wrinkle = 0.15 * (T(N, u, v, 25, seed) - 0.5)
             return base * (0.9 + 0.07 * weave + wrinkle + 0.05 * T(F, u, v, 700, seed))[:, None]
         if look == "plastic":
-            base = PALETTE[seed % len(PALETTE)]
-            return np.broadcast_to(base * (0.97 + 0.03 * T(N, u, v, 100, seed))[:, None], (n, 3)) * 1.0
+            base = PALETTE[seed % len(PALETTE)]  # moulded in one colour, a fine stipple grain
+            return base * (0.96 + 0.03 * T(N, u, v, 100, seed) + 0.05 * T(F, u, v, 1800, seed))[:, None]
         if look == "paper":
             colours = PALETTE[rng.integers(len(PALETTE), size=4)]
             blocks = np.floor(T(N, u, v, 8, seed) * 4).astype(int).clip(0, 3)

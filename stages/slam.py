@@ -28,6 +28,19 @@ loop candidates and relocalisation.
   kitchen 4.0 vs 6.1, office 10.1 vs 9.0) and made loop closure wreck two of the three (the
   simulated rover rocks by up to 0.75 degrees, so a level map is wrong by that much). Loop
   edges weighted by that Hessian instead of open3d's information matrix were worse still.
+- Floor lock (`floor_lock`, rover only): every new keyframe is turned about its camera and
+  lifted so that the floor plane it sees (RANSAC near where the first keyframe's floor should
+  be, then least squares) lies on the first keyframe's floor. The rover never leaves that
+  floor, so this is an absolute measurement of tilt and height at each keyframe, rocking
+  included, and their drift stops accumulating. Measured on 60-s loops without loop closure:
+  conference 2.90 -> 2.08 cm ATE (its 10 cm of height drift gone).
+- Wall lock (`manhattan`, rover only): every new keyframe is turned about the floor normal so
+  that its vertical surfaces (smoothed normals, area-weighted, compared as 4 x heading so the
+  four wall directions agree) keep the heading of the first walls seen. What drift was left
+  was heading, steady (-1.8 degrees a conference loop, a rotation under-estimate of 0.5 %);
+  with both locks the three 60-s loops went to 1.15 / 1.36 / 1.74 cm (conference, kitchen,
+  office). Fixes beyond 6 degrees / 15 cm (floor) or 4 degrees (walls) are taken for a wrong
+  surface and skipped; a room whose walls are not at right angles needs `manhattan = false`.
 - A pose counts as verified when the odometry converged with at least `min_fitness` of the
   pixels in correspondence, an inlier RMS residual of at most `max_residual`, no more than
   `max_jump` from the prediction, and a motion since the last verified frame within
@@ -66,7 +79,11 @@ loop candidates and relocalisation.
   with its new loop edges (a true loop spreads the drift thinly along the chain; at 3 cm /
   1.5 degrees the kitchen's one true loop, 6.1 -> 2.8 cm ATE, was refused too). Frame poses
   are kept relative to their keyframe, so the optimised trajectory
-  written by `finish()` moves every frame with its keyframe.
+  written by `finish()` moves every frame with its keyframe. With both locks on, a loop edge
+  must also agree with the estimate within `loop_reach` / `loop_turn` (tilt and heading no
+  longer drift, so a larger correction is a slide along a wall), and the graph is solved for
+  positions along the floor only (`_optimise_positions`); 60-s loops with loop closure:
+  conference 1.15 -> 1.06, kitchen 1.36 -> 0.97, office 1.74 -> 0.98 cm ATE.
 - Frames: the map frame is base_link at the first frame (from /tf_static) or the first
   optical frame without it; poses are of camera_color_optical_frame, header.frame_id "map".
 - The first frame with enough depth starts the map and is TRACKING (it defines the origin);
@@ -159,7 +176,7 @@ class Keyframe:
 
 class Slam(Stage):
     name = "slam"
-    version = "2"
+    version = "3"
     stateless = False
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",
@@ -179,6 +196,10 @@ class Slam(Stage):
         Param("max_turn", float, 180.0, "fastest plausible camera rotation, degrees/s (the rover: 29)", min=0.0),
         Param("motion_model", str, "auto", "rover: base_link steps only along its x axis (no sideways or vertical step); "
               "free: any motion; auto: rover when /tf_static gives the base_link mount", choices=("auto", "rover", "free")),
+        Param("floor_lock", bool, True, "rover: hold the floor plane each keyframe sees to the first keyframe's, "
+              "which removes roll, pitch and height drift"),
+        Param("manhattan", bool, True, "rover: hold the heading of the walls each keyframe sees (modulo 90 degrees) "
+              "to the first walls seen, which removes heading drift in rooms whose walls meet at right angles"),
         Param("consistency", float, 0.03, "relocalisation and loop edges must converge this close from two seeds, "
               "metres", min=0.0),
         Param("double_check", bool, False, "verify every tracked pose from a second seed too (twice the work)"),
@@ -190,6 +211,10 @@ class Slam(Stage):
         Param("loop_closure", bool, True, "detect revisits and optimise the pose graph"),
         Param("loop_gap", int, 15, "loop candidates are at least this many keyframes old", min=2),
         Param("loop_fitness", float, 0.5, "overlap a loop edge needs", min=0.0, max=1.0),
+        Param("loop_reach", float, 0.15, "with floor_lock and manhattan: largest correction a loop edge may make, "
+              "metres", min=0.0),
+        Param("loop_turn", float, 1.5, "with floor_lock and manhattan: largest turn a loop edge may make, degrees",
+              min=0.0),
         Param("orb_features", int, 600, "ORB features per keyframe", min=50),
         Param("map_every", int, 10, "publish the map points every n-th keyframe (and at the end)", min=1),
     )
@@ -225,6 +250,11 @@ class Slam(Stage):
         self.K = None
         self.loops = 0
         self.restarts = 0
+        self.floor = None       # (normal, offset) of the floor in the map frame, from the first keyframe
+        self.walls = None       # heading of the first walls seen, radians modulo 90 degrees, about the floor normal
+        self.floor_fixes = 0
+        self.refinements: set[int] = set()  # graph edges of the local refinement (no rover model)
+        self.wall_fixes = 0
         self.orb = cv2.ORB_create(nfeatures=self.config["orb_features"], fastThreshold=10)
         self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
 
@@ -253,13 +283,7 @@ class Slam(Stage):
         if depth.shape[:2] != rgb.shape[:2]:
             raise StageError(f"slam: depth {depth.shape[1]}x{depth.shape[0]} is not aligned to colour "
                              f"{rgb.shape[1]}x{rgb.shape[0]}")
-        s = c["scale"]
-        small_d = np.ascontiguousarray(depth[::s, ::s])
-        valid = float(np.mean((small_d > 0) & (small_d < c["depth_max"] * 1000)))
-        image = None
-        if valid >= c["min_valid"]:
-            small_c = np.ascontiguousarray(rgb[::s, ::s], dtype=np.float32) / 255.0
-            image = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(small_c), o3d.t.geometry.Image(small_d))
+        image, valid, pixels = self._rgbd(rgb, depth)
         i = self.index
         self.index += 1
         out: list[Output] = []
@@ -269,7 +293,7 @@ class Slam(Stage):
             kf = self._add_keyframe(i, image, rgb, depth, np.eye(4), None)
             self._accept(i, frame.log_time, header, kf, np.eye(4), np.eye(4))
             self.last_time = header.stamp.sec + header.stamp.nanosec * 1e-9
-            return self._pose_out(header, np.eye(4), TRACKING, True, kf, int(valid * small_d.size), 0.0) + \
+            return self._pose_out(header, np.eye(4), TRACKING, True, kf, int(valid * pixels), 0.0) + \
                 self._map_out(header)
         t = header.stamp.sec + header.stamp.nanosec * 1e-9
         result = None
@@ -298,7 +322,7 @@ class Slam(Stage):
         self.last_time = t
         key = state == RELOCALIZED or self._is_new_keyframe(T_kf, fitness)  # relocalised: link it into the graph
         self.lost = False
-        inliers = int(fitness * valid * small_d.size)
+        inliers = int(fitness * valid * pixels)
         if key:
             new = self._add_keyframe(i, image, rgb, depth, pose, (kf, T_kf))
             self.frames[-1] = (frame.log_time, header, new.id, np.eye(4))
@@ -324,6 +348,19 @@ class Slam(Stage):
         self._accept(i, log_time, header, kf, np.eye(4), coast)
         self.last_time = header.stamp.sec + header.stamp.nanosec * 1e-9
         return [Output(STATE, self._state(header, INITIALIZING, True, kf.id, 0, 0.0))]
+
+    def _rgbd(self, rgb: np.ndarray, depth: np.ndarray):
+        """(the every-`scale`-th-pixel RGB-D image or None with too little depth, the share of
+        pixels with depth, the pixel count)."""
+        c = self.config
+        s = c["scale"]
+        small_d = np.ascontiguousarray(depth[::s, ::s])
+        valid = float(np.mean((small_d > 0) & (small_d < c["depth_max"] * 1000)))
+        if valid < c["min_valid"]:
+            return None, valid, small_d.size
+        small_c = np.ascontiguousarray(rgb[::s, ::s], dtype=np.float32) / 255.0
+        return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(small_c), o3d.t.geometry.Image(small_d)), valid, \
+            small_d.size
 
     def _camera(self, frame: Frame) -> None:
         c = self.config
@@ -413,6 +450,13 @@ class Slam(Stage):
         surface: normals across 1/20 of the image width of a vertex map box-smoothed over as much
         (D435 quantisation terraces would otherwise fake structure), every 2nd pixel counted
         twice in each direction."""
+        q, n = self._surface(depth)
+        J = np.concatenate([np.cross(q, n), n], 1).astype(np.float64)
+        return 4.0 * J.T @ J
+
+    def _surface(self, depth):
+        """Points and unit normals (camera frame, every 2nd pixel away from depth edges) of a
+        depth image, the normals across 1/20 of the image width of a box-smoothed vertex map."""
         c = self.config
         z = depth.as_tensor().numpy()[..., 0].astype(np.float32) / 1000.0
         valid = (z > 0) & (z < c["depth_max"])
@@ -432,10 +476,7 @@ class Slam(Stage):
         ok = valid[g:-g:2, g:-g:2] & valid[g:-g:2, 2 * g::2] & valid[g:-g:2, :-2 * g:2] & valid[2 * g::2, g:-g:2] \
             & valid[:-2 * g:2, g:-g:2] & (norm > 1e-9)
         ok &= (np.abs(dx[..., 2]) < 0.1 * zc) & (np.abs(dy[..., 2]) < 0.1 * zc)  # no depth edges
-        n = n[ok] / norm[ok][:, None]
-        q = q[ok]
-        J = np.concatenate([np.cross(q, n), n], 1).astype(np.float64)
-        return 4.0 * J.T @ J
+        return q[ok], n[ok] / norm[ok][:, None]
 
     def _consistent(self, image, kf: Keyframe, T: np.ndarray) -> bool:
         """Whether the odometry lands on the same pose from a seed 5 cm away: a registration
@@ -508,21 +549,146 @@ class Slam(Stage):
         return uv, des, pts
 
     def _add_keyframe(self, i, image, rgb, depth, pose, parent) -> Keyframe:
+        if self.rover and self.config["floor_lock"]:
+            pose = self._level(image, pose)
+            if self.prev is not None and self.prev[1] == i:  # the prediction follows the fix
+                self.prev, self.recent[-1] = (pose, i), pose
         uv, des, pts = self._orb(rgb, depth)
         kf = Keyframe(len(self.keyframes), i, image, pose, pts, des, uv)
         self.graph.nodes.append(reg.PoseGraphNode(pose))
         if parent is not None:
             pkf, T = parent  # T: new keyframe -> parent
+            T = np.linalg.inv(pkf.pose) @ pose  # (as fixed by the floor)
             self._edge(kf, pkf, T, uncertain=False)
             if pkf.id >= 1:  # local refinement: a second edge, to the parent's predecessor
                 older = self.keyframes[pkf.id - 1]
                 r = self._verified(image, older, np.linalg.inv(older.pose) @ pose, check_jump=False)
                 if r is not None:
                     self._edge(kf, older, r[1], uncertain=False)
+                    self.refinements.add(len(self.graph.edges) - 1)
         self.keyframes.append(kf)
         if parent is not None and self.config["loop_closure"]:
             self._close_loops(kf)
         return kf
+
+    def _floor_plane(self, image, pose):
+        """(n, d) with n.p + d = 0 of the floor in the camera frame (n towards the camera), or None.
+
+        Searched within 25 cm of where it should be: the first keyframe's floor moved into this
+        view, or for the first keyframe the lowest well-populated height along the mount's up
+        axis. A RANSAC plane (normal within 8 degrees of the expected one, a fixed seed) is
+        refined by least squares on the points within 1.5 cm; too few or too scattered are refused."""
+        z = image.depth.as_tensor().numpy()[::2, ::2, 0].astype(np.float32) / 1000.0
+        K = self.K_small.numpy()
+        v, u = np.nonzero((z > 0.3) & (z < 4.0))
+        zz = z[v, u]
+        P = np.stack([(2 * u - K[0, 2]) / K[0, 0] * zz, (2 * v - K[1, 2]) / K[1, 1] * zz, zz], 1)
+        if len(P) < 1000:
+            return None
+        if self.floor is None:
+            up = np.linalg.inv(self.mount)[:3, :3] @ np.array([0.0, 0.0, 1.0])  # base_link up, in this camera
+            h = P @ up
+            counts, edges = np.histogram(h, bins=np.arange(h.min(), h.max() + 0.02, 0.02))
+            low = np.flatnonzero(counts > 0.05 * len(h))
+            if not len(low):
+                return None
+            n, d = up, -(edges[low[0]] + 0.01)
+        else:
+            n0, d0 = self.floor
+            n, d = pose[:3, :3].T @ n0, d0 + n0 @ pose[:3, 3]
+        near = P[np.abs(P @ n + d) < 0.25]
+        if len(near) < 1000:
+            return None
+        rng = np.random.default_rng(len(self.keyframes))
+        sample = near[rng.choice(len(near), min(3000, len(near)), replace=False)]
+        best, best_count = None, 0
+        for a, b, c in rng.integers(len(sample), size=(200, 3)):
+            m = np.cross(sample[b] - sample[a], sample[c] - sample[a])
+            norm = np.linalg.norm(m)
+            if norm < 1e-9 or abs(m @ n) / norm < math.cos(math.radians(8)):
+                continue
+            m /= norm
+            count = int(np.sum(np.abs((sample - sample[a]) @ m) < 0.015))
+            if count > best_count:
+                best, best_count = (m, -m @ sample[a]), count
+        if best is None:
+            return None
+        n, d = best
+        for _ in range(2):
+            on = near[np.abs(near @ n + d) < 0.015]
+            if len(on) < 1000:
+                return None
+            centre = on.mean(0)
+            n = np.linalg.svd(on - centre, full_matrices=False)[2][2]
+            n = n if n @ -centre > 0 else -n  # towards the camera (the origin)
+            d = -n @ centre
+        return (n, d) if np.std(on @ n + d) < 0.01 else None
+
+    def _level(self, image, pose: np.ndarray) -> np.ndarray:
+        """The keyframe pose turned and lifted so that the floor it sees lies on the first
+        keyframe's floor plane: the rover stays on one floor, so tilt and height drift are
+        removed at every keyframe while x, y and heading stay the odometry's. A fix of more
+        than 6 degrees or 15 cm is taken for a wrong plane and skipped."""
+        plane = self._floor_plane(image, pose)
+        if plane is None:
+            return pose
+        n_c, d_c = plane
+        if self.floor is None:
+            self.floor = (pose[:3, :3] @ n_c, d_c - (pose[:3, :3] @ n_c) @ pose[:3, 3])
+            return self._square(image, pose) if self.config["manhattan"] else pose
+        n0, d0 = self.floor
+        n_m = pose[:3, :3] @ n_c
+        axis = np.cross(n_m, n0)
+        angle = math.asin(min(1.0, np.linalg.norm(axis)))
+        lift = d_c - n0 @ pose[:3, 3] - d0
+        if math.degrees(angle) > 6.0 or abs(lift) > 0.15:
+            return pose
+        out = pose.copy()
+        if angle > 1e-9:
+            out[:3, :3] = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix() @ pose[:3, :3]
+        out[:3, 3] = pose[:3, 3] + lift * n0
+        self.floor_fixes += 1
+        return self._square(image, out) if self.config["manhattan"] else out
+
+    def _wall_heading(self, image, pose):
+        """The dominant heading of the vertical surfaces a keyframe sees, modulo 90 degrees
+        (radians, about the floor normal, in the map frame), or None with too few of them.
+        Headings are compared as 4 x angle, so all four wall directions of a room agree."""
+        n0 = self.floor[0]
+        e1 = np.cross(n0, [0.0, 1.0, 0.0] if abs(n0[1]) < 0.9 else [1.0, 0.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n0, e1)
+        q, n = self._surface(image.depth)
+        n = n @ pose[:3, :3].T
+        vertical = np.abs(n @ n0) < 0.05
+        if vertical.sum() < 500:
+            return None
+        quad = 4 * np.arctan2(n[vertical] @ e2, n[vertical] @ e1)
+        weight = q[vertical, 2] ** 2  # the area a sample stands for
+        bins = np.histogram(np.mod(quad, 2 * np.pi), bins=180, range=(0, 2 * np.pi), weights=weight)[0]
+        peak = (np.argmax(bins) + 0.5) * 2 * np.pi / 180
+        near = np.abs(np.angle(np.exp(1j * (quad - peak)))) < math.radians(6)  # +-1.5 degrees of heading
+        if near.sum() < 500:
+            return None
+        return float(np.angle(np.sum(weight[near] * np.exp(1j * quad[near])))) / 4
+
+    def _square(self, image, pose: np.ndarray) -> np.ndarray:
+        """The keyframe pose turned about the floor normal (at the camera) so that the walls it
+        sees keep the heading of the first walls seen; a turn of more than 4 degrees is taken for
+        surfaces that are not the room's walls and skipped."""
+        heading = self._wall_heading(image, pose)
+        if heading is None:
+            return pose
+        if self.walls is None:
+            self.walls = heading
+            return pose
+        turn = float(np.angle(np.exp(4j * (self.walls - heading)))) / 4
+        if abs(math.degrees(turn)) > 4.0:
+            return pose
+        out = pose.copy()
+        out[:3, :3] = Rotation.from_rotvec(self.floor[0] * turn).as_matrix() @ pose[:3, :3]
+        self.wall_fixes += 1
+        return out
 
     def _edge(self, src: Keyframe, dst: Keyframe, T_dst_src: np.ndarray, uncertain: bool) -> None:
         info = od.compute_odometry_information_matrix(src.image.depth, dst.image.depth, self.K_small,
@@ -576,7 +742,7 @@ class Slam(Stage):
                 if seed is None:
                     continue
                 r = self._verified(kf.image, k, seed, min_fitness=c["loop_fitness"], check_jump=False)
-                if r is not None and self._consistent(kf.image, k, r[1]):
+                if r is not None and self._within_drift(k, kf, r[1]) and self._consistent(kf.image, k, r[1]):
                     self._edge(kf, k, r[1], uncertain=True)
                     added += 1
                     break
@@ -590,11 +756,24 @@ class Slam(Stage):
             else:
                 self.loops += added
 
+    def _within_drift(self, old: Keyframe, new: Keyframe, T_old_new: np.ndarray) -> bool:
+        """Whether a loop edge agrees with the current estimate as well as the drift allows. With
+        the floor and wall locks tilt and heading do not drift, so an edge that turns by more than
+        `loop_turn` or moves by more than `loop_reach` is a registration that slid along a plain
+        wall (seen: 0.4-2.7 m off, under 1 degree of turn)."""
+        c = self.config
+        if not (self.rover and c["floor_lock"] and c["manhattan"]):
+            return True
+        d = np.linalg.inv(np.linalg.inv(old.pose) @ new.pose) @ T_old_new
+        return np.linalg.norm(d[:3, 3]) <= c["loop_reach"] and rotation_deg(d[:3, :3]) <= c["loop_turn"]
+
     def _strained(self) -> bool:
         """Whether the optimised graph bends a tracking edge by more than 10 cm or 5 degrees: a
         true loop spreads the drift thinly over the chain, a false one tears it somewhere."""
-        for e in self.graph.edges:
+        for index, e in enumerate(self.graph.edges):
             if e.uncertain or np.trace(np.asarray(e.information)) < 1.0:  # loops, and a restart's weak tie
+                continue
+            if index in self.refinements and self._locked():  # not part of the position solve
                 continue
             d = np.linalg.inv(np.asarray(e.transformation)) @ np.linalg.inv(
                 self.keyframes[e.target_node_id].pose) @ self.keyframes[e.source_node_id].pose
@@ -624,7 +803,15 @@ class Slam(Stage):
                 reg.RANSACConvergenceCriteria(20000, 0.999))
         return r.transformation.copy() if r.fitness > 0.3 else None
 
+    def _locked(self) -> bool:
+        """Whether tilt, height and heading are held absolutely (floor and wall locks)."""
+        return self.rover and self.floor is not None and self.walls is not None \
+            and self.config["floor_lock"] and self.config["manhattan"]
+
     def _optimise(self) -> None:
+        if self._locked():
+            self._optimise_positions()
+            return
         option = reg.GlobalOptimizationOption(max_correspondence_distance=0.5, edge_prune_threshold=0.25,
                                               preference_loop_closure=2.0, reference_node=0)
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
@@ -632,6 +819,41 @@ class Slam(Stage):
                                     reg.GlobalOptimizationConvergenceCriteria(), option)
         for k, node in zip(self.keyframes, self.graph.nodes):
             k.pose = np.asarray(node.pose).copy()
+        self._follow_map()
+
+    def _optimise_positions(self) -> None:
+        """The pose graph solved for keyframe positions along the floor only, by weighted linear
+        least squares: with the locks, orientations and heights are measured absolutely at every
+        keyframe, so what a loop leaves to correct is translation drift in the floor plane. Each
+        edge says p_src - p_dst = R_dst t_edge, weighted by the translation block of its
+        information matrix (so a correction goes where the surfaces left the odometry free);
+        keyframe 0 is held. open3d's full SE(3) solve spread such a correction into rotations and
+        made a 60-s conference loop worse (1.4 -> 3.4 cm ATE) from edges accurate to 3 mm."""
+        n0 = self.floor[0]
+        e1 = np.cross(n0, [0.0, 1.0, 0.0] if abs(n0[1]) < 0.9 else [1.0, 0.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        E = np.stack([e1, np.cross(n0, e1)], 1)  # 3 x 2: the floor plane's axes
+        n = len(self.keyframes)
+        H, g = np.zeros((2 * n, 2 * n)), np.zeros(2 * n)
+        for index, e in enumerate(self.graph.edges):
+            if index in self.refinements:  # raw odometry: slides where the chain's rover model did not
+                continue
+            a, b = e.source_node_id, e.target_node_id
+            R = self.keyframes[b].pose[:3, :3]
+            info = np.asarray(e.information)[3:, 3:]
+            W = E.T @ R @ (info + np.eye(3) * 1e-6 * np.trace(info)) @ R.T @ E
+            r = E.T @ R @ np.asarray(e.transformation)[:3, 3]
+            for i, j, sign in ((a, a, 1), (b, b, 1), (a, b, -1), (b, a, -1)):
+                H[2 * i:2 * i + 2, 2 * j:2 * j + 2] += sign * W
+            g[2 * a:2 * a + 2] += W @ r
+            g[2 * b:2 * b + 2] -= W @ r
+        p = np.array([E.T @ k.pose[:3, 3] for k in self.keyframes]).reshape(-1)
+        free = slice(2, 2 * n)
+        p[free] = np.linalg.solve(H[free, free] + np.eye(2 * n - 2) * 1e-12 * np.trace(H),
+                                  g[free] - H[free, :2] @ p[:2])
+        for k, node, xy in zip(self.keyframes, self.graph.nodes, p.reshape(-1, 2)):
+            k.pose[:3, 3] += E @ (xy - E.T @ k.pose[:3, 3])
+            node.pose = k.pose.copy()
         self._follow_map()
 
     def _follow_map(self) -> None:

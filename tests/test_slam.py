@@ -93,10 +93,13 @@ def test_tracking_follows_the_ground_truth(sessions, tmp_path):
     assert np.max(np.linalg.norm(pT[:, :3, 3] - expected[:, :3, 3], axis=1)) < 0.1
     cos = (np.trace(np.swapaxes(pT[:, :3, :3], 1, 2) @ expected[:, :3, :3], axis1=1, axis2=2) - 1) / 2
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 3.0
-    # the rover model (auto: the session has the base_link mount): base_link steps only along its x axis
+    # the rover model (auto: the session has the base_link mount): base_link steps only along its x
+    # axis, except onto a keyframe, which the floor and wall locks may turn and lift a little
     base = pT @ np.linalg.inv(mount())
     steps = np.linalg.inv(base[:-1]) @ base[1:]
-    assert np.abs(steps[:, 1:3, 3]).max() < 1e-5 and np.abs(steps[:, 0, 3]).max() > 1e-3
+    onto_keyframe = np.array([s.keyframe for _, s in out[STATE]][1:])
+    assert np.abs(steps[~onto_keyframe, 1:3, 3]).max() < 1e-5 and np.abs(steps[:, 0, 3]).max() > 1e-3
+    assert np.abs(steps[onto_keyframe, 1:3, 3]).max() < 0.01
     cloud = out[MAP_POINTS][-1][1]
     assert cloud.width > 100 and cloud.point_step == 12 and [f.name for f in cloud.fields] == ["x", "y", "z"]
     xyz = np.frombuffer(np.asarray(cloud.data, np.uint8).tobytes(), np.float32).reshape(-1, 3)
@@ -170,3 +173,42 @@ def test_tum_freiburg1_within_two_centimetres(tmp_path):
     gs, gT = from_pose_messages([o for _, o in _truth(tmp_path / "tum")])
     ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
     assert len(ps) == len(gs) == 30 and ate(gs, gT, ps, pT)["rmse"] < 0.02
+
+
+def _rotation_deg(R):
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def test_floor_and_wall_locks_undo_tilt_height_and_heading(sessions):
+    """A keyframe pose that has drifted 2 degrees in roll, 1.5 in heading and 4 cm in height is
+    put back by the floor and the walls the keyframe sees (rendered depth with the D435's noise)."""
+    from scipy.spatial.transform import Rotation
+
+    from stages.base import Frame
+    from stages.images import image_array
+
+    root, times = sessions
+    reader = LogReader([root / "s" / "session.mcap"])
+    latched = {m.topic: o for m, o in reader.decoded(topics=["/tf_static", "/camera/camera/color/camera_info"],
+                                                       end=times[0] + 1)}
+    frames: dict[int, dict] = {}
+    for m, o in reader.decoded(topics=[TOPIC_RGB, TOPIC_DEPTH], start=times[0], end=times[60] + 1):
+        frames.setdefault(m.log_time, dict(latched))[m.topic] = o
+    stage = Slam(scale=1, loop_closure=False)
+    stage.setup()
+    stage.process(Frame(times[0], frames[times[0]]))  # the first keyframe: the floor and walls to hold
+    assert stage.floor is not None and stage.walls is not None
+    _, gT = from_pose_messages([o for _, o in _truth(root / "s")])
+    for i in (30, 60):
+        truth = np.linalg.inv(gT[0]) @ gT[i]  # the camera in the stage's frame (the first camera)
+        up = stage.floor[0]
+        turn = Rotation.from_rotvec(np.radians(1.5) * up) * Rotation.from_rotvec(np.radians(2.0) * truth[:3, 2])
+        drifted = truth.copy()  # turned about the camera (heading, then roll) and lifted
+        drifted[:3, :3], drifted[:3, 3] = turn.as_matrix() @ truth[:3, :3], truth[:3, 3] + 0.04 * up
+        image, _, _ = stage._rgbd(image_array(frames[times[i]][TOPIC_RGB]), image_array(frames[times[i]][TOPIC_DEPTH]))
+        fixed = stage._level(image, drifted)
+        tilt = np.degrees(np.arccos(np.clip((fixed[:3, :3].T @ up) @ (truth[:3, :3].T @ up), -1, 1)))
+        heading = np.degrees(Rotation.from_matrix(fixed[:3, :3] @ truth[:3, :3].T).as_rotvec() @ up)
+        assert tilt < 0.2 and abs(heading) < 0.5, (i, tilt, heading)
+        assert abs(up @ (fixed[:3, 3] - truth[:3, 3])) < 0.01, i
+        assert np.allclose(fixed[:3, 3] - (up @ fixed[:3, 3]) * up, truth[:3, 3] - (up @ truth[:3, 3]) * up, atol=1e-9)

@@ -41,6 +41,10 @@ loop candidates and relocalisation.
   with both locks the three 60-s loops went to 1.15 / 1.36 / 1.74 cm (conference, kitchen,
   office). Fixes beyond 6 degrees / 15 cm (floor) or 4 degrees (walls) are taken for a wrong
   surface and skipped; a room whose walls are not at right angles needs `manhattan = false`.
+  Known limit: a rug or sheet lying on the floor in view is taken in with the floor (the D435
+  sees the floor from 1.2 m out, where its noise is as large as their 1-3 cm), so such
+  keyframes are levelled to a plane up to 4 cm high and 1-2 degrees off; the next keyframe
+  that sees bare floor puts them back (a conference stretch of 5 keyframes, 3-5 cm).
 - A pose counts as verified when the odometry converged with at least `min_fitness` of the
   pixels in correspondence, an inlier RMS residual of at most `max_residual`, no more than
   `max_jump` from the prediction, and a motion since the last verified frame within
@@ -341,6 +345,7 @@ class Slam(Stage):
         coast = self.prev[0] @ np.linalg.matrix_power(self.velocity, i - self.prev[1])
         last = self.keyframes[-1]
         kf = self._add_keyframe(i, image, rgb, depth, coast, None)
+        coast = kf.pose  # (as levelled)
         rel = np.linalg.inv(last.pose) @ coast
         self.graph.edges.append(reg.PoseGraphEdge(kf.id, last.id, rel, np.eye(6) * 1e-2, uncertain=False))
         self.restarts += 1
@@ -762,7 +767,7 @@ class Slam(Stage):
         `loop_turn` or moves by more than `loop_reach` is a registration that slid along a plain
         wall (seen: 0.4-2.7 m off, under 1 degree of turn)."""
         c = self.config
-        if not (self.rover and c["floor_lock"] and c["manhattan"]):
+        if not self._locked():
             return True
         d = np.linalg.inv(np.linalg.inv(old.pose) @ new.pose) @ T_old_new
         return np.linalg.norm(d[:3, 3]) <= c["loop_reach"] and rotation_deg(d[:3, :3]) <= c["loop_turn"]

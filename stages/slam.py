@@ -41,10 +41,10 @@ loop candidates and relocalisation.
   with both locks the three 60-s loops went to 1.15 / 1.36 / 1.74 cm (conference, kitchen,
   office). Fixes beyond 6 degrees / 15 cm (floor) or 4 degrees (walls) are taken for a wrong
   surface and skipped; a room whose walls are not at right angles needs `manhattan = false`.
-  Known limit: a rug or sheet lying on the floor in view is taken in with the floor (the D435
-  sees the floor from 1.2 m out, where its noise is as large as their 1-3 cm), so such
-  keyframes are levelled to a plane up to 4 cm high and 1-2 degrees off; the next keyframe
-  that sees bare floor puts them back (a conference stretch of 5 keyframes, 3-5 cm).
+  A rug or sheet lying on the floor in view is taken in with the floor (the D435 sees the
+  floor from 1.2 m out, where its noise is as large as their 1-3 cm) and pulled the fit up to
+  4 cm high and 2 degrees off; such a fit shows a step between the halves of the image
+  (`_one_plane`) and is refused, the keyframe keeping its tracked pose.
 - A pose counts as verified when the odometry converged with at least `min_fitness` of the
   pixels in correspondence, an inlier RMS residual of at most `max_residual`, no more than
   `max_jump` from the prediction, and a motion since the last verified frame within
@@ -582,7 +582,8 @@ class Slam(Stage):
         Searched within 25 cm of where it should be: the first keyframe's floor moved into this
         view, or for the first keyframe the lowest well-populated height along the mount's up
         axis. A RANSAC plane (normal within 8 degrees of the expected one, a fixed seed) is
-        refined by least squares on the points within 1.5 cm; too few or too scattered are refused."""
+        refined by least squares on the points within 1.5 cm; too few or too scattered points, or
+        a fit that is not one plane (`_one_plane`), are refused."""
         z = image.depth.as_tensor().numpy()[::2, ::2, 0].astype(np.float32) / 1000.0
         K = self.K_small.numpy()
         v, u = np.nonzero((z > 0.3) & (z < 4.0))
@@ -601,7 +602,8 @@ class Slam(Stage):
         else:
             n0, d0 = self.floor
             n, d = pose[:3, :3].T @ n0, d0 + n0 @ pose[:3, 3]
-        near = P[np.abs(P @ n + d) < 0.25]
+        keep = np.abs(P @ n + d) < 0.25
+        near, cols = P[keep], u[keep]
         if len(near) < 1000:
             return None
         rng = np.random.default_rng(len(self.keyframes))
@@ -620,16 +622,37 @@ class Slam(Stage):
             return None
         n, d = best
         for _ in range(2):
-            on = near[np.abs(near @ n + d) < 0.015]
+            inlier = np.abs(near @ n + d) < 0.015
+            on = near[inlier]
             if len(on) < 1000:
                 return None
             centre = on.mean(0)
             n = np.linalg.svd(on - centre, full_matrices=False)[2][2]
             n = n if n @ -centre > 0 else -n  # towards the camera (the origin)
             d = -n @ centre
-        return (n, d) if np.std(on @ n + d) < 0.01 else None
+        if np.std(on @ n + d) >= 0.01 or not self._one_plane(on @ n + d, on[:, 2], cols[inlier]):
+            return None
+        return n, d
+
+    @staticmethod
+    def _one_plane(residual, depth, column) -> bool:
+        """Whether the points fitted as floor lie on one plane: the median residual of the nearer
+        and the farther half, and of the left and the right half, agree within 1.5 mm. A rug or
+        sheet on part of the floor pulls a least-squares plane between two levels, which shows
+        as a step between halves (measured: 2-7 mm where it did, at most 1 mm on bare floor)."""
+        for key in (depth, column):
+            split = np.median(key)
+            a, b = residual[key < split], residual[key >= split]
+            if min(len(a), len(b)) < 200 or abs(np.median(a) - np.median(b)) > 0.0015:
+                return False
+        return True
 
     def _level(self, image, pose: np.ndarray) -> np.ndarray:
+        """A new keyframe's pose under the floor lock and (`manhattan`) the wall lock."""
+        pose = self._hold_floor(image, pose)
+        return self._square(image, pose) if self.config["manhattan"] and self.floor is not None else pose
+
+    def _hold_floor(self, image, pose: np.ndarray) -> np.ndarray:
         """The keyframe pose turned and lifted so that the floor it sees lies on the first
         keyframe's floor plane: the rover stays on one floor, so tilt and height drift are
         removed at every keyframe while x, y and heading stay the odometry's. A fix of more
@@ -638,11 +661,11 @@ class Slam(Stage):
         if plane is None:
             return pose
         n_c, d_c = plane
-        if self.floor is None:
-            self.floor = (pose[:3, :3] @ n_c, d_c - (pose[:3, :3] @ n_c) @ pose[:3, 3])
-            return self._square(image, pose) if self.config["manhattan"] else pose
-        n0, d0 = self.floor
         n_m = pose[:3, :3] @ n_c
+        if self.floor is None:
+            self.floor = (n_m, d_c - n_m @ pose[:3, 3])
+            return pose
+        n0, d0 = self.floor
         axis = np.cross(n_m, n0)
         angle = math.asin(min(1.0, np.linalg.norm(axis)))
         lift = d_c - n0 @ pose[:3, 3] - d0
@@ -653,7 +676,7 @@ class Slam(Stage):
             out[:3, :3] = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix() @ pose[:3, :3]
         out[:3, 3] = pose[:3, 3] + lift * n0
         self.floor_fixes += 1
-        return self._square(image, out) if self.config["manhattan"] else out
+        return out
 
     def _wall_heading(self, image, pose):
         """The dominant heading of the vertical surfaces a keyframe sees, modulo 90 degrees

@@ -3,7 +3,8 @@
 Rays are cast with open3d's RaycastingScene (one geometry per object part, so the hit tells
 the object), and shading is vectorised numpy: procedural appearance per material from a
 periodic noise tile sampled in each object's own frame (textures stay on the object), Lambert
-plus Blinn-Phong lighting, glass that shows what is behind it, auto-exposure drift,
+plus Blinn-Phong lighting, a soft reflection of the lit ceiling in moulded plastic (which
+otherwise would look like a poster: one flat colour), glass that shows what is behind it, auto-exposure drift,
 vignetting and sensor noise. Depth follows the D435's stereo model: Gaussian noise in
 disparity (so the error grows with distance squared), sub-pixel quantisation, 1 mm units,
 no data below 0.28 m or beyond range, at depth edges, from glass and from dark shiny surfaces.

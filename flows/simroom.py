@@ -157,13 +157,13 @@ def _parts(cls: str, size: np.ndarray, look: str) -> list[Part]:
     if cls in ("trash bin", "bottle"):
         return [Part("cyl", (sx, sy, sz), (0, 0, sz / 2))]
     if cls == "plastic board":  # moulded: a flat panel inside a raised rim, the same plastic
-        rim, lip = 0.04, 0.02
-        front = (0, lip / 2, 0)
+        rim, lip = 0.04, 0.02  # the rim is 4 cm wide and stands 2 cm proud of the panel (+y: the room)
+        y = lip / 2
         return [Part("box", (sx, sy, sz), (0, 0, sz / 2)),
-                Part("box", (sx, sy + lip, rim), (front[0], front[1], rim / 2)),
-                Part("box", (sx, sy + lip, rim), (front[0], front[1], sz - rim / 2)),
-                Part("box", (rim, sy + lip, sz - 2 * rim), (-sx / 2 + rim / 2, front[1], sz / 2)),
-                Part("box", (rim, sy + lip, sz - 2 * rim), (sx / 2 - rim / 2, front[1], sz / 2))]
+                Part("box", (sx, sy + lip, rim), (0, y, rim / 2)),
+                Part("box", (sx, sy + lip, rim), (0, y, sz - rim / 2)),
+                Part("box", (rim, sy + lip, sz - 2 * rim), (-sx / 2 + rim / 2, y, sz / 2)),
+                Part("box", (rim, sy + lip, sz - 2 * rim), (sx / 2 - rim / 2, y, sz / 2))]
     if cls == "door":
         return [Part("box", (sx, sy, sz), (0, 0, sz / 2)),
                 Part("cyl", (0.03, 0.03, 0.12), (sx / 2 - 0.1, sy / 2 + 0.02, 1.0), "metal")]

@@ -175,10 +175,6 @@ def test_tum_freiburg1_within_two_centimetres(tmp_path):
     assert len(ps) == len(gs) == 30 and ate(gs, gT, ps, pT)["rmse"] < 0.02
 
 
-def _rotation_deg(R):
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
-
-
 def test_floor_and_wall_locks_undo_tilt_height_and_heading(sessions):
     """A keyframe pose that has drifted 2 degrees in roll, 1.5 in heading and 4 cm in height is
     put back by the floor and the walls the keyframe sees (rendered depth with the D435's noise)."""

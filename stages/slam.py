@@ -38,8 +38,9 @@ loop candidates and relocalisation.
   that its vertical surfaces (smoothed normals, area-weighted, compared as 4 x heading so the
   four wall directions agree) keep the heading of the first walls seen. What drift was left
   was heading, steady (-1.8 degrees a conference loop, a rotation under-estimate of 0.5 %);
-  with both locks the three 60-s loops went to 1.15 / 1.36 / 1.74 cm (conference, kitchen,
-  office). Fixes beyond 6 degrees / 15 cm (floor) or 4 degrees (walls) are taken for a wrong
+  with both locks (and the plane check below) the three 60-s loops went to 0.76 / 1.33 /
+  1.78 cm before loop closure (conference, kitchen, office; 2.90 / 6.08 / 8.39 without the
+  locks). Fixes beyond 6 degrees / 15 cm (floor) or 4 degrees (walls) are taken for a wrong
   surface and skipped; a room whose walls are not at right angles needs `manhattan = false`.
   A rug or sheet lying on the floor in view is taken in with the floor (the D435 sees the
   floor from 1.2 m out, where its noise is as large as their 1-3 cm) and pulled the fit up to
@@ -86,8 +87,9 @@ loop candidates and relocalisation.
   written by `finish()` moves every frame with its keyframe. With both locks on, a loop edge
   must also agree with the estimate within `loop_reach` / `loop_turn` (tilt and heading no
   longer drift, so a larger correction is a slide along a wall), and the graph is solved for
-  positions along the floor only (`_optimise_positions`); 60-s loops with loop closure:
-  conference 1.15 -> 1.06, kitchen 1.36 -> 0.97, office 1.74 -> 0.98 cm ATE.
+  positions along the floor only (`_optimise_positions`); 60-s loops, before -> after loop
+  closure in the same run: conference 0.76 -> 0.68, kitchen 1.33 -> 0.92, office 1.78 -> 0.96
+  cm ATE.
 - Frames: the map frame is base_link at the first frame (from /tf_static) or the first
   optical frame without it; poses are of camera_color_optical_frame, header.frame_id "map".
 - The first frame with enough depth starts the map and is TRACKING (it defines the origin);
@@ -855,8 +857,10 @@ class Slam(Stage):
         keyframe, so what a loop leaves to correct is translation drift in the floor plane. Each
         edge says p_src - p_dst = R_dst t_edge, weighted by the translation block of its
         information matrix (so a correction goes where the surfaces left the odometry free);
-        keyframe 0 is held. open3d's full SE(3) solve spread such a correction into rotations and
-        made a 60-s conference loop worse (1.4 -> 3.4 cm ATE) from edges accurate to 3 mm."""
+        keyframe 0 is held. The local-refinement edges are left out: they are raw odometry,
+        without the rover model, and slide along plain walls. With them, loop edges accurate to
+        3 mm made a 60-s conference loop worse, in open3d's SE(3) solve (1.4 -> 3.4 cm ATE) and
+        in this one (1.1 -> 3.1 cm)."""
         n0 = self.floor[0]
         e1 = np.cross(n0, [0.0, 1.0, 0.0] if abs(n0[1]) < 0.9 else [1.0, 0.0, 0.0])
         e1 /= np.linalg.norm(e1)

@@ -177,7 +177,7 @@ class Keyframe:
         self.id, self.frame, self.image, self.pose = kid, frame, image, pose
         self.points, self.descriptors, self.uv = points, descriptors, uv  # ORB: 3D in the keyframe, N x 32, N x 2
         self.fpfh = None  # (cloud, FPFH features) for global registration
-        self.hessian = None  # 6 x 6 point-to-plane information of the keyframe's surface (rotation, translation)
+        self.hessian = None  # rover: 6 x 6 point-to-plane information of the keyframe's surface (rotation, translation)
 
 
 class Slam(Stage):
@@ -425,8 +425,6 @@ class Slam(Stage):
         only, from the previous verified pose `prev`), by the least change in the point-to-plane
         metric of the keyframe's surface: the correction goes along the directions the surfaces
         leave free, which is where the odometry slid (two Gauss-Newton steps, numeric Jacobian)."""
-        if kf.hessian is None:
-            kf.hessian = self._hessian(kf.image.depth)
         H = kf.hessian + np.eye(6) * (1e-4 * np.trace(kf.hessian) / 6)
         Hi = np.linalg.inv(H)
         M, Mi = self.mount, np.linalg.inv(self.mount)
@@ -452,18 +450,18 @@ class Slam(Stage):
         E[:3, 3] = xi[3:]
         return E
 
-    def _hessian(self, depth) -> np.ndarray:
-        """Point-to-plane Gauss-Newton information sum(J J^T), J = (q x n, n), of a depth image's
-        surface: normals across 1/20 of the image width of a vertex map box-smoothed over as much
-        (D435 quantisation terraces would otherwise fake structure), every 2nd pixel counted
-        twice in each direction."""
-        q, n = self._surface(depth)
+    @staticmethod
+    def _information(surface) -> np.ndarray:
+        """Point-to-plane Gauss-Newton information sum(J J^T), J = (q x n, n), of a keyframe's
+        `_surface` (every 2nd pixel, so each counts twice in each direction)."""
+        q, n = surface
         J = np.concatenate([np.cross(q, n), n], 1).astype(np.float64)
         return 4.0 * J.T @ J
 
     def _surface(self, depth):
         """Points and unit normals (camera frame, every 2nd pixel away from depth edges) of a
-        depth image, the normals across 1/20 of the image width of a box-smoothed vertex map."""
+        depth image, the normals across 1/20 of the image width of a vertex map box-smoothed over
+        as much (D435 quantisation terraces would otherwise fake structure)."""
         c = self.config
         z = depth.as_tensor().numpy()[..., 0].astype(np.float32) / 1000.0
         valid = (z > 0) & (z < c["depth_max"])
@@ -556,12 +554,15 @@ class Slam(Stage):
         return uv, des, pts
 
     def _add_keyframe(self, i, image, rgb, depth, pose, parent) -> Keyframe:
+        surface = self._surface(image.depth) if self.rover else None  # for the motion model and the wall lock
         if self.rover and self.config["floor_lock"]:
-            pose = self._level(image, pose)
+            pose = self._level(image, pose, surface)
             if self.prev is not None and self.prev[1] == i:  # the prediction follows the fix
                 self.prev, self.recent[-1] = (pose, i), pose
         uv, des, pts = self._orb(rgb, depth)
         kf = Keyframe(len(self.keyframes), i, image, pose, pts, des, uv)
+        if surface is not None:
+            kf.hessian = self._information(surface)
         self.graph.nodes.append(reg.PoseGraphNode(pose))
         if parent is not None:
             pkf, T = parent  # T: new keyframe -> parent
@@ -649,10 +650,10 @@ class Slam(Stage):
                 return False
         return True
 
-    def _level(self, image, pose: np.ndarray) -> np.ndarray:
+    def _level(self, image, pose: np.ndarray, surface) -> np.ndarray:
         """A new keyframe's pose under the floor lock and (`manhattan`) the wall lock."""
         pose = self._hold_floor(image, pose)
-        return self._square(image, pose) if self.config["manhattan"] and self.floor is not None else pose
+        return self._square(surface, pose) if self.config["manhattan"] and self.floor is not None else pose
 
     def _hold_floor(self, image, pose: np.ndarray) -> np.ndarray:
         """The keyframe pose turned and lifted so that the floor it sees lies on the first
@@ -680,20 +681,24 @@ class Slam(Stage):
         self.floor_fixes += 1
         return out
 
-    def _wall_heading(self, image, pose):
-        """The dominant heading of the vertical surfaces a keyframe sees, modulo 90 degrees
-        (radians, about the floor normal, in the map frame), or None with too few of them.
-        Headings are compared as 4 x angle, so all four wall directions of a room agree."""
+    def _floor_axes(self) -> np.ndarray:
+        """3 x 2: two orthonormal axes of the floor plane (map frame)."""
         n0 = self.floor[0]
         e1 = np.cross(n0, [0.0, 1.0, 0.0] if abs(n0[1]) < 0.9 else [1.0, 0.0, 0.0])
         e1 /= np.linalg.norm(e1)
-        e2 = np.cross(n0, e1)
-        q, n = self._surface(image.depth)
+        return np.stack([e1, np.cross(n0, e1)], 1)
+
+    def _wall_heading(self, surface, pose):
+        """The dominant heading of the vertical surfaces a keyframe sees, modulo 90 degrees
+        (radians, about the floor normal, in the map frame), or None with too few of them.
+        Headings are compared as 4 x angle, so all four wall directions of a room agree."""
+        q, n = surface
         n = n @ pose[:3, :3].T
-        vertical = np.abs(n @ n0) < 0.05
+        vertical = np.abs(n @ self.floor[0]) < 0.05
         if vertical.sum() < 500:
             return None
-        quad = 4 * np.arctan2(n[vertical] @ e2, n[vertical] @ e1)
+        along = n[vertical] @ self._floor_axes()
+        quad = 4 * np.arctan2(along[:, 1], along[:, 0])
         weight = q[vertical, 2] ** 2  # the area a sample stands for
         bins = np.histogram(np.mod(quad, 2 * np.pi), bins=180, range=(0, 2 * np.pi), weights=weight)[0]
         peak = (np.argmax(bins) + 0.5) * 2 * np.pi / 180
@@ -702,11 +707,11 @@ class Slam(Stage):
             return None
         return float(np.angle(np.sum(weight[near] * np.exp(1j * quad[near])))) / 4
 
-    def _square(self, image, pose: np.ndarray) -> np.ndarray:
+    def _square(self, surface, pose: np.ndarray) -> np.ndarray:
         """The keyframe pose turned about the floor normal (at the camera) so that the walls it
         sees keep the heading of the first walls seen; a turn of more than 4 degrees is taken for
         surfaces that are not the room's walls and skipped."""
-        heading = self._wall_heading(image, pose)
+        heading = self._wall_heading(surface, pose)
         if heading is None:
             return pose
         if self.walls is None:
@@ -861,10 +866,7 @@ class Slam(Stage):
         without the rover model, and slide along plain walls. With them, loop edges accurate to
         3 mm made a 60-s conference loop worse, in open3d's SE(3) solve (1.4 -> 3.4 cm ATE) and
         in this one (1.1 -> 3.1 cm)."""
-        n0 = self.floor[0]
-        e1 = np.cross(n0, [0.0, 1.0, 0.0] if abs(n0[1]) < 0.9 else [1.0, 0.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        E = np.stack([e1, np.cross(n0, e1)], 1)  # 3 x 2: the floor plane's axes
+        E = self._floor_axes()
         n = len(self.keyframes)
         H, g = np.zeros((2 * n, 2 * n)), np.zeros(2 * n)
         for index, e in enumerate(self.graph.edges):

@@ -202,7 +202,7 @@ def test_floor_and_wall_locks_undo_tilt_height_and_heading(sessions):
         drifted = truth.copy()  # turned about the camera (heading, then roll) and lifted
         drifted[:3, :3], drifted[:3, 3] = turn.as_matrix() @ truth[:3, :3], truth[:3, 3] + 0.04 * up
         image, _, _ = stage._rgbd(image_array(frames[times[i]][TOPIC_RGB]), image_array(frames[times[i]][TOPIC_DEPTH]))
-        fixed = stage._level(image, drifted)
+        fixed = stage._level(image, drifted, stage._surface(image.depth))
         tilt = np.degrees(np.arccos(np.clip((fixed[:3, :3].T @ up) @ (truth[:3, :3].T @ up), -1, 1)))
         heading = np.degrees(Rotation.from_matrix(fixed[:3, :3] @ truth[:3, :3].T).as_rotvec() @ up)
         assert tilt < 0.2 and abs(heading) < 0.5, (i, tilt, heading)

@@ -37,9 +37,10 @@ import numpy as np
 
 from schemas import REGISTRY
 from stages.base import StageError
-from stages.geometry import quat_to_matrix
+from stages.geometry import transform
 from stages.images import image_array
 
+from . import trajectory
 from .errors import UserError
 from .mcaplog import LogReader, LogWriter
 from .progress import Progress
@@ -77,18 +78,8 @@ def read_list(path: Path) -> list[tuple[float, list[str]]]:
 
 def associate(first: list[float], second: list[float], max_gap: float = MAX_PAIR_GAP) -> list[tuple[int, int]]:
     """Index pairs of nearest timestamps, closest pairs first, each index used once."""
-    b = np.asarray(second)
-    candidates = []
-    for i, t in enumerate(first):
-        near = np.flatnonzero(np.abs(b - t) < max_gap)
-        candidates += [(abs(b[j] - t), i, int(j)) for j in near]
-    used_a, used_b, pairs = set(), set(), []
-    for _, i, j in sorted(candidates):
-        if i not in used_a and j not in used_b:
-            used_a.add(i)
-            used_b.add(j)
-            pairs.append((i, j))
-    return sorted(pairs)
+    ia, ib = trajectory.associate(np.asarray(first, np.float64), np.asarray(second, np.float64), max_gap)
+    return [(int(i), int(j)) for i, j in zip(ia, ib)]
 
 
 def interpolate_poses(times: np.ndarray, gt: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -174,9 +165,7 @@ def import_tum(src: Path, out: Path, intrinsics: str | None = None, quiet: bool 
                 if np.isnan(p).any():
                     missing_pose += 1
                 else:
-                    T = np.eye(4)
-                    T[:3, :3] = quat_to_matrix(*q)
-                    T[:3, 3] = p
+                    T = transform(p, q)
                     w.write("/groundtruth/pose", "geometry_msgs/msg/PoseStamped",
                             REGISTRY.new("geometry_msgs/msg/PoseStamped", header=_header(t, "world"), pose=_pose(T)), t, t)
             if progress:

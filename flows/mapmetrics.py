@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from stages.geometry import quat_to_matrix
+from stages.geometry import pose_matrix
 from stages.voxels import pack
 
 _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], np.int64)
@@ -156,8 +156,8 @@ def box_iou(cells: np.ndarray, cell_size: float, gt_obj, samples: int = 40) -> f
     """IoU of the axis-aligned box around predicted cells and a ground-truth oriented box (grid sampling)."""
     lo, hi = cells.min(0) * cell_size, (cells.max(0) + 1) * cell_size
     b = gt_obj.bbox
-    R = quat_to_matrix(b.center.orientation.x, b.center.orientation.y, b.center.orientation.z, b.center.orientation.w)
-    c = np.array([b.center.position.x, b.center.position.y, b.center.position.z])
+    T = pose_matrix(b.center.position, b.center.orientation)
+    R, c = T[:3, :3], T[:3, 3]
     half = np.array([b.size.x, b.size.y, b.size.z]) / 2
     corners = (np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half) @ R.T + c
     ulo, uhi = np.minimum(lo, corners.min(0)), np.maximum(hi, corners.max(0))

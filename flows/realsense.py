@@ -27,7 +27,7 @@ import re
 
 import numpy as np
 
-from stages.geometry import quat_to_matrix
+from stages.geometry import pose_matrix
 
 SDK_IMAGE = re.compile(r"^/device_(\d+)/sensor_(\d+)/(Depth|Color)_(\d+)/image/data$")
 
@@ -51,11 +51,7 @@ def sdk_option(topics: dict[str, str], stream_prefix: str, name: str) -> str | N
 
 def transform_matrix(tf) -> np.ndarray:
     """4 x 4 matrix of a geometry_msgs/Transform (rosbags or matlens message)."""
-    T = np.eye(4)
-    q = tf.rotation
-    T[:3, :3] = quat_to_matrix(q.x, q.y, q.z, q.w)
-    T[:3, 3] = (tf.translation.x, tf.translation.y, tf.translation.z)
-    return T
+    return pose_matrix(tf.translation, tf.rotation)
 
 
 def depth_to_colour(tf_depth, tf_colour) -> np.ndarray:

@@ -24,29 +24,25 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.geometry import matrix_to_quat, quat_to_matrix
+from stages.geometry import matrix_to_quat, pose_matrix, transform
 
 
 # ---- association and alignment ----------------------------------------------------------
 
 def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff: float = 0.02,
               offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Index arrays (ia, ib) of matched stamps, |a - (b + offset)| <= max_diff, sorted by ia."""
+    """Index arrays (ia, ib) of matched stamps, |a - (b + offset)| <= max_diff, sorted by ia: of all the
+    pairs within the window, the closest first, each stamp used once (as TUM's associate.py)."""
     a = np.asarray(stamps_a, dtype=np.float64)
     b = np.asarray(stamps_b, dtype=np.float64) + offset
     if len(a) == 0 or len(b) == 0:
         return np.zeros(0, int), np.zeros(0, int)
     order = np.argsort(b)
     bs = b[order]
-    pos = np.searchsorted(bs, a)
-    cand = []  # each a stamp's nearest b neighbours on both sides
-    for k in (pos - 1, pos):
-        ok = (k >= 0) & (k < len(bs))
-        ia = np.flatnonzero(ok)
-        d = np.abs(a[ia] - bs[k[ok]])
-        keep = d <= max_diff
-        cand += list(zip(d[keep], ia[keep], order[k[ok]][keep]))
-    cand.sort()
+    lo, hi = np.searchsorted(bs, a - max_diff, "left"), np.searchsorted(bs, a + max_diff, "right")
+    ia = np.repeat(np.arange(len(a)), hi - lo)  # every b stamp within the window of each a stamp
+    kb = np.concatenate([np.arange(s, e) for s, e in zip(lo, hi)]) if len(ia) else np.zeros(0, int)
+    cand = sorted(zip(np.abs(a[ia] - bs[kb]), ia, order[kb]))
     used_a, used_b, pairs = set(), set(), []
     for _, i, j in cand:
         if i not in used_a and j not in used_b:
@@ -166,11 +162,7 @@ def from_pose_messages(msgs) -> tuple[np.ndarray, np.ndarray]:
     stamps, poses = [], []
     for m in msgs:
         stamps.append(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)
-        p, q = m.pose.position, m.pose.orientation
-        T = np.eye(4)
-        T[:3, :3] = quat_to_matrix(q.x, q.y, q.z, q.w)
-        T[:3, 3] = (p.x, p.y, p.z)
-        poses.append(T)
+        poses.append(pose_matrix(m.pose.position, m.pose.orientation))
     return np.array(stamps, dtype=np.float64), np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
 
 
@@ -184,12 +176,9 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         vals = line.replace(",", " ").split()
         if len(vals) != 8:
             raise ValueError(f"{path}:{n}: a TUM line has 8 numbers (t tx ty tz qx qy qz qw), not {len(vals)}")
-        t, tx, ty, tz, qx, qy, qz, qw = (float(v) for v in vals)
-        T = np.eye(4)
-        T[:3, :3] = quat_to_matrix(qx, qy, qz, qw)
-        T[:3, 3] = (tx, ty, tz)
+        t, *pose = (float(v) for v in vals)
         stamps.append(t)
-        poses.append(T)
+        poses.append(transform(pose[:3], pose[3:]))
     return np.array(stamps, dtype=np.float64), np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
 
 

@@ -25,9 +25,14 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
+def transform(t, q) -> np.ndarray:
+    """4 x 4 matrix from a translation (x, y, z) and a quaternion (x, y, z, w)."""
+    T = np.eye(4)
+    T[:3, :3] = quat_to_matrix(*q)
+    T[:3, 3] = t
+    return T
+
+
 def pose_matrix(position, orientation) -> np.ndarray:
     """4 x 4 matrix from geometry_msgs Point/Vector3 and Quaternion (a Pose or a Transform)."""
-    T = np.eye(4)
-    T[:3, :3] = quat_to_matrix(orientation.x, orientation.y, orientation.z, orientation.w)
-    T[:3, 3] = (position.x, position.y, position.z)
-    return T
+    return transform((position.x, position.y, position.z), (orientation.x, orientation.y, orientation.z, orientation.w))

@@ -57,6 +57,9 @@ def test_association_pairs_nearest_stamps_once():
     assert ia.tolist() == [0, 1, 3] and ib.tolist() == [0, 1, 3]  # 0.2 and 0.5 have no partner within 20 ms
     ia, ib = associate(a, b - 0.1, max_diff=0.02, offset=0.1)
     assert ia.tolist() == [0, 1, 3]
+    # a stamp whose nearest partners are taken still pairs with a farther one within the window
+    ia, ib = associate(np.array([0.0, 0.004, 0.006]), np.array([0.003, 0.005, 0.015]), max_diff=0.02)
+    assert ia.tolist() == [0, 1, 2] and ib.tolist() == [2, 0, 1]
 
 
 def test_ate_is_zero_for_a_rigidly_moved_copy_and_sim3_finds_the_scale():

@@ -204,12 +204,11 @@ def pose_errors(est: dict[int, np.ndarray], ref: dict[int, np.ndarray]) -> tuple
     E = np.stack([est[t] for t in common])
     Q = np.stack([ref[t] for t in common])
     alignment = rigid_alignment(E, Q)
-    out = {"ate_m": trajectory.ate(stamps, Q, stamps, E, max_diff=1e-4),
+    dev = np.linalg.norm((alignment @ E)[:, :3, 3] - Q[:, :3, 3], axis=1)  # ATE: the map's alignment
+    out = {"ate_m": {**trajectory.error_stats(dev), "pairs": len(dev), "scale": 1.0},
            "rpe_frame": trajectory.rpe(stamps, Q, stamps, E, delta=1, max_diff=1e-4)}
     if stamps[-1] - stamps[0] > 1.0:
         out["rpe_1s"] = trajectory.rpe(stamps, Q, stamps, E, delta=1.0, delta_unit="s", max_diff=1e-4)
-    aligned = alignment @ E
-    dev = np.linalg.norm(aligned[:, :3, 3] - Q[:, :3, 3], axis=1)
     worst = int(np.argmax(dev))
     out["max_deviation"] = {"m": float(dev[worst]), "log_time": int(common[worst]),
                             "s": float((common[worst] - common[0]) / 1e9)}

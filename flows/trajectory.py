@@ -88,7 +88,8 @@ def align(poses_est: np.ndarray, poses_ref: np.ndarray, mode: str = "se3") -> tu
     return out, s
 
 
-def _stats(err: np.ndarray) -> dict:
+def error_stats(err: np.ndarray) -> dict:
+    """rmse, mean, median, std, min and max of per-pose errors."""
     return {"rmse": float(np.sqrt(np.mean(err ** 2))), "mean": float(err.mean()), "median": float(np.median(err)),
             "std": float(err.std()), "min": float(err.min()), "max": float(err.max())}
 
@@ -105,7 +106,7 @@ def ate(ref_stamps: np.ndarray, ref_poses: np.ndarray, est_stamps: np.ndarray, e
     ref = np.asarray(ref_poses, float)[ir]
     est, scale = align(np.asarray(est_poses, float)[ie], ref, align_mode)
     err = np.linalg.norm(est[:, :3, 3] - ref[:, :3, 3], axis=1)
-    return {**_stats(err), "pairs": int(len(err)), "scale": scale}
+    return {**error_stats(err), "pairs": int(len(err)), "scale": scale}
 
 
 def _rotation_deg(R: np.ndarray) -> np.ndarray:
@@ -151,8 +152,8 @@ def rpe(ref_stamps: np.ndarray, ref_poses: np.ndarray, est_stamps: np.ndarray, e
         raise ValueError(f"no pose pairs {delta} {delta_unit} apart among {n} associated poses")
     inv = np.linalg.inv
     E = inv(inv(ref[i]) @ ref[j]) @ (inv(est[i]) @ est[j])
-    return {"trans": _stats(np.linalg.norm(E[:, :3, 3], axis=1)), "rot": _stats(_rotation_deg(E[:, :3, :3])),
-            "pairs": int(len(i))}
+    return {"trans": error_stats(np.linalg.norm(E[:, :3, 3], axis=1)),
+            "rot": error_stats(_rotation_deg(E[:, :3, :3])), "pairs": int(len(i))}
 
 
 # ---- messages and files -----------------------------------------------------------------

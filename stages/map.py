@@ -440,9 +440,7 @@ class Map(Stage):
         c = self.config
         vm = self.vmap
         keep = np.flatnonzero(vm.obs >= c["min_voxel_obs"])
-        keys = vm.keys[keep]
-        order = np.argsort(keys)
-        keep, keys = keep[order], keys[order]
+        keys = vm.keys[keep]  # sorted
         ijk = unpack(keys)
         n = len(keys)
         owner = np.full(n, -1, np.int64)

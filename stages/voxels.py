@@ -1,7 +1,8 @@
 """The voxel hash of the dense map and multi-scale connected components (MSCC) over it.
 
 Voxels are keyed by their integer coordinates packed into one int64 (21 bits per axis, so
-+-2^20 voxels: +-42 km at 4 cm). `VoxelMap` keeps, per voxel, the keyframes that put a point
++-2^20 voxels: +-42 km at 4 cm). `VoxelMap` keeps its voxels sorted by key (a lookup is a
+binary search, not a Python dict probe per voxel) and, per voxel, the keyframes that put a point
 in it (observations), the points and their colour sum. Memory is bounded by `max_voxels`:
 past it the map drops the voxels seen in the fewest keyframes (stray returns, flying pixels)
 and, among equals, those seen longest ago, down to 80 % of the cap.
@@ -32,7 +33,6 @@ class VoxelMap:
     def __init__(self, voxel_size: float, max_voxels: int):
         self.voxel_size = voxel_size
         self.max_voxels = max_voxels
-        self.index: dict[int, int] = {}
         self.keys = np.zeros(0, np.int64)
         self.obs = np.zeros(0, np.uint32)
         self.points = np.zeros(0, np.uint32)
@@ -52,19 +52,16 @@ class VoxelMap:
         returns (keys of the voxels it touched, sorted; per point, its voxel's position there)."""
         keys = self.keys_of(pts)
         uniq, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-        rows = np.fromiter((self.index.get(k, -1) for k in uniq.tolist()), np.int64, len(uniq))
-        new = rows < 0
+        rows = np.searchsorted(self.keys, uniq)
+        new = rows == len(self.keys)
+        new[~new] = self.keys[rows[~new]] != uniq[~new]
         if new.any():
-            start = len(self.keys)
-            rows[new] = np.arange(start, start + int(new.sum()))
-            self.index.update(zip(uniq[new].tolist(), rows[new].tolist()))
-            n = int(new.sum())
-            self.keys = np.concatenate([self.keys, uniq[new]])
-            self.obs = np.concatenate([self.obs, np.zeros(n, np.uint32)])
-            self.points = np.concatenate([self.points, np.zeros(n, np.uint32)])
-            self.rgb_sum = np.concatenate([self.rgb_sum, np.zeros((n, 3))])
-            self.last = np.concatenate([self.last, np.zeros(n, np.int32)])
-            self.structure = np.concatenate([self.structure, np.zeros(n, np.uint32)])
+            at = rows[new]  # where the new keys go, keeping the arrays sorted
+            self.keys = np.insert(self.keys, at, uniq[new])
+            self.obs, self.points, self.last, self.structure = (np.insert(a, at, 0) for a in
+                                                                (self.obs, self.points, self.last, self.structure))
+            self.rgb_sum = np.insert(self.rgb_sum, at, 0.0, axis=0)
+            rows = np.searchsorted(self.keys, uniq)
         self.obs[rows] += 1
         if structure is not None:
             self.structure[rows] += (np.bincount(inverse, weights=structure, minlength=len(uniq)) * 2 > counts)
@@ -79,10 +76,9 @@ class VoxelMap:
 
     def prune(self, target: int) -> None:
         order = np.lexsort((self.last, self.obs))  # fewest observations first, then oldest
-        keep = np.sort(order[len(order) - target:])
+        keep = np.sort(order[len(order) - target:])  # (still sorted by key)
         self.keys, self.obs, self.points = self.keys[keep], self.obs[keep], self.points[keep]
         self.rgb_sum, self.last, self.structure = self.rgb_sum[keep], self.last[keep], self.structure[keep]
-        self.index = dict(zip(self.keys.tolist(), range(len(self.keys))))
 
     def colours(self) -> np.ndarray:
         return np.clip(self.rgb_sum / np.maximum(self.points, 1)[:, None], 0, 255).astype(np.uint8)

@@ -224,7 +224,7 @@ def test_voxel_map_memory_is_bounded():
     steady = rng.uniform(0, 1, (2000, 3))                # seen in every keyframe
     for i in range(20):
         vm.integrate(np.concatenate([steady, rng.uniform(-20, 20, (1000, 3))]), None, i)
-        assert len(vm) <= 5000 and len(vm.index) == len(vm)
+        assert len(vm) <= 5000 and np.all(np.diff(vm.keys) > 0)  # the lookup relies on sorted, unique keys
     kept = set(vm.keys.tolist())
     assert set(vm.keys_of(steady).tolist()) <= kept
 

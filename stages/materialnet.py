@@ -284,29 +284,41 @@ def encode_depth(depth_mm: np.ndarray, K: tuple[float, float, float, float], siz
     # sample the crop on a size x size grid of pixel centres (nearest: never mixes invalid depth in)
     us = np.minimum(((np.arange(size) + 0.5) * w / size).astype(np.int64), w - 1)
     vs = np.minimum(((np.arange(size) + 0.5) * h / size).astype(np.int64), h - 1)
-    z = depth_mm[vs[:, None], us[None, :]].astype(np.float32) / 1000.0
-    valid = z > 0
+    raw = depth_mm[vs[:, None], us[None, :]]
+    valid = raw > 0
     out = np.zeros((DEPTH_CHANNELS, size, size), np.float32)
     if valid.sum() < 4:
         return out
-    med = float(np.median(z[valid]))
-    out[0] = np.where(valid, np.clip(z - med, -1.0, 1.0), 0.0)
-    out[1] = np.where(valid, med / 5.0, 0.0)
+    z = raw.astype(np.float32) / 1000.0
+    mask = valid.astype(np.float32)
+    med = float(np.median(raw[valid])) / 1000.0  # on the integers: half the cost
+    out[0] = np.clip(z - med, -1.0, 1.0) * mask
+    out[1] = mask * (med / 5.0)
     u = (us.astype(np.float32) + 0.5 - cx) / fx
     v = (vs.astype(np.float32) + 0.5 - cy) / fy
-    p = np.stack([u[None, :] * z, v[:, None] * z, z], 0)  # 3 x size x size
-    pad = np.pad(p, ((0, 0), (1, 1), (1, 1)), mode="edge")
-    vpad = np.pad(valid, 1, mode="edge")
-    du = pad[:, 1:-1, 2:] - pad[:, 1:-1, :-2]
-    dv = pad[:, 2:, 1:-1] - pad[:, :-2, 1:-1]
-    n = np.cross(du, dv, axis=0)
-    norm = np.linalg.norm(n, axis=0)
-    ok = valid & vpad[1:-1, 2:] & vpad[1:-1, :-2] & vpad[2:, 1:-1] & vpad[:-2, 1:-1] & (norm > 1e-9)
-    n = np.where(ok, n / np.maximum(norm, 1e-9), 0.0)
-    n = np.where(n[2:3] > 0, -n, n)  # facing the camera
+    px, py = u[None, :] * z, v[:, None] * z
+    (xu, yu, zu), (xv, yv, zv) = ([_edge_difference(a, axis) for a in (px, py, z)] for axis in (1, 0))
+    n = np.stack([yu * zv - zu * yv, zu * xv - xu * zv, xu * yv - yu * xv])  # du x dv
+    norm = np.sqrt((n * n).sum(0))
+    ok = valid & (norm > 1e-9)
+    ok[:, 1:] &= valid[:, :-1]
+    ok[:, :-1] &= valid[:, 1:]
+    ok[1:] &= valid[:-1]
+    ok[:-1] &= valid[1:]
+    n *= (ok / np.maximum(norm, 1e-9) * np.where(n[2] > 0, -1.0, 1.0)).astype(np.float32)  # unit, facing the camera
     out[2:5] = n
     out[5] = valid
     return out
+
+
+def _edge_difference(a: np.ndarray, axis: int) -> np.ndarray:
+    """Central difference along an axis, one-sided at the borders (as if the edge were repeated)."""
+    d = np.empty_like(a)
+    if axis == 1:
+        d[:, 1:-1], d[:, 0], d[:, -1] = a[:, 2:] - a[:, :-2], a[:, 1] - a[:, 0], a[:, -1] - a[:, -2]
+    else:
+        d[1:-1], d[0], d[-1] = a[2:] - a[:-2], a[1] - a[0], a[-1] - a[-2]
+    return d
 
 
 def encode(rgb: np.ndarray, depth_mm: np.ndarray, K, box, size: int, margin: float):

@@ -24,11 +24,12 @@ from flows.mcaplog import LogReader  # noqa: E402
 from flows.simulate import TOPIC_DEPTH, TOPIC_INFO, simulate  # noqa: E402
 from stages.geometry import pose_matrix  # noqa: E402
 from stages.images import image_array  # noqa: E402
-from stages.map import smooth_depth  # noqa: E402
+from stages.map import Map, backproject  # noqa: E402
 from stages.voxels import VoxelMap, mscc  # noqa: E402
 
 FRAMES = 30
-VOXEL = 0.04
+STAGE = Map()  # the stage's own defaults: stride, smoothing, depth range, voxel size
+VOXEL = STAGE.config["voxel_size"]
 
 
 def frame_points(session: Path) -> list[np.ndarray]:
@@ -38,15 +39,11 @@ def frame_points(session: Path) -> list[np.ndarray]:
     out = []
     for t in sorted(msgs):
         f = msgs[t]
-        K = np.asarray(f[TOPIC_INFO].k)
-        z = smooth_depth(image_array(f[TOPIC_DEPTH]).astype(np.float32) / 1000, 5, 0.0045)[::2, ::2]
-        v, u = np.mgrid[0:480:2, 0:640:2]
-        ok = (z > 0.1) & (z < 4.5)
-        z, u, v = z[ok], u[ok], v[ok]
-        cam = np.stack([(u + 0.5 - K[2]) / K[0] * z, (v + 0.5 - K[5]) / K[4] * z, z], 1)
         p = f["/groundtruth/pose"].pose
-        T = pose_matrix(p.position, p.orientation)
-        out.append(cam @ T[:3, :3].T + T[:3, 3])
+        c = STAGE.config
+        out.append(backproject(image_array(f[TOPIC_DEPTH]), np.asarray(f[TOPIC_INFO].k, np.float64),
+                               pose_matrix(p.position, p.orientation), c["stride"], c["smooth"],
+                               c["disparity_sigma"], c["max_depth"])[0])
     return out
 
 

@@ -141,6 +141,20 @@ class MapObject:
         return e / e.sum()
 
 
+def backproject(depth: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int, smooth: int, sigma: float,
+                max_depth: float):
+    """(map-frame points, depth, pixel u, v) of every `stride`-th pixel of a depth image (uint16
+    mm or float metres), smoothed as `smooth_depth` does, from 0.1 m to `max_depth`; K is the
+    row-major 3 x 3 camera matrix, T the camera pose."""
+    z = smooth_depth(depth.astype(np.float32) * (0.001 if depth.dtype == np.uint16 else 1.0), smooth, sigma)
+    z = z[::stride, ::stride]
+    v, u = np.mgrid[0:depth.shape[0]:stride, 0:depth.shape[1]:stride]
+    ok = (z > 0.1) & (z < max_depth) & np.isfinite(z)
+    z, u, v = z[ok], u[ok], v[ok]
+    cam = np.stack([(u + 0.5 - K[2]) / K[0] * z, (v + 0.5 - K[5]) / K[4] * z, z], 1)
+    return cam @ T[:3, :3].T + T[:3, 3], z, u, v
+
+
 class Map(Stage):
     name = "map"
     version = "2"
@@ -245,20 +259,11 @@ class Map(Stage):
     def _points(self, frame: Frame, T: np.ndarray):
         """Valid depth pixels as map-frame points, with depth, pixel coordinates and colour."""
         c = self.config
-        s = c["stride"]
         depth = image_array(frame.messages[c["depth_topic"]])
-        z = smooth_depth(depth.astype(np.float32) * (0.001 if depth.dtype == np.uint16 else 1.0), c["smooth"],
-                         c["disparity_sigma"])
-        z = z[::s, ::s]
         K = np.asarray(frame.messages[c["info_topic"]].k, np.float64)
-        fx, fy, cx, cy = K[0], K[4], K[2], K[5]
-        if fx <= 0 or fy <= 0:
+        if K[0] <= 0 or K[4] <= 0:
             raise StageError(f"map: {c['info_topic']} has no intrinsics (K is zero)")
-        v, u = np.mgrid[0:depth.shape[0]:s, 0:depth.shape[1]:s]
-        ok = (z > 0.1) & (z < c["max_depth"]) & np.isfinite(z)
-        z, u, v = z[ok], u[ok], v[ok]
-        cam = np.stack([(u + 0.5 - cx) / fx * z, (v + 0.5 - cy) / fy * z, z], 1)
-        pts = cam @ T[:3, :3].T + T[:3, 3]
+        pts, z, u, v = backproject(depth, K, T, c["stride"], c["smooth"], c["disparity_sigma"], c["max_depth"])
         rgb_msg = frame.get(c["rgb_topic"])
         rgb = None
         if rgb_msg is not None:

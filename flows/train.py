@@ -575,22 +575,21 @@ def dataset_crops_main(args) -> int:
 
 
 def eval_material_main(args) -> int:
-    """`matlens eval material DATA --folds 5 [--arch ...] [--epochs ...] [--json F]`."""
+    """`matlens eval material DATA --folds 5 [--arch ...] [--epochs ...] [--test ...] [--model M]
+    [--json F] [--markdown F]`."""
+    from .eval import write_reports
+
     data = [args.data] if isinstance(args.data, (str, Path)) else list(args.data)
-    if getattr(args, "model", None):
+    if args.model:
         result = evaluate_model(args.model, data)
         c, o = result["crops"], result["objects"]
-        print(f"{args.model}: {c['accuracy'] * 100:.1f} % of {c['n']} crops, {o['accuracy'] * 100:.1f} % of {o['n']} objects")
-        for w in o["wrong"]:
-            print(f"  wrong: {w}")
+        text = "\n".join([f"{args.model}: {c['accuracy'] * 100:.1f} % of {c['n']} crops, "
+                          f"{o['accuracy'] * 100:.1f} % of {o['n']} objects"] + [f"  wrong: {w}" for w in o["wrong"]])
     else:
         archs = args.arch or list(ARCHS)
         archs = [a.strip() for item in ([archs] if isinstance(archs, str) else archs) for a in item.split(",") if a.strip()]
-        result = cross_validate(data, folds=args.folds, archs=archs, epochs=args.epochs or 6,
-                                size=getattr(args, "size", 64), backbone=getattr(args, "backbone", "resnet18"),
-                                width=getattr(args, "width", 0.25), seed=getattr(args, "seed", 0),
-                                test=getattr(args, "test", None))
-        print(format_table(result))
-    if getattr(args, "json", None):
-        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        result = cross_validate(data, folds=args.folds, archs=archs, epochs=args.epochs or 6, test=args.test)
+        text = format_table(result)
+    print(text)
+    write_reports(result, lambda _, markdown=False: f"```\n{text}\n```\n", args.json, args.markdown)
     return 0

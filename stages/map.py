@@ -245,16 +245,18 @@ class Map(Stage):
         if dets is not None and len(pts):
             self._objects_from(dets, mats, pts, z, pu, pv, structure, on_floor, frame_keys, inverse)
         self.processed += 1
-        out = [Output(OBJECTS, self._object_array(self.last_header))]
+        kept = self.confirmed()
+        out = [Output(OBJECTS, self._object_array(self.last_header, kept))]
         if c["snapshot_every"] and self.processed % c["snapshot_every"] == 0:
-            out.append(Output(VOXELS, self.voxel_labels(self.last_header, final=False)))
+            out.append(Output(VOXELS, self.voxel_labels(self.last_header, kept, final=False)))
         return out
 
     def finish(self) -> list[Output]:
         if self.last_header is None or not self.processed:
             return []
-        return [Output(OBJECTS, self._object_array(self.last_header), self.last_time),
-                Output(VOXELS, self.voxel_labels(self.last_header, final=True), self.last_time)]
+        kept = self.confirmed()
+        return [Output(OBJECTS, self._object_array(self.last_header, kept), self.last_time),
+                Output(VOXELS, self.voxel_labels(self.last_header, kept, final=True), self.last_time)]
 
     def _points(self, frame: Frame, T: np.ndarray):
         """Valid depth pixels as map-frame points, with depth, pixel coordinates and colour."""
@@ -440,8 +442,9 @@ class Map(Stage):
         top = int(p.argmax())
         return (MATERIALS[top] if p[top] >= self.config["other_threshold"] else OTHER), p
 
-    def labelled(self):
-        """Voxels of the map with (label, segment, object id) each; see the module docstring."""
+    def labelled(self, kept: dict):
+        """Voxels of the map with (label, segment, object id) each, `kept` the `confirmed()`
+        objects; see the module docstring."""
         c = self.config
         vm = self.vmap
         keep = np.flatnonzero(vm.obs >= c["min_voxel_obs"])
@@ -450,7 +453,7 @@ class Map(Stage):
         n = len(keys)
         owner = np.full(n, -1, np.int64)
         score = np.full(n, -1.0)
-        for o, (mk, ms) in self.confirmed().items():
+        for o, (mk, ms) in kept.items():
             pos = np.minimum(np.searchsorted(keys, mk), max(n - 1, 0))
             found = (keys[pos] == mk) if n else np.zeros(len(mk), bool)
             pos, ms = pos[found], ms[found]
@@ -469,7 +472,7 @@ class Map(Stage):
             if mine.any():
                 labels[mine] = CLASSES.index(self._label_of(obj)[0])
                 ids[mine] = obj.id
-        return ijk, labels, segments, ids, vm.colours()[keep], owner
+        return ijk, labels, segments, ids, vm.colours(keep), owner
 
     def confirmed(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """{object index: (member keys, scores)} of the objects the map shows. An object whose
@@ -505,16 +508,16 @@ class Map(Stage):
             best = min(claimants, key=lambda o: np.linalg.norm(self.objects[o].centroid - centre))
             owner[gaps] = best
 
-    def voxel_labels(self, header, final: bool):
-        ijk, labels, segments, ids, rgb, _ = self.labelled()
+    def voxel_labels(self, header, kept: dict, final: bool):
+        ijk, labels, segments, ids, rgb, _ = self.labelled(kept)
         return REGISTRY.new("matlens_msgs/msg/VoxelLabels", header=header, voxel_size=self.vmap.voxel_size,
                             classes=CLASSES, ijk=ijk.astype(np.int32).reshape(-1), labels=labels, segments=segments,
                             objects=ids, rgb=rgb.reshape(-1), final=final)
 
-    def _object_array(self, header):
+    def _object_array(self, header, kept: dict):
         vs = self.vmap.voxel_size
         objs = []
-        for o, (keys, _) in sorted(self.confirmed().items()):
+        for o, (keys, _) in sorted(kept.items()):
             obj = self.objects[o]
             centres = (unpack(keys) + 0.5) * vs
             lo, hi = centres.min(0) - vs / 2, centres.max(0) + vs / 2

@@ -80,8 +80,9 @@ class VoxelMap:
         self.keys, self.obs, self.points = self.keys[keep], self.obs[keep], self.points[keep]
         self.rgb_sum, self.last, self.structure = self.rgb_sum[keep], self.last[keep], self.structure[keep]
 
-    def colours(self) -> np.ndarray:
-        return np.clip(self.rgb_sum / np.maximum(self.points, 1)[:, None], 0, 255).astype(np.uint8)
+    def colours(self, rows=slice(None)) -> np.ndarray:
+        """Mean colour (uint8 RGB) of the voxels at `rows` (all by default)."""
+        return np.clip(self.rgb_sum[rows] / np.maximum(self.points[rows], 1)[:, None], 0, 255).astype(np.uint8)
 
 
 # ---- MSCC ---------------------------------------------------------------------------------

@@ -297,9 +297,12 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
             if conn.topic in (colour_t, depth_t):  # pass 1 keeps stamps only: a bag may not fit in memory
                 (colours if conn.topic == colour_t else depths).append(_raw_stamp(raw, reader.is2) or t)
                 continue
+            kind = by_topic.get(conn.topic)
+            if (conn.topic == info_t and info is not None) or (kind != "colour_meta" and kind in first):
+                continue  # only the first of these is kept: do not decode the rest
             msg = reader.deserialize(raw, conn.msgtype)
             if conn.topic == info_t:
-                info = info or msg
+                info = msg
             elif by_topic[conn.topic] == "colour_meta":
                 first.setdefault(f"meta:{msg.key}", msg.value)
             else:

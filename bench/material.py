@@ -21,6 +21,7 @@ import torch
 
 from flows.mcaplog import LogReader
 from flows.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate
+from stages.geometry import box_corners
 from stages.images import image_array
 from stages.materialnet import encode, load
 
@@ -45,8 +46,7 @@ def main() -> None:
     for f in frames.values():
         rgb, depth, k = image_array(f[TOPIC_RGB]), image_array(f[TOPIC_DEPTH]), np.asarray(f[TOPIC_INFO].k)
         for b in f["/groundtruth/boxes"].boxes:
-            x, y, w, h = b.bbox.center.position.x, b.bbox.center.position.y, b.bbox.size_x, b.bbox.size_y
-            jobs.append((rgb, depth, (k[0], k[4], k[2], k[5]), (x - w / 2, y - h / 2, x + w / 2, y + h / 2)))
+            jobs.append((rgb, depth, (k[0], k[4], k[2], k[5]), box_corners(b.bbox)))
     jobs = (jobs * (CROPS // max(1, len(jobs)) + 1))[:CROPS]
     print(f"material: {CROPS} crops of a 640x480 office session, {model.meta['arch']} {model.meta['backbone']} "
           f"x{model.meta['width']} at {model.size} px, {torch.get_num_threads()} torch threads")

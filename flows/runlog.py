@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.geometry import pose_matrix
+from stages.geometry import box_corners, pose_matrix
 
 from .mcaplog import LogReader
 from .session import Session
@@ -63,16 +63,11 @@ class RunLog:
         return next((t for t in POSE_TOPICS if self.poses.get(t)), None)
 
 
-def _corners(bbox) -> tuple[float, float, float, float]:
-    c = bbox.center.position
-    return (c.x - bbox.size_x / 2, c.y - bbox.size_y / 2, c.x + bbox.size_x / 2, c.y + bbox.size_y / 2)
-
-
 def _detection_boxes(msg) -> Boxes:
     ids, xyxy, classes, scores = [], [], [], []
     for d in msg.detections:
         ids.append(d.id)
-        xyxy.append(_corners(d.bbox))
+        xyxy.append(box_corners(d.bbox))
         best = max(d.results, key=lambda r: r.hypothesis.score) if d.results else None
         classes.append(best.hypothesis.class_id if best else "")
         scores.append(best.hypothesis.score if best else 0.0)
@@ -81,7 +76,7 @@ def _detection_boxes(msg) -> Boxes:
 
 def _gt_boxes(msg) -> Boxes:
     b = msg.boxes
-    return Boxes([x.id for x in b], np.array([_corners(x.bbox) for x in b], float).reshape(-1, 4),
+    return Boxes([x.id for x in b], np.array([box_corners(x.bbox) for x in b], float).reshape(-1, 4),
                  [x.class_id for x in b], np.ones(len(b)), [x.material for x in b],
                  np.array([x.visible_fraction for x in b], float))
 

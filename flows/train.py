@@ -43,6 +43,7 @@ import numpy as np
 import tomllib
 
 from schemas.topics import MATERIALS
+from stages.geometry import box_corners
 from stages.materialnet import (
     ARCHS,
     DEPTH_ENCODING,
@@ -134,8 +135,7 @@ def _crop_frame(session, frame, log_time, group, out, manifest, margin, min_visi
         sx, sy = b.bbox.size_x, b.bbox.size_y
         if b.material not in MATERIALS or b.visible_fraction < min_visible or min(sx, sy) < min_side:
             continue
-        cx, cy = b.bbox.center.position.x, b.bbox.center.position.y
-        box = (cx - sx / 2, cy - sy / 2, cx + sx / 2, cy + sy / 2)
+        box = box_corners(b.bbox)
         a, t, c, d = crop_box(box, rgb.shape, margin)
         stem = f"{session}/{frame:05d}_{b.id}"
         cv2.imwrite(str(out / f"{stem}_rgb.png"), np.ascontiguousarray(rgb[t:d, a:c, ::-1]))

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
-from stages.geometry import matrix_to_quat, pose_matrix
+from stages.geometry import box_corners, matrix_to_quat, pose_matrix
 from stages.images import image_array
 
 from .errors import UserError
@@ -165,7 +165,7 @@ class Viewer:
                 self._flush(pending, msg.log_time, image_frame, rec)
             elif ty == "matlens_msgs/msg/LabeledBox2DArray":
                 boxes = obj.boxes
-                rr.log(entity, rr.Boxes2D(array=np.array([_xyxy(b.bbox) for b in boxes]).reshape(-1, 4),
+                rr.log(entity, rr.Boxes2D(array=np.array([box_corners(b.bbox) for b in boxes]).reshape(-1, 4),
                                           array_format=rr.Box2DFormat.XYXY,
                                           labels=[f"{b.class_id} / {b.material}" for b in boxes],
                                           colors=[_material_color(b.material) for b in boxes]),
@@ -251,7 +251,7 @@ class Viewer:
             else:
                 labels.append(f"{name} {d.results[0].hypothesis.score:.2f}" if d.results else name)
                 colors.append((255, 255, 255))
-        rr.log(entity, rr.Boxes2D(array=np.array([_xyxy(d.bbox) for d in arr.detections]).reshape(-1, 4),
+        rr.log(entity, rr.Boxes2D(array=np.array([box_corners(d.bbox) for d in arr.detections]).reshape(-1, 4),
                                   array_format=rr.Box2DFormat.XYXY, labels=labels, colors=colors),
                rr.CoordinateFrame(image_frame), recording=rec)
         self._count(entity)
@@ -335,11 +335,6 @@ def _append(series: dict, entity: str, t: int, value: float) -> None:
     times, values = series.setdefault(entity, ([], []))
     times.append(t)
     values.append(value)
-
-
-def _xyxy(bbox) -> list[float]:
-    c = bbox.center.position
-    return [c.x - bbox.size_x / 2, c.y - bbox.size_y / 2, c.x + bbox.size_x / 2, c.y + bbox.size_y / 2]
 
 
 def _legend() -> str:

@@ -36,3 +36,9 @@ def transform(t, q) -> np.ndarray:
 def pose_matrix(position, orientation) -> np.ndarray:
     """4 x 4 matrix from geometry_msgs Point/Vector3 and Quaternion (a Pose or a Transform)."""
     return transform((position.x, position.y, position.z), (orientation.x, orientation.y, orientation.z, orientation.w))
+
+
+def box_corners(bbox) -> tuple[float, float, float, float]:
+    """(x1, y1, x2, y2) pixel corners of a vision_msgs BoundingBox2D (centre and size)."""
+    c = bbox.center.position
+    return (c.x - bbox.size_x / 2, c.y - bbox.size_y / 2, c.x + bbox.size_x / 2, c.y + bbox.size_y / 2)

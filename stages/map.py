@@ -59,7 +59,7 @@ from schemas import REGISTRY
 from schemas.topics import MATERIALS, OTHER
 
 from .base import Frame, Input, Output, Param, Stage, StageError
-from .geometry import pose_matrix
+from .geometry import box_corners, pose_matrix
 from .images import image_array
 from .voxels import NEIGHBOUR_STEPS as _NEIGHBOUR_STEPS
 from .voxels import VoxelMap, mscc, unpack
@@ -358,9 +358,7 @@ class Map(Stage):
     def _lift(self, box, z, pu, pv, structure, on_floor, pkeys):
         """Indices of the points of one detection that belong to the object (None: too few)."""
         c = self.config
-        cxb, cyb = box.center.position.x, box.center.position.y
-        x1, x2 = cxb - box.size_x / 2, cxb + box.size_x / 2
-        y1, y2 = cyb - box.size_y / 2, cyb + box.size_y / 2
+        x1, y1, x2, y2 = box_corners(box)
         idx = np.flatnonzero((pu >= x1) & (pu < x2) & (pv >= y1) & (pv < y2))
         if len(idx) < 8:
             return None

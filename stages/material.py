@@ -19,6 +19,7 @@ from schemas import REGISTRY
 from schemas.topics import OTHER
 
 from .base import Frame, Input, Output, Param, Stage, StageError
+from .geometry import box_corners
 from .images import image_array
 from .materialnet import ModelError, encode, load
 
@@ -80,10 +81,7 @@ class Material(Stage):
             k = np.asarray(info.k, dtype=np.float64)
             K = (k[0], k[4], k[2], k[5])
             for d in dets:
-                bb = d.bbox
-                x, y = bb.center.position.x, bb.center.position.y
-                box = (x - bb.size_x / 2, y - bb.size_y / 2, x + bb.size_x / 2, y + bb.size_y / 2)
-                r, dd = encode(rgb, depth, K, box, m.size, m.margin)
+                r, dd = encode(rgb, depth, K, box_corners(d.bbox), m.size, m.margin)
                 rgbs.append(r)
                 depths.append(dd)
             counts.append(len(dets))

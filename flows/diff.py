@@ -256,14 +256,15 @@ _CLAUSE = re.compile(r"^\s*([A-Za-z_][\w.]*)\s*(<=|>=|==|!=|<|>)\s*(-?[\d.]+(?:e
 _OPS = {"<": np.less, "<=": np.less_equal, ">": np.greater, ">=": np.greater_equal, "==": np.equal, "!=": np.not_equal}
 
 
-def flatten(d: dict, prefix: str = "") -> dict[str, float]:
+def flatten(d: dict, prefix: str = "") -> dict[str, float | None]:
+    """{dotted path: number} of a report's numeric leaves; None where a metric has no value."""
     out = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
         if isinstance(v, dict):
             out.update(flatten(v, key + "."))
-        elif isinstance(v, (int, float)) and not isinstance(v, bool):
-            out[key] = float(v)
+        elif v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)):
+            out[key] = None if v is None else float(v)
     return out
 
 
@@ -279,8 +280,8 @@ def failing(report: dict, expression: str) -> list[str]:
             raise UserError(f"--fail-on clause {clause!r} is not `metric op number`, e.g. 'material.agreement < 0.95'.")
         path, op, number = m.groups()
         section = report.get(path.split(".")[0])
-        if path not in values:
-            if isinstance(section, dict) and ("skipped" in section or _is_none(report, path)):
+        if values.get(path) is None:
+            if path in values or (isinstance(section, dict) and "skipped" in section):
                 held.append(f"{path} not measured ({section.get('skipped', 'no value')})")
                 continue
             near = sorted(k for k in values if k.split(".")[0] == path.split(".")[0])[:12]
@@ -289,15 +290,6 @@ def failing(report: dict, expression: str) -> list[str]:
         if _OPS[op](values[path], float(number)):
             held.append(f"{path} = {values[path]:.4g} {op} {number}")
     return held
-
-
-def _is_none(report: dict, path: str) -> bool:
-    node = report
-    for part in path.split("."):
-        if not isinstance(node, dict) or part not in node:
-            return False
-        node = node[part]
-    return node is None
 
 
 # ---- reports ---------------------------------------------------------------------------

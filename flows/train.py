@@ -74,6 +74,8 @@ def save(path, net, meta: dict) -> None:
     """Write a checkpoint as `<path>.partial`, then rename: an interrupted training never
     leaves a half model where the old one was."""
     write_atomic(path, to_bytes(net, meta))
+
+
 CAM = "/camera/camera"
 RGB, DEPTH, INFO = f"{CAM}/color/image_raw", f"{CAM}/aligned_depth_to_color/image_raw", f"{CAM}/color/camera_info"
 BOXES = "/groundtruth/boxes"

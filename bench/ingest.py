@@ -19,7 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from flows.ingest import import_bag, import_tum  # noqa: E402
+from matlens.flows.sources.ingest import import_bag, import_tum  # noqa: E402
 
 FRAMES = 300
 TUM = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "tum_fr1_rpy_head30"

@@ -18,8 +18,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from flows.mcaplog import LogReader, LogWriter  # noqa: E402
-from schemas import REGISTRY  # noqa: E402
+from matlens.flows.log.reader import LogReader  # noqa: E402
+from matlens.flows.log.writer import LogWriter  # noqa: E402
+from matlens.schemas import REGISTRY  # noqa: E402
 
 FRAMES = 300
 REPEATS = 3

@@ -20,12 +20,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import open3d as o3d  # noqa: E402
 
-from flows.mcaplog import LogReader  # noqa: E402
-from flows.simulate import TOPIC_DEPTH, TOPIC_INFO, simulate  # noqa: E402
-from stages.geometry import pose_matrix  # noqa: E402
-from stages.images import image_array  # noqa: E402
-from stages.map import Map, backproject  # noqa: E402
-from stages.voxels import VoxelMap, mscc  # noqa: E402
+from matlens.flows.log.reader import LogReader  # noqa: E402
+from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_INFO, simulate  # noqa: E402
+from matlens.stages.geometry import pose_matrix  # noqa: E402
+from matlens.stages.images import image_array  # noqa: E402
+from matlens.stages.map import Map, backproject  # noqa: E402
+from matlens.stages.voxels import VoxelMap, mscc  # noqa: E402
 
 FRAMES = 30
 STAGE = Map()  # the stage's own defaults: stride, smoothing, depth range, voxel size

@@ -19,11 +19,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np
 import torch
 
-from flows.mcaplog import LogReader
-from flows.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate
-from stages.geometry import box_corners
-from stages.images import image_array
-from stages.materialnet import encode, load
+from matlens.flows.log.reader import LogReader
+from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate
+from matlens.stages.geometry import box_corners
+from matlens.stages.images import image_array
+from matlens.stages.materialnet import encode, load
 
 ROOT = Path(__file__).resolve().parent.parent
 CROPS = 256

@@ -18,12 +18,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from flows.flowdef import load_flow  # noqa: E402
-from flows.mcaplog import LogReader  # noqa: E402
-from flows.runner import run_flow  # noqa: E402
-from flows.session import Session  # noqa: E402
-from flows.simulate import TOPIC_DEPTH, TOPIC_RGB, simulate  # noqa: E402
-from stages.base import Input, Output, Stage  # noqa: E402
+from matlens.flows.pipeline.flowdef import load_flow  # noqa: E402
+from matlens.flows.log.reader import LogReader  # noqa: E402
+from matlens.flows.pipeline.runner import run_flow  # noqa: E402
+from matlens.flows.log.session import Session  # noqa: E402
+from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_RGB, simulate  # noqa: E402
+from matlens.stages.base import Input, Output, Stage  # noqa: E402
 
 FRAMES, TARGET = 300, 0.8
 POSE = "/groundtruth/pose"

@@ -16,7 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import open3d as o3d  # noqa: E402
 
-from flows import simulate as sim  # noqa: E402
+from matlens.flows.sim import simulate as sim  # noqa: E402
 
 FRAMES, TARGET = 300, 15.0
 

@@ -18,13 +18,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import open3d as o3d  # noqa: E402
 
-from flows.flowdef import load_flow  # noqa: E402
-from flows.mcaplog import LogReader  # noqa: E402
-from flows.runner import run_flow  # noqa: E402
-from flows.session import Session  # noqa: E402
-from flows.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate  # noqa: E402
-from stages.images import image_array  # noqa: E402
-from stages.slam import Slam  # noqa: E402
+from matlens.flows.pipeline.flowdef import load_flow  # noqa: E402
+from matlens.flows.log.reader import LogReader  # noqa: E402
+from matlens.flows.pipeline.runner import run_flow  # noqa: E402
+from matlens.flows.log.session import Session  # noqa: E402
+from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate  # noqa: E402
+from matlens.stages.images import image_array  # noqa: E402
+from matlens.stages.slam import Slam  # noqa: E402
 
 FRAMES = 120
 

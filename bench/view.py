@@ -13,11 +13,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from flows.flowdef import load_flow  # noqa: E402
-from flows.runner import run_flow  # noqa: E402
-from flows.session import Session  # noqa: E402
-from flows.simulate import simulate  # noqa: E402
-from flows.view import view  # noqa: E402
+from matlens.flows.pipeline.flowdef import load_flow  # noqa: E402
+from matlens.flows.pipeline.runner import run_flow  # noqa: E402
+from matlens.flows.log.session import Session  # noqa: E402
+from matlens.flows.sim.simulate import simulate  # noqa: E402
+from matlens.flows.report.view import view  # noqa: E402
 
 FRAMES = 300
 

@@ -8,8 +8,8 @@ import sys
 from datetime import datetime, timezone
 from pathlib import Path
 
-from .errors import UserError
-from .session import SESSION_FILE, Session
+from matlens.flows.errors import UserError
+from matlens.flows.log.session import SESSION_FILE, Session
 
 
 def _log_paths(arg: str) -> list[Path]:
@@ -68,7 +68,7 @@ def print_summary(s: dict, out=sys.stdout) -> None:
 
 
 def cmd_info(args) -> int:
-    from .mcaplog import summarize
+    from matlens.flows.log.summary import summarize
 
     paths = [p for arg in args.logs for p in _log_paths(arg)]
     summaries = [summarize(p) for p in paths]
@@ -82,7 +82,7 @@ def cmd_info(args) -> int:
 
 
 def cmd_repair(args) -> int:
-    from .mcaplog import repair
+    from matlens.flows.log.repair import repair
 
     result = repair(args.src, args.output)
     tail = f" (input: {result['stop']})" if result["stop"] else ""
@@ -91,7 +91,7 @@ def cmd_repair(args) -> int:
 
 
 def cmd_bundle(args) -> int:
-    from .mcaplog import bundle
+    from matlens.flows.log.repair import bundle
 
     session = Session.open(args.session)
     n = bundle(session.log(args.run), Path(args.output))
@@ -100,7 +100,7 @@ def cmd_bundle(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    from .simulate import simulate
+    from matlens.flows.sim.simulate import simulate
 
     path = simulate(Path(args.out), args.room, args.frames, args.seed, args.width, args.height, args.fps,
                     args.voxel_size)
@@ -109,8 +109,8 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from .flowdef import load_flow
-    from .runner import run_flow
+    from matlens.flows.pipeline.flowdef import load_flow
+    from matlens.flows.pipeline.runner import run_flow
 
     session = Session.open(args.session)
     flow = load_flow(args.flow, args.set)
@@ -123,7 +123,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_runs(args) -> int:
-    from .runner import list_runs
+    from matlens.flows.pipeline.runner import list_runs
 
     session = Session.open(args.session)
     rows = list_runs(session)
@@ -141,7 +141,7 @@ def cmd_runs(args) -> int:
 
 
 def cmd_view(args) -> int:
-    from .view import view
+    from matlens.flows.report.view import view
 
     target = Path(args.target)
     out = Path(args.output) if args.output else None
@@ -168,7 +168,7 @@ def cmd_view(args) -> int:
 
 
 def cmd_import(args) -> int:
-    from .ingest import import_source
+    from matlens.flows.sources.ingest import import_source
 
     result = import_source(Path(args.src), Path(args.out), args.intrinsics, colour_topic=args.color_topic,
                            depth_topic=args.depth_topic, info_topic=args.info_topic)
@@ -178,7 +178,7 @@ def cmd_import(args) -> int:
 
 
 def cmd_record(args) -> int:
-    from .record import record
+    from matlens.flows.sources.record import record
 
     r = record(Path(args.out), args.serial, args.duration, args.width, args.height, args.fps,
                Path(args.from_file) if args.from_file else None, args.real_time)
@@ -188,7 +188,7 @@ def cmd_record(args) -> int:
 
 
 def cmd_import_trajectory(args) -> int:
-    from .ingest import import_trajectory
+    from matlens.flows.sources.ingest import import_trajectory
 
     r = import_trajectory(Session.open(args.session), args.run, Path(args.file), args.format, args.max_gap)
     print(f"wrote {r['path']}: {r['poses']} poses on {r['topic']} ({r['unmatched']} session frames without a pose)")
@@ -197,13 +197,13 @@ def cmd_import_trajectory(args) -> int:
 
 def cmd_eval(args) -> int:
     if args.target == "material":  # `matlens eval material DATA`: cross-validation of the networks
-        from .train import eval_material_main
+        from matlens.flows.train.material import eval_material_main
 
         if len(args.rest) != 1:
             raise UserError("give one data folder: matlens eval material DATA [--folds N].")
         args.data = args.rest[0]
         return eval_material_main(args)
-    from .eval import eval_plots, evaluate, format_report, write_reports
+    from matlens.flows.analysis.eval import eval_plots, evaluate, format_report, write_reports
 
     if len(args.rest) != 1:
         raise UserError("give a session and one run: matlens eval SESSION RUN (or matlens eval material DATA).")
@@ -215,8 +215,8 @@ def cmd_eval(args) -> int:
 
 
 def cmd_diff(args) -> int:
-    from .diff import diff_plots, diff_rrd, diff_runs, failing, format_diff
-    from .eval import write_reports
+    from matlens.flows.analysis.diff import diff_plots, diff_rrd, diff_runs, failing, format_diff
+    from matlens.flows.analysis.eval import write_reports
 
     plots: dict = {}
     report, series = diff_runs(args.session, args.run_a, args.run_b, plots)
@@ -233,19 +233,19 @@ def cmd_diff(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from .train import train_material_main
+    from matlens.flows.train.material import train_material_main
 
     return train_material_main(args)
 
 
 def cmd_dataset(args) -> int:
-    from .train import dataset_crops_main
+    from matlens.flows.train.material import dataset_crops_main
 
     return dataset_crops_main(args)
 
 
 def cmd_export_map(args) -> int:
-    from .exportmap import export_map
+    from matlens.flows.report.exportmap import export_map
 
     n = export_map(args.session, args.run, args.output)
     print(f"wrote {args.output}: {n} voxels")
@@ -253,7 +253,7 @@ def cmd_export_map(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .demo import demo
+    from matlens.flows.demo import demo
 
     return demo(Path(args.out))
 

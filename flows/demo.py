@@ -6,19 +6,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .eval import evaluate, format_report
-from .flowdef import load_flow
-from .mcaplog import summarize
-from .runner import run_flow
-from .session import SESSION_FILE, Session
-from .simulate import simulate
-from .view import view
+from matlens.flows.analysis.eval import evaluate, format_report
+from matlens.flows.pipeline.flowdef import load_flow
+from matlens.flows.log.summary import summarize
+from matlens.flows.pipeline.runner import run_flow
+from matlens.flows.log.session import SESSION_FILE, Session
+from matlens.flows.sim.simulate import simulate
+from matlens.flows.report.view import view
 
 DEMO_ROOM, DEMO_FRAMES, DEMO_SEED = "conference", 300, 0
 
 
 def demo(out: Path) -> int:
-    from .cli import print_summary
+    from matlens.flows.cli import print_summary
 
     if (out / SESSION_FILE).exists():
         print(f"using the existing session {out} (delete it to simulate afresh)")

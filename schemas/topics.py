@@ -18,6 +18,18 @@ MATERIAL_COLORS = {
 }
 
 
+# rosbag2's default QoS (reliable, volatile, keep-last) as it writes it into MCAP channel metadata,
+# and the latched one of /tf_static (transient local).
+QOS_DEFAULT = (
+    "- history: 3\n  depth: 0\n  reliability: 1\n  durability: 2\n"
+    "  deadline:\n    sec: 2147483647\n    nsec: 4294967295\n"
+    "  lifespan:\n    sec: 2147483647\n    nsec: 4294967295\n"
+    "  liveliness: 1\n  liveliness_lease_duration:\n    sec: 2147483647\n    nsec: 4294967295\n"
+    "  avoid_ros_namespace_conventions: false\n"
+)
+QOS_LATCHED = QOS_DEFAULT.replace("durability: 2", "durability: 1")
+
+
 @dataclass(frozen=True)
 class Topic:
     name: str

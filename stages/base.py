@@ -126,12 +126,12 @@ class Stage:
 
 # Built-in stages by name; a flow can also name any importable `package.module:Class`.
 BUILTIN = {
-    "relay": "stages.relay:Relay",
-    "detect": "stages.detect:Detect",
-    "oracle": "stages.oracle:Oracle",
-    "material": "stages.material:Material",
-    "slam": "stages.slam:Slam",
-    "map": "stages.map:Map",
+    "relay": "matlens.stages.relay:Relay",
+    "detect": "matlens.stages.detect:Detect",
+    "oracle": "matlens.stages.oracle:Oracle",
+    "material": "matlens.stages.material:Material",
+    "slam": "matlens.stages.slam:Slam",
+    "map": "matlens.stages.map:Map",
 }
 
 

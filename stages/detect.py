@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from schemas import REGISTRY
+from matlens.schemas import REGISTRY
 
 from .base import Frame, Input, Output, Param, Stage, StageError
 from .images import image_array

@@ -55,8 +55,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from schemas import REGISTRY
-from schemas.topics import MATERIALS, OTHER
+from matlens.schemas import REGISTRY
+from matlens.schemas.topics import MATERIALS, OTHER
 
 from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import box_corners, pose_matrix

@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from schemas import REGISTRY
-from schemas.topics import OTHER
+from matlens.schemas import REGISTRY
+from matlens.schemas.topics import OTHER
 
 from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import box_corners

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from schemas import REGISTRY
-from schemas.topics import MATERIALS, OTHER
+from matlens.schemas import REGISTRY
+from matlens.schemas.topics import MATERIALS, OTHER
 
 from .base import Frame, Input, Output, Param, Stage
 

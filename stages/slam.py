@@ -112,7 +112,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
-from schemas import REGISTRY
+from matlens.schemas import REGISTRY
 
 from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import matrix_to_quat, pose_matrix

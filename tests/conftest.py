@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from schemas import REGISTRY
-from schemas.cdr import _DTYPES
-from schemas.msgdef import PRIMITIVES
+from matlens.schemas import REGISTRY
+from matlens.schemas.cdr import _DTYPES
+from matlens.schemas.msgdef import PRIMITIVES
 
 ROOT = Path(__file__).resolve().parent.parent
 SHARED_DATA = ROOT.parent / "shared" / "data"
@@ -52,7 +52,7 @@ def fill(type_name: str, rng: np.random.Generator, registry=REGISTRY):
 
 def run_cli(*args: str, check: bool = False) -> subprocess.CompletedProcess:
     """Run `matlens ARGS` in a subprocess, as a user would."""
-    proc = subprocess.run([sys.executable, "-m", "flows.cli", *args], capture_output=True, text=True, cwd=ROOT)
+    proc = subprocess.run([sys.executable, "-m", "matlens.flows.cli", *args], capture_output=True, text=True, cwd=ROOT)
     if check and proc.returncode != 0:
         raise AssertionError(f"matlens {' '.join(args)} failed ({proc.returncode}): {proc.stderr}")
     return proc

@@ -6,8 +6,8 @@ import time
 
 import numpy as np
 
-from schemas import REGISTRY
-from stages.base import Frame, Input, Output, Param, Stage
+from matlens.schemas import REGISTRY
+from matlens.stages.base import Frame, Input, Output, Param, Stage
 
 RGB = "/camera/camera/color/image_raw"
 DEPTH = "/camera/camera/aligned_depth_to_color/image_raw"

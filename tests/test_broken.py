@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from flows.mcaplog import LogReader, LogWriter, repair, summarize
-from schemas import REGISTRY
+from matlens.flows.log.reader import LogReader
+from matlens.flows.log.writer import LogWriter
+from matlens.flows.log.repair import repair
+from matlens.flows.log.summary import summarize
+from matlens.schemas import REGISTRY
 from tests.conftest import fill, run_cli
 
 T0 = 1_700_000_000_000_000_000

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from flows.flowdef import load_flow
-from flows.mcaplog import LogReader
-from flows.runner import run_flow
-from flows.session import Session
-from flows.simulate import simulate
-from schemas import REGISTRY
-from stages.base import Frame
-from stages.detect import DETECTIONS, Detect
+from matlens.flows.pipeline.flowdef import load_flow
+from matlens.flows.log.reader import LogReader
+from matlens.flows.pipeline.runner import run_flow
+from matlens.flows.log.session import Session
+from matlens.flows.sim.simulate import simulate
+from matlens.schemas import REGISTRY
+from matlens.stages.base import Frame
+from matlens.stages.detect import DETECTIONS, Detect
 from tests.conftest import run_cli
 
 NAMES = ["a", "b", "c"]

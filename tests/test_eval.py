@@ -8,15 +8,15 @@ import subprocess
 import numpy as np
 import pytest
 
-from flows.eval import average_precision, eval_detection, evaluate
-from flows.diff import diff_runs, failing
-from flows.errors import UserError
-from flows.flowdef import load_flow
-from flows.runlog import Boxes, RunLog
-from flows.runner import run_flow
-from flows.session import Session
-from flows.simulate import simulate
-from stages.base import stage_class
+from matlens.flows.analysis.eval import average_precision, eval_detection, evaluate
+from matlens.flows.analysis.diff import diff_runs, failing
+from matlens.flows.errors import UserError
+from matlens.flows.pipeline.flowdef import load_flow
+from matlens.flows.analysis.runlog import Boxes, RunLog
+from matlens.flows.pipeline.runner import run_flow
+from matlens.flows.log.session import Session
+from matlens.flows.sim.simulate import simulate
+from matlens.stages.base import stage_class
 
 from tests.conftest import ROOT, SHARED_DATA, run_cli
 
@@ -103,7 +103,7 @@ def test_eval_cli_writes_json_and_markdown(oracle_session, tmp_path):
 
 @pytest.mark.skipif(not (SHARED_DATA / "tum_fr1_rpy_head30").is_dir(), reason="needs ../shared/data")
 def test_metrics_without_ground_truth_are_skipped_not_zero(tmp_path):
-    from flows.ingest import import_tum
+    from matlens.flows.sources.ingest import import_tum
 
     session = Session.open(import_tum(SHARED_DATA / "tum_fr1_rpy_head30", tmp_path / "tum", quiet=True)["path"])
     flow_file = tmp_path / "poses.toml"

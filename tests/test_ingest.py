@@ -11,12 +11,12 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from flows.flowdef import load_flow
-from flows.ingest import associate, read_list
-from flows.mcaplog import LogReader
-from flows.runner import run_flow
-from flows.session import Session
-from stages.geometry import quat_to_matrix
+from matlens.flows.pipeline.flowdef import load_flow
+from matlens.flows.sources.ingest import associate, read_list
+from matlens.flows.log.reader import LogReader
+from matlens.flows.pipeline.runner import run_flow
+from matlens.flows.log.session import Session
+from matlens.stages.geometry import quat_to_matrix
 from tests.conftest import ROOT, SHARED_DATA, run_cli
 
 TUM = SHARED_DATA / "tum_fr1_rpy_head30"
@@ -231,7 +231,7 @@ def sdk_bag():
 
 
 def _registered(msgs, depth, inverse=False):
-    from flows.realsense import depth_to_colour, register_depth
+    from matlens.flows.sources.realsense import depth_to_colour, register_depth
 
     T = depth_to_colour(msgs[f"{SDK_DEPTH}/tf/0"][0], msgs[f"{SDK_COLOUR}/tf/0"][0])
     return register_depth(depth, msgs[f"{SDK_DEPTH}/info/camera_info"][0].K, msgs[f"{SDK_COLOUR}/info/camera_info"][0].K,
@@ -241,7 +241,7 @@ def _registered(msgs, depth, inverse=False):
 @needs_bag
 def test_registration_matches_rs_align_and_the_inverse_transform_does_not(sdk_bag):
     """The tf/0 direction, measured: librealsense's own rs.align is the oracle on the same frames."""
-    from stages.images import image_array
+    from matlens.stages.images import image_array
 
     msgs, raw_depth, number, aligned = sdk_bag
     by_seq = {m.header.seq: image_array(m) for m in msgs[f"{SDK_DEPTH}/image/data"]}
@@ -267,7 +267,7 @@ def sdk_session(tmp_path_factory):
 
 @needs_bag
 def test_sdk_bag_imports_as_colour_with_registered_depth(sdk_session, sdk_bag):
-    from stages.images import image_array
+    from matlens.stages.images import image_array
 
     msgs = sdk_bag[0]
     (t, f), = [(t, f) for t, f in _frames(sdk_session).items()]
@@ -310,7 +310,7 @@ type = "geometry_msgs/msg/PoseStamped"
 
 def _external_world_poses(session):
     """The session's ground truth as an external SLAM would report it: in a world of its own."""
-    from flows.trajectory import from_pose_messages
+    from matlens.flows.analysis.trajectory import from_pose_messages
 
     msgs = [(m.log_time, obj) for m, obj in LogReader([session.mcap]).decoded(topics=["/groundtruth/pose"])]
     _, poses = from_pose_messages([o for _, o in msgs])
@@ -321,7 +321,7 @@ def _external_world_poses(session):
 
 
 def _poses_of(path, topic="/external/trajectory"):
-    from flows.trajectory import from_pose_messages
+    from matlens.flows.analysis.trajectory import from_pose_messages
 
     got = [(m.log_time, obj) for m, obj in LogReader([path]).decoded(topics=[topic])]
     stamps, poses = from_pose_messages([o for _, o in got])
@@ -330,9 +330,9 @@ def _poses_of(path, topic="/external/trajectory"):
 
 @needs_tum
 def test_tum_trajectory_becomes_a_pose_sidecar_of_the_run(session, tmp_path):
-    from flows.runner import read_provenance
-    from flows.session import file_digest
-    from flows.trajectory import write_tum
+    from matlens.flows.pipeline.runner import read_provenance
+    from matlens.flows.log.session import file_digest
+    from matlens.flows.analysis.trajectory import write_tum
 
     times, poses = _external_world_poses(session)
     keep = [i for i in range(len(times)) if i != 5]  # the SLAM lost frame 5
@@ -354,9 +354,9 @@ def test_tum_trajectory_becomes_a_pose_sidecar_of_the_run(session, tmp_path):
 
 @needs_tum
 def test_runner_reads_the_external_sidecar_and_keys_stages_by_it(session, tmp_path):
-    from flows.errors import UserError
-    from flows.flowdef import load_flow
-    from flows.trajectory import write_kitti
+    from matlens.flows.errors import UserError
+    from matlens.flows.pipeline.flowdef import load_flow
+    from matlens.flows.analysis.trajectory import write_kitti
 
     flow_file = tmp_path / "relay.toml"
     flow_file.write_text(RELAY_POSES)
@@ -387,8 +387,8 @@ def test_runner_reads_the_external_sidecar_and_keys_stages_by_it(session, tmp_pa
 @needs_tum
 def test_slam_passthrough_takes_poses_from_the_external_trajectory(session, tmp_path):
     pytest.importorskip("stages.slam")
-    from flows.flowdef import load_flow
-    from flows.trajectory import write_tum
+    from matlens.flows.pipeline.flowdef import load_flow
+    from matlens.flows.analysis.trajectory import write_tum
 
     times, poses = _external_world_poses(session)
     traj = tmp_path / "t.txt"
@@ -404,7 +404,7 @@ def test_slam_passthrough_takes_poses_from_the_external_trajectory(session, tmp_
 
 @needs_tum
 def test_bad_trajectories_are_one_sentence(session, tmp_path):
-    from flows.trajectory import write_kitti
+    from matlens.flows.analysis.trajectory import write_kitti
 
     _, poses = _external_world_poses(session)
     short = tmp_path / "short.kitti"

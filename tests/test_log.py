@@ -7,9 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from flows.mcaplog import PROVENANCE, LogReader, LogWriter, summarize
-from flows.session import Session
-from schemas import REGISTRY
+from matlens.flows.log.reader import PROVENANCE, LogReader
+from matlens.flows.log.writer import LogWriter
+from matlens.flows.log.summary import summarize
+from matlens.flows.log.session import Session
+from matlens.schemas import REGISTRY
 from tests.conftest import run_cli
 
 T0 = 1_700_000_000_000_000_000

@@ -5,18 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flows import mapmetrics
-from flows.flowdef import load_flow
-from flows.mcaplog import LogReader
-from flows.runner import run_flow
-from flows.session import Session
-from flows.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate
-from schemas import REGISTRY
-from schemas.topics import MATERIALS
-from stages.base import Frame, StageError
-from stages.map import UNLABELLED, Map
-from stages.oracle import Oracle, material_of
-from stages.voxels import VoxelMap, components, mscc
+from matlens.flows.analysis import mapmetrics
+from matlens.flows.pipeline.flowdef import load_flow
+from matlens.flows.log.reader import LogReader
+from matlens.flows.pipeline.runner import run_flow
+from matlens.flows.log.session import Session
+from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate
+from matlens.schemas import REGISTRY
+from matlens.schemas.topics import MATERIALS
+from matlens.stages.base import Frame, StageError
+from matlens.stages.map import UNLABELLED, Map
+from matlens.stages.oracle import Oracle, material_of
+from matlens.stages.voxels import VoxelMap, components, mscc
 from tests.conftest import run_cli
 
 FLOW = """

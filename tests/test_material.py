@@ -12,36 +12,17 @@ import numpy as np
 import pytest
 import torch
 
-from flows.flowdef import load_flow
-from flows.mcaplog import LogReader
-from flows.runner import run_flow
-from flows.session import Session
-from flows.simulate import simulate
-from flows.train import (
-    Samples,
-    TrainConfig,
-    cross_validate,
-    evaluate_model,
-    export_crops,
-    format_table,
-    instance_folds,
-    load_samples,
-    predict,
-    train,
-)
-from schemas.topics import MATERIALS, OTHER
-from stages.base import StageError
-from flows.train import save
-from stages.material import Material
-from stages.materialnet import (
-    ARCHS,
-    ModelError,
-    build,
-    encode_depth,
-    load,
-    load_imagenet,
-    loss,
-)
+from matlens.flows.pipeline.flowdef import load_flow
+from matlens.flows.log.reader import LogReader
+from matlens.flows.pipeline.runner import run_flow
+from matlens.flows.log.session import Session
+from matlens.flows.sim.simulate import simulate
+from matlens.flows.train.material import Samples, TrainConfig, cross_validate, evaluate_model, export_crops, format_table, instance_folds, load_samples, predict, train
+from matlens.schemas.topics import MATERIALS, OTHER
+from matlens.stages.base import StageError
+from matlens.flows.train.material import save
+from matlens.stages.material import Material
+from matlens.stages.materialnet import ARCHS, ModelError, build, encode_depth, load, load_imagenet, loss
 from tests.conftest import ROOT
 
 SHIPPED = ROOT / "models" / "material.npz"
@@ -202,7 +183,7 @@ def test_default_model_resolves_from_any_cwd(data, tmp_path):
     root, _ = data
     flow = tmp_path / "g.toml"
     flow.write_text('[stages.detect]\nbackend = "depth"\n[stages.material]\n')
-    proc = subprocess.run([sys.executable, "-m", "flows.cli", "run", str(root / "kitchen"), "--flow", str(flow),
+    proc = subprocess.run([sys.executable, "-m", "matlens.flows.cli", "run", str(root / "kitchen"), "--flow", str(flow),
                            "--run", "shipped"], check=False, capture_output=True, text=True, cwd=tmp_path,
                           env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
     assert proc.returncode == 0, proc.stderr
@@ -242,13 +223,13 @@ def test_washington_layout(tmp_path):
 
 def test_cli_train_and_bad_data(data, tmp_path):
     root, _ = data
-    proc = subprocess.run([sys.executable, "-m", "flows.cli", "train", "material", str(root / "crops"), "--arch", "rgb",
+    proc = subprocess.run([sys.executable, "-m", "matlens.flows.cli", "train", "material", str(root / "crops"), "--arch", "rgb",
                            "--epochs", "1", "--size", "32", "--width", "0.125", "--out", str(tmp_path / "m.npz")],
                           check=False, capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     meta = load((tmp_path / "m.npz").read_bytes()).meta
     assert meta["command"].startswith("matlens train material") and "--arch rgb" in meta["command"]
     assert meta["arch"] == "rgb" and len(meta["data_digest"]) == 32 and meta["history"][0]["val_accuracy"] >= 0
-    bad = subprocess.run([sys.executable, "-m", "flows.cli", "train", "material", str(tmp_path), "--out",
+    bad = subprocess.run([sys.executable, "-m", "matlens.flows.cli", "train", "material", str(tmp_path), "--out",
                           str(tmp_path / "x.npz")], check=False, capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "manifest.jsonl" in bad.stderr

@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flows.mcaplog import LogReader, summarize
-from flows.realsense import depth_to_colour, register_depth
-from stages.images import image_array
+from matlens.flows.log.reader import LogReader
+from matlens.flows.log.summary import summarize
+from matlens.flows.sources.realsense import depth_to_colour, register_depth
+from matlens.stages.images import image_array
 from tests.conftest import ROOT, run_cli
 from tests.rsbag import PERIOD_NS, REAL_BAG, repeated_bag
 
@@ -106,7 +107,7 @@ def test_a_longer_recording_keeps_every_frame_on_one_clock(tmp_path):
 
 
 def _start(tmp_path, bag) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "flows.cli", "record", str(tmp_path / "rec"), "--from-file", str(bag),
+    return subprocess.Popen([sys.executable, "-m", "matlens.flows.cli", "record", str(tmp_path / "rec"), "--from-file", str(bag),
                              "--real-time"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

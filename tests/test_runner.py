@@ -12,11 +12,12 @@ import time
 
 import pytest
 
-from flows.flowdef import load_flow
-from flows.mcaplog import LogReader, summarize
-from flows.runner import read_provenance, run_flow, timing_topic
-from flows.session import Session
-from flows.simulate import simulate
+from matlens.flows.pipeline.flowdef import load_flow
+from matlens.flows.log.reader import LogReader
+from matlens.flows.log.summary import summarize
+from matlens.flows.pipeline.runner import read_provenance, run_flow, timing_topic
+from matlens.flows.log.session import Session
+from matlens.flows.sim.simulate import simulate
 from tests.conftest import ROOT, run_cli
 
 FLOW = """
@@ -130,7 +131,7 @@ def test_a_killed_run_leaves_no_complete_sidecar_and_the_rerun_matches(session, 
     shutil.copy(session.mcap, reference / "session.mcap")
     run_flow(Session.open(reference), load_flow(str(slow)), "r", quiet=True)
 
-    proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "run", str(session.root), "--flow", str(slow), "--run", "r"],
+    proc = subprocess.Popen([sys.executable, "-m", "matlens.flows.cli", "run", str(session.root), "--flow", str(slow), "--run", "r"],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     partial = session.run_dir("r") / "stats.mcap.partial"
     deadline = time.time() + 60

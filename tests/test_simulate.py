@@ -12,12 +12,13 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from flows.mcaplog import LogReader, summarize
-from flows.simrender import BASELINE, DISPARITY_SIGMA, STEREO_F, SUBPIXEL, part_mesh
-from flows.simroom import INVENTORIES, ROOMS, build_room
-from flows.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate
-from schemas.topics import MATERIALS, OTHER
-from stages.geometry import pose_matrix
+from matlens.flows.log.reader import LogReader
+from matlens.flows.log.summary import summarize
+from matlens.flows.sim.render import BASELINE, DISPARITY_SIGMA, STEREO_F, SUBPIXEL, part_mesh
+from matlens.flows.sim.room import INVENTORIES, ROOMS, build_room
+from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate
+from matlens.schemas.topics import MATERIALS, OTHER
+from matlens.stages.geometry import pose_matrix
 from tests.conftest import ROOT, run_cli
 
 W, H = 320, 240

@@ -7,24 +7,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flows.flowdef import load_flow
-from flows.mcaplog import LogReader, LogWriter
-from flows.runner import run_flow
-from flows.session import Session
-from flows.simulate import TOPIC_DEPTH, TOPIC_RGB, mount, simulate
-from flows.trajectory import ate, from_pose_messages
-from schemas import REGISTRY
-from stages.base import StageError
-from stages.slam import (
-    LOST,
-    MAP_POINTS,
-    POSE,
-    RELOCALIZED,
-    STATE,
-    TRACKING,
-    TRAJECTORY,
-    Slam,
-)
+from matlens.flows.pipeline.flowdef import load_flow
+from matlens.flows.log.reader import LogReader
+from matlens.flows.log.writer import LogWriter
+from matlens.flows.pipeline.runner import run_flow
+from matlens.flows.log.session import Session
+from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_RGB, mount, simulate
+from matlens.flows.analysis.trajectory import ate, from_pose_messages
+from matlens.schemas import REGISTRY
+from matlens.stages.base import StageError
+from matlens.stages.slam import LOST, MAP_POINTS, POSE, RELOCALIZED, STATE, TRACKING, TRAJECTORY, Slam
 
 FRAMES, BLACK = 90, range(40, 50)
 
@@ -165,7 +157,7 @@ def test_tum_freiburg1_within_two_centimetres(tmp_path):
     src = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr1_rpy_head30"
     if not (src / "rgb.txt").is_file():
         pytest.skip(f"{src} is not there")
-    from flows.ingest import import_tum
+    from matlens.flows.sources.ingest import import_tum
 
     import_tum(src, tmp_path / "tum", quiet=True)
     out = _run(tmp_path, tmp_path / "tum", "tum")
@@ -180,8 +172,8 @@ def test_floor_and_wall_locks_undo_tilt_height_and_heading(sessions):
     put back by the floor and the walls the keyframe sees (rendered depth with the D435's noise)."""
     from scipy.spatial.transform import Rotation
 
-    from stages.base import Frame
-    from stages.images import image_array
+    from matlens.stages.base import Frame
+    from matlens.stages.images import image_array
 
     root, times = sessions
     reader = LogReader([root / "s" / "session.mcap"])

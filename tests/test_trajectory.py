@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flows.trajectory import (align, associate, ate, from_pose_messages, read_kitti, read_tum, rpe, umeyama,
-                              write_kitti, write_tum)
-from schemas import REGISTRY
-from stages.geometry import matrix_to_quat
+from matlens.flows.analysis.trajectory import align, associate, ate, from_pose_messages, read_kitti, read_tum, rpe, umeyama, write_kitti, write_tum
+from matlens.schemas import REGISTRY
+from matlens.stages.geometry import matrix_to_quat
 
 
 def _rot(axis, a):

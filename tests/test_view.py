@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 import rerun.chunk as rc
 
-from flows.flowdef import load_flow
-from flows.mcaplog import channel_counts
-from flows.runner import run_flow
-from flows.session import Session
-from flows.simulate import simulate
-from flows.view import view
+from matlens.flows.pipeline.flowdef import load_flow
+from matlens.flows.log.summary import channel_counts
+from matlens.flows.pipeline.runner import run_flow
+from matlens.flows.log.session import Session
+from matlens.flows.sim.simulate import simulate
+from matlens.flows.report.view import view
 from tests.conftest import ROOT, run_cli
 
 FRAMES = 12

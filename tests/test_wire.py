@@ -11,9 +11,10 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from flows.mcaplog import LogReader, LogWriter
-from schemas import REGISTRY, TOPICS, CdrError
-from schemas.msgdef import parse_msg, split_schema_text
+from matlens.flows.log.reader import LogReader
+from matlens.flows.log.writer import LogWriter
+from matlens.schemas import REGISTRY, TOPICS, CdrError
+from matlens.schemas.msgdef import parse_msg, split_schema_text
 from tests.conftest import ROOT, fill
 
 CUSTOM = [t for t in REGISTRY.types() if t.startswith(("matlens_msgs/", "vision_msgs/"))]
@@ -140,7 +141,7 @@ def test_schema_text_lists_each_dependency_once():
 
 def test_foreign_schema_text_registers_and_decodes(tmp_path):
     """A type matlens has never seen decodes from the schema text stored in the file."""
-    from schemas import Registry
+    from matlens.schemas import Registry
 
     foreign = Registry(msg_dir=tmp_path)  # empty registry: knows nothing
     path = tmp_path / "x.mcap"

@@ -18,11 +18,11 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from stages.base import Stage, StageError, stage_class
+from matlens.stages.base import Stage, StageError, stage_class
 
-from .errors import UserError
+from matlens.flows.errors import UserError
 
-FLOWS_DIR = Path(__file__).parent
+FLOWS_DIR = Path(__file__).resolve().parents[1]  # the shipped flow files sit in matlens.flows
 
 
 @dataclass

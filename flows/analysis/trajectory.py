@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.geometry import matrix_to_quat, pose_matrix, transform
+from matlens.stages.geometry import matrix_to_quat, pose_matrix, transform
 
 
 # ---- association and alignment ----------------------------------------------------------

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from .simroom import Room, SimObject
+from matlens.flows.sim.room import Room, SimObject
 
 # D435 stereo model: depth imager focal length (px at 640 wide), baseline, disparity noise.
 STEREO_F, BASELINE, DISPARITY_SIGMA, SUBPIXEL = 383.0, 0.050, 0.08, 1 / 32

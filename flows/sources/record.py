@@ -37,13 +37,13 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas import REGISTRY
+from matlens.schemas import REGISTRY
 
-from .errors import UserError
-from .mcaplog import LogWriter
-from .progress import Progress
-from .session import SESSION_FILE
-from .simulate import OPTICAL, TOPIC_DEPTH, TOPIC_DEPTH_INFO, TOPIC_INFO, TOPIC_RGB, _header, image
+from matlens.flows.errors import UserError
+from matlens.flows.log.writer import LogWriter
+from matlens.flows.progress import Progress
+from matlens.flows.log.session import SESSION_FILE
+from matlens.flows.sim.simulate import OPTICAL, TOPIC_DEPTH, TOPIC_DEPTH_INFO, TOPIC_INFO, TOPIC_RGB, _header, image
 
 QUEUE_FRAMES = 64  # about 2 s at 30 fps, 100 MB of 640 x 480 colour + depth
 NO_FRAMES_S = 5.0  # a live camera silent this long has stopped

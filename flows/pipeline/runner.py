@@ -28,19 +28,20 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from schemas import REGISTRY, TOPICS
-from stages.base import Frame, Input, Stage, StageError, stage_class
+from matlens.schemas import REGISTRY, TOPICS
+from matlens.stages.base import Frame, Input, Stage, StageError, stage_class
 
-from .errors import UserError
-from .flowdef import Flow, StageSpec
-from .mcaplog import PROVENANCE, LogReader, LogWriter, channel_counts
-from .parallel import ordered_map
-from .progress import Progress
-from .session import Session, code_version, file_digest, write_atomic
+from matlens.flows.errors import UserError
+from matlens.flows.pipeline.flowdef import Flow, StageSpec
+from matlens.flows.log.reader import PROVENANCE, LogReader
+from matlens.flows.log.writer import LogWriter
+from matlens.flows.log.summary import channel_counts
+from matlens.flows.pipeline.parallel import ordered_map
+from matlens.flows.progress import Progress
+from matlens.flows.log.session import Session, code_version, file_digest, shipped_file, write_atomic
 
 TIMING_TYPE = "matlens_msgs/msg/StageTiming"
 BATCH = 8  # frames per task for parallel workers
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
 
 
 def timing_topic(stage_name: str) -> str:
@@ -122,11 +123,11 @@ def _who_writes(topic: str) -> str:
 
 
 def file_path(value: str) -> Path:
-    """A file parameter's path: as given, or, when relative and absent from the cwd, in the
-    project root (so the shipped models/ are found from anywhere)."""
+    """A file parameter's path: as given, or, when relative and absent from the cwd, a file
+    shipped with matlens (`models/material.npz`), found from anywhere, installed or not."""
     path = Path(value).expanduser()
-    if not path.is_absolute() and not path.exists() and (PROJECT_ROOT / path).is_file():
-        return PROJECT_ROOT / path
+    if not path.is_absolute() and not path.exists() and shipped_file(path).is_file():
+        return shipped_file(path)
     return path
 
 

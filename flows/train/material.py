@@ -42,31 +42,16 @@ import cv2
 import numpy as np
 import tomllib
 
-from schemas.topics import MATERIALS
-from stages.geometry import box_corners
-from stages.materialnet import (
-    ARCHS,
-    DEPTH_ENCODING,
-    MEAN,
-    NORMAL_X,
-    STD,
-    ModelError,
-    build,
-    crop_box,
-    encode,
-    load,
-    load_imagenet,
-    loss,
-    to_bytes,
-)
+from matlens.schemas.topics import MATERIALS
+from matlens.stages.geometry import box_corners
+from matlens.stages.materialnet import ARCHS, DEPTH_ENCODING, MEAN, NORMAL_X, STD, ModelError, build, crop_box, encode, load, load_imagenet, loss, to_bytes
 
-from .errors import UserError
-from .progress import Progress
-from .session import Session, write_atomic
+from matlens.flows.errors import UserError
+from matlens.flows.progress import Progress
+from matlens.flows.log.session import Session, shipped_file, write_atomic
 
 MANIFEST = "manifest.jsonl"
-ROOT = Path(__file__).resolve().parent.parent
-WASHINGTON_MAP = ROOT / "models" / "washington_materials.toml"
+WASHINGTON_MAP = shipped_file("models/washington_materials.toml")
 KINECT = (570.3, 570.3, 320.0, 240.0)
 
 
@@ -86,9 +71,9 @@ BOXES = "/groundtruth/boxes"
 def export_crops(sessions: list[str | Path], out: Path, every: int = 3, margin: float = 0.25, min_visible: float = 0.5,
                  min_side: float = 32, quiet: bool = False) -> int:
     """Write crops of every ground-truth box of `sessions` into `out`; returns how many."""
-    from stages.images import image_array
+    from matlens.stages.images import image_array
 
-    from .mcaplog import LogReader
+    from matlens.flows.log.reader import LogReader
 
     out = Path(out)
     if (out / MANIFEST).exists():
@@ -579,7 +564,7 @@ def dataset_crops_main(args) -> int:
 def eval_material_main(args) -> int:
     """`matlens eval material DATA --folds 5 [--arch ...] [--epochs ...] [--test ...] [--model M]
     [--json F] [--markdown F]`."""
-    from .eval import write_reports
+    from matlens.flows.analysis.eval import write_reports
 
     data = [args.data] if isinstance(args.data, (str, Path)) else list(args.data)
     if args.model:

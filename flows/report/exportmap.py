@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.topics import MATERIAL_COLORS
+from matlens.schemas.topics import MATERIAL_COLORS
 
-from .errors import UserError
-from .mcaplog import LogReader
-from .session import Session, write_atomic
+from matlens.flows.errors import UserError
+from matlens.flows.log.reader import LogReader
+from matlens.flows.log.session import Session, write_atomic
 
 VOXELS = "/matlens/map/voxels"
 

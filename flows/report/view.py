@@ -22,12 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
-from stages.geometry import box_corners, matrix_to_quat, pose_matrix
-from stages.images import image_array
+from matlens.schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
+from matlens.stages.geometry import box_corners, matrix_to_quat, pose_matrix
+from matlens.stages.images import image_array
 
-from .errors import UserError
-from .mcaplog import LogReader, summarize
+from matlens.flows.errors import UserError
+from matlens.flows.log.reader import LogReader
+from matlens.flows.log.summary import summarize
 
 TIMELINE = "message_log_time"
 STANDARD = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo",
@@ -345,7 +346,7 @@ def _legend() -> str:
 
 def sources_for(target: str, runs: list[str]) -> list[Source]:
     """The logs to show: a session (with runs) or any .mcap file."""
-    from .session import SESSION_FILE, Session
+    from matlens.flows.log.session import SESSION_FILE, Session
 
     p = Path(target)
     if p.is_file():

@@ -22,17 +22,18 @@ from typing import Iterator
 import numpy as np
 from scipy import ndimage
 
-from schemas import REGISTRY
-from schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
-from stages.geometry import matrix_to_quat
+from matlens.schemas import REGISTRY
+from matlens.schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
+from matlens.stages.geometry import matrix_to_quat
 
-from .errors import UserError
-from .mcaplog import QOS_DEFAULT, LogWriter
-from .parallel import ordered_map
-from .progress import Progress
-from .session import SESSION_FILE
-from .simrender import Camera, Renderer, part_mesh, structure_meshes
-from .simroom import ROOMS, Room, build_room
+from matlens.flows.errors import UserError
+from matlens.schemas.topics import QOS_LATCHED
+from matlens.flows.log.writer import LogWriter
+from matlens.flows.pipeline.parallel import ordered_map
+from matlens.flows.progress import Progress
+from matlens.flows.log.session import SESSION_FILE
+from matlens.flows.sim.render import Camera, Renderer, part_mesh, structure_meshes
+from matlens.flows.sim.room import ROOMS, Room, build_room
 
 MAX_SPEED, MAX_TURN = 1.0, 0.5           # rover limits (thesis table 4.1)
 DRIVE_SPEED, DRIVE_TURN = 0.9, 0.42       # what the simulated driver stays under
@@ -42,7 +43,7 @@ OPTICAL = "camera_color_optical_frame"
 CAM = "/camera/camera"
 TOPIC_RGB, TOPIC_DEPTH = f"{CAM}/color/image_raw", f"{CAM}/aligned_depth_to_color/image_raw"
 TOPIC_INFO, TOPIC_DEPTH_INFO = f"{CAM}/color/camera_info", f"{CAM}/aligned_depth_to_color/camera_info"
-QOS_LATCHED = QOS_DEFAULT.replace("durability: 2", "durability: 1")  # transient local, like /tf_static
+
 CLASSES = list(MATERIALS)
 # link -> optical: optical z forward = link x, optical x right = link -y, optical y down = link -z
 R_LINK_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])

@@ -28,8 +28,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from stages.geometry import pose_matrix
-from stages.voxels import pack
+from matlens.stages.geometry import pose_matrix
+from matlens.stages.voxels import pack
 
 _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], np.int64)
 

@@ -27,11 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.topics import MATERIALS, OTHER
+from matlens.schemas.topics import MATERIALS, OTHER
 
-from .errors import UserError
-from .runlog import GT_POSE, RunLog, greedy_match, iou_matrix, read_run
-from .session import Session, write_atomic
+from matlens.flows.errors import UserError
+from matlens.flows.analysis.runlog import GT_POSE, RunLog, greedy_match, iou_matrix, read_run
+from matlens.flows.log.session import Session, write_atomic
 
 IOU = 0.5
 MIN_VISIBLE = 0.5
@@ -195,7 +195,7 @@ def pose_errors(est: dict[int, np.ndarray], ref: dict[int, np.ndarray]) -> tuple
     """ATE (SE(3)-aligned) and RPE over 1 frame and 1 s of `est` against `ref`, both keyed by log
     time (every channel carries its frame's log time, so frames pair exactly); the 4x4 that
     moves `est`'s frame onto `ref`'s; the per-frame deviation after alignment (times, metres)."""
-    from . import trajectory
+    from matlens.flows.analysis import trajectory
 
     common = sorted(set(est) & set(ref))
     if len(common) < 3:
@@ -220,7 +220,7 @@ def rigid_alignment(E: np.ndarray, Q: np.ndarray) -> np.ndarray:
     plane's worth of directions (a straight drive, a rover turning on the spot), where the
     rotation about the line is undetermined by positions; it then comes from the orientations
     (the rotation nearest to the mean of Q_i E_i^T) and the translation from the centroids."""
-    from . import trajectory
+    from matlens.flows.analysis import trajectory
 
     P = E[:, :3, 3] - E[:, :3, 3].mean(0)
     spread = np.linalg.svd(P, compute_uv=False)
@@ -239,7 +239,7 @@ def eval_map(log: RunLog, alignment: np.ndarray | None) -> dict:
         return {"skipped": "the session lacks /groundtruth/voxels or /groundtruth/objects"}
     if log.voxels is None:
         return {"skipped": "the run has no /matlens/map/voxels (run the map stage)"}
-    from . import mapmetrics
+    from matlens.flows.analysis import mapmetrics
 
     return mapmetrics.evaluate(log.voxels, log.objects, log.gt_voxels, log.gt_objects,
                                np.eye(4) if alignment is None else alignment)

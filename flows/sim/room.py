@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from schemas.topics import MATERIALS, OTHER
+from matlens.schemas.topics import MATERIALS, OTHER
 
 # Thesis inventories: (class, material as the thesis names it, count). fiber/polyester -> other.
 INVENTORIES = {

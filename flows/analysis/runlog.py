@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.geometry import box_corners, pose_matrix
+from matlens.stages.geometry import box_corners, pose_matrix
 
-from .mcaplog import LogReader
-from .session import Session
+from matlens.flows.log.reader import LogReader
+from matlens.flows.log.session import Session
 
 GT_BOXES = "/groundtruth/boxes"
 GT_POSE = "/groundtruth/pose"

@@ -5,10 +5,10 @@ from __future__ import annotations
 import functools
 import hashlib
 import subprocess
-from importlib import metadata
+from importlib import metadata, resources
 from pathlib import Path
 
-from .errors import UserError
+from matlens.flows.errors import UserError
 
 SESSION_FILE = "session.mcap"
 
@@ -63,23 +63,25 @@ class Session:
 
 @functools.lru_cache(maxsize=None)
 def code_version() -> str:
-    """Package version plus the git commit (and `-dirty`) when running from a checkout."""
-    version = metadata.version("matlens") if _installed() else "0+unknown"
-    repo = Path(__file__).resolve().parent.parent
+    """The package version, plus the git commit (and `-dirty`) when running from a checkout."""
     try:
-        commit = subprocess.run(["git", "-C", str(repo), "describe", "--always", "--dirty", "--abbrev=12"],
+        version = metadata.version("matlens")
+    except metadata.PackageNotFoundError:
+        version = "0+unknown"
+    checkout = Path(__file__).resolve().parents[2]
+    if not (checkout / ".git").exists() or not (checkout / "pyproject.toml").is_file():
+        return version
+    try:
+        commit = subprocess.run(["git", "-C", str(checkout), "describe", "--always", "--dirty", "--abbrev=12"],
                                 capture_output=True, text=True, timeout=5).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         commit = ""
     return f"{version}+{commit}" if commit else version
 
 
-def _installed() -> bool:
-    try:
-        metadata.version("matlens")
-        return True
-    except metadata.PackageNotFoundError:
-        return False
+def shipped_file(relative: str | Path) -> Path:
+    """A file that ships inside the package (`models/material.npz`, `default.toml`), installed or not."""
+    return Path(str(resources.files("matlens.flows").joinpath(str(relative))))
 
 
 def write_atomic(path: str | Path, data: str | bytes) -> None:

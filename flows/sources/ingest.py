@@ -35,18 +35,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from schemas import REGISTRY
-from stages.base import StageError
-from stages.geometry import transform
-from stages.images import image_array
+from matlens.schemas import REGISTRY
+from matlens.stages.base import StageError
+from matlens.stages.geometry import transform
+from matlens.stages.images import image_array
 
-from . import trajectory
-from .errors import UserError
-from .mcaplog import LogReader, LogWriter
-from .progress import Progress
-from .realsense import depth_to_colour, register_depth, sdk_option, sdk_streams
-from .session import SESSION_FILE
-from .simulate import OPTICAL, TOPIC_DEPTH, TOPIC_DEPTH_INFO, TOPIC_INFO, TOPIC_RGB, _header, _pose, image
+from matlens.flows.analysis import trajectory
+from matlens.flows.errors import UserError
+from matlens.flows.log.reader import LogReader
+from matlens.flows.log.writer import LogWriter
+from matlens.flows.progress import Progress
+from matlens.flows.sources.realsense import depth_to_colour, register_depth, sdk_option, sdk_streams
+from matlens.flows.log.session import SESSION_FILE
+from matlens.flows.sim.simulate import OPTICAL, TOPIC_DEPTH, TOPIC_DEPTH_INFO, TOPIC_INFO, TOPIC_RGB, _header, _pose, image
 
 MAX_PAIR_GAP = 0.02  # seconds
 # Kinect intrinsics (fx, fy, cx, cy) and RGB distortion (k1, k2, p1, p2, k3) of the TUM sequences.
@@ -423,7 +424,7 @@ EXTERNAL_SIDECAR = "trajectory"
 
 def read_trajectory(path: Path, fmt: str) -> tuple[np.ndarray | None, np.ndarray]:
     """(stamps in s, or None for KITTI, N x 4 x 4 camera poses) of a trajectory file."""
-    from .trajectory import read_kitti, read_tum
+    from matlens.flows.analysis.trajectory import read_kitti, read_tum
 
     try:
         stamps, poses = read_tum(path) if fmt == "tum" else (None, read_kitti(path))
@@ -443,8 +444,8 @@ def import_trajectory(session, run: str, file: Path, fmt: str, max_gap: float = 
     and carries a key made of the file's digest, the session's and the parameters; the runner
     counts its topic as a source of the run and puts that key into the keys of stages that read it.
     Importing again replaces the run's trajectory (and so reruns the stages that read it)."""
-    from .runner import session_key
-    from .session import file_digest
+    from matlens.flows.pipeline.runner import session_key
+    from matlens.flows.log.session import file_digest
 
     if not run or "/" in run or run.startswith("."):
         raise UserError(f"run name {run!r} must be a plain folder name.")

@@ -26,13 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.topics import MATERIALS, OTHER
+from matlens.schemas.topics import MATERIALS, OTHER
 
-from .errors import UserError
-from .eval import (aligned_paths, confusion_png, confusion_text, metric_rows, pose_errors, pose_text, table,
-                   timing_row, trajectory_png)
-from .runlog import RunLog, greedy_match, iou_matrix, read_run
-from .session import Session
+from matlens.flows.errors import UserError
+from matlens.flows.analysis.eval import aligned_paths, confusion_png, confusion_text, metric_rows, pose_errors, pose_text, table, timing_row, trajectory_png
+from matlens.flows.analysis.runlog import RunLog, greedy_match, iou_matrix, read_run
+from matlens.flows.log.session import Session
 
 IOU = 0.5
 LABELS = list(MATERIALS) + [OTHER]
@@ -370,7 +369,7 @@ def diff_plots(report: dict, md: Path, series: dict, plots: dict) -> str:
 
 def diff_rrd(session_path: str, run_a: str, run_b: str, out: Path, series: dict) -> dict:
     """Both runs side by side in one recording, with the per-frame disagreement on the timeline."""
-    from .view import view
+    from matlens.flows.report.view import view
 
     return view(session_path, [run_a, run_b], out=out, series={f"/diff/{k}": v for k, v in series.items()})
 

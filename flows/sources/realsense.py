@@ -27,7 +27,7 @@ import re
 
 import numpy as np
 
-from stages.geometry import pose_matrix
+from matlens.stages.geometry import pose_matrix
 
 SDK_IMAGE = re.compile(r"^/device_(\d+)/sensor_(\d+)/(Depth|Color)_(\d+)/image/data$")
 

@@ -1,0 +1,1 @@
+"""Scoring runs: the run log (runlog), trajectory, detection, material and map metrics, eval and diff."""

@@ -1,0 +1,1 @@
+"""Running flows: flow files (flowdef), the runner that plans, caches and executes stages, worker pools."""

@@ -1,0 +1,1 @@
+"""What people look at: the Rerun recording (view), the exported map (exportmap)."""

@@ -1,0 +1,1 @@
+"""Training data and training: crops from sessions, the material networks, cross-validation."""

@@ -24,7 +24,8 @@ from matlens.flows.pipeline.flowdef import load_flow  # noqa: E402
 from matlens.flows.log.reader import LogReader  # noqa: E402
 from matlens.flows.pipeline.runner import run_flow  # noqa: E402
 from matlens.flows.log.session import Session  # noqa: E402
-from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate  # noqa: E402
+from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH  # noqa: E402
+from matlens.flows.sim.simulate import simulate  # noqa: E402
 from matlens.stages.detect import Detect, depth_proposals  # noqa: E402
 from matlens.stages.images import image_array  # noqa: E402
 from matlens.stages.yolo import YoloModel, letterbox  # noqa: E402
@@ -67,7 +68,7 @@ def main() -> None:
             torch.onnx.export(TinyYolo().eval(), torch.zeros(1, 3, 640, 640), str(model), dynamo=False,
                               input_names=["images"], output_names=["output0"])
         frames = {}
-        for m, obj in LogReader([session.mcap]).decoded(topics=[TOPIC_RGB, TOPIC_DEPTH, TOPIC_INFO]):
+        for m, obj in LogReader([session.mcap]).decoded(topics=[COLOR, DEPTH, COLOR_INFO]):
             frames.setdefault(m.log_time, {})[m.topic] = obj
         frames = [frames[t] for t in sorted(frames)]
         print(f"detect: {FRAMES} frames 640x480, office room")
@@ -75,14 +76,14 @@ def main() -> None:
             stage = Detect(backend=backend, model=str(model) if backend == "yolo" else "")
             c = stage.config
             if backend == "depth":
-                arrays = [(image_array(f[TOPIC_RGB]), image_array(f[TOPIC_DEPTH]), np.asarray(f[TOPIC_INFO].k)) for f in frames]
+                arrays = [(image_array(f[COLOR]), image_array(f[DEPTH]), np.asarray(f[COLOR_INFO].k)) for f in frames]
                 t0 = time.perf_counter()
                 for rgb, depth, k in arrays:
                     depth_proposals(rgb, depth, k, c)
             else:
                 yolo = YoloModel(model.read_bytes())
                 shape, fixed = yolo.input_shape()
-                images = [image_array(f[TOPIC_RGB]) for f in frames]
+                images = [image_array(f[COLOR]) for f in frames]
                 t0 = time.perf_counter()
                 for rgb in images:
                     img, r, pad = letterbox(rgb, shape, fixed)

@@ -21,7 +21,8 @@ import numpy as np  # noqa: E402
 import open3d as o3d  # noqa: E402
 
 from matlens.flows.log.reader import LogReader  # noqa: E402
-from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_INFO, simulate  # noqa: E402
+from matlens.schemas.topics import COLOR_INFO, DEPTH  # noqa: E402
+from matlens.flows.sim.simulate import simulate  # noqa: E402
 from matlens.stages.geometry import pose_matrix  # noqa: E402
 from matlens.stages.images import image_array  # noqa: E402
 from matlens.stages.map import Map, backproject  # noqa: E402
@@ -34,14 +35,14 @@ VOXEL = STAGE.config["voxel_size"]
 
 def frame_points(session: Path) -> list[np.ndarray]:
     msgs: dict[int, dict] = {}
-    for m, obj in LogReader([session]).decoded(topics=[TOPIC_DEPTH, TOPIC_INFO, "/groundtruth/pose"]):
+    for m, obj in LogReader([session]).decoded(topics=[DEPTH, COLOR_INFO, "/groundtruth/pose"]):
         msgs.setdefault(m.log_time, {})[m.topic] = obj
     out = []
     for t in sorted(msgs):
         f = msgs[t]
         p = f["/groundtruth/pose"].pose
         c = STAGE.config
-        out.append(backproject(image_array(f[TOPIC_DEPTH]), np.asarray(f[TOPIC_INFO].k, np.float64),
+        out.append(backproject(image_array(f[DEPTH]), np.asarray(f[COLOR_INFO].k, np.float64),
                                pose_matrix(p.position, p.orientation), c["stride"], c["smooth"],
                                c["disparity_sigma"], c["max_depth"])[0])
     return out

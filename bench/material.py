@@ -20,7 +20,8 @@ import numpy as np
 import torch
 
 from matlens.flows.log.reader import LogReader
-from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate
+from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH
+from matlens.flows.sim.simulate import simulate
 from matlens.stages.geometry import box_corners
 from matlens.stages.images import image_array
 from matlens.stages.materialnet import encode, load
@@ -40,11 +41,11 @@ def main() -> None:
         simulate(Path(tmp) / "s", "office", 16, seed=3, fps=2.0, quiet=True)
         frames = {}
         for m, obj in LogReader([Path(tmp) / "s" / "session.mcap"]).decoded(
-                topics=[TOPIC_RGB, TOPIC_DEPTH, TOPIC_INFO, "/groundtruth/boxes"]):
+                topics=[COLOR, DEPTH, COLOR_INFO, "/groundtruth/boxes"]):
             frames.setdefault(m.log_time, {})[m.topic] = obj
     jobs = []
     for f in frames.values():
-        rgb, depth, k = image_array(f[TOPIC_RGB]), image_array(f[TOPIC_DEPTH]), np.asarray(f[TOPIC_INFO].k)
+        rgb, depth, k = image_array(f[COLOR]), image_array(f[DEPTH]), np.asarray(f[COLOR_INFO].k)
         for b in f["/groundtruth/boxes"].boxes:
             jobs.append((rgb, depth, (k[0], k[4], k[2], k[5]), box_corners(b.bbox)))
     jobs = (jobs * (CROPS // max(1, len(jobs)) + 1))[:CROPS]

@@ -22,7 +22,8 @@ from matlens.flows.pipeline.flowdef import load_flow  # noqa: E402
 from matlens.flows.log.reader import LogReader  # noqa: E402
 from matlens.flows.pipeline.runner import run_flow  # noqa: E402
 from matlens.flows.log.session import Session  # noqa: E402
-from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_RGB, simulate  # noqa: E402
+from matlens.schemas.topics import COLOR, DEPTH  # noqa: E402
+from matlens.flows.sim.simulate import simulate  # noqa: E402
 from matlens.stages.base import Input, Output, Stage  # noqa: E402
 
 FRAMES, TARGET = 300, 0.8
@@ -34,7 +35,7 @@ class PosePassThrough(Stage):
     stateless = True
 
     def inputs(self):
-        return [Input(TOPIC_RGB, trigger=True), Input(TOPIC_DEPTH), Input(POSE)]
+        return [Input(COLOR, trigger=True), Input(DEPTH), Input(POSE)]
 
     def outputs(self):
         return {"/bench/pose": "geometry_msgs/msg/PoseStamped"}
@@ -57,8 +58,8 @@ def main() -> None:
         root = Path(tmp) / "s"
         simulate(root, "office", FRAMES, seed=2, quiet=True)
         session = Session.open(root)
-        flows = {"pose": ('[stages.pose]\nuses = "bench.runner:PosePassThrough"\n', [TOPIC_RGB, TOPIC_DEPTH, POSE]),
-                 "relay": (f'[stages.relay]\nsource = "{TOPIC_RGB}"\n', [TOPIC_RGB])}
+        flows = {"pose": ('[stages.pose]\nuses = "bench.runner:PosePassThrough"\n', [COLOR, DEPTH, POSE]),
+                 "relay": (f'[stages.relay]\nsource = "{COLOR}"\n', [COLOR])}
         print(f"runner: pass-through stages over {FRAMES} frames 640x480, best of 3")
         for name, (text, topics) in flows.items():
             path = Path(tmp) / f"{name}.toml"

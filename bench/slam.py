@@ -22,7 +22,8 @@ from matlens.flows.pipeline.flowdef import load_flow  # noqa: E402
 from matlens.flows.log.reader import LogReader  # noqa: E402
 from matlens.flows.pipeline.runner import run_flow  # noqa: E402
 from matlens.flows.log.session import Session  # noqa: E402
-from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate  # noqa: E402
+from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH  # noqa: E402
+from matlens.flows.sim.simulate import simulate  # noqa: E402
 from matlens.stages.images import image_array  # noqa: E402
 from matlens.stages.slam import Slam  # noqa: E402
 
@@ -34,13 +35,13 @@ def bare_odometry(session: Path, stage: Slam) -> float:
     c = stage.config
     s = c["scale"]
     images, K = [], None
-    for m, obj in LogReader([session / "session.mcap"]).decoded(topics=[TOPIC_RGB, TOPIC_DEPTH, TOPIC_INFO]):
-        if m.topic == TOPIC_INFO:
+    for m, obj in LogReader([session / "session.mcap"]).decoded(topics=[COLOR, DEPTH, COLOR_INFO]):
+        if m.topic == COLOR_INFO:
             K = np.array(obj.k, float).reshape(3, 3)
         else:
             images.append((m.topic, image_array(obj)[::s, ::s].copy()))
-    rgb = [a for t, a in images if t == TOPIC_RGB]
-    depth = [a for t, a in images if t == TOPIC_DEPTH]
+    rgb = [a for t, a in images if t == COLOR]
+    depth = [a for t, a in images if t == DEPTH]
     K[:2] /= s
     Kt = o3d.core.Tensor(K)
     od = o3d.t.pipelines.odometry

@@ -39,15 +39,43 @@ class Topic:
     note: str
 
 
-_CAM = "/camera/camera"
+# Topic names, one constant each: every module uses these, none spells a topic itself.
+CAMERA_NS = "/camera/camera"  # realsense-ros 4.x
+COLOR = f"{CAMERA_NS}/color/image_raw"
+DEPTH = f"{CAMERA_NS}/aligned_depth_to_color/image_raw"
+COLOR_INFO = f"{CAMERA_NS}/color/camera_info"
+DEPTH_INFO = f"{CAMERA_NS}/aligned_depth_to_color/camera_info"
+TF_STATIC = "/tf_static"
+OPTICAL = "camera_color_optical_frame"  # the frame of colour, aligned depth and their camera info
+GT_POSE = "/groundtruth/pose"
+GT_BOXES = "/groundtruth/boxes"
+GT_INSTANCES = "/groundtruth/instances"
+GT_OBJECTS = "/groundtruth/objects"
+GT_VOXELS = "/groundtruth/voxels"
+EXTERNAL_TRAJECTORY = "/external/trajectory"
+DETECTIONS = "/matlens/detections"
+BOX_MATERIALS = "/matlens/materials"
+SLAM_POSE = "/matlens/slam/pose"
+SLAM_STATE = "/matlens/slam/state"
+SLAM_TRAJECTORY = "/matlens/slam/trajectory"
+SLAM_MAP_POINTS = "/matlens/slam/map_points"
+OBJECTS = "/matlens/objects"
+MAP_VOXELS = "/matlens/map/voxels"
+
+
+def timing_topic(stage_name: str) -> str:
+    """The channel on which the runner writes a stage's wall time per frame."""
+    return f"/matlens/{stage_name}/timing"
+
+
 TOPICS = [
-    Topic(f"{_CAM}/color/image_raw", "sensor_msgs/msg/Image", "simulate, record, import",
+    Topic(f"{CAMERA_NS}/color/image_raw", "sensor_msgs/msg/Image", "simulate, record, import",
           "detect, material, slam, map, view", "colour, rgb8"),
-    Topic(f"{_CAM}/aligned_depth_to_color/image_raw", "sensor_msgs/msg/Image", "simulate, record, import",
+    Topic(f"{CAMERA_NS}/aligned_depth_to_color/image_raw", "sensor_msgs/msg/Image", "simulate, record, import",
           "detect, material, slam, map, view", "depth aligned to colour, 16UC1 millimetres, 0 = no return"),
-    Topic(f"{_CAM}/color/camera_info", "sensor_msgs/msg/CameraInfo", "simulate, record, import",
+    Topic(f"{CAMERA_NS}/color/camera_info", "sensor_msgs/msg/CameraInfo", "simulate, record, import",
           "slam, map, view", "colour intrinsics (depth shares them once aligned)"),
-    Topic(f"{_CAM}/aligned_depth_to_color/camera_info", "sensor_msgs/msg/CameraInfo", "simulate, record, import",
+    Topic(f"{CAMERA_NS}/aligned_depth_to_color/camera_info", "sensor_msgs/msg/CameraInfo", "simulate, record, import",
           "view", "intrinsics of the aligned depth (the colour camera's)"),
     Topic("/tf_static", "tf2_msgs/msg/TFMessage", "simulate, record, import", "slam, map, view",
           "base_link -> camera_link -> camera_color_optical_frame mounting, latched"),
@@ -81,3 +109,22 @@ TOPICS = [
     Topic("/matlens/<stage>/timing", "matlens_msgs/msg/StageTiming", "run (every stage)", "view, diff",
           "wall time the stage spent on each frame"),
 ]
+
+
+class TrackingState:
+    """The values of `matlens_msgs/msg/TrackingState.state`, read from the .msg constants."""
+
+    INITIALIZING: int
+    TRACKING: int
+    LOST: int
+    RELOCALIZED: int
+
+
+def _tracking_constants() -> None:
+    from .registry import REGISTRY
+
+    for name, value in REGISTRY.definition("matlens_msgs/msg/TrackingState").constants.items():
+        setattr(TrackingState, name, int(value))
+
+
+_tracking_constants()

@@ -21,12 +21,7 @@ from matlens.schemas import REGISTRY
 from .base import Frame, Input, Output, Param, Stage, StageError
 from .images import image_array
 from .yolo import ModelError, YoloModel, letterbox, nms, parse_names
-
-RGB = "/camera/camera/color/image_raw"
-DEPTH = "/camera/camera/aligned_depth_to_color/image_raw"
-INFO = "/camera/camera/color/camera_info"
-DETECTIONS = "/matlens/detections"
-
+from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DETECTIONS, SLAM_STATE
 
 class Detect(Stage):
     name = "detect"
@@ -44,9 +39,9 @@ class Detect(Stage):
         Param("classes", str, "", "comma-separated class names to keep (empty: all)"),
         Param("every", int, 1, "detect on every n-th frame only", min=1),
         Param("keyframes", bool, False, "detect on SLAM keyframes only (the slam stage then runs first)"),
-        Param("state_topic", str, "/matlens/slam/state", "tracking states that mark keyframes"),
+        Param("state_topic", str, SLAM_STATE, "tracking states that mark keyframes"),
         Param("batch", int, 1, "frames per YOLO inference call", min=1),
-        Param("rgb_topic", str, RGB), Param("depth_topic", str, DEPTH), Param("info_topic", str, INFO),
+        Param("rgb_topic", str, COLOR), Param("depth_topic", str, DEPTH), Param("info_topic", str, COLOR_INFO),
         # depth backend
         Param("stride", int, 2, "depth backend works on every n-th pixel", min=1, max=8),
         Param("max_planes", int, 4, "planes removed per frame", min=0, max=10),

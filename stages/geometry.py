@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from matlens.schemas.messages import matrix_to_quat  # noqa: F401  (one implementation, re-exported)
+
 
 def quat_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
     n = math.sqrt(x * x + y * y + z * z + w * w)
@@ -13,16 +15,6 @@ def quat_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def matrix_to_quat(R: np.ndarray) -> np.ndarray:
-    """(x, y, z, w) of a rotation matrix, w >= 0."""
-    w = math.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = math.copysign(math.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
-    y = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
-    z = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
-    q = np.array([x, y, z, w])
-    return q / np.linalg.norm(q)
 
 
 def transform(t, q) -> np.ndarray:

@@ -63,19 +63,13 @@ from .geometry import box_corners, pose_matrix
 from .images import image_array
 from .voxels import NEIGHBOUR_STEPS as _NEIGHBOUR_STEPS
 from .voxels import VoxelMap, mscc, unpack
+from matlens.schemas.topics import (BOX_MATERIALS, COLOR, COLOR_INFO, DEPTH, DETECTIONS, MAP_VOXELS, OBJECTS, SLAM_STATE,
+                                    SLAM_TRAJECTORY, TrackingState)
 
-DEPTH = "/camera/camera/aligned_depth_to_color/image_raw"
-RGB = "/camera/camera/color/image_raw"
-INFO = "/camera/camera/color/camera_info"
-DETECTIONS = "/matlens/detections"
-MATERIALS_TOPIC = "/matlens/materials"
-OBJECTS = "/matlens/objects"
-VOXELS = "/matlens/map/voxels"
 CLASSES = list(MATERIALS) + [OTHER]
 UNLABELLED = 255
 ALPHA = 0.1  # share of an observation's probability spread uniformly (measurement model)
 HEIGHT_BIN = 0.01
-LOST = 2  # TrackingState.LOST
 
 
 def smooth_depth(z: np.ndarray, n: int, sigma: float) -> np.ndarray:
@@ -159,11 +153,11 @@ class Map(Stage):
     name = "map"
     version = "2"
     params = (
-        Param("depth_topic", str, DEPTH), Param("rgb_topic", str, RGB, "colour for the voxels (optional)"),
-        Param("info_topic", str, INFO), Param("detections_topic", str, DETECTIONS),
-        Param("materials_topic", str, MATERIALS_TOPIC),
-        Param("pose_topic", str, "/matlens/slam/trajectory", "camera poses (PoseStamped of the optical frame)"),
-        Param("state_topic", str, "/matlens/slam/state", "tracking states with keyframe flags (optional)"),
+        Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
+        Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
+        Param("materials_topic", str, BOX_MATERIALS),
+        Param("pose_topic", str, SLAM_TRAJECTORY, "camera poses (PoseStamped of the optical frame)"),
+        Param("state_topic", str, SLAM_STATE, "tracking states with keyframe flags (optional)"),
         Param("keyframes_only", bool, False, "map SLAM keyframes only (else every n-th frame)"),
         Param("every", int, 3, "map every n-th frame (unless keyframes_only)", min=1),
         Param("voxel_size", float, 0.04, "metres", min=0.005, max=1.0),
@@ -196,7 +190,7 @@ class Map(Stage):
                 Input(c["state_topic"], required=False)]
 
     def outputs(self) -> dict[str, str]:
-        return {OBJECTS: "matlens_msgs/msg/ObjectArray", VOXELS: "matlens_msgs/msg/VoxelLabels"}
+        return {OBJECTS: "matlens_msgs/msg/ObjectArray", MAP_VOXELS: "matlens_msgs/msg/VoxelLabels"}
 
     def setup(self) -> None:
         c = self.config
@@ -228,7 +222,7 @@ class Map(Stage):
                                         frame_id=self.frame_id)
         self.last_time = frame.log_time  # the final map carries the last frame's time, mapped or not
         state = frame.get(c["state_topic"])
-        if state is not None and (state.state == LOST or (c["keyframes_only"] and not state.keyframe)):
+        if state is not None and (state.state == TrackingState.LOST or (c["keyframes_only"] and not state.keyframe)):
             return []
         if (state is None or not c["keyframes_only"]) and self.frame_index % c["every"]:
             return []
@@ -248,7 +242,7 @@ class Map(Stage):
         kept = self.confirmed()
         out = [Output(OBJECTS, self._object_array(self.last_header, kept))]
         if c["snapshot_every"] and self.processed % c["snapshot_every"] == 0:
-            out.append(Output(VOXELS, self.voxel_labels(self.last_header, kept, final=False)))
+            out.append(Output(MAP_VOXELS, self.voxel_labels(self.last_header, kept, final=False)))
         return out
 
     def finish(self) -> list[Output]:
@@ -256,7 +250,7 @@ class Map(Stage):
             return []
         kept = self.confirmed()
         return [Output(OBJECTS, self._object_array(self.last_header, kept), self.last_time),
-                Output(VOXELS, self.voxel_labels(self.last_header, kept, final=True), self.last_time)]
+                Output(MAP_VOXELS, self.voxel_labels(self.last_header, kept, final=True), self.last_time)]
 
     def _points(self, frame: Frame, T: np.ndarray):
         """Valid depth pixels as map-frame points, with depth, pixel coordinates and colour."""

@@ -22,12 +22,8 @@ from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import box_corners
 from .images import image_array
 from .materialnet import ModelError, encode, load
+from matlens.schemas.topics import BOX_MATERIALS, COLOR, COLOR_INFO, DEPTH, DETECTIONS
 
-RGB = "/camera/camera/color/image_raw"
-DEPTH = "/camera/camera/aligned_depth_to_color/image_raw"
-INFO = "/camera/camera/color/camera_info"
-DETECTIONS = "/matlens/detections"
-MATERIALS_TOPIC = "/matlens/materials"
 DEFAULT_MODEL = "models/material.npz"  # relative paths are looked up in the cwd, then the project root
 
 
@@ -40,7 +36,7 @@ class Material(Stage):
         Param("threshold", float, 0.5, "below this top probability the label is `other`", min=0.0, max=1.0),
         Param("batch", int, 8, "frames whose crops go through the network together", min=1),
         Param("threads", int, 1, "torch threads (0: torch's default; more than 1 is slower on a busy CPU)", min=0),
-        Param("rgb_topic", str, RGB), Param("depth_topic", str, DEPTH), Param("info_topic", str, INFO),
+        Param("rgb_topic", str, COLOR), Param("depth_topic", str, DEPTH), Param("info_topic", str, COLOR_INFO),
         Param("detections_topic", str, DETECTIONS),
     )
 
@@ -50,7 +46,7 @@ class Material(Stage):
                 Input(c["info_topic"], latched=True)]
 
     def outputs(self) -> dict[str, str]:
-        return {MATERIALS_TOPIC: "matlens_msgs/msg/MaterialArray"}
+        return {BOX_MATERIALS: "matlens_msgs/msg/MaterialArray"}
 
     def setup(self) -> None:
         if not self.config["model"]:
@@ -93,7 +89,7 @@ class Material(Stage):
             start += n
             msg = REGISTRY.new("matlens_msgs/msg/MaterialArray", header=dets.header, classes=list(m.classes),
                                materials=mats)
-            out.append([Output(MATERIALS_TOPIC, msg)])
+            out.append([Output(BOX_MATERIALS, msg)])
         return out
 
 

@@ -15,18 +15,14 @@ from matlens.schemas import REGISTRY
 from matlens.schemas.topics import MATERIALS, OTHER
 
 from .base import Frame, Input, Output, Param, Stage
-
-BOXES = "/groundtruth/boxes"
-DETECTIONS = "/matlens/detections"
-MATERIALS_TOPIC = "/matlens/materials"
-
+from matlens.schemas.topics import BOX_MATERIALS, DETECTIONS, GT_BOXES
 
 class Oracle(Stage):
     name = "oracle"
     version = "1"
     stateless = True
     params = (
-        Param("boxes_topic", str, BOXES, "ground-truth boxes"),
+        Param("boxes_topic", str, GT_BOXES, "ground-truth boxes"),
         Param("min_visible", float, 0.5, "smallest visible fraction kept", min=0.0, max=1.0),
         Param("min_size", float, 32.0, "smallest box side kept, pixels", min=0.0),
         Param("confidence_logit", float, 8.0, "logit of the true material (others 0)", min=0.0),
@@ -36,7 +32,7 @@ class Oracle(Stage):
         return [Input(self.config["boxes_topic"], trigger=True)]
 
     def outputs(self) -> dict[str, str]:
-        return {DETECTIONS: "vision_msgs/msg/Detection2DArray", MATERIALS_TOPIC: "matlens_msgs/msg/MaterialArray"}
+        return {DETECTIONS: "vision_msgs/msg/Detection2DArray", BOX_MATERIALS: "matlens_msgs/msg/MaterialArray"}
 
     def process(self, frame: Frame) -> list[Output]:
         c = self.config
@@ -52,7 +48,7 @@ class Oracle(Stage):
                                      id=box.id))
             mats.append(material_of(box.id, box.material, c["confidence_logit"]))
         return [Output(DETECTIONS, REGISTRY.new("vision_msgs/msg/Detection2DArray", header=gt.header, detections=dets)),
-                Output(MATERIALS_TOPIC, REGISTRY.new("matlens_msgs/msg/MaterialArray", header=gt.header,
+                Output(BOX_MATERIALS, REGISTRY.new("matlens_msgs/msg/MaterialArray", header=gt.header,
                                                      classes=list(MATERIALS), materials=mats))]
 
 

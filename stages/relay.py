@@ -7,6 +7,7 @@ the map stage reads poses) and as the runner's throughput probe: it does no work
 from __future__ import annotations
 
 from .base import Frame, Input, Output, Param, Stage
+from matlens.schemas.topics import COLOR
 
 
 class Relay(Stage):
@@ -14,7 +15,7 @@ class Relay(Stage):
     version = "1"
     stateless = True
     params = (
-        Param("source", str, "/camera/camera/color/image_raw", "topic to read"),
+        Param("source", str, COLOR, "topic to read"),
         Param("target", str, "/matlens/relay/image_raw", "topic to write"),
         Param("type", str, "sensor_msgs/msg/Image", "message type of both topics"),
     )

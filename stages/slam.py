@@ -117,14 +117,13 @@ from matlens.schemas import REGISTRY
 from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import matrix_to_quat, pose_matrix
 from .images import image_array
+from matlens.schemas.topics import (COLOR, COLOR_INFO, DEPTH, GT_POSE, SLAM_MAP_POINTS, SLAM_POSE, SLAM_STATE,
+                                    SLAM_TRAJECTORY, TF_STATIC, TrackingState)
 
-RGB = "/camera/camera/color/image_raw"
-DEPTH = "/camera/camera/aligned_depth_to_color/image_raw"
-INFO = "/camera/camera/color/camera_info"
-TF = "/tf_static"
-POSE, STATE, TRAJECTORY, MAP_POINTS = ("/matlens/slam/pose", "/matlens/slam/state", "/matlens/slam/trajectory",
-                                       "/matlens/slam/map_points")
-INITIALIZING, TRACKING, LOST, RELOCALIZED = 0, 1, 2, 3
+POSE, STATE, TRAJECTORY, MAP_POINTS = (SLAM_POSE, SLAM_STATE, SLAM_TRAJECTORY,
+                                       SLAM_MAP_POINTS)
+INITIALIZING, TRACKING, LOST, RELOCALIZED = (TrackingState.INITIALIZING, TrackingState.TRACKING, TrackingState.LOST,
+                                          TrackingState.RELOCALIZED)
 OPTICAL = "camera_color_optical_frame"
 
 od = o3d.t.pipelines.odometry
@@ -187,9 +186,9 @@ class Slam(Stage):
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",
               choices=("track", "passthrough")),
-        Param("pose_topic", str, "/groundtruth/pose", "PoseStamped topic republished in passthrough mode"),
-        Param("rgb_topic", str, RGB), Param("depth_topic", str, DEPTH), Param("info_topic", str, INFO),
-        Param("tf_topic", str, TF, "static transforms giving the base_link -> optical mount"),
+        Param("pose_topic", str, GT_POSE, "PoseStamped topic republished in passthrough mode"),
+        Param("rgb_topic", str, COLOR), Param("depth_topic", str, DEPTH), Param("info_topic", str, COLOR_INFO),
+        Param("tf_topic", str, TF_STATIC, "static transforms giving the base_link -> optical mount"),
         Param("method", str, "point_to_plane", "dense odometry term",
               choices=("point_to_plane", "hybrid", "intensity")),
         Param("scale", int, 2, "odometry works on every n-th pixel", min=1, max=4),

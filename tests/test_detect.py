@@ -15,7 +15,8 @@ from matlens.flows.log.session import Session
 from matlens.flows.sim.simulate import simulate
 from matlens.schemas import REGISTRY
 from matlens.stages.base import Frame
-from matlens.stages.detect import DETECTIONS, Detect
+from matlens.schemas.topics import DETECTIONS
+from matlens.stages.detect import Detect
 from tests.conftest import run_cli
 
 NAMES = ["a", "b", "c"]

@@ -10,7 +10,8 @@ from matlens.flows.pipeline.flowdef import load_flow
 from matlens.flows.log.reader import LogReader
 from matlens.flows.pipeline.runner import run_flow
 from matlens.flows.log.session import Session
-from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate
+from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH
+from matlens.flows.sim.simulate import simulate
 from matlens.schemas import REGISTRY
 from matlens.schemas.topics import MATERIALS
 from matlens.stages.base import Frame, StageError
@@ -71,7 +72,7 @@ def test_oracle_keeps_visible_boxes_with_sure_materials(session):
 
 
 def test_map_with_ground_truth_boxes_and_poses_matches_ground_truth(run):
-    depth_times = [t for t, _ in run[TOPIC_DEPTH]] if TOPIC_DEPTH in run else None
+    depth_times = [t for t, _ in run[DEPTH]] if DEPTH in run else None
     voxels = [(t, m.decode()) for t, m in run["/matlens/map/voxels"]]
     assert [v.final for _, v in voxels] == [False] * (len(voxels) - 1) + [True] and len(voxels) >= 3
     final_time, final = voxels[-1]
@@ -94,7 +95,7 @@ def test_map_with_ground_truth_boxes_and_poses_matches_ground_truth(run):
 def _frames(session, perturb=None):
     """The session's frames as the runner would give them to map, detections from the oracle."""
     oracle = Oracle()
-    topics = [TOPIC_DEPTH, TOPIC_RGB, TOPIC_INFO, "/groundtruth/pose", "/groundtruth/boxes"]
+    topics = [DEPTH, COLOR, COLOR_INFO, "/groundtruth/pose", "/groundtruth/boxes"]
     group, t = {}, None
     for m in list(LogReader([session.mcap]).messages(topics=topics)) + [None]:
         if m is None or m.log_time != t:
@@ -105,7 +106,7 @@ def _frames(session, perturb=None):
                 yield Frame(t, {**group, "/matlens/detections": dets, "/matlens/materials": mats})
             if m is None:
                 return
-            group, t = {k: v for k, v in group.items() if k == TOPIC_INFO}, m.log_time
+            group, t = {k: v for k, v in group.items() if k == COLOR_INFO}, m.log_time
         group[m.topic] = m.decode()
 
 
@@ -178,7 +179,7 @@ def _wall_and_box_frames(n=8, w=320, h=240, f=300.0):
             orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)))
         img = REGISTRY.new("sensor_msgs/msg/Image", header=_header(t), height=h, width=w, encoding="16UC1", step=2 * w,
                            data=depth.view(np.uint8).reshape(-1))
-        yield Frame(t, {TOPIC_DEPTH: img, TOPIC_INFO: info, "/matlens/slam/trajectory": pose,
+        yield Frame(t, {DEPTH: img, COLOR_INFO: info, "/matlens/slam/trajectory": pose,
                         "/matlens/detections": dets, "/matlens/materials": mats})
 
 

@@ -16,7 +16,8 @@ from matlens.flows.log.reader import LogReader
 from matlens.flows.log.summary import summarize
 from matlens.flows.sim.render import BASELINE, DISPARITY_SIGMA, STEREO_F, SUBPIXEL, part_mesh
 from matlens.flows.sim.room import INVENTORIES, ROOMS, build_room
-from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_INFO, TOPIC_RGB, simulate
+from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH
+from matlens.flows.sim.simulate import simulate
 from matlens.schemas.topics import MATERIALS, OTHER
 from matlens.stages.geometry import pose_matrix
 from tests.conftest import ROOT, run_cli
@@ -60,7 +61,7 @@ def test_same_seed_same_bytes_in_one_or_two_processes(tmp_path):
     a, b, c = (_payloads(tmp_path / x / "session.mcap") for x in "abc")
     assert len(a) == 10 * 7 + 3 and a == b
     differ = {topic for (topic, _, da), (_, _, dc) in zip(a, c) if da != dc}
-    assert {TOPIC_RGB, TOPIC_DEPTH, "/groundtruth/objects", "/groundtruth/pose"} <= differ
+    assert {COLOR, DEPTH, "/groundtruth/objects", "/groundtruth/pose"} <= differ
 
 
 def test_rooms_differ_by_seed_and_hold_their_inventory():
@@ -81,7 +82,7 @@ def test_session_lists_every_channel_and_passes_rerun_check(session):
     proc = run_cli("info", "--json", str(session), check=True)
     (info,) = json.loads(proc.stdout)
     topics = {c["topic"]: c["count"] for c in info["channels"]}
-    for topic in (TOPIC_RGB, TOPIC_DEPTH, TOPIC_INFO, "/camera/camera/aligned_depth_to_color/camera_info",
+    for topic in (COLOR, DEPTH, COLOR_INFO, "/camera/camera/aligned_depth_to_color/camera_info",
                   "/groundtruth/pose", "/groundtruth/boxes", "/groundtruth/instances"):
         assert topics[topic] == 24, topic
     assert topics["/tf_static"] == topics["/groundtruth/objects"] == topics["/groundtruth/voxels"] == 1
@@ -134,9 +135,9 @@ def test_depth_lies_on_the_object_surfaces_within_the_noise_model(frames):
     fb = STEREO_F * W / 640 * BASELINE
     errors, limits, sigmas, glass_valid, glass_total = [], [], [], 0, 0
     for f in frames[::4]:
-        info = f[TOPIC_INFO]
+        info = f[COLOR_INFO]
         fx, fy, cx, cy = info.k[0], info.k[4], info.k[2], info.k[5]
-        depth = _array(f[TOPIC_DEPTH], np.uint16).astype(np.float64) / 1000
+        depth = _array(f[DEPTH], np.uint16).astype(np.float64) / 1000
         inst = _array(f["/groundtruth/instances"], np.uint16)
         T = _pose_matrix(f["/groundtruth/pose"].pose)
         for obj in room.objects:
@@ -209,7 +210,7 @@ def test_voxel_ground_truth_labels_object_surfaces(frames):
 def test_colour_is_textured_not_flat(frames):
     """A material should not be recognisable from one flat colour: texture varies inside objects."""
     f = frames[len(frames) // 2]
-    rgb = _array(f[TOPIC_RGB], np.uint8).astype(float)
+    rgb = _array(f[COLOR], np.uint8).astype(float)
     inst = _array(f["/groundtruth/instances"], np.uint16)
     stds = [rgb[inst == oid].std(0).mean() for oid in np.unique(inst) if oid and (inst == oid).sum() > 400]
     assert stds and np.median(stds) > 2.0

@@ -12,7 +12,8 @@ from matlens.flows.log.reader import LogReader
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.pipeline.runner import run_flow
 from matlens.flows.log.session import Session
-from matlens.flows.sim.simulate import TOPIC_DEPTH, TOPIC_RGB, mount, simulate
+from matlens.schemas.topics import COLOR, DEPTH
+from matlens.flows.sim.simulate import mount, simulate
 from matlens.flows.analysis.trajectory import ate, from_pose_messages
 from matlens.schemas import REGISTRY
 from matlens.stages.base import StageError
@@ -26,11 +27,11 @@ def sessions(tmp_path_factory):
     """A short simulated drive at 320 x 240 and a copy with colour and depth zeroed for 10 frames."""
     root = tmp_path_factory.mktemp("slam")
     simulate(root / "s", "kitchen", frames=FRAMES, seed=0, width=320, height=240, quiet=True)
-    times = sorted({m.log_time for m in LogReader([root / "s" / "session.mcap"]).messages(topics=[TOPIC_RGB])})
+    times = sorted({m.log_time for m in LogReader([root / "s" / "session.mcap"]).messages(topics=[COLOR])})
     dark = {times[i] for i in BLACK}
     with LogWriter(root / "b" / "session.mcap") as w:
         for m in LogReader([root / "s" / "session.mcap"]).messages():
-            if m.topic in (TOPIC_RGB, TOPIC_DEPTH) and m.log_time in dark:
+            if m.topic in (COLOR, DEPTH) and m.log_time in dark:
                 img = m.decode()
                 img.data = np.zeros_like(img.data)
                 w.write(m.topic, m.type, img, m.log_time, m.publish_time)
@@ -180,7 +181,7 @@ def test_floor_and_wall_locks_undo_tilt_height_and_heading(sessions):
     latched = {m.topic: o for m, o in reader.decoded(topics=["/tf_static", "/camera/camera/color/camera_info"],
                                                        end=times[0] + 1)}
     frames: dict[int, dict] = {}
-    for m, o in reader.decoded(topics=[TOPIC_RGB, TOPIC_DEPTH], start=times[0], end=times[60] + 1):
+    for m, o in reader.decoded(topics=[COLOR, DEPTH], start=times[0], end=times[60] + 1):
         frames.setdefault(m.log_time, dict(latched))[m.topic] = o
     stage = Slam(scale=1, loop_closure=False)
     stage.setup()
@@ -193,7 +194,7 @@ def test_floor_and_wall_locks_undo_tilt_height_and_heading(sessions):
         turn = Rotation.from_rotvec(np.radians(1.5) * up) * Rotation.from_rotvec(np.radians(2.0) * truth[:3, 2])
         drifted = truth.copy()  # turned about the camera (heading, then roll) and lifted
         drifted[:3, :3], drifted[:3, 3] = turn.as_matrix() @ truth[:3, :3], truth[:3, 3] + 0.04 * up
-        image, _, _ = stage._rgbd(image_array(frames[times[i]][TOPIC_RGB]), image_array(frames[times[i]][TOPIC_DEPTH]))
+        image, _, _ = stage._rgbd(image_array(frames[times[i]][COLOR]), image_array(frames[times[i]][DEPTH]))
         fixed = stage._level(image, drifted, stage._surface(image.depth))
         tilt = np.degrees(np.arccos(np.clip((fixed[:3, :3].T @ up) @ (truth[:3, :3].T @ up), -1, 1)))
         heading = np.degrees(Rotation.from_matrix(fixed[:3, :3] @ truth[:3, :3].T).as_rotvec() @ up)

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from matlens.schemas.topics import MATERIALS, OTHER
+from matlens.schemas.topics import MATERIALS, OTHER, TrackingState
 
 from matlens.flows.errors import UserError
 from matlens.flows.analysis.runlog import GT_POSE, RunLog, greedy_match, iou_matrix, read_run
@@ -185,7 +185,7 @@ def eval_poses(log: RunLog) -> tuple[dict, np.ndarray | None]:
     result = {"topic": topic, "frames": len(log.frames) or len(gt), "posed": len(est),
               "posed_fraction": len(est) / max(len(log.frames) or len(gt), 1)}
     if log.states:
-        result["lost_frames"] = int(np.sum(np.array(list(log.states.values())) == 2))
+        result["lost_frames"] = int(np.sum(np.array(list(log.states.values())) == TrackingState.LOST))
     stats, alignment, _ = pose_errors(est, gt)
     result.update(stats)
     return result, alignment

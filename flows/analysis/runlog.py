@@ -16,17 +16,9 @@ from matlens.stages.geometry import box_corners, pose_matrix
 
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.session import Session
+from matlens.schemas.topics import BOX_MATERIALS, COLOR, DETECTIONS, GT_BOXES, GT_OBJECTS, GT_POSE, GT_VOXELS, MAP_VOXELS, OBJECTS, SLAM_POSE, SLAM_STATE, SLAM_TRAJECTORY
 
-GT_BOXES = "/groundtruth/boxes"
-GT_POSE = "/groundtruth/pose"
-GT_OBJECTS = "/groundtruth/objects"
-GT_VOXELS = "/groundtruth/voxels"
-DETECTIONS = "/matlens/detections"
-MATERIALS = "/matlens/materials"
-OBJECTS = "/matlens/objects"
-VOXELS = "/matlens/map/voxels"
-STATE = "/matlens/slam/state"
-POSE_TOPICS = ("/matlens/slam/trajectory", "/matlens/slam/pose")  # the optimised trajectory first
+POSE_TOPICS = (SLAM_TRAJECTORY, SLAM_POSE)  # the optimised trajectory first
 TIMING_SUFFIX = "/timing"
 
 
@@ -81,13 +73,13 @@ def _gt_boxes(msg) -> Boxes:
                  np.array([x.visible_fraction for x in b], float))
 
 
-def read_run(session: Session, run: str | None, colour_topic: str = "/camera/camera/color/image_raw") -> RunLog:
+def read_run(session: Session, run: str | None, colour_topic: str = COLOR) -> RunLog:
     """The evaluable channels of session.mcap plus the sidecars of `run` (None: the session alone)."""
     files = session.log(run)
     return read_files(files, colour_topic)
 
 
-def read_files(files: list[Path], colour_topic: str = "/camera/camera/color/image_raw") -> RunLog:
+def read_files(files: list[Path], colour_topic: str = COLOR) -> RunLog:
     log = RunLog()
     reader = LogReader(files)
     # colour frames give the frame list without decoding a pixel
@@ -104,16 +96,16 @@ def read_files(files: list[Path], colour_topic: str = "/camera/camera/color/imag
             log.gt_boxes[t] = _gt_boxes(msg)
         elif m.topic == DETECTIONS:
             log.detections[t] = _detection_boxes(msg)
-        elif m.topic == MATERIALS:
+        elif m.topic == BOX_MATERIALS:
             log.material_classes = list(msg.classes)
             log.materials[t] = {x.detection_id: (x.label, np.asarray(x.probabilities, float)) for x in msg.materials}
         elif m.topic in POSE_TOPICS or m.topic == GT_POSE:
             log.poses.setdefault(m.topic, {})[t] = pose_matrix(msg.pose.position, msg.pose.orientation)
-        elif m.topic == STATE:
+        elif m.topic == SLAM_STATE:
             log.states[t] = int(msg.state)
         elif m.topic == OBJECTS:
             log.objects = msg
-        elif m.topic == VOXELS:
+        elif m.topic == MAP_VOXELS:
             log.voxel_snapshots += 1
             if msg.final or log.voxels is None or not log.voxels.final:
                 log.voxels = msg
@@ -127,7 +119,7 @@ def read_files(files: list[Path], colour_topic: str = "/camera/camera/color/imag
 
 
 def _wanted(topic: str) -> bool:
-    return topic in (GT_BOXES, DETECTIONS, MATERIALS, GT_POSE, STATE, OBJECTS, VOXELS, GT_OBJECTS, GT_VOXELS) \
+    return topic in (GT_BOXES, DETECTIONS, BOX_MATERIALS, GT_POSE, SLAM_STATE, OBJECTS, MAP_VOXELS, GT_OBJECTS, GT_VOXELS) \
         or topic in POSE_TOPICS or (topic.startswith("/matlens/") and topic.endswith(TIMING_SUFFIX))
 
 

@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from matlens.schemas import REGISTRY, TOPICS
+from matlens.schemas import REGISTRY, TOPICS, messages
+from matlens.schemas.topics import timing_topic
 from matlens.stages.base import Frame, Input, Stage, StageError, stage_class
 
 from matlens.flows.errors import UserError
@@ -42,10 +43,6 @@ from matlens.flows.log.session import Session, code_version, file_digest, shippe
 
 TIMING_TYPE = "matlens_msgs/msg/StageTiming"
 BATCH = 8  # frames per task for parallel workers
-
-
-def timing_topic(stage_name: str) -> str:
-    return f"/matlens/{stage_name}/timing"
 
 
 @dataclass
@@ -432,9 +429,7 @@ def _write(writer: LogWriter, outputs: dict, stage: str, topic: str, data: bytes
 
 
 def _timing(stage: str, log_time: int, seconds: float):
-    stamp = REGISTRY.new("builtin_interfaces/msg/Time", sec=log_time // 10**9, nanosec=log_time % 10**9)
-    return REGISTRY.new(TIMING_TYPE, header=REGISTRY.new("std_msgs/msg/Header", stamp=stamp), stage=stage,
-                        seconds=seconds)
+    return REGISTRY.new(TIMING_TYPE, header=messages.header(log_time), stage=stage, seconds=seconds)
 
 
 def _link(src: Path, dst: Path) -> None:

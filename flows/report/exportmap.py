@@ -19,11 +19,9 @@ from matlens.schemas.topics import MATERIAL_COLORS
 from matlens.flows.errors import UserError
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.session import Session, write_atomic
+from matlens.schemas.topics import MAP_VOXELS
 
-VOXELS = "/matlens/map/voxels"
-
-
-def final_map(session: Session, run: str, topic: str = VOXELS):
+def final_map(session: Session, run: str, topic: str = MAP_VOXELS):
     """The final VoxelLabels of a run (or its last snapshot)."""
     last = final = None
     for m in LogReader(session.log(run)).messages(topics=[topic]):

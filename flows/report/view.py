@@ -29,6 +29,7 @@ from matlens.stages.images import image_array
 from matlens.flows.errors import UserError
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.summary import summarize
+from matlens.schemas.topics import GT_POSE, SLAM_POSE, SLAM_TRAJECTORY, TF_STATIC
 
 TIMELINE = "message_log_time"
 STANDARD = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo",
@@ -37,7 +38,7 @@ SEMANTIC = ("vision_msgs/msg/Detection2DArray", "matlens_msgs/msg/MaterialArray"
             "matlens_msgs/msg/ObjectArray", "matlens_msgs/msg/VoxelLabels", "matlens_msgs/msg/TrackingState",
             "matlens_msgs/msg/StageTiming", "geometry_msgs/msg/PoseStamped")
 LABELS = list(MATERIALS) + [OTHER]
-POSE_PREFERENCE = ("/matlens/slam/trajectory", "/matlens/slam/pose", "/groundtruth/pose")
+POSE_PREFERENCE = (SLAM_TRAJECTORY, SLAM_POSE, GT_POSE)
 
 
 @dataclass
@@ -302,9 +303,9 @@ def _prefixed(source: Source, frame: str) -> str:
 
 def _mounting(source: Source) -> tuple[np.ndarray, str]:
     """base_link -> camera optical frame from /tf_static, or identity (the pose is the camera's)."""
-    if "/tf_static" not in source.topics:
+    if TF_STATIC not in source.topics:
         return _EYE, "camera_color_optical_frame"
-    msgs = LogReader(source.files).decoded(topics=["/tf_static"])
+    msgs = LogReader(source.files).decoded(topics=[TF_STATIC])
     first = next(msgs, None)
     if first is None:
         return _EYE, "camera_color_optical_frame"

@@ -22,27 +22,24 @@ from typing import Iterator
 import numpy as np
 from scipy import ndimage
 
-from matlens.schemas import REGISTRY
+from matlens.schemas import REGISTRY, messages
+from matlens.schemas.messages import matrix_to_quat
 from matlens.schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
-from matlens.stages.geometry import matrix_to_quat
 
 from matlens.flows.errors import UserError
-from matlens.schemas.topics import QOS_LATCHED
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.pipeline.parallel import ordered_map
 from matlens.flows.progress import Progress
 from matlens.flows.log.session import SESSION_FILE
 from matlens.flows.sim.render import Camera, Renderer, part_mesh, structure_meshes
 from matlens.flows.sim.room import ROOMS, Room, build_room
+from matlens.schemas.topics import (COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, GT_BOXES, GT_INSTANCES, GT_OBJECTS, GT_POSE,
+                                    GT_VOXELS, OPTICAL, QOS_LATCHED, TF_STATIC)
 
 MAX_SPEED, MAX_TURN = 1.0, 0.5           # rover limits (thesis table 4.1)
 DRIVE_SPEED, DRIVE_TURN = 0.9, 0.42       # what the simulated driver stays under
 CAMERA_HEIGHT, CAMERA_PITCH = 0.38, math.radians(4.0)  # mounting: 0.38 m up, tilted 4 degrees up
 START_TIME_NS = 1_767_225_600 * 10**9     # 2026-01-01 00:00:00 UTC
-OPTICAL = "camera_color_optical_frame"
-CAM = "/camera/camera"
-TOPIC_RGB, TOPIC_DEPTH = f"{CAM}/color/image_raw", f"{CAM}/aligned_depth_to_color/image_raw"
-TOPIC_INFO, TOPIC_DEPTH_INFO = f"{CAM}/color/camera_info", f"{CAM}/aligned_depth_to_color/camera_info"
 
 CLASSES = list(MATERIALS)
 # link -> optical: optical z forward = link x, optical x right = link -y, optical y down = link -z
@@ -123,31 +120,6 @@ def drive(room: Room, frames: int, fps: float, seed: int) -> Drive:
 
 # ---- messages ---------------------------------------------------------------------------
 
-def _header(t_ns: int, frame_id: str):
-    return REGISTRY.new("std_msgs/msg/Header", frame_id=frame_id,
-                        stamp=REGISTRY.new("builtin_interfaces/msg/Time", sec=t_ns // 10**9, nanosec=t_ns % 10**9))
-
-
-def _pose(T: np.ndarray):
-    q = matrix_to_quat(T[:3, :3])
-    return REGISTRY.new("geometry_msgs/msg/Pose",
-                        position=REGISTRY.new("geometry_msgs/msg/Point", x=T[0, 3], y=T[1, 3], z=T[2, 3]),
-                        orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=q[0], y=q[1], z=q[2], w=q[3]))
-
-
-def camera_info(cam: Camera, header):
-    return REGISTRY.new(
-        "sensor_msgs/msg/CameraInfo", header=header, height=cam.height, width=cam.width,
-        distortion_model="plumb_bob", d=np.zeros(5), k=[cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1],
-        r=[1, 0, 0, 0, 1, 0, 0, 0, 1], p=[cam.fx, 0, cam.cx, 0, 0, cam.fy, cam.cy, 0, 0, 0, 1, 0])
-
-
-def image(header, array: np.ndarray, encoding: str):
-    h, w = array.shape[:2]
-    return REGISTRY.new("sensor_msgs/msg/Image", header=header, height=h, width=w, encoding=encoding,
-                        step=array.strides[0], data=np.ascontiguousarray(array).view(np.uint8).reshape(-1))
-
-
 def _one_hot(material: str) -> np.ndarray:
     p = np.zeros(len(CLASSES), np.float32)
     if material in CLASSES:
@@ -160,7 +132,7 @@ def ground_truth_objects(room: Room, header):
     for o in room.objects:
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = o.rotation, o.centre
-        bbox = REGISTRY.new("vision_msgs/msg/BoundingBox3D", center=_pose(T),
+        bbox = REGISTRY.new("vision_msgs/msg/BoundingBox3D", center=messages.pose(T),
                             size=REGISTRY.new("geometry_msgs/msg/Vector3", x=o.size[0], y=o.size[1], z=o.size[2]))
         c = o.centre
         objs.append(REGISTRY.new("matlens_msgs/msg/Object3D", id=o.id, class_id=o.cls, bbox=bbox,
@@ -247,16 +219,16 @@ class FrameMaker:
     def make(self, i: int) -> list[tuple[str, str, bytes]]:
         t, pose = self.times_ns[i], self.poses[i]
         frame = self.renderer.render(pose, i, self.exposure(i))
-        hdr = _header(t, OPTICAL)
-        info = camera_info(self.camera, hdr)
-        msgs = [(TOPIC_RGB, "sensor_msgs/msg/Image", image(hdr, frame.rgb, "rgb8")),
-                (TOPIC_DEPTH, "sensor_msgs/msg/Image", image(hdr, frame.depth_mm, "16UC1")),
-                (TOPIC_INFO, "sensor_msgs/msg/CameraInfo", info),
-                (TOPIC_DEPTH_INFO, "sensor_msgs/msg/CameraInfo", info),
-                ("/groundtruth/pose", "geometry_msgs/msg/PoseStamped",
-                 REGISTRY.new("geometry_msgs/msg/PoseStamped", header=_header(t, "world"), pose=_pose(pose))),
-                ("/groundtruth/instances", "sensor_msgs/msg/Image", image(hdr, frame.instances, "16UC1")),
-                ("/groundtruth/boxes", "matlens_msgs/msg/LabeledBox2DArray",
+        hdr = messages.header(t, OPTICAL)
+        info = messages.camera_info(hdr, self.camera.width, self.camera.height, self.camera.fx, self.camera.fy, self.camera.cx, self.camera.cy)
+        msgs = [(COLOR, "sensor_msgs/msg/Image", messages.image(hdr, frame.rgb, "rgb8")),
+                (DEPTH, "sensor_msgs/msg/Image", messages.image(hdr, frame.depth_mm, "16UC1")),
+                (COLOR_INFO, "sensor_msgs/msg/CameraInfo", info),
+                (DEPTH_INFO, "sensor_msgs/msg/CameraInfo", info),
+                (GT_POSE, "geometry_msgs/msg/PoseStamped",
+                 messages.pose_stamped(messages.header(t, "world"), pose)),
+                (GT_INSTANCES, "sensor_msgs/msg/Image", messages.image(hdr, frame.instances, "16UC1")),
+                (GT_BOXES, "matlens_msgs/msg/LabeledBox2DArray",
                  boxes_of(frame.instances, self.room, self.renderer, pose, hdr))]
         return [(topic, typ, REGISTRY.encode(typ, msg)) for topic, typ, msg in msgs]
 
@@ -295,15 +267,15 @@ def simulate(out: Path, room_name: str = "conference", frames: int = 300, seed: 
     room, t_ns = maker.room, maker.times_ns
     progress = None if quiet else Progress(f"simulate {room_name}", frames)
     with LogWriter(path) as w:
-        h0 = _header(t_ns[0], "world")
-        latched = [("/tf_static", "tf2_msgs/msg/TFMessage", _static_tf(t_ns[0])),
-                   ("/groundtruth/objects", "matlens_msgs/msg/ObjectArray", ground_truth_objects(room, h0)),
-                   ("/groundtruth/voxels", "matlens_msgs/msg/VoxelLabels", ground_truth_voxels(room, voxel_size, h0))]
+        h0 = messages.header(t_ns[0], "world")
+        latched = [(TF_STATIC, "tf2_msgs/msg/TFMessage", _static_tf(t_ns[0])),
+                   (GT_OBJECTS, "matlens_msgs/msg/ObjectArray", ground_truth_objects(room, h0)),
+                   (GT_VOXELS, "matlens_msgs/msg/VoxelLabels", ground_truth_voxels(room, voxel_size, h0))]
         for topic, msg_type, msg in latched:
             w.channel(topic, msg_type, metadata={"offered_qos_profiles": QOS_LATCHED})
             w.write(topic, msg_type, msg, t_ns[0], t_ns[0])
-        for i, messages in enumerate(_frames_in_order(args, frames, workers, maker)):
-            for topic, msg_type, data in messages:
+        for i, frame_msgs in enumerate(_frames_in_order(args, frames, workers, maker)):
+            for topic, msg_type, data in frame_msgs:
                 w.write(topic, msg_type, data, t_ns[i], t_ns[i])
             if progress:
                 progress.update()
@@ -326,7 +298,7 @@ def _static_tf(t_ns: int):
     for parent, child, M in (("base_link", "camera_link", link), ("camera_link", OPTICAL, link_to_optical)):
         q = matrix_to_quat(M[:3, :3])
         transforms.append(REGISTRY.new(
-            "geometry_msgs/msg/TransformStamped", header=_header(t_ns, parent), child_frame_id=child,
+            "geometry_msgs/msg/TransformStamped", header=messages.header(t_ns, parent), child_frame_id=child,
             transform=REGISTRY.new("geometry_msgs/msg/Transform",
                                    translation=REGISTRY.new("geometry_msgs/msg/Vector3", x=M[0, 3], y=M[1, 3], z=M[2, 3]),
                                    rotation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=q[0], y=q[1], z=q[2], w=q[3]))))

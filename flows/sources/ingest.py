@@ -35,7 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from matlens.schemas import REGISTRY
+from matlens.schemas import REGISTRY, messages
 from matlens.stages.base import StageError
 from matlens.stages.geometry import transform
 from matlens.stages.images import image_array
@@ -47,7 +47,7 @@ from matlens.flows.log.writer import LogWriter
 from matlens.flows.progress import Progress
 from matlens.flows.sources.realsense import depth_to_colour, register_depth, sdk_option, sdk_streams
 from matlens.flows.log.session import SESSION_FILE
-from matlens.flows.sim.simulate import OPTICAL, TOPIC_DEPTH, TOPIC_DEPTH_INFO, TOPIC_INFO, TOPIC_RGB, _header, _pose, image
+from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, EXTERNAL_TRAJECTORY, GT_POSE, OPTICAL
 
 MAX_PAIR_GAP = 0.02  # seconds
 # Kinect intrinsics (fx, fy, cx, cy) and RGB distortion (k1, k2, p1, p2, k3) of the TUM sequences.
@@ -151,24 +151,24 @@ def import_tum(src: Path, out: Path, intrinsics: str | None = None, quiet: bool 
             raw = cv2.imread(str(src / depth[j][1][0]), cv2.IMREAD_UNCHANGED)
             if colour is None or raw is None or raw.dtype != np.uint16:
                 raise UserError(f"{src}: cannot read {rgb[i][1][0]} as colour and {depth[j][1][0]} as 16-bit depth.")
-            hdr = _header(t, OPTICAL)
-            w.write(TOPIC_RGB, "sensor_msgs/msg/Image", image(hdr, cv2.cvtColor(colour, cv2.COLOR_BGR2RGB), "rgb8"), t, t)
+            hdr = messages.header(t, OPTICAL)
+            w.write(COLOR, "sensor_msgs/msg/Image", messages.image(hdr, cv2.cvtColor(colour, cv2.COLOR_BGR2RGB), "rgb8"), t, t)
             mm = np.round(raw.astype(np.float32) / 5.0).astype(np.uint16)  # depth scale 5000 -> 1 mm
-            w.write(TOPIC_DEPTH, "sensor_msgs/msg/Image", image(hdr, mm, "16UC1"), t, t)
+            w.write(DEPTH, "sensor_msgs/msg/Image", messages.image(hdr, mm, "16UC1"), t, t)
             h_img, w_img = colour.shape[:2]
             info = REGISTRY.new("sensor_msgs/msg/CameraInfo", header=hdr, height=h_img, width=w_img,
                                 distortion_model="plumb_bob", d=np.array(dist), k=[fx, 0, cx, 0, fy, cy, 0, 0, 1],
                                 r=[1, 0, 0, 0, 1, 0, 0, 0, 1], p=[fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0])
-            w.write(TOPIC_INFO, "sensor_msgs/msg/CameraInfo", info, t, t)
-            w.write(TOPIC_DEPTH_INFO, "sensor_msgs/msg/CameraInfo", info, t, t)
+            w.write(COLOR_INFO, "sensor_msgs/msg/CameraInfo", info, t, t)
+            w.write(DEPTH_INFO, "sensor_msgs/msg/CameraInfo", info, t, t)
             if poses is not None:
                 p, q = poses[0][k], poses[1][k]
                 if np.isnan(p).any():
                     missing_pose += 1
                 else:
                     T = transform(p, q)
-                    w.write("/groundtruth/pose", "geometry_msgs/msg/PoseStamped",
-                            REGISTRY.new("geometry_msgs/msg/PoseStamped", header=_header(t, "world"), pose=_pose(T)), t, t)
+                    w.write(GT_POSE, "geometry_msgs/msg/PoseStamped",
+                            messages.pose_stamped(messages.header(t, "world"), T), t, t)
             if progress:
                 progress.update()
         w.add_metadata("matlens.import", {"source": str(src.resolve()), "kind": "tum", "frames": str(len(pairs)),
@@ -181,7 +181,7 @@ def import_tum(src: Path, out: Path, intrinsics: str | None = None, quiet: bool 
 
 # realsense-ros 4.x, then older realsense-ros: (colour, aligned depth, colour camera info)
 BAG_LAYOUTS = [
-    ("/camera/camera/color/image_raw", "/camera/camera/aligned_depth_to_color/image_raw", "/camera/camera/color/camera_info"),
+    (COLOR, DEPTH, COLOR_INFO),
     ("/camera/color/image_raw", "/camera/aligned_depth_to_color/image_raw", "/camera/color/camera_info"),
 ]
 BAG_PAIR_GAP = 0.06  # seconds: two frames at 30 fps, so a dropped frame does not lose its partner
@@ -348,7 +348,7 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
 
 
 def _write_frame(w: LogWriter, t: int, cmsg, dmsg, info, register, depth_t: str) -> None:
-    hdr = _header(t, OPTICAL)
+    hdr = messages.header(t, OPTICAL)
     rgb = _image_array(cmsg, "colour")
     depth = _image_array(dmsg, "depth")
     if register is not None:
@@ -357,11 +357,11 @@ def _write_frame(w: LogWriter, t: int, cmsg, dmsg, info, register, depth_t: str)
         raise UserError(f"depth on {depth_t} is {depth.shape[1]}x{depth.shape[0]} but colour is "
                         f"{rgb.shape[1]}x{rgb.shape[0]}: it is not aligned to colour; record the aligned "
                         "depth topic (align_depth.enable:=true) or name it with --depth-topic.")
-    w.write(TOPIC_RGB, "sensor_msgs/msg/Image", image(hdr, rgb, "rgb8"), t, t)
-    w.write(TOPIC_DEPTH, "sensor_msgs/msg/Image", image(hdr, depth, "16UC1"), t, t)
+    w.write(COLOR, "sensor_msgs/msg/Image", messages.image(hdr, rgb, "rgb8"), t, t)
+    w.write(DEPTH, "sensor_msgs/msg/Image", messages.image(hdr, depth, "16UC1"), t, t)
     cam = _camera_info(info, hdr)
-    w.write(TOPIC_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
-    w.write(TOPIC_DEPTH_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
+    w.write(COLOR_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
+    w.write(DEPTH_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
 
 
 def _raw_stamp(raw: bytes, cdr: bool) -> int:
@@ -418,7 +418,6 @@ def import_source(src: Path, out: Path, intrinsics: str | None = None, quiet: bo
 
 # ---- external trajectories -------------------------------------------------------------
 
-EXTERNAL_TOPIC = "/external/trajectory"
 EXTERNAL_SIDECAR = "trajectory"
 
 
@@ -452,9 +451,9 @@ def import_trajectory(session, run: str, file: Path, fmt: str, max_gap: float = 
     if not file.is_file():
         raise UserError(f"{file} does not exist; give a trajectory file.")
     stamps, poses = read_trajectory(file, fmt)
-    frames = [m.log_time for m in LogReader([session.mcap]).messages(topics=[TOPIC_INFO])]
+    frames = [m.log_time for m in LogReader([session.mcap]).messages(topics=[COLOR_INFO])]
     if not frames:
-        raise UserError(f"session {session.name} has no {TOPIC_INFO} messages, so its frames are unknown.")
+        raise UserError(f"session {session.name} has no {COLOR_INFO} messages, so its frames are unknown.")
     if stamps is None:
         if len(poses) != len(frames):
             raise UserError(f"{file} has {len(poses)} poses but session {session.name} has {len(frames)} frames; "
@@ -475,10 +474,10 @@ def import_trajectory(session, run: str, file: Path, fmt: str, max_gap: float = 
     with LogWriter(path) as w:
         for i, j in matched:
             t = frames[i]
-            w.write(EXTERNAL_TOPIC, "geometry_msgs/msg/PoseStamped",
-                    REGISTRY.new("geometry_msgs/msg/PoseStamped", header=_header(t, "map"), pose=_pose(poses[j])), t, t)
+            w.write(EXTERNAL_TRAJECTORY, "geometry_msgs/msg/PoseStamped",
+                    REGISTRY.new("geometry_msgs/msg/PoseStamped", header=messages.header(t, "map"), pose=messages.pose(poses[j])), t, t)
         w.close(provenance={"stage": "import-trajectory", "stage_version": "1", "external": True, "key": key,
                             "params": params, "inputs": inputs, "source": str(file.resolve()),
                             "frames": len(matched), "started": datetime.fromtimestamp(started, timezone.utc).isoformat(),
                             "seconds": round(time.time() - started, 3)})
-    return {"path": path, "poses": len(matched), "unmatched": len(frames) - len(matched), "topic": EXTERNAL_TOPIC}
+    return {"path": path, "poses": len(matched), "unmatched": len(frames) - len(matched), "topic": EXTERNAL_TRAJECTORY}

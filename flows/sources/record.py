@@ -37,13 +37,13 @@ from pathlib import Path
 
 import numpy as np
 
-from matlens.schemas import REGISTRY
+from matlens.schemas import REGISTRY, messages
+from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, OPTICAL
 
 from matlens.flows.errors import UserError
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.progress import Progress
 from matlens.flows.log.session import SESSION_FILE
-from matlens.flows.sim.simulate import OPTICAL, TOPIC_DEPTH, TOPIC_DEPTH_INFO, TOPIC_INFO, TOPIC_RGB, _header, image
 
 QUEUE_FRAMES = 64  # about 2 s at 30 fps, 100 MB of 640 x 480 colour + depth
 NO_FRAMES_S = 5.0  # a live camera silent this long has stopped
@@ -221,13 +221,13 @@ class _Writer:
 
     def _write(self, t: int, rgb: np.ndarray, raw: np.ndarray) -> None:
         depth = raw if abs(self.mm - 1.0) < 1e-6 else np.round(raw * self.mm).clip(0, 65535).astype(np.uint16)
-        hdr = _header(t, OPTICAL)
+        hdr = messages.header(t, OPTICAL)
         self.info.header = hdr
         w = self.log
-        w.write(TOPIC_RGB, "sensor_msgs/msg/Image", image(hdr, rgb, "rgb8"), t, t)
-        w.write(TOPIC_DEPTH, "sensor_msgs/msg/Image", image(hdr, depth, "16UC1"), t, t)
-        w.write(TOPIC_INFO, "sensor_msgs/msg/CameraInfo", self.info, t, t)
-        w.write(TOPIC_DEPTH_INFO, "sensor_msgs/msg/CameraInfo", self.info, t, t)
+        w.write(COLOR, "sensor_msgs/msg/Image", messages.image(hdr, rgb, "rgb8"), t, t)
+        w.write(DEPTH, "sensor_msgs/msg/Image", messages.image(hdr, depth, "16UC1"), t, t)
+        w.write(COLOR_INFO, "sensor_msgs/msg/CameraInfo", self.info, t, t)
+        w.write(DEPTH_INFO, "sensor_msgs/msg/CameraInfo", self.info, t, t)
         self.first = t if self.first is None else self.first
         self.last = t
 

@@ -49,6 +49,7 @@ from matlens.stages.materialnet import ARCHS, DEPTH_ENCODING, MEAN, NORMAL_X, ST
 from matlens.flows.errors import UserError
 from matlens.flows.progress import Progress
 from matlens.flows.log.session import Session, shipped_file, write_atomic
+from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, GT_BOXES
 
 MANIFEST = "manifest.jsonl"
 WASHINGTON_MAP = shipped_file("models/washington_materials.toml")
@@ -60,10 +61,6 @@ def save(path, net, meta: dict) -> None:
     leaves a half model where the old one was."""
     write_atomic(path, to_bytes(net, meta))
 
-
-CAM = "/camera/camera"
-RGB, DEPTH, INFO = f"{CAM}/color/image_raw", f"{CAM}/aligned_depth_to_color/image_raw", f"{CAM}/color/camera_info"
-BOXES = "/groundtruth/boxes"
 
 
 # ---- exporting crops --------------------------------------------------------------------
@@ -86,25 +83,25 @@ def export_crops(sessions: list[str | Path], out: Path, every: int = 3, margin: 
             progress = None if quiet else Progress(f"crops {session.name}", None)
             (out / session.name).mkdir(exist_ok=True)
             frame, group, group_time = -1, {}, None
-            msgs = LogReader([session.mcap]).messages(topics=[RGB, DEPTH, INFO, BOXES])
+            msgs = LogReader([session.mcap]).messages(topics=[COLOR, DEPTH, COLOR_INFO, GT_BOXES])
             seen_boxes = False
             for m in itertools.chain(msgs, [None]):
                 if m is None or m.log_time != group_time:
-                    if BOXES in group:
+                    if GT_BOXES in group:
                         seen_boxes = True
                         frame += 1
-                        if frame % every == 0 and RGB in group and DEPTH in group and INFO in group:
+                        if frame % every == 0 and COLOR in group and DEPTH in group and COLOR_INFO in group:
                             n += _crop_frame(session.name, frame, group_time, group, out, manifest, margin,
                                              min_visible, min_side, image_array)
                             if progress:
                                 progress.update()
                     if m is None:
                         break
-                    keep_info = group.get(INFO)
-                    group, group_time = ({INFO: keep_info} if keep_info is not None else {}), m.log_time
+                    keep_info = group.get(COLOR_INFO)
+                    group, group_time = ({COLOR_INFO: keep_info} if keep_info is not None else {}), m.log_time
                 group[m.topic] = m
             if not seen_boxes:
-                raise UserError(f"session {session.name} has no {BOXES}; crops need a session with ground truth "
+                raise UserError(f"session {session.name} has no {GT_BOXES}; crops need a session with ground truth "
                                 "(`matlens simulate`).")
             if progress:
                 progress.close()
@@ -113,10 +110,10 @@ def export_crops(sessions: list[str | Path], out: Path, every: int = 3, margin: 
 
 
 def _crop_frame(session, frame, log_time, group, out, manifest, margin, min_visible, min_side, image_array) -> int:
-    boxes = group[BOXES].decode()
-    rgb = image_array(group[RGB].decode())
+    boxes = group[GT_BOXES].decode()
+    rgb = image_array(group[COLOR].decode())
     depth = image_array(group[DEPTH].decode())
-    k = np.asarray(group[INFO].decode().k, dtype=np.float64)
+    k = np.asarray(group[COLOR_INFO].decode().k, dtype=np.float64)
     n = 0
     for b in boxes.boxes:
         sx, sy = b.bbox.size_x, b.bbox.size_y

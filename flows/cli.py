@@ -8,7 +8,7 @@ import sys
 from datetime import datetime, timezone
 from pathlib import Path
 
-from matlens.flows.errors import UserError
+from matlens.schemas.errors import MatlensError
 from matlens.flows.log.session import SESSION_FILE, Session
 
 
@@ -21,7 +21,7 @@ def _log_paths(arg: str) -> list[Path]:
             return s.log() + [f for run in s.runs() for f in s.sidecars(run)]
         files = sorted(p.glob("*.mcap"))
         if not files:
-            raise UserError(f"{p} holds no {SESSION_FILE} and no .mcap files; give a session, a run folder or an .mcap file.")
+            raise MatlensError(f"{p} holds no {SESSION_FILE} and no .mcap files; give a session, a run folder or an .mcap file.")
         return files
     return [p]
 
@@ -200,13 +200,13 @@ def cmd_eval(args) -> int:
         from matlens.flows.train.material import eval_material_main
 
         if len(args.rest) != 1:
-            raise UserError("give one data folder: matlens eval material DATA [--folds N].")
+            raise MatlensError("give one data folder: matlens eval material DATA [--folds N].")
         args.data = args.rest[0]
         return eval_material_main(args)
     from matlens.flows.analysis.eval import eval_plots, evaluate, format_report, write_reports
 
     if len(args.rest) != 1:
-        raise UserError("give a session and one run: matlens eval SESSION RUN (or matlens eval material DATA).")
+        raise MatlensError("give a session and one run: matlens eval SESSION RUN (or matlens eval material DATA).")
     plots: dict = {}
     report = evaluate(args.target, args.rest[0], plots)
     print(format_report(report), end="")
@@ -419,7 +419,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args) or 0
-    except UserError as exc:
+    except MatlensError as exc:
         if args.debug:
             raise
         print(f"matlens: error: {exc}", file=sys.stderr)

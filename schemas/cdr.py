@@ -13,6 +13,7 @@ from typing import Callable
 
 import numpy as np
 
+from .errors import WireError
 from .msgdef import PRIMITIVES, Field, MsgDef
 
 HEADER_LE = b"\x00\x01\x00\x00"
@@ -24,7 +25,7 @@ Decoder = Callable[[memoryview, int], tuple[object, int]]
 Encoder = Callable[["_Out", object], None]
 
 
-class CdrError(ValueError):
+class CdrError(WireError):
     """A message does not match its definition (truncated, wrong field types, bad header)."""
 
 

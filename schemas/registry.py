@@ -8,6 +8,7 @@ text) can be registered at run time, so any ros2msg channel decodes the same way
 
 from __future__ import annotations
 
+from collections import ChainMap
 from pathlib import Path
 
 import numpy as np
@@ -81,14 +82,27 @@ def _plain(v):
 
 
 class Registry:
-    def __init__(self, msg_dir: Path = MSG_DIR):
-        self._defs: dict[str, MsgDef] = {}
-        self._bodies: dict[str, str] = {}
-        self._classes: dict[str, type] = {}
-        self._field_index: dict[str, dict] = {}
+    """Message definitions, their generated classes and the CDR codec.
+
+    `Registry(base=REGISTRY)` is a layer over another registry: it sees the base's types (and
+    makes the same classes, so messages compare equal) but keeps the types it learns itself, so a
+    reader that registers a foreign file's schemas never changes what other readers see.
+    """
+
+    def __init__(self, msg_dir: Path | None = MSG_DIR, base: "Registry | None" = None):
+        layer = (lambda attr: ChainMap({}, getattr(base, attr))) if base is not None else (lambda attr: {})
+        self._defs: dict[str, MsgDef] = layer("_defs")
+        self._bodies: dict[str, str] = layer("_bodies")
+        self._classes: dict[str, type] = layer("_classes")
+        self._field_index: dict[str, dict] = layer("_field_index")
         self._codec = cdr.Codec(self._defs, self._classes)
-        for path in sorted(msg_dir.glob("*/*.msg")):
-            self.add(f"{path.parent.name}/msg/{path.stem}", path.read_text())
+        if base is None and msg_dir is not None:
+            for path in sorted(msg_dir.glob("*/*.msg")):
+                self.add(f"{path.parent.name}/msg/{path.stem}", path.read_text())
+
+    def layer(self) -> "Registry":
+        """A registry that reads like this one and keeps what is added to it to itself."""
+        return Registry(base=self)
 
     # ---- definitions ----------------------------------------------------------------
     def add(self, type_name: str, body: str) -> None:

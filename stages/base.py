@@ -15,9 +15,15 @@ import importlib
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from matlens.schemas.errors import MatlensError
 
-class StageError(ValueError):
+
+class StageError(MatlensError, ValueError):
     """A stage was configured wrongly (unknown parameter, value out of range, unknown stage)."""
+
+
+class ModelError(MatlensError, ValueError):
+    """A model file a stage cannot use: not a model, a corrupt or oversized one, unknown outputs."""
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,9 @@ so it loads with `strict=True`. Lite1 and lite2 come the same way from
 
 Input: RGB in 0..255 mapped to about [-1, 1], (x - 127) / 128 per channel (the TensorFlow lite
 preprocessing; `MEAN`, `STD`), not torchvision's ImageNet mean and std. The nominal input size
-is 224 px for lite0 (`VARIANTS`); any size works, the head pools globally.
+is 224 px for lite0 (`VARIANTS`); any size works, the head pools globally. On a CPU,
+`net.to(memory_format=torch.channels_last)` with inputs to match is up to 1.5x faster, and
+batches of about 8 beat 32 (at 224 px a batch of 32 no longer fits the caches).
 """
 
 from __future__ import annotations
@@ -78,7 +80,7 @@ def _round_channels(c: int, width: float, divisor: int = 8) -> int:
 
 
 def _repeats(n: int, depth: float) -> int:
-    return int(math.ceil(n * depth))
+    return math.ceil(n * depth)
 
 
 class SameConv2d(nn.Conv2d):
@@ -239,7 +241,9 @@ def encode_rgb(rgb: np.ndarray, size: int = 224) -> np.ndarray:
     """3 x size x size float32 of an RGB uint8 crop, normalised as the weights expect.
 
     The squeeze to a square (no aspect kept) matches `materialnet.encode_rgb`; area
-    interpolation, since crops are mostly shrunk."""
+    interpolation, since crops are mostly shrunk. ImageNet trained on unsqueezed photos: for
+    the classifier, pass a square crop around the box (on TUM desk frames a squeezed keyboard
+    box lost "computer keyboard" from the top 5 that the square crop kept)."""
     interp = cv2.INTER_AREA if min(rgb.shape[:2]) >= size else cv2.INTER_LINEAR
     x = cv2.resize(rgb, (size, size), interpolation=interp).astype(np.float32)
     x = (x - np.array(MEAN, np.float32)) / np.array(STD, np.float32)

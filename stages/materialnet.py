@@ -46,6 +46,7 @@ import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
+from .base import ModelError
 
 FORMAT = "matlens-material-1"
 ARCHS = ("rgb", "depth", "late", "ca")
@@ -56,10 +57,6 @@ DEPTH_CHANNELS = 6
 NORMAL_X = 2  # index of the normal's x component among the depth channels (negated by a mirror flip)
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
-
-
-class ModelError(ValueError):
-    """A model file that is not a usable matlens material model."""
 
 
 # ---- backbones ----------------------------------------------------------------------------

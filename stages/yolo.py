@@ -17,12 +17,9 @@ import json
 
 import cv2
 import numpy as np
+from .base import ModelError
 
 STRIDE = 32
-
-
-class ModelError(ValueError):
-    """A model file that cannot be used: not a model, or outputs of neither YOLO layout."""
 
 
 def letterbox(rgb: np.ndarray, shape: tuple[int, int], fixed: bool) -> tuple[np.ndarray, float, tuple[float, float]]:

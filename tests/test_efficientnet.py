@@ -25,7 +25,11 @@ MONITOR = ("1305031230.197772.png", (295, 0, 640, 276), "monitor")  # top-1, p 0
 
 @pytest.fixture(scope="module")
 def net():
-    return imagenet_model()
+    """One thread: on a shared 2-core machine, two OpenMP threads can spin 30x slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield imagenet_model()
+    torch.set_num_threads(threads)
 
 
 def test_weights_come_from_the_wheel_and_load_strict(net):

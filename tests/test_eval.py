@@ -10,7 +10,7 @@ import pytest
 
 from matlens.flows.analysis.eval import average_precision, eval_detection, evaluate
 from matlens.flows.analysis.diff import diff_runs, failing
-from matlens.flows.errors import UserError
+from matlens.flows.errors import ReportError
 from matlens.flows.pipeline.flowdef import load_flow
 from matlens.flows.analysis.runlog import Boxes, RunLog
 from matlens.flows.pipeline.runner import run_flow
@@ -138,9 +138,9 @@ def test_fail_on_needs_a_known_metric():
     report = {"material": {"agreement": 0.9}}
     assert failing(report, "material.agreement < 0.95") == ["material.agreement = 0.9 < 0.95"]
     assert failing(report, "material.agreement < 0.5") == []
-    with pytest.raises(UserError):
+    with pytest.raises(ReportError):
         failing(report, "material.agreement <")
-    with pytest.raises(UserError):
+    with pytest.raises(ReportError):
         failing(report, "material.agreemnt < 1")
     skipped = {"material": {"skipped": "a run lacks /matlens/materials"}, "map": {"label_agreement": None}}
     assert failing(skipped, "material.agreement < 0.95")[0].startswith("material.agreement not measured")

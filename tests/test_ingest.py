@@ -354,14 +354,14 @@ def test_tum_trajectory_becomes_a_pose_sidecar_of_the_run(session, tmp_path):
 
 @needs_tum
 def test_runner_reads_the_external_sidecar_and_keys_stages_by_it(session, tmp_path):
-    from matlens.flows.errors import UserError
+    from matlens.flows.errors import FlowError
     from matlens.flows.pipeline.flowdef import load_flow
     from matlens.flows.analysis.trajectory import write_kitti
 
     flow_file = tmp_path / "relay.toml"
     flow_file.write_text(RELAY_POSES)
     flow = load_flow(str(flow_file))
-    with pytest.raises(UserError, match="import-trajectory"):
+    with pytest.raises(FlowError, match="import-trajectory"):
         run_flow(session, flow, "no-trajectory", quiet=True)
     times, poses = _external_world_poses(session)
     traj = tmp_path / "poses.kitti"

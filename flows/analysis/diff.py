@@ -28,7 +28,7 @@ import numpy as np
 
 from matlens.schemas.topics import MATERIALS, OTHER
 
-from matlens.flows.errors import UserError
+from matlens.flows.errors import ReportError
 from matlens.flows.analysis.eval import aligned_paths, confusion_png, confusion_text, metric_rows, pose_errors, pose_text, table, timing_row, trajectory_png
 from matlens.flows.analysis.runlog import RunLog, greedy_match, iou_matrix, read_run
 from matlens.flows.log.session import Session
@@ -45,7 +45,7 @@ def diff_runs(session_path: str | Path, run_a: str, run_b: str, plots: dict | No
     session = Session.open(session_path)
     for r in (run_a, run_b):
         if r not in session.runs():
-            raise UserError(f"session {session.name} has no run {r!r} (runs: {', '.join(session.runs()) or 'none yet'}).")
+            raise ReportError(f"session {session.name} has no run {r!r} (runs: {', '.join(session.runs()) or 'none yet'}).")
     a, b = read_run(session, run_a), read_run(session, run_b)
     series: dict = {}
     report = {"session": session.name, "a": run_a, "b": run_b,
@@ -63,7 +63,7 @@ def _flow(session: Session, run: str) -> tuple[dict, dict]:
     try:
         flow = tomllib.loads((d / "flow.toml").read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise UserError(f"run {run} has no readable flow.toml ({exc}); rerun it with `matlens run`.") from None
+        raise ReportError(f"run {run} has no readable flow.toml ({exc}); rerun it with `matlens run`.") from None
     try:
         import json
         report = json.loads((d / "report.json").read_text())
@@ -276,7 +276,7 @@ def failing(report: dict, expression: str) -> list[str]:
     for clause in re.split(r"\s+or\s+", expression.strip()):
         m = _CLAUSE.match(clause)
         if not m:
-            raise UserError(f"--fail-on clause {clause!r} is not `metric op number`, e.g. 'material.agreement < 0.95'.")
+            raise ReportError(f"--fail-on clause {clause!r} is not `metric op number`, e.g. 'material.agreement < 0.95'.")
         path, op, number = m.groups()
         section = report.get(path.split(".")[0])
         if values.get(path) is None:
@@ -284,7 +284,7 @@ def failing(report: dict, expression: str) -> list[str]:
                 held.append(f"{path} not measured ({section.get('skipped', 'no value')})")
                 continue
             near = sorted(k for k in values if k.split(".")[0] == path.split(".")[0])[:12]
-            raise UserError(f"--fail-on names {path!r}, which the diff does not report "
+            raise ReportError(f"--fail-on names {path!r}, which the diff does not report "
                             f"(metrics there: {', '.join(near) or ', '.join(sorted(values)[:12])}).")
         if _OPS[op](values[path], float(number)):
             held.append(f"{path} = {values[path]:.4g} {op} {number}")

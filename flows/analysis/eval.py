@@ -29,7 +29,7 @@ import numpy as np
 
 from matlens.schemas.topics import MATERIALS, OTHER, TrackingState
 
-from matlens.flows.errors import UserError
+from matlens.flows.errors import ReportError
 from matlens.flows.analysis.runlog import GT_POSE, RunLog, greedy_match, iou_matrix, read_run
 from matlens.flows.log.session import Session, write_atomic
 
@@ -259,7 +259,7 @@ def evaluate(session_path: str | Path, run: str, plots: dict | None = None) -> d
     """The report; `plots`, when given, receives what the Markdown plots need (trajectories)."""
     session = Session.open(session_path)
     if run not in session.runs():
-        raise UserError(f"session {session.name} has no run {run!r} (runs: {', '.join(session.runs()) or 'none yet'}).")
+        raise ReportError(f"session {session.name} has no run {run!r} (runs: {', '.join(session.runs()) or 'none yet'}).")
     log = read_run(session, run)
     report: dict = {"session": session.name, "run": run, "frames": len(log.frames)}
     if not log.gt_boxes:
@@ -422,7 +422,7 @@ def write_reports(report: dict, text_fn, json_path: str | None, markdown_path: s
                 body += plots_fn(report, md)
             write_atomic(md, body)
     except OSError as exc:
-        raise UserError(f"cannot write the report: {exc.strerror or exc} ({exc.filename or json_path or markdown_path}); "
+        raise ReportError(f"cannot write the report: {exc.strerror or exc} ({exc.filename or json_path or markdown_path}); "
                         "give a path in a folder that exists and is writable.") from None
 
 

@@ -23,7 +23,7 @@ from mcap.stream_reader import breakup_chunk
 
 from matlens.schemas import REGISTRY, Registry
 
-from matlens.flows.errors import UserError
+from matlens.flows.errors import LogError
 
 MAGIC = b"\x89MCAP0\r\n"
 PROVENANCE = "matlens.provenance"
@@ -43,16 +43,19 @@ class LogMessage:
     schema: Schema | None
     channel: Channel
     source: Path
+    registry: Registry | None = None  # the reader's own types; None: a private layer per call
 
-    def decode(self, registry: Registry = REGISTRY):
+    def decode(self, registry: Registry | None = None):
+        """The typed message; a foreign schema is learnt by the reader's registry, never the global one."""
+        registry = registry or self.registry or REGISTRY.layer()
         if self.type not in registry:
             if self.schema is None or self.schema.encoding != "ros2msg":
-                raise UserError(f"{self.source}: channel {self.topic} has no ros2msg schema, so matlens cannot decode it.")
+                raise LogError(f"{self.source}: channel {self.topic} has no ros2msg schema, so matlens cannot decode it.")
             registry.add_schema_text(self.type, self.schema.data.decode())
         try:
             return registry.decode(self.type, self.data)
         except ValueError as exc:
-            raise UserError(f"{self.source}: message on {self.topic} at {self.log_time} ns cannot be decoded: {exc}.") from None
+            raise LogError(f"{self.source}: message on {self.topic} at {self.log_time} ns cannot be decoded: {exc}.") from None
 
 
 
@@ -73,15 +76,15 @@ class Scan:
 
 
 def check_magic(path: Path) -> None:
-    """Raise UserError unless `path` starts like an MCAP file (a cut-short magic is allowed)."""
+    """Raise LogError unless `path` starts like an MCAP file (a cut-short magic is allowed)."""
     if not path.exists():
-        raise UserError(f"{path} does not exist.")
+        raise LogError(f"{path} does not exist.")
     if path.is_dir():
-        raise UserError(f"{path} is a directory, not an MCAP file.")
+        raise LogError(f"{path} is a directory, not an MCAP file.")
     with open(path, "rb") as f:
         head = f.read(len(MAGIC))
     if head != MAGIC[: len(head)]:
-        raise UserError(f"{path} is not an MCAP file (its first bytes are not the MCAP magic).")
+        raise LogError(f"{path} is not an MCAP file (its first bytes are not the MCAP magic).")
 
 
 def scan_messages(path: Path, scan: Scan) -> Iterator[Message]:
@@ -156,13 +159,13 @@ def read_summary(f) -> object | None:
 class LogReader:
     """Any number of MCAP files (a session and its sidecars) read as one stream in log-time order."""
 
-    def __init__(self, paths: Iterable[str | Path], registry: Registry = REGISTRY):
+    def __init__(self, paths: Iterable[str | Path], registry: Registry | None = None):
         self.paths = [Path(p) for p in paths]
         if not self.paths:
-            raise UserError("no log files given.")
+            raise LogError("no log files given.")
         for p in self.paths:
             check_magic(p)
-        self.registry = registry
+        self.registry = registry if registry is not None else REGISTRY.layer()  # owns the types it learns
 
     def messages(self, topics: Iterable[str] | None = None, start: int | None = None,
                  end: int | None = None) -> Iterator[LogMessage]:
@@ -184,7 +187,7 @@ class LogReader:
                 for schema, channel, msg in reader.iter_messages(
                         topics=sorted(topics) if topics is not None else None,
                         starting_at=start, ending_before=end, log_time_order=True):
-                    yield log_message(schema, channel, msg, path)
+                    yield log_message(schema, channel, msg, path, self.registry)
                 return
         scan = Scan()
         for msg in scan_messages(path, scan):
@@ -193,10 +196,10 @@ class LogReader:
                 continue
             if (start is not None and msg.log_time < start) or (end is not None and msg.log_time >= end):
                 continue
-            yield log_message(scan.schemas.get(channel.schema_id), channel, msg, path)
+            yield log_message(scan.schemas.get(channel.schema_id), channel, msg, path, self.registry)
 
 
-def log_message(schema, channel, msg, path) -> LogMessage:
+def log_message(schema, channel, msg, path, registry: Registry | None = None) -> LogMessage:
     return LogMessage(channel.topic, schema.name if schema else "", msg.log_time, msg.publish_time,
-                      msg.sequence, msg.data, schema, channel, path)
+                      msg.sequence, msg.data, schema, channel, path, registry)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from matlens.flows.errors import UserError
+from matlens.flows.errors import LogError
 from matlens.flows.log.reader import PROVENANCE, LogReader, Scan, check_magic, log_message, scan_messages
 from matlens.flows.log.summary import summarize
 from matlens.flows.log.writer import LogWriter
@@ -15,7 +15,7 @@ def repair(src: str | Path, dst: str | Path) -> dict:
     src, dst = Path(src), Path(dst)
     check_magic(src)
     if dst.resolve() == src.resolve():
-        raise UserError("repair writes a new file: give an output path other than the input.")
+        raise LogError("repair writes a new file: give an output path other than the input.")
     scan = Scan()
     messages = scan_messages(src, scan)
     first = next(messages, None)  # the header is read before the first message
@@ -52,6 +52,6 @@ def bundle(paths: list[Path], dst: Path) -> int:
                                     else meta["data"])
     except ValueError as exc:
         writer.abort()
-        raise UserError(f"cannot bundle: {exc}.") from None
+        raise LogError(f"cannot bundle: {exc}.") from None
     writer.close()
     return n

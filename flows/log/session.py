@@ -8,7 +8,7 @@ import subprocess
 from importlib import metadata, resources
 from pathlib import Path
 
-from matlens.flows.errors import UserError
+from matlens.flows.errors import LogError
 
 SESSION_FILE = "session.mcap"
 
@@ -25,9 +25,9 @@ class Session:
         if path.is_file() and path.name == SESSION_FILE:
             path = path.parent
         if not path.exists():
-            raise UserError(f"{path} does not exist; give a session folder (one holding {SESSION_FILE}).")
+            raise LogError(f"{path} does not exist; give a session folder (one holding {SESSION_FILE}).")
         if not (path / SESSION_FILE).is_file():
-            raise UserError(f"{path} is not a session: it has no {SESSION_FILE} (create one with `matlens simulate` or `matlens import`).")
+            raise LogError(f"{path} is not a session: it has no {SESSION_FILE} (create one with `matlens simulate` or `matlens import`).")
         return cls(path)
 
     @property
@@ -53,7 +53,7 @@ class Session:
         d = self.run_dir(run)
         if not d.is_dir():
             known = ", ".join(self.runs()) or "none yet"
-            raise UserError(f"session {self.name} has no run {run!r} (runs: {known}).")
+            raise LogError(f"session {self.name} has no run {run!r} (runs: {known}).")
         return sorted(d.glob("*.mcap"))
 
     def log(self, run: str | None = None) -> list[Path]:

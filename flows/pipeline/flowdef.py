@@ -20,7 +20,7 @@ from pathlib import Path
 
 from matlens.stages.base import Stage, StageError, stage_class
 
-from matlens.flows.errors import UserError
+from matlens.flows.errors import FlowError
 
 FLOWS_DIR = Path(__file__).resolve().parents[1]  # the shipped flow files sit in matlens.flows
 
@@ -72,7 +72,7 @@ def flow_path(ref: str) -> Path:
     if shipped.is_file():
         return shipped
     names = ", ".join(sorted(x.stem for x in FLOWS_DIR.glob("*.toml")))
-    raise UserError(f"no flow {ref!r}: give a .toml file or one of the shipped flows ({names}).")
+    raise FlowError(f"no flow {ref!r}: give a .toml file or one of the shipped flows ({names}).")
 
 
 def load_flow(ref: str, overrides: list[str] = ()) -> Flow:
@@ -80,18 +80,18 @@ def load_flow(ref: str, overrides: list[str] = ()) -> Flow:
     try:
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{path} is not valid TOML ({exc}); fix the file.") from None
+        raise FlowError(f"{path} is not valid TOML ({exc}); fix the file.") from None
     sections = raw.get("stages")
     if not isinstance(sections, dict) or not sections:
-        raise UserError(f"{path} has no [stages.<name>] sections; a flow needs at least one stage.")
+        raise FlowError(f"{path} has no [stages.<name>] sections; a flow needs at least one stage.")
     values = {name: dict(body) for name, body in sections.items()}
     for item in overrides:
         key, eq, value = item.partition("=")
         stage_name, dot, param = key.strip().partition(".")
         if not eq or not dot or not param:
-            raise UserError(f"--set {item!r} must look like stage.param=value.")
+            raise FlowError(f"--set {item!r} must look like stage.param=value.")
         if stage_name not in values:
-            raise UserError(f"--set {item!r}: flow {path.stem} has no stage {stage_name!r} (its stages: {', '.join(values)}).")
+            raise FlowError(f"--set {item!r}: flow {path.stem} has no stage {stage_name!r} (its stages: {', '.join(values)}).")
         values[stage_name][param] = value
     specs = []
     try:
@@ -100,5 +100,5 @@ def load_flow(ref: str, overrides: list[str] = ()) -> Flow:
             body.pop("version", None)  # a resolved flow.toml can be run again as a flow
             specs.append(StageSpec(name, uses, stage_class(uses)(**body)))
     except StageError as exc:
-        raise UserError(f"flow {path.stem}: {exc}.") from None
+        raise FlowError(f"flow {path.stem}: {exc}.") from None
     return Flow(str(raw.get("flow", path.stem)), str(raw.get("description", "")), specs)

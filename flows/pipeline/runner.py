@@ -32,7 +32,7 @@ from matlens.schemas import REGISTRY, TOPICS, messages
 from matlens.schemas.topics import timing_topic
 from matlens.stages.base import Frame, Input, Stage, StageError, stage_class
 
-from matlens.flows.errors import UserError
+from matlens.flows.errors import FlowError
 from matlens.flows.pipeline.flowdef import Flow, StageSpec
 from matlens.flows.log.reader import PROVENANCE, LogReader
 from matlens.flows.log.writer import LogWriter
@@ -67,7 +67,7 @@ def plan(flow: Flow, session_topics: set[str], external: dict[str, str] | None =
     for spec in flow.stages:
         for topic in list(spec.stage.outputs()) + [timing_topic(spec.name)]:
             if topic in produced:
-                raise UserError(f"stages {produced[topic]} and {spec.name} of flow {flow.name} both write {topic}.")
+                raise FlowError(f"stages {produced[topic]} and {spec.name} of flow {flow.name} both write {topic}.")
             produced[topic] = spec.name
     nodes: dict[str, Planned] = {}
     for spec in flow.stages:
@@ -80,12 +80,12 @@ def plan(flow: Flow, session_topics: set[str], external: dict[str, str] | None =
             elif inp.topic in external:
                 providers[inp.topic] = external[inp.topic]
             elif inp.required:
-                raise UserError(f"stage {spec.name} needs {inp.topic}, which neither the session nor any stage of "
+                raise FlowError(f"stage {spec.name} needs {inp.topic}, which neither the session nor any stage of "
                                 f"flow {flow.name} provides ({_who_writes(inp.topic)}).")
         nodes[spec.name] = Planned(spec, providers)
     clash = set(nodes) & set(external.values())
     if clash:
-        raise UserError(f"flow {flow.name} has a stage named {', '.join(sorted(clash))}, like an external sidecar of "
+        raise FlowError(f"flow {flow.name} has a stage named {', '.join(sorted(clash))}, like an external sidecar of "
                         "the run; rename the stage or use another run.")
     ordered: list[Planned] = []
     done: set[str] = set(external.values())
@@ -94,7 +94,7 @@ def plan(flow: Flow, session_topics: set[str], external: dict[str, str] | None =
                  and all(p == "session" or p in done for p in n.providers.values())]
         if not ready:
             stuck = ", ".join(n for n in nodes if n not in done)
-            raise UserError(f"the stages {stuck} of flow {flow.name} depend on each other in a cycle.")
+            raise FlowError(f"the stages {stuck} of flow {flow.name} depend on each other in a cycle.")
         ordered.append(ready[0])
         done.add(ready[0].spec.name)
     return ordered
@@ -134,7 +134,7 @@ def file_digests(spec: StageSpec) -> dict[str, str]:
     for name in spec.stage.file_params():
         path = file_path(spec.stage.config[name])
         if not path.is_file():
-            raise UserError(f"{spec.name}.{name}: {path} does not exist; give the path of the file.")
+            raise FlowError(f"{spec.name}.{name}: {path} does not exist; give the path of the file.")
         out[name] = file_digest(path)
     return out
 
@@ -203,10 +203,10 @@ def _find_cached(session: Session, name: str, key: str, prefer: Path) -> Path | 
 def run_flow(session: Session, flow: Flow, run: str, force: bool = False, workers: int = 1,
              quiet: bool = False) -> dict:
     if not run or "/" in run or run.startswith("."):
-        raise UserError(f"run name {run!r} must be a plain folder name.")
+        raise FlowError(f"run name {run!r} must be a plain folder name.")
     topic_counts = channel_counts(session.mcap)
     if topic_counts is None:
-        raise UserError(f"{session.mcap} has no summary (was its recorder killed?); "
+        raise FlowError(f"{session.mcap} has no summary (was its recorder killed?); "
                         "`matlens repair` writes a valid copy to run on.")
     run_dir = session.run_dir(run)
     external = external_sidecars(run_dir)
@@ -346,7 +346,7 @@ def _setup(stage: Stage) -> None:
     try:
         stage.setup()
     except StageError as exc:
-        raise UserError(f"{exc}.") from None
+        raise FlowError(f"{exc}.") from None
 
 
 def _process_frames(stage: Stage, batch: list) -> list[tuple]:
@@ -358,7 +358,7 @@ def _process_frames(stage: Stage, batch: list) -> list[tuple]:
     try:
         results = stage.process_batch(frames) if len(frames) > 1 else [stage.process(frames[0])]
     except StageError as exc:
-        raise UserError(f"{exc}.") from None
+        raise FlowError(f"{exc}.") from None
     seconds = (time.perf_counter() - t0) / len(frames)
     warnings = stage.warnings[before:]
     out = []
@@ -366,7 +366,7 @@ def _process_frames(stage: Stage, batch: list) -> list[tuple]:
         encoded = []
         for o in outs:
             if o.topic not in declared:
-                raise UserError(f"stage {stage.name} returned {o.topic}, which it does not declare as an output.")
+                raise FlowError(f"stage {stage.name} returned {o.topic}, which it does not declare as an output.")
             encoded.append((o.topic, REGISTRY.encode(declared[o.topic], o.msg), o.log_time))
         out.append((frame.log_time, encoded, seconds, warnings))
         warnings = []
@@ -393,6 +393,9 @@ def _raw_batch(batch: list) -> list:
 _WORKER_STAGE: Stage | None = None
 
 
+_WORKER_TYPES = REGISTRY.layer()  # a worker process's own registry of the input types it was sent
+
+
 def _worker_init(uses: str, params: dict) -> None:
     global _WORKER_STAGE
     _WORKER_STAGE = stage_class(uses)(**params)
@@ -404,8 +407,8 @@ def _worker_process(batch) -> list:
     for log_time, raw in batch:
         msgs = {}
         for topic, (typ, data, schema) in raw.items():
-            if typ not in REGISTRY and schema:
-                REGISTRY.add_schema_text(typ, schema.decode())
+            if typ not in _WORKER_TYPES and schema:
+                _WORKER_TYPES.add_schema_text(typ, schema.decode())
             msgs[topic] = _Raw(typ, data)
         frames.append((log_time, msgs))
     size = max(1, int(_WORKER_STAGE.config.get("batch", 1)))
@@ -419,12 +422,12 @@ class _Raw:
         self.type, self.data = type_name, data
 
     def decode(self):
-        return REGISTRY.decode(self.type, self.data)
+        return _WORKER_TYPES.decode(self.type, self.data)
 
 
 def _write(writer: LogWriter, outputs: dict, stage: str, topic: str, data: bytes, log_time: int) -> None:
     if topic not in outputs:
-        raise UserError(f"stage {stage} returned {topic}, which it does not declare as an output.")
+        raise FlowError(f"stage {stage} returned {topic}, which it does not declare as an output.")
     writer.write(topic, outputs[topic], data, log_time)
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from matlens.schemas.topics import MATERIAL_COLORS
 
-from matlens.flows.errors import UserError
+from matlens.flows.errors import ReportError
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.session import Session, write_atomic
 from matlens.schemas.topics import MAP_VOXELS
@@ -30,7 +30,7 @@ def final_map(session: Session, run: str, topic: str = MAP_VOXELS):
         if msg.final:
             final = msg
     if last is None:
-        raise UserError(f"run {run} of {session.name} has no {topic} messages; run a flow with the map stage first.")
+        raise ReportError(f"run {run} of {session.name} has no {topic} messages; run a flow with the map stage first.")
     return final or last
 
 
@@ -64,7 +64,7 @@ def export_map(session_path: str, run: str, out: str) -> int:
     session = Session.open(session_path)
     path = Path(out)
     if path.suffix.lower() != ".ply":
-        raise UserError(f"{out}: the map is written as PLY; give a file name ending in .ply.")
+        raise ReportError(f"{out}: the map is written as PLY; give a file name ending in .ply.")
     if not path.parent.is_dir():
-        raise UserError(f"{path.parent} does not exist; create the folder first.")
+        raise ReportError(f"{path.parent} does not exist; create the folder first.")
     return write_ply(final_map(session, run), path)

@@ -26,7 +26,7 @@ from matlens.schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
 from matlens.stages.geometry import box_corners, matrix_to_quat, pose_matrix
 from matlens.stages.images import image_array
 
-from matlens.flows.errors import UserError
+from matlens.flows.errors import ReportError
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.summary import summarize
 from matlens.schemas.topics import GT_POSE, SLAM_POSE, SLAM_TRAJECTORY, TF_STATIC
@@ -352,9 +352,9 @@ def sources_for(target: str, runs: list[str]) -> list[Source]:
     p = Path(target)
     if p.is_file():
         if runs:
-            raise UserError("--run applies to a session folder, not to a single .mcap file.")
+            raise ReportError("--run applies to a session folder, not to a single .mcap file.")
         if not _summary(p)["channels"]:
-            raise UserError(f"{p} has no readable channels.")
+            raise ReportError(f"{p} has no readable channels.")
         return [Source(p.stem, [p])]
     if not (p / SESSION_FILE).is_file():
         Session.open(p)  # raises the usual sentence

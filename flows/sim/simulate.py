@@ -26,7 +26,7 @@ from matlens.schemas import REGISTRY, messages
 from matlens.schemas.messages import matrix_to_quat
 from matlens.schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
 
-from matlens.flows.errors import UserError
+from matlens.flows.errors import SourceError
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.pipeline.parallel import ordered_map
 from matlens.flows.progress import Progress
@@ -256,12 +256,12 @@ def simulate(out: Path, room_name: str = "conference", frames: int = 300, seed: 
              height: int = 480, fps: float = 30.0, voxel_size: float = 0.05, workers: int = 2,
              quiet: bool = False) -> Path:
     if room_name not in ROOMS:
-        raise UserError(f"unknown room {room_name!r}; choose one of {', '.join(ROOMS)}.")
+        raise SourceError(f"unknown room {room_name!r}; choose one of {', '.join(ROOMS)}.")
     if frames < 1 or width < 16 or height < 16 or fps <= 0 or voxel_size <= 0:
-        raise UserError("--frames, --width, --height, --fps and --voxel-size must be positive (width and height at least 16).")
+        raise SourceError("--frames, --width, --height, --fps and --voxel-size must be positive (width and height at least 16).")
     path = Path(out) / SESSION_FILE
     if path.exists():
-        raise UserError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
+        raise SourceError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
     args = (room_name, frames, seed, width, height, fps)
     maker = FrameMaker(*args)
     room, t_ns = maker.room, maker.times_ns

@@ -41,7 +41,7 @@ from matlens.stages.geometry import transform
 from matlens.stages.images import image_array
 
 from matlens.flows.analysis import trajectory
-from matlens.flows.errors import UserError
+from matlens.flows.errors import SourceError
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.progress import Progress
@@ -73,7 +73,7 @@ def read_list(path: Path) -> list[tuple[float, list[str]]]:
         try:
             rows.append((float(parts[0]), parts[1:]))
         except (ValueError, IndexError):
-            raise UserError(f"{path} line {n} is not `timestamp value...`: {line[:60]!r}.") from None
+            raise SourceError(f"{path} line {n} is not `timestamp value...`: {line[:60]!r}.") from None
     return rows
 
 
@@ -116,12 +116,12 @@ def tum_camera(folder: Path, intrinsics: str | None):
         try:
             fx, fy, cx, cy = (float(v) for v in intrinsics.split(","))
         except ValueError:
-            raise UserError(f"--intrinsics {intrinsics!r} must be fx,fy,cx,cy.") from None
+            raise SourceError(f"--intrinsics {intrinsics!r} must be fx,fy,cx,cy.") from None
         return (fx, fy, cx, cy), (0.0,) * 5
     name = folder.resolve().name.lower()
     m = re.search(r"(?:freiburg|fr)([123])", name)
     if not m:
-        raise UserError(f"cannot tell the TUM camera from the folder name {folder.name!r}; "
+        raise SourceError(f"cannot tell the TUM camera from the folder name {folder.name!r}; "
                         "give --intrinsics fx,fy,cx,cy.")
     return TUM_CAMERAS[f"freiburg{m.group(1)}"]
 
@@ -129,12 +129,12 @@ def tum_camera(folder: Path, intrinsics: str | None):
 def import_tum(src: Path, out: Path, intrinsics: str | None = None, quiet: bool = False) -> dict:
     path = out / SESSION_FILE
     if path.exists():
-        raise UserError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
+        raise SourceError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
     (fx, fy, cx, cy), dist = tum_camera(src, intrinsics)
     rgb, depth = read_list(src / "rgb.txt"), read_list(src / "depth.txt")
     pairs = associate([t for t, _ in rgb], [t for t, _ in depth])
     if not pairs:
-        raise UserError(f"{src}: no colour and depth images lie within {MAX_PAIR_GAP * 1000:.0f} ms of each other.")
+        raise SourceError(f"{src}: no colour and depth images lie within {MAX_PAIR_GAP * 1000:.0f} ms of each other.")
     gt_file = src / "groundtruth.txt"
     poses = None
     if gt_file.is_file():
@@ -150,7 +150,7 @@ def import_tum(src: Path, out: Path, intrinsics: str | None = None, quiet: bool 
             colour = cv2.imread(str(src / rgb[i][1][0]), cv2.IMREAD_COLOR)
             raw = cv2.imread(str(src / depth[j][1][0]), cv2.IMREAD_UNCHANGED)
             if colour is None or raw is None or raw.dtype != np.uint16:
-                raise UserError(f"{src}: cannot read {rgb[i][1][0]} as colour and {depth[j][1][0]} as 16-bit depth.")
+                raise SourceError(f"{src}: cannot read {rgb[i][1][0]} as colour and {depth[j][1][0]} as 16-bit depth.")
             hdr = messages.header(t, OPTICAL)
             w.write(COLOR, "sensor_msgs/msg/Image", messages.image(hdr, cv2.cvtColor(colour, cv2.COLOR_BGR2RGB), "rgb8"), t, t)
             mm = np.round(raw.astype(np.float32) / 5.0).astype(np.uint16)  # depth scale 5000 -> 1 mm
@@ -194,13 +194,13 @@ def is_bag(path: Path) -> bool:
 def _pick(topics: dict[str, str], wanted: str | None, defaults: list[str], what: str) -> str:
     if wanted:
         if wanted not in topics:
-            raise UserError(f"the source has no topic {wanted}; its image topics: {_image_topics(topics)}.")
+            raise SourceError(f"the source has no topic {wanted}; its image topics: {_image_topics(topics)}.")
         return wanted
     for t in defaults:
         for candidate in (t, t + "/compressed", t.replace("image_raw", "image_raw/compressedDepth")):
             if candidate in topics:
                 return candidate
-    raise UserError(f"no {what} topic found among the source's image topics ({_image_topics(topics)}); "
+    raise SourceError(f"no {what} topic found among the source's image topics ({_image_topics(topics)}); "
                     f"name one with --{what}-topic.")
 
 
@@ -217,20 +217,20 @@ def _image_array(msg, kind: str) -> np.ndarray:
             data = data[12:]  # the compressedDepth header (format, depth quantisation) precedes the PNG
         arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
         if arr is None:
-            raise UserError(f"cannot decode a compressed image of format {msg.format!r}.")
+            raise SourceError(f"cannot decode a compressed image of format {msg.format!r}.")
         if kind == "colour":
             return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB) if arr.ndim == 3 else cv2.cvtColor(arr, cv2.COLOR_GRAY2RGB)
         return arr.astype(np.uint16)
     try:
         arr = image_array(msg)
     except StageError as exc:
-        raise UserError(f"{exc}.") from None
+        raise SourceError(f"{exc}.") from None
     if kind == "colour":
         if arr.ndim != 3:
-            raise UserError(f"{msg.encoding!r} is a depth encoding, not colour; name the colour topic with --color-topic.")
+            raise SourceError(f"{msg.encoding!r} is a depth encoding, not colour; name the colour topic with --color-topic.")
         return arr
     if arr.ndim != 2:
-        raise UserError(f"{msg.encoding!r} is a colour encoding, not depth; name the depth topic with --depth-topic.")
+        raise SourceError(f"{msg.encoding!r} is a colour encoding, not depth; name the depth topic with --depth-topic.")
     if arr.dtype == np.float32:  # metres
         return np.where(np.isfinite(arr), np.round(arr * 1000), 0).clip(0, 65535).astype(np.uint16)
     return arr
@@ -268,12 +268,12 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
 
     path = out / SESSION_FILE
     if path.exists():
-        raise UserError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
+        raise SourceError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
     try:
         reader = AnyReader([src], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
     except Exception as exc:
-        raise UserError(f"{src} cannot be read as a ROS bag or MCAP recording ({type(exc).__name__}: {exc}).") from None
+        raise SourceError(f"{src} cannot be read as a ROS bag or MCAP recording ({type(exc).__name__}: {exc}).") from None
     try:
         topics = {c.topic: c.msgtype for c in reader.connections}
         sdk = sdk_streams(topics) if not (colour_topic or depth_topic) else {}
@@ -290,7 +290,7 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
             depth_t = _pick(topics, depth_topic, [d for _, d, _ in BAG_LAYOUTS], "depth")
             info_t = info_topic or next((i for _, _, i in BAG_LAYOUTS if i in topics), None)
         if info_t is None or info_t not in topics:
-            raise UserError(f"no colour camera info topic found; name one with --info-topic (topics: {', '.join(sorted(topics))}).")
+            raise SourceError(f"no colour camera info topic found; name one with --info-topic (topics: {', '.join(sorted(topics))}).")
         colours, depths, info, first = [], [], None, {}
         by_topic = {v: k for k, v in sdk_extra.items() if v}
         wanted = [c for c in reader.connections if c.topic in (colour_t, depth_t, info_t) or c.topic in by_topic]
@@ -309,7 +309,7 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
             else:
                 first.setdefault(by_topic[conn.topic], msg)
         if info is None or not colours or not depths:
-            raise UserError(f"{src} lacks colour ({len(colours)}), depth ({len(depths)}) or camera info messages on "
+            raise SourceError(f"{src} lacks colour ({len(colours)}), depth ({len(depths)}) or camera info messages on "
                             f"{colour_t}, {depth_t}, {info_t}.")
         register = _sdk_registration(src, first) if sdk_extra else None
         offset = _sdk_clock(first, colours[0]) if sdk_extra else 0
@@ -354,7 +354,7 @@ def _write_frame(w: LogWriter, t: int, cmsg, dmsg, info, register, depth_t: str)
     if register is not None:
         depth = register(depth, info, rgb.shape[:2])
     if depth.shape != rgb.shape[:2]:
-        raise UserError(f"depth on {depth_t} is {depth.shape[1]}x{depth.shape[0]} but colour is "
+        raise SourceError(f"depth on {depth_t} is {depth.shape[1]}x{depth.shape[0]} but colour is "
                         f"{rgb.shape[1]}x{rgb.shape[0]}: it is not aligned to colour; record the aligned "
                         "depth topic (align_depth.enable:=true) or name it with --depth-topic.")
     w.write(COLOR, "sensor_msgs/msg/Image", messages.image(hdr, rgb, "rgb8"), t, t)
@@ -376,7 +376,7 @@ def _sdk_registration(src: Path, first: dict):
     """depth (raw units) -> uint16 mm registered to colour, from an SDK bag's streams."""
     missing = [k for k in ("depth_info", "depth_tf", "colour_tf") if k not in first]
     if missing:
-        raise UserError(f"{src} has the RealSense SDK layout but lacks {', '.join(missing)} of its depth and colour "
+        raise SourceError(f"{src} has the RealSense SDK layout but lacks {', '.join(missing)} of its depth and colour "
                         "streams, so its depth cannot be registered to colour.")
     units = float(first["units"].data) if "units" in first else 0.001  # metres per depth unit; SDK default
     kd = _k(first["depth_info"])
@@ -407,12 +407,12 @@ def import_source(src: Path, out: Path, intrinsics: str | None = None, quiet: bo
                   colour_topic: str | None = None, depth_topic: str | None = None, info_topic: str | None = None) -> dict:
     """Detect what `src` is and import it."""
     if not src.exists():
-        raise UserError(f"{src} does not exist.")
+        raise SourceError(f"{src} does not exist.")
     if is_tum_folder(src):
         return import_tum(src, out, intrinsics, quiet)
     if is_bag(src):
         return import_bag(src, out, colour_topic, depth_topic, info_topic, quiet)
-    raise UserError(f"{src} is not a source matlens can import: give a TUM RGB-D folder (rgb.txt, depth.txt), "
+    raise SourceError(f"{src} is not a source matlens can import: give a TUM RGB-D folder (rgb.txt, depth.txt), "
                     "a ROS 1 .bag, a ROS 2 bag folder, or a .mcap/.db3 recording.")
 
 
@@ -428,9 +428,9 @@ def read_trajectory(path: Path, fmt: str) -> tuple[np.ndarray | None, np.ndarray
     try:
         stamps, poses = read_tum(path) if fmt == "tum" else (None, read_kitti(path))
     except ValueError as exc:
-        raise UserError(f"{path} is not a {fmt.upper()} trajectory ({exc}).") from None
+        raise SourceError(f"{path} is not a {fmt.upper()} trajectory ({exc}).") from None
     if not len(poses):
-        raise UserError(f"{path} holds no poses.")
+        raise SourceError(f"{path} holds no poses.")
     return stamps, poses
 
 
@@ -447,22 +447,22 @@ def import_trajectory(session, run: str, file: Path, fmt: str, max_gap: float = 
     from matlens.flows.log.session import file_digest
 
     if not run or "/" in run or run.startswith("."):
-        raise UserError(f"run name {run!r} must be a plain folder name.")
+        raise SourceError(f"run name {run!r} must be a plain folder name.")
     if not file.is_file():
-        raise UserError(f"{file} does not exist; give a trajectory file.")
+        raise SourceError(f"{file} does not exist; give a trajectory file.")
     stamps, poses = read_trajectory(file, fmt)
     frames = [m.log_time for m in LogReader([session.mcap]).messages(topics=[COLOR_INFO])]
     if not frames:
-        raise UserError(f"session {session.name} has no {COLOR_INFO} messages, so its frames are unknown.")
+        raise SourceError(f"session {session.name} has no {COLOR_INFO} messages, so its frames are unknown.")
     if stamps is None:
         if len(poses) != len(frames):
-            raise UserError(f"{file} has {len(poses)} poses but session {session.name} has {len(frames)} frames; "
+            raise SourceError(f"{file} has {len(poses)} poses but session {session.name} has {len(frames)} frames; "
                             "a KITTI trajectory needs one line per frame.")
         matched = list(enumerate(range(len(frames))))
     else:
         matched = associate([t / 1e9 for t in frames], list(stamps), max_gap)
         if not matched:
-            raise UserError(f"no pose of {file} lies within {max_gap * 1000:.0f} ms of a frame of session "
+            raise SourceError(f"no pose of {file} lies within {max_gap * 1000:.0f} ms of a frame of session "
                             f"{session.name} (poses {stamps[0]:.3f}..{stamps[-1]:.3f} s, frames "
                             f"{frames[0] / 1e9:.3f}..{frames[-1] / 1e9:.3f} s).")
     started = time.time()

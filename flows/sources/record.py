@@ -40,7 +40,7 @@ import numpy as np
 from matlens.schemas import REGISTRY, messages
 from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, OPTICAL
 
-from matlens.flows.errors import UserError
+from matlens.flows.errors import SourceError
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.progress import Progress
 from matlens.flows.log.session import SESSION_FILE
@@ -53,29 +53,29 @@ def record(out: Path, serial: str | None = None, duration: float | None = None, 
            fps: int = 30, from_file: Path | None = None, real_time: bool = False, quiet: bool = False) -> dict:
     path = Path(out) / SESSION_FILE
     if path.exists():
-        raise UserError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
+        raise SourceError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
     partial = path.with_name(path.name + ".partial")
     if partial.exists():
-        raise UserError(f"{partial} is left from a recorder that was stopped hard; recover it with `matlens repair "
+        raise SourceError(f"{partial} is left from a recorder that was stopped hard; recover it with `matlens repair "
                         f"{partial} -o {path}` or move it away before recording into {path.parent}.")
     try:
         import pyrealsense2 as rs
     except ImportError:
-        raise UserError("pyrealsense2 is not installed (PyPI has it for x86-64 Linux and Windows; elsewhere build "
+        raise SourceError("pyrealsense2 is not installed (PyPI has it for x86-64 Linux and Windows; elsewhere build "
                         "librealsense with its Python bindings), so matlens cannot record.") from None
 
     pipeline, config = rs.pipeline(), rs.config()
     if from_file is not None:
         from_file = Path(from_file)
         if not from_file.is_file():
-            raise UserError(f"{from_file} does not exist; give a RealSense recording (.bag or .db3).")
+            raise SourceError(f"{from_file} does not exist; give a RealSense recording (.bag or .db3).")
         config.enable_device_from_file(str(from_file), repeat_playback=False)
     else:
         serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
         if not serials:
-            raise UserError("no RealSense camera is connected; plug in the D435 or play a recording with --from-file FILE.")
+            raise SourceError("no RealSense camera is connected; plug in the D435 or play a recording with --from-file FILE.")
         if serial and serial not in serials:
-            raise UserError(f"no RealSense camera with serial {serial} is connected (connected: {', '.join(serials)}).")
+            raise SourceError(f"no RealSense camera with serial {serial} is connected (connected: {', '.join(serials)}).")
         if serial:
             config.enable_device(serial)
         config.enable_stream(rs.stream.depth, width, height, rs.format.z16, fps)
@@ -84,7 +84,7 @@ def record(out: Path, serial: str | None = None, duration: float | None = None, 
         profile = pipeline.start(config)
     except RuntimeError as exc:
         what = f"{from_file} cannot be played" if from_file else f"the camera cannot stream {width}x{height} at {fps} fps"
-        raise UserError(f"{what} ({exc}).") from None
+        raise SourceError(f"{what} ({exc}).") from None
     try:
         device = profile.get_device()
         playback = device.as_playback() if from_file is not None else None
@@ -95,7 +95,7 @@ def record(out: Path, serial: str | None = None, duration: float | None = None, 
         profile.get_stream(rs.stream.depth)
     except RuntimeError as exc:
         pipeline.stop()
-        raise UserError(f"the {'recording' if from_file else 'camera'} lacks a colour or depth stream ({exc}).") from None
+        raise SourceError(f"the {'recording' if from_file else 'camera'} lacks a colour or depth stream ({exc}).") from None
     info = _camera_info(rs, colour.get_intrinsics())
     about = {"source": str(from_file.resolve()) if from_file else "camera", "depth_scale": repr(depth_scale)}
     for key in ("name", "serial_number", "firmware_version"):
@@ -131,7 +131,7 @@ def _capture(rs, pipeline, align, playback, sink: _Writer, stop: threading.Event
                 if playback.current_status() == rs.playback_status.stopped:
                     return
             elif time.monotonic() - silent_since > NO_FRAMES_S:
-                raise UserError(f"the camera sent no frames for {NO_FRAMES_S:.0f} s; check its USB 3 connection.")
+                raise SourceError(f"the camera sent no frames for {NO_FRAMES_S:.0f} s; check its USB 3 connection.")
             continue
         silent_since = time.monotonic()
         aligned = align.process(frames)
@@ -237,12 +237,12 @@ class _Writer:
         self._thread.join()
         if self.error is not None:
             self.log.abort()
-            raise UserError(f"writing {self.log.path} failed ({type(self.error).__name__}: {self.error}); "
+            raise SourceError(f"writing {self.log.path} failed ({type(self.error).__name__}: {self.error}); "
                             f"what was written is in {self.log.partial}.")
         if counts["frames"] == 0:
             self.log.abort()
             os.unlink(self.log.partial)
-            raise UserError("no complete colour and depth frameset arrived, so nothing was recorded.")
+            raise SourceError("no complete colour and depth frameset arrived, so nothing was recorded.")
         self.log.add_metadata("matlens.record", {**self.about, **{k: str(v) for k, v in counts.items()}})
         path = self.log.close()
         span = (self.last - self.first) / 1e9

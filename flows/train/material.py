@@ -46,7 +46,7 @@ from matlens.schemas.topics import MATERIALS
 from matlens.stages.geometry import box_corners
 from matlens.stages.materialnet import ARCHS, DEPTH_ENCODING, MEAN, NORMAL_X, STD, ModelError, build, crop_box, encode, load, load_imagenet, loss, to_bytes
 
-from matlens.flows.errors import UserError
+from matlens.flows.errors import TrainError
 from matlens.flows.progress import Progress
 from matlens.flows.log.session import Session, shipped_file, write_atomic
 from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, GT_BOXES
@@ -74,7 +74,7 @@ def export_crops(sessions: list[str | Path], out: Path, every: int = 3, margin: 
 
     out = Path(out)
     if (out / MANIFEST).exists():
-        raise UserError(f"{out / MANIFEST} already exists; give a new folder for the crops.")
+        raise TrainError(f"{out / MANIFEST} already exists; give a new folder for the crops.")
     opened = [Session.open(s) for s in sessions]
     out.mkdir(parents=True, exist_ok=True)
     n = 0
@@ -101,7 +101,7 @@ def export_crops(sessions: list[str | Path], out: Path, every: int = 3, margin: 
                     group, group_time = ({COLOR_INFO: keep_info} if keep_info is not None else {}), m.log_time
                 group[m.topic] = m
             if not seen_boxes:
-                raise UserError(f"session {session.name} has no {GT_BOXES}; crops need a session with ground truth "
+                raise TrainError(f"session {session.name} has no {GT_BOXES}; crops need a session with ground truth "
                                 "(`matlens simulate`).")
             if progress:
                 progress.close()
@@ -175,10 +175,10 @@ def load_samples(paths: list[str | Path], size: int = 64, margin: float = 0.15, 
         elif p.is_dir() and any(p.glob("*/*/*_crop.png")):
             records += _washington(p, materials_map or WASHINGTON_MAP, every)
         else:
-            raise UserError(f"{p} holds neither {MANIFEST} (from `matlens dataset crops`) nor the Washington RGB-D "
+            raise TrainError(f"{p} holds neither {MANIFEST} (from `matlens dataset crops`) nor the Washington RGB-D "
                             "Object layout (category/instance/*_crop.png).")
     if not records:
-        raise UserError(f"no crops found in {', '.join(map(str, paths))}.")
+        raise TrainError(f"no crops found in {', '.join(map(str, paths))}.")
     rng = np.random.default_rng(seed)
     copies = 1 + jitter
     n = len(records) * copies
@@ -189,7 +189,7 @@ def load_samples(paths: list[str | Path], size: int = 64, margin: float = 0.15, 
         im = cv2.imread(str(rp), cv2.IMREAD_COLOR)
         dm = cv2.imread(str(dp), cv2.IMREAD_UNCHANGED)
         if im is None or dm is None or dm.dtype != np.uint16 or dm.shape != im.shape[:2]:
-            raise UserError(f"{rp} or its depth {dp} is missing or not a colour PNG with a 16-bit depth PNG of its size.")
+            raise TrainError(f"{rp} or its depth {dp} is missing or not a colour PNG with a 16-bit depth PNG of its size.")
         im = im[..., ::-1]
         # a Washington crop is the whole image, with no context around it to add
         b0 = np.asarray(box if box is not None else (0, 0, im.shape[1], im.shape[0]), np.float64)
@@ -209,12 +209,12 @@ def read_materials_map(path: str | Path) -> dict[str, str]:
     try:
         table = tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise UserError(f"cannot read the category -> material map {path}: {exc}.") from None
+        raise TrainError(f"cannot read the category -> material map {path}: {exc}.") from None
     mapping = table.get("materials", table)
     bad = {k: v for k, v in mapping.items() if v and v not in MATERIALS}
     if bad:
         k, v = next(iter(bad.items()))
-        raise UserError(f"{path}: category {k} maps to {v!r}, which is none of {', '.join(MATERIALS)} (or \"\" to skip).")
+        raise TrainError(f"{path}: category {k} maps to {v!r}, which is none of {', '.join(MATERIALS)} (or \"\" to skip).")
     return {k: v for k, v in mapping.items() if v}
 
 
@@ -266,7 +266,7 @@ def validation_split(samples: Samples, fraction: float, seed: int) -> tuple[np.n
     folds = max(2, round(1 / fraction))
     f = instance_folds(samples, folds, seed)
     if len(set(f.tolist())) < 2:
-        raise UserError("the data holds too few object instances to keep some for validation; add data or pass --val-fraction 0.")
+        raise TrainError("the data holds too few object instances to keep some for validation; add data or pass --val-fraction 0.")
     v = int(np.bincount(f, minlength=folds).argmax()) if len(set(f)) < folds else 0  # few instances: a fold that has some
     return np.flatnonzero(f != v), np.flatnonzero(f == v)
 
@@ -323,7 +323,7 @@ def train(samples: Samples, cfg: TrainConfig, val: Samples | None = None, quiet:
             state = torch.load(cfg.imagenet, map_location="cpu", weights_only=True)
             load_imagenet(net, state)
         except Exception as exc:  # torch.load's restricted unpickler raises many kinds for a foreign file
-            raise UserError(f"cannot use ImageNet weights {cfg.imagenet}: {(str(exc).splitlines() or [type(exc).__name__])[0]}.") from None
+            raise TrainError(f"cannot use ImageNet weights {cfg.imagenet}: {(str(exc).splitlines() or [type(exc).__name__])[0]}.") from None
     counts = np.bincount(samples.label, minlength=len(MATERIALS)).astype(np.float64)
     weight = np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / max(1, (counts > 0).sum()), 0.0)
     weight = torch.tensor(weight, dtype=torch.float32)
@@ -441,10 +441,10 @@ def cross_validate(data, folds: int = 5, archs=ARCHS, epochs: int = 6, size: int
     samples = data if isinstance(data, Samples) else load_samples(data, size, quiet=quiet)
     held = None if test is None else (test if isinstance(test, Samples) else load_samples(test, size, quiet=quiet))
     if folds < 2 and held is None:
-        raise UserError("--folds must be at least 2.")
+        raise TrainError("--folds must be at least 2.")
     fold_of = None if held is not None else instance_folds(samples, folds, seed)
     if fold_of is not None and len(set(fold_of)) < folds:
-        raise UserError(f"the data hold too few object instances for {folds} folds.")
+        raise TrainError(f"the data hold too few object instances for {folds} folds.")
     result = {"archs": {}, "classes": list(MATERIALS), "folds": folds if held is None else 0,
               "samples": len(samples), "instances": len(set(samples.instance)),
               "test_samples": len(held) if held is not None else None,
@@ -453,7 +453,7 @@ def cross_validate(data, folds: int = 5, archs=ARCHS, epochs: int = 6, size: int
                          "batch": batch, "lr": lr}}
     for arch in archs:
         if arch not in ARCHS:
-            raise UserError(f"unknown arch {arch!r}; choose from {', '.join(ARCHS)}.")
+            raise TrainError(f"unknown arch {arch!r}; choose from {', '.join(ARCHS)}.")
         cfg = TrainConfig(arch=arch, backbone=backbone, width=width, epochs=epochs, batch=batch, lr=lr, seed=seed,
                           threads=threads, val_fraction=0.0, max_steps=max_steps)
         scores, objects = [], []
@@ -512,9 +512,9 @@ def evaluate_model(model_path: str | Path, data, quiet: bool = False) -> dict:
     try:
         model = load(Path(model_path).read_bytes())
     except OSError as exc:
-        raise UserError(f"cannot read model {model_path}: {exc.strerror}.") from None
+        raise TrainError(f"cannot read model {model_path}: {exc.strerror}.") from None
     except ModelError as exc:
-        raise UserError(f"model {model_path} {exc}.") from None
+        raise TrainError(f"model {model_path} {exc}.") from None
     samples = load_samples(data, model.size, model.margin, quiet=quiet)
     logits = predict(model.net, samples)
     return {"crops": accuracy(samples.label, logits.argmax(1)), "objects": per_object(samples, logits)}
@@ -524,7 +524,7 @@ def evaluate_model(model_path: str | Path, data, quiet: bool = False) -> dict:
 
 def train_material_main(args) -> int:
     if args.epochs < 1 or args.size < 32 or args.width <= 0 or not 0 <= args.val_fraction < 1:
-        raise UserError("--epochs must be >= 1, --size >= 32, --width > 0 and --val-fraction in [0, 1).")
+        raise TrainError("--epochs must be >= 1, --size >= 32, --width > 0 and --val-fraction in [0, 1).")
     samples = load_samples(args.data, args.size, args.margin, args.materials_map, jitter=args.jitter, seed=args.seed)
     tr, va = validation_split(samples, args.val_fraction, args.seed)
     cfg = TrainConfig(arch=args.arch, backbone=args.backbone, width=args.width, epochs=args.epochs, batch=args.batch,
@@ -549,10 +549,10 @@ def train_material_main(args) -> int:
 
 def dataset_crops_main(args) -> int:
     if len(args.sessions) < 2:
-        raise UserError("give one or more sessions and then the output folder.")
+        raise TrainError("give one or more sessions and then the output folder.")
     *sessions, out = args.sessions
     if args.every < 1 or args.margin < 0:
-        raise UserError("--every must be >= 1 and --margin >= 0.")
+        raise TrainError("--every must be >= 1 and --margin >= 0.")
     n = export_crops(sessions, Path(out), args.every, args.margin)
     print(f"wrote {n} crops from {len(sessions)} sessions to {out}")
     return 0

@@ -310,7 +310,7 @@ type = "geometry_msgs/msg/PoseStamped"
 
 def _external_world_poses(session):
     """The session's ground truth as an external SLAM would report it: in a world of its own."""
-    from matlens.flows.analysis.trajectory import from_pose_messages
+    from tests.trajfiles import from_pose_messages
 
     msgs = [(m.log_time, obj) for m, obj in LogReader([session.mcap]).decoded(topics=["/groundtruth/pose"])]
     _, poses = from_pose_messages([o for _, o in msgs])
@@ -321,7 +321,7 @@ def _external_world_poses(session):
 
 
 def _poses_of(path, topic="/external/trajectory"):
-    from matlens.flows.analysis.trajectory import from_pose_messages
+    from tests.trajfiles import from_pose_messages
 
     got = [(m.log_time, obj) for m, obj in LogReader([path]).decoded(topics=[topic])]
     stamps, poses = from_pose_messages([o for _, o in got])
@@ -332,7 +332,7 @@ def _poses_of(path, topic="/external/trajectory"):
 def test_tum_trajectory_becomes_a_pose_sidecar_of_the_run(session, tmp_path):
     from matlens.flows.pipeline.runner import read_provenance
     from matlens.flows.log.session import file_digest
-    from matlens.flows.analysis.trajectory import write_tum
+    from tests.trajfiles import write_tum
 
     times, poses = _external_world_poses(session)
     keep = [i for i in range(len(times)) if i != 5]  # the SLAM lost frame 5
@@ -356,7 +356,7 @@ def test_tum_trajectory_becomes_a_pose_sidecar_of_the_run(session, tmp_path):
 def test_runner_reads_the_external_sidecar_and_keys_stages_by_it(session, tmp_path):
     from matlens.flows.errors import FlowError
     from matlens.flows.pipeline.flowdef import load_flow
-    from matlens.flows.analysis.trajectory import write_kitti
+    from tests.trajfiles import write_kitti
 
     flow_file = tmp_path / "relay.toml"
     flow_file.write_text(RELAY_POSES)
@@ -386,9 +386,9 @@ def test_runner_reads_the_external_sidecar_and_keys_stages_by_it(session, tmp_pa
 
 @needs_tum
 def test_slam_passthrough_takes_poses_from_the_external_trajectory(session, tmp_path):
-    pytest.importorskip("stages.slam")
+    pytest.importorskip("open3d")
     from matlens.flows.pipeline.flowdef import load_flow
-    from matlens.flows.analysis.trajectory import write_tum
+    from tests.trajfiles import write_tum
 
     times, poses = _external_world_poses(session)
     traj = tmp_path / "t.txt"
@@ -404,7 +404,7 @@ def test_slam_passthrough_takes_poses_from_the_external_trajectory(session, tmp_
 
 @needs_tum
 def test_bad_trajectories_are_one_sentence(session, tmp_path):
-    from matlens.flows.analysis.trajectory import write_kitti
+    from tests.trajfiles import write_kitti
 
     _, poses = _external_world_poses(session)
     short = tmp_path / "short.kitti"

@@ -14,7 +14,8 @@ from matlens.flows.pipeline.runner import run_flow
 from matlens.flows.log.session import Session
 from matlens.schemas.topics import COLOR, DEPTH
 from matlens.flows.sim.simulate import mount, simulate
-from matlens.flows.analysis.trajectory import ate, from_pose_messages
+from matlens.flows.analysis.trajectory import ate
+from tests.trajfiles import from_pose_messages
 from matlens.schemas import REGISTRY
 from matlens.stages.base import StageError
 from matlens.stages.slam import LOST, MAP_POINTS, POSE, RELOCALIZED, STATE, TRACKING, TRAJECTORY, Slam

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from matlens.flows.analysis.trajectory import align, associate, ate, from_pose_messages, read_kitti, read_tum, rpe, umeyama, write_kitti, write_tum
+from matlens.flows.analysis.trajectory import align, associate, ate, read_kitti, read_tum, rpe, umeyama
+from tests.trajfiles import from_pose_messages, write_kitti, write_tum
 from matlens.schemas import REGISTRY
 from matlens.stages.geometry import matrix_to_quat
 

@@ -27,10 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from matlens.schemas.topics import MATERIALS, OTHER, TrackingState
+from matlens.schemas.topics import GT_POSE, MATERIALS, OTHER, TrackingState
 
 from matlens.flows.errors import ReportError
-from matlens.flows.analysis.runlog import GT_POSE, RunLog, greedy_match, iou_matrix, read_run
+from matlens.flows.analysis import trajectory
+from matlens.flows.analysis.runlog import RunLog, greedy_match, iou_matrix, read_run
 from matlens.flows.log.session import Session, write_atomic
 
 IOU = 0.5
@@ -192,19 +193,18 @@ def eval_poses(log: RunLog) -> tuple[dict, np.ndarray | None]:
 
 
 def pose_errors(est: dict[int, np.ndarray], ref: dict[int, np.ndarray]) -> tuple[dict, np.ndarray | None, tuple]:
-    """ATE (SE(3)-aligned) and RPE over 1 frame and 1 s of `est` against `ref`, both keyed by log
-    time (every channel carries its frame's log time, so frames pair exactly); the 4x4 that
-    moves `est`'s frame onto `ref`'s; the per-frame deviation after alignment (times, metres)."""
-    from matlens.flows.analysis import trajectory
-
+    """ATE (SE(3)-aligned, straight drives included) and RPE over 1 frame and 1 s of `est`
+    against `ref`, both keyed by log time (every channel carries its frame's log time, so
+    frames pair exactly); the 4x4 that moves `est`'s frame onto `ref`'s; the per-frame
+    deviation after alignment (log times, metres). The same functions the tests check against evo."""
     common = sorted(set(est) & set(ref))
     if len(common) < 3:
         return {"skipped": f"only {len(common)} frames have both poses"}, None, ([], [])
     stamps = np.array(common, dtype=np.float64) / 1e9
     E = np.stack([est[t] for t in common])
     Q = np.stack([ref[t] for t in common])
-    alignment = rigid_alignment(E, Q)
-    dev = np.linalg.norm((alignment @ E)[:, :3, 3] - Q[:, :3, 3], axis=1)  # ATE: the map's alignment
+    r = trajectory.ate_errors(stamps, Q, stamps, E, max_diff=1e-4)
+    dev = r.errors
     out = {"ate_m": {**trajectory.error_stats(dev), "pairs": len(dev), "scale": 1.0},
            "rpe_frame": trajectory.rpe(stamps, Q, stamps, E, delta=1, max_diff=1e-4)}
     if stamps[-1] - stamps[0] > 1.0:
@@ -212,26 +212,7 @@ def pose_errors(est: dict[int, np.ndarray], ref: dict[int, np.ndarray]) -> tuple
     worst = int(np.argmax(dev))
     out["max_deviation"] = {"m": float(dev[worst]), "log_time": int(common[worst]),
                             "s": float((common[worst] - common[0]) / 1e9)}
-    return out, alignment, (common, dev.tolist())
-
-
-def rigid_alignment(E: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """The 4x4 moving poses E onto Q: Umeyama on the positions, unless they barely span a
-    plane's worth of directions (a straight drive, a rover turning on the spot), where the
-    rotation about the line is undetermined by positions; it then comes from the orientations
-    (the rotation nearest to the mean of Q_i E_i^T) and the translation from the centroids."""
-    from matlens.flows.analysis import trajectory
-
-    P = E[:, :3, 3] - E[:, :3, 3].mean(0)
-    spread = np.linalg.svd(P, compute_uv=False)
-    T = np.eye(4)
-    if spread[1] > 1e-2 * max(spread[0], 1e-9) and spread[0] > 1e-3:
-        T[:3, :3], T[:3, 3], _ = trajectory.umeyama(E[:, :3, 3], Q[:, :3, 3])
-        return T
-    U, _, Vt = np.linalg.svd(np.einsum("nij,nkj->ik", Q[:, :3, :3], E[:, :3, :3]))
-    R = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    T[:3, :3], T[:3, 3] = R, Q[:, :3, 3].mean(0) - R @ E[:, :3, 3].mean(0)
-    return T
+    return out, r.alignment, (common, dev.tolist())
 
 
 def eval_map(log: RunLog, alignment: np.ndarray | None) -> dict:

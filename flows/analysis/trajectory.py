@@ -20,11 +20,12 @@ Definitions (those of Sturm et al. 2012 and of evo, which the tests check agains
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from matlens.stages.geometry import matrix_to_quat, pose_matrix, transform
+from matlens.stages.geometry import transform
 
 
 # ---- association and alignment ----------------------------------------------------------
@@ -74,17 +75,39 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple
     return R, t, s
 
 
+def alignment(poses_est: np.ndarray, poses_ref: np.ndarray, mode: str = "se3") -> tuple[np.ndarray, float]:
+    """The 4 x 4 rigid transform (and scale) that moves the estimate onto the reference.
+
+    "se3"/"sim3": Umeyama on the positions, unless they barely span a plane's worth of
+    directions (a straight drive, a rover turning on the spot), where the rotation about the
+    line is undetermined by positions: "se3" then takes the rotation from the orientations
+    (the rotation nearest to the mean of Q_i E_i^T) and the translation from the centroids.
+    "none": the identity.
+    """
+    E, Q = np.asarray(poses_est, float), np.asarray(poses_ref, float)
+    if mode not in ("se3", "sim3", "none"):
+        raise ValueError(f"alignment must be se3, sim3 or none, not {mode!r}")
+    T = np.eye(4)
+    if mode == "none":
+        return T, 1.0
+    P = E[:, :3, 3] - E[:, :3, 3].mean(0)
+    spread = np.linalg.svd(P, compute_uv=False) if len(P) >= 3 else np.zeros(3)
+    if mode == "sim3" or (spread[1] > 1e-2 * max(spread[0], 1e-9) and spread[0] > 1e-3):
+        R, t, s = umeyama(E[:, :3, 3], Q[:, :3, 3], with_scale=mode == "sim3")
+        T[:3, :3], T[:3, 3] = R, t
+        return T, s
+    U, _, Vt = np.linalg.svd(np.einsum("nij,nkj->ik", Q[:, :3, :3], E[:, :3, :3]))
+    R = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    T[:3, :3], T[:3, 3] = R, Q[:, :3, 3].mean(0) - R @ E[:, :3, 3].mean(0)
+    return T, 1.0
+
+
 def align(poses_est: np.ndarray, poses_ref: np.ndarray, mode: str = "se3") -> tuple[np.ndarray, float]:
     """The estimate moved onto the reference ("se3", "sim3" or "none") and the fitted scale."""
-    poses_est = np.asarray(poses_est, float)
-    if mode == "none":
-        return poses_est.copy(), 1.0
-    if mode not in ("se3", "sim3"):
-        raise ValueError(f"alignment must be se3, sim3 or none, not {mode!r}")
-    R, t, s = umeyama(poses_est[:, :3, 3], np.asarray(poses_ref, float)[:, :3, 3], with_scale=mode == "sim3")
-    out = poses_est.copy()
-    out[:, :3, :3] = R @ poses_est[:, :3, :3]
-    out[:, :3, 3] = s * poses_est[:, :3, 3] @ R.T + t
+    T, s = alignment(poses_est, poses_ref, mode)
+    out = np.asarray(poses_est, float).copy()
+    out[:, :3, :3] = T[:3, :3] @ out[:, :3, :3]
+    out[:, :3, 3] = s * out[:, :3, 3] @ T[:3, :3].T + T[:3, 3]
     return out, s
 
 
@@ -96,17 +119,36 @@ def error_stats(err: np.ndarray) -> dict:
 
 # ---- metrics ----------------------------------------------------------------------------
 
-def ate(ref_stamps: np.ndarray, ref_poses: np.ndarray, est_stamps: np.ndarray, est_poses: np.ndarray,
-        max_diff: float = 0.02, align_mode: str = "se3") -> dict:
-    """Absolute trajectory error of the positions (metres): rmse, mean, median, std, min, max,
-    plus `pairs` (associated poses) and `scale` (1 unless sim3)."""
+@dataclass
+class AteResult:
+    """Per-pose position errors after alignment, which poses were paired, and the alignment."""
+
+    errors: np.ndarray       # metres, one per associated pose
+    est_index: np.ndarray    # index into the estimate of each pair
+    ref_index: np.ndarray    # index into the reference of each pair
+    alignment: np.ndarray    # 4 x 4 moving the estimate's frame onto the reference's
+    scale: float
+
+
+def ate_errors(ref_stamps: np.ndarray, ref_poses: np.ndarray, est_stamps: np.ndarray, est_poses: np.ndarray,
+               max_diff: float = 0.02, align_mode: str = "se3") -> AteResult:
+    """The absolute trajectory error of every associated pose (what `ate` summarises)."""
     ie, ir = associate(est_stamps, ref_stamps, max_diff)
     if len(ie) < 3:
         raise ValueError(f"only {len(ie)} poses could be associated within {max_diff} s; need 3")
     ref = np.asarray(ref_poses, float)[ir]
-    est, scale = align(np.asarray(est_poses, float)[ie], ref, align_mode)
-    err = np.linalg.norm(est[:, :3, 3] - ref[:, :3, 3], axis=1)
-    return {**error_stats(err), "pairs": int(len(err)), "scale": scale}
+    est = np.asarray(est_poses, float)[ie]
+    T, scale = alignment(est, ref, align_mode)
+    err = np.linalg.norm(scale * est[:, :3, 3] @ T[:3, :3].T + T[:3, 3] - ref[:, :3, 3], axis=1)
+    return AteResult(err, ie, ir, T, scale)
+
+
+def ate(ref_stamps: np.ndarray, ref_poses: np.ndarray, est_stamps: np.ndarray, est_poses: np.ndarray,
+        max_diff: float = 0.02, align_mode: str = "se3") -> dict:
+    """Absolute trajectory error of the positions (metres): rmse, mean, median, std, min, max,
+    plus `pairs` (associated poses) and `scale` (1 unless sim3)."""
+    r = ate_errors(ref_stamps, ref_poses, est_stamps, est_poses, max_diff, align_mode)
+    return {**error_stats(r.errors), "pairs": int(len(r.errors)), "scale": r.scale}
 
 
 def _rotation_deg(R: np.ndarray) -> np.ndarray:
@@ -156,16 +198,7 @@ def rpe(ref_stamps: np.ndarray, ref_poses: np.ndarray, est_stamps: np.ndarray, e
             "rot": error_stats(_rotation_deg(E[:, :3, :3])), "pairs": int(len(i))}
 
 
-# ---- messages and files -----------------------------------------------------------------
-
-def from_pose_messages(msgs) -> tuple[np.ndarray, np.ndarray]:
-    """(stamps in seconds from header.stamp, N x 4 x 4) of geometry_msgs/PoseStamped messages."""
-    stamps, poses = [], []
-    for m in msgs:
-        stamps.append(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)
-        poses.append(pose_matrix(m.pose.position, m.pose.orientation))
-    return np.array(stamps, dtype=np.float64), np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
-
+# ---- files -------------------------------------------------------------------------------
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """A TUM trajectory file: `timestamp tx ty tz qx qy qz qw` per line, `#` comments."""
@@ -183,14 +216,6 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array(stamps, dtype=np.float64), np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
 
 
-def write_tum(path: str | Path, stamps: np.ndarray, poses: np.ndarray) -> None:
-    lines = []
-    for t, T in zip(stamps, poses):
-        q = matrix_to_quat(T[:3, :3])
-        lines.append(f"{t:.9f} " + " ".join(f"{v:.9g}" for v in (*T[:3, 3], *q)))
-    Path(path).write_text("\n".join(lines) + "\n")
-
-
 def read_kitti(path: str | Path) -> np.ndarray:
     """A KITTI odometry file: the top 3 x 4 of each pose, row-major, one pose per line (no stamps)."""
     poses = []
@@ -204,7 +229,3 @@ def read_kitti(path: str | Path) -> np.ndarray:
         T[:3] = np.array([float(v) for v in vals]).reshape(3, 4)
         poses.append(T)
     return np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
-
-
-def write_kitti(path: str | Path, poses: np.ndarray) -> None:
-    Path(path).write_text("".join(" ".join(f"{v:.9g}" for v in T[:3].reshape(-1)) + "\n" for T in poses))

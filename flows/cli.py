@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from datetime import datetime, timezone
 from pathlib import Path
 
 from matlens.schemas.errors import MatlensError
@@ -26,49 +25,9 @@ def _log_paths(arg: str) -> list[Path]:
     return [p]
 
 
-def _fmt_time(ns: int | None) -> str:
-    if ns is None:
-        return "-"
-    return datetime.fromtimestamp(ns / 1e9, tz=timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
-
-
-def _fmt_bytes(n: int) -> str:
-    for unit in ("B", "KB", "MB", "GB"):
-        if n < 1000 or unit == "GB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1000
-    return str(n)
-
-
-def print_summary(s: dict, out=sys.stdout) -> None:
-    span = (s["end_ns"] - s["start_ns"]) / 1e9 if s["start_ns"] is not None else 0.0
-    state = "complete" if s["complete"] else "INCOMPLETE"
-    print(f"{s['path']}  {_fmt_bytes(s['bytes'])}  profile {s['profile'] or '-'}  {state}  "
-          f"{s['messages']} messages  {s.get('chunks', 0)} chunks", file=out)
-    print(f"  span {span:.3f} s  {_fmt_time(s['start_ns'])} .. {_fmt_time(s['end_ns'])} UTC", file=out)
-    if s["problem"]:
-        print(f"  problem: {s['problem']}", file=out)
-    if s["channels"]:
-        w_topic = max(len(c["topic"]) for c in s["channels"])
-        w_type = max(len(c["type"]) for c in s["channels"])
-        print(f"  {'topic':<{w_topic}}  {'type':<{w_type}}  {'count':>7}  {'rate Hz':>8}  {'span s':>8}", file=out)
-        for c in s["channels"]:
-            rate = f"{c['rate_hz']:.2f}" if c["rate_hz"] else "-"
-            cspan = f"{(c['end_ns'] - c['start_ns']) / 1e9:.3f}" if c["start_ns"] is not None else "-"
-            print(f"  {c['topic']:<{w_topic}}  {c['type']:<{w_type}}  {c['count']:>7}  {rate:>8}  {cspan:>8}", file=out)
-    prov = s["provenance"]
-    if prov:
-        print(f"  provenance: stage {prov.get('stage', '?')} v{prov.get('stage_version', '?')}, "
-              f"code {prov.get('code_version', '?')}, {prov.get('frames', '?')} frames in "
-              f"{float(prov.get('seconds', 0)):.2f} s", file=out)
-        if prov.get("params"):
-            print(f"    params: {json.dumps(prov['params'], sort_keys=True)}", file=out)
-        for name, digest in (prov.get("inputs") or {}).items():
-            print(f"    input: {name} {digest}", file=out)
-
-
 def cmd_info(args) -> int:
     from matlens.flows.log.summary import summarize
+    from matlens.flows.report.tables import format_summary
 
     paths = [p for arg in args.logs for p in _log_paths(arg)]
     summaries = [summarize(p) for p in paths]
@@ -77,7 +36,7 @@ def cmd_info(args) -> int:
         print()
     else:
         for s in summaries:
-            print_summary(s)
+            print(format_summary(s))
     return 0
 
 
@@ -203,7 +162,10 @@ def cmd_eval(args) -> int:
             raise MatlensError("give one data folder: matlens eval material DATA [--folds N].")
         args.data = args.rest[0]
         return eval_material_main(args)
-    from matlens.flows.analysis.eval import eval_plots, evaluate, format_report, write_reports
+    from matlens.flows.analysis.eval import evaluate
+    from matlens.flows.report.files import write_reports
+    from matlens.flows.report.plots import eval_plots
+    from matlens.flows.report.tables import format_report
 
     if len(args.rest) != 1:
         raise MatlensError("give a session and one run: matlens eval SESSION RUN (or matlens eval material DATA).")
@@ -215,8 +177,11 @@ def cmd_eval(args) -> int:
 
 
 def cmd_diff(args) -> int:
-    from matlens.flows.analysis.diff import diff_plots, diff_rrd, diff_runs, failing, format_diff
-    from matlens.flows.analysis.eval import write_reports
+    from matlens.flows.analysis.diff import diff_runs, failing
+    from matlens.flows.report.files import write_reports
+    from matlens.flows.report.plots import diff_plots
+    from matlens.flows.report.tables import format_diff
+    from matlens.flows.report.view import diff_rrd
 
     plots: dict = {}
     report, series = diff_runs(args.session, args.run_a, args.run_b, plots)

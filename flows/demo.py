@@ -6,7 +6,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from matlens.flows.analysis.eval import evaluate, format_report
+from matlens.flows.analysis.eval import evaluate
+from matlens.flows.report.tables import format_report, format_summary
 from matlens.flows.pipeline.flowdef import load_flow
 from matlens.flows.log.summary import summarize
 from matlens.flows.pipeline.runner import run_flow
@@ -18,7 +19,6 @@ DEMO_ROOM, DEMO_FRAMES, DEMO_SEED = "conference", 300, 0
 
 
 def demo(out: Path) -> int:
-    from matlens.flows.cli import print_summary
 
     if (out / SESSION_FILE).exists():
         print(f"using the existing session {out} (delete it to simulate afresh)")
@@ -29,7 +29,7 @@ def demo(out: Path) -> int:
     for name, st in report["stages"].items():
         print(f"  {name}: {st['status']}, {st['frames']} frames")
     for path in session.log("default"):
-        print_summary(summarize(path))
+        print(format_summary(summarize(path)))
     print(format_report(evaluate(out, "default")))
     rrd = session.run_dir("default") / "demo.rrd"
     view(str(out), ["default"], rrd)

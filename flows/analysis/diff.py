@@ -29,7 +29,7 @@ import numpy as np
 from matlens.schemas.topics import MATERIALS, OTHER
 
 from matlens.flows.errors import ReportError
-from matlens.flows.analysis.eval import aligned_paths, confusion_png, confusion_text, metric_rows, pose_errors, pose_text, table, timing_row, trajectory_png
+from matlens.flows.analysis.eval import aligned_paths, pose_errors, timing_row
 from matlens.flows.analysis.runlog import RunLog, greedy_match, iou_matrix, read_run
 from matlens.flows.log.session import Session
 
@@ -173,7 +173,6 @@ def diff_poses(a: RunLog, b: RunLog, series: dict, plots: dict) -> tuple[dict, n
     return result, alignment
 
 
-
 def _voxel_dict(v, T: np.ndarray | None = None) -> dict[tuple, int]:
     """{ijk: label}; with T, the voxel centres are first moved by T and re-binned."""
     ijk = np.asarray(v.ijk).reshape(-1, 3)
@@ -289,87 +288,3 @@ def failing(report: dict, expression: str) -> list[str]:
         if _OPS[op](values[path], float(number)):
             held.append(f"{path} = {values[path]:.4g} {op} {number}")
     return held
-
-
-# ---- reports ---------------------------------------------------------------------------
-
-def format_diff(r: dict, markdown: bool = False) -> str:
-    h = (lambda s: f"\n## {s}\n") if markdown else (lambda s: f"\n{s}\n{'=' * len(s)}")
-    title = f"diff of runs {r['a']} (A) and {r['b']} (B) on session {r['session']}"
-    out = [f"# {title}" if markdown else title]
-    f = r["flow"]
-    out.append(h("Flow"))
-    out.append(f"shared stages (same cache key): {', '.join(f['shared']) or 'none'}; "
-               f"recomputed: {', '.join(f['recomputed']) or 'none'}")
-    if f["only_a"] or f["only_b"]:
-        out.append(f"only in A: {', '.join(f['only_a']) or '-'}; only in B: {', '.join(f['only_b']) or '-'}")
-    rows = [[f"{s}.{k}", va, vb] for s, d in f["changed"].items() for k, (va, vb) in d.items()]
-    out.append(table(["parameter", "A", "B"], rows, markdown) if rows else "no parameter differs")
-    for name, text in (("Detections", _section(r["detection"], markdown, ("per_class",))),
-                       ("Materials", _section(r["material"], markdown, ("changes", "confusion"))),
-                       ("Poses", r["poses"].get("skipped") and f"skipped: {r['poses']['skipped']}"
-                        or pose_text(r["poses"], markdown)),
-                       ("Map", _section(r["map"], markdown, ("objects",)))):
-        out.append(h(name))
-        out.append(text)
-        if name == "Detections" and "per_class" in r["detection"]:
-            out.append("")
-            out.append(table(["class", "A", "B"], [[c, v["a"], v["b"]] for c, v in r["detection"]["per_class"].items()],
-                             markdown))
-        if name == "Materials" and "confusion" in r["material"]:
-            out.append("\nA (rows) x B (columns):")
-            out.append(confusion_text(r["material"]["confusion"], markdown, "A \\ B"))
-        if name == "Map" and isinstance(r["map"].get("objects"), dict):
-            o = r["map"]["objects"]
-            out.append("\nobjects: " + ", ".join(f"{k} {v}" for k, v in o.items() if not isinstance(v, list)))
-            for x in o.get("relabelled_objects", [])[:20]:
-                out.append(f"  object A#{x['a_id']} / B#{x['b_id']}: {x['a']} -> {x['b']}")
-    out.append(h("Timing (ms/frame)"))
-    rows = [[s, v["a_ms"], v["b_ms"], v["ratio"]] for s, v in r["timing"].items()]
-    out.append(table(["stage", "A", "B", "B/A"], rows, markdown) if rows else "no timing channels")
-    return "\n".join(out) + "\n"
-
-
-def _section(d: dict, markdown: bool, nested: tuple) -> str:
-    if "skipped" in d:
-        return f"skipped: {d['skipped']}"
-    return table(["metric", "value"], metric_rows({k: v for k, v in d.items() if k not in nested}), markdown)
-
-
-def diff_plots(report: dict, md: Path, series: dict, plots: dict) -> str:
-    """PNG plots beside the Markdown report: per-frame disagreement, the A x B confusion and
-    the trajectory overlay."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    body = ""
-    if series:
-        png = md.with_name(md.stem + "-disagreement.png")
-        fig, axes = plt.subplots(len(series), 1, figsize=(8, 2.2 * len(series)), squeeze=False)
-        t0 = min(min(t) for t, _ in series.values() if t)
-        for ax, (name, (t, v)) in zip(axes[:, 0], sorted(series.items())):
-            ax.plot((np.asarray(t) - t0) / 1e9, v, lw=1)
-            ax.set_ylabel(name.replace("_", " "), fontsize=8)
-        axes[-1, 0].set_xlabel("seconds")
-        fig.tight_layout()
-        fig.savefig(png, dpi=90)
-        plt.close(fig)
-        body += f"\n![per-frame disagreement]({png.name})\n"
-    if "confusion" in report.get("material", {}):
-        png = md.with_name(md.stem + "-materials.png")
-        confusion_png(report["material"]["confusion"], png, "materials, A x B", xlabel="B", ylabel="A")
-        body += f"\n![materials A x B]({png.name})\n"
-    if "trajectory" in plots:
-        png = md.with_name(md.stem + "-trajectory.png")
-        trajectory_png(*plots["trajectory"], png, (report["a"], report["b"]))
-        body += f"\n![trajectories]({png.name})\n"
-    return body
-
-
-def diff_rrd(session_path: str, run_a: str, run_b: str, out: Path, series: dict) -> dict:
-    """Both runs side by side in one recording, with the per-frame disagreement on the timeline."""
-    from matlens.flows.report.view import view
-
-    return view(session_path, [run_a, run_b], out=out, series={f"/diff/{k}": v for k, v in series.items()})
-

@@ -22,7 +22,6 @@ the channel, never reported as zero):
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +31,7 @@ from matlens.schemas.topics import GT_POSE, MATERIALS, OTHER, TrackingState
 from matlens.flows.errors import ReportError
 from matlens.flows.analysis import trajectory
 from matlens.flows.analysis.runlog import RunLog, greedy_match, iou_matrix, read_run
-from matlens.flows.log.session import Session, write_atomic
+from matlens.flows.log.session import Session
 
 IOU = 0.5
 MIN_VISIBLE = 0.5
@@ -262,162 +261,6 @@ def evaluate(session_path: str | Path, run: str, plots: dict | None = None) -> d
     return report
 
 
-def _nan_none(x: float) -> float | None:
-    return None if x is None or np.isnan(x) else float(x)
-
-
-# ---- reports ---------------------------------------------------------------------------
-
-def table(headers: list[str], rows: list[list], markdown: bool = False) -> str:
-    cells = [[_cell(c) for c in r] for r in rows]
-    if markdown:
-        lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-        return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in cells])
-    widths = [max(len(h), *(len(r[i]) for r in cells)) if cells else len(h) for i, h in enumerate(headers)]
-    fmt = lambda r: "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
-    return "\n".join([fmt(headers), fmt(["-" * w for w in widths])] + [fmt(r) for r in cells])
-
-
-def _cell(v) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        return f"{v:.3f}"
-    return str(v)
-
-
-def format_report(r: dict, markdown: bool = False) -> str:
-    h = (lambda s: f"\n## {s}\n") if markdown else (lambda s: f"\n{s}\n{'=' * len(s)}")
-    out = [f"# eval of run {r['run']} on session {r['session']} ({r['frames']} frames)" if markdown
-           else f"eval of run {r['run']} on session {r['session']} ({r['frames']} frames)"]
-    d = r["detection"]
-    out.append(h("Detection (IoU >= 0.5)"))
-    if "skipped" in d:
-        out.append(f"skipped: {d['skipped']}")
-    else:
-        if d["class_agnostic"]:
-            out.append("class-agnostic detector: per ground-truth class recall; precision and AP over all")
-            rows = [[c, v["gt"], v["tp"], v["recall"], v["mean_iou"]] for c, v in d["classes"].items()]
-            a = d["all"]
-            rows.append(["all", a["gt"], a["tp"], a["recall"], a["mean_iou"]])
-            out.append(table(["class", "gt", "TP", "recall", "mean IoU"], rows, markdown))
-            out.append(f"\nall: {a['detections']} detections, TP {a['tp']}, FP {a['fp']}, precision "
-                       f"{_cell(a['precision'])}, recall {_cell(a['recall'])}, AP@0.5 {_cell(a['ap50'])}")
-        else:
-            rows = [[c, v["gt"], v["detections"], v["tp"], v["fp"], v["precision"], v["recall"], v["ap50"],
-                     v["mean_iou"]] for c, v in d["classes"].items()]
-            a = d["all"]
-            rows.append(["all", a["gt"], a["detections"], a["tp"], a["fp"], a["precision"], a["recall"],
-                         a["ap50"], a["mean_iou"]])
-            out.append(table(["class", "gt", "det", "TP", "FP", "precision", "recall", "AP@0.5", "mean IoU"],
-                             rows, markdown))
-            out.append(f"\nmAP@0.5 {_cell(a.get('map50'))}")
-    m = r["material"]
-    out.append(h("Material"))
-    if "skipped" in m:
-        out.append(f"skipped: {m['skipped']}")
-    else:
-        out.append(f"per detection {m['detection_accuracy']:.3f} over {m['detections']}; "
-                   f"per object {m['object_accuracy']:.3f} over {len(m['objects'])} objects\n")
-        rows = [[o["id"], o["class"], o["material"], o["predicted"], o["frames"], o["agreement"], o["correct"]]
-                for o in m["objects"]]
-        out.append(table(["object", "class", "material", "predicted", "frames", "agreement", "correct"], rows,
-                         markdown))
-        out.append("")
-        out.append(table(["material", "objects", "accuracy"],
-                         [[k, v["objects"], v["accuracy"]] for k, v in m["per_class"].items()], markdown))
-        out.append("\nconfusion (rows truth, columns predicted):")
-        out.append(confusion_text(m["confusion"], markdown))
-    for title, section, text in (("Poses", r["poses"], pose_text), ("Map", r["map"], map_text)):
-        out.append(h(title))
-        out.append(f"skipped: {section['skipped']}" if "skipped" in section else text(section, markdown))
-    out.append(h("Timing (ms/frame)"))
-    if r["timing"]:
-        out.append(table(["stage", "frames", "mean", "p50", "p95"],
-                         [[s, v["frames"], v["ms_mean"], v["ms_p50"], v["ms_p95"]] for s, v in r["timing"].items()],
-                         markdown))
-    else:
-        out.append("no timing channels")
-    return "\n".join(out) + "\n"
-
-
-def pose_text(p: dict, markdown: bool) -> str:
-    """One line of the pose counts, then ATE and RPE as rows of rmse, mean, median, max."""
-    head = ", ".join(f"{k} {_cell(p[k])}" for k in ("topic", "frames", "posed", "posed_fraction", "lost_frames",
-                                                   "a_topic", "b_topic", "frames_both", "frames_only_a", "frames_only_b") if k in p)
-    rows = []
-    for name, unit, d in (("ATE", "m", p.get("ate_m")),
-                          ("RPE 1 frame", "m", p.get("rpe_frame", {}).get("trans")),
-                          ("RPE 1 frame", "deg", p.get("rpe_frame", {}).get("rot")),
-                          ("RPE 1 s", "m", p.get("rpe_1s", {}).get("trans")),
-                          ("RPE 1 s", "deg", p.get("rpe_1s", {}).get("rot"))):
-        if d:
-            rows.append([name, unit, d["rmse"], d["mean"], d["median"], d["max"]])
-    text = head + "\n" + table(["error", "unit", "rmse", "mean", "median", "max"], rows, markdown)
-    if "max_deviation" in p:
-        dev = p["max_deviation"]
-        text += f"\nlargest deviation {dev['m']:.3f} m at {dev['s']:.2f} s"
-    return text
-
-
-def metric_rows(d: dict, prefix: str = "") -> list[list]:
-    """[dotted name, value] of every scalar in nested dicts (lists are left to their own tables)."""
-    rows = []
-    for k, v in d.items():
-        if isinstance(v, dict):
-            rows += metric_rows(v, f"{prefix}{k}.")
-        elif not isinstance(v, list):
-            rows.append([f"{prefix}{k}", v])
-    return rows
-
-
-def map_text(mp: dict, markdown: bool) -> str:
-    text = table(["metric", "value"], metric_rows(mp), markdown)
-    objects = mp.get("objects")
-    if objects:
-        seen = [o for o in objects if o.get("observed", True)]
-        keys = [k for k in objects[0] if not isinstance(objects[0][k], (dict, list))]
-        text += "\n\n" + table(keys, [[o.get(k) for k in keys] for o in seen], markdown)
-        if len(seen) < len(objects):
-            text += f"\n({len(objects) - len(seen)} ground-truth objects the map never observed are in the JSON report)"
-    return text
-
-
-def confusion_text(conf: dict, markdown: bool, corner: str = "truth \\ pred") -> str:
-    labels, mat = conf["labels"], np.asarray(conf["matrix"])
-    used = [i for i in range(len(labels)) if mat[i].sum() or mat[:, i].sum()]
-    short = [labels[i][:5] for i in used]
-    return table([corner] + short, [[labels[i]] + [int(mat[i, j]) for j in used] for i in used], markdown)
-
-
-def write_reports(report: dict, text_fn, json_path: str | None, markdown_path: str | None, plots_fn=None) -> None:
-    try:
-        if json_path:
-            write_atomic(Path(json_path), json.dumps(report, indent=2, default=_jsonable) + "\n")
-        if markdown_path:
-            md = Path(markdown_path)
-            body = text_fn(report, markdown=True)
-            if plots_fn is not None:
-                body += plots_fn(report, md)
-            write_atomic(md, body)
-    except OSError as exc:
-        raise ReportError(f"cannot write the report: {exc.strerror or exc} ({exc.filename or json_path or markdown_path}); "
-                        "give a path in a folder that exists and is writable.") from None
-
-
-
-
-
-def _jsonable(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o))
-
-
 def aligned_paths(ref: dict, est: dict, alignment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Positions of the reference and of the aligned estimate, each in log-time order."""
     r = np.array([ref[t][:3, 3] for t in sorted(ref)])
@@ -425,55 +268,5 @@ def aligned_paths(ref: dict, est: dict, alignment: np.ndarray) -> tuple[np.ndarr
     return r, e
 
 
-def eval_plots(report: dict, md: Path, plots: dict) -> str:
-    """PNGs beside the Markdown file (material confusion, trajectory overlay); their Markdown."""
-    body = ""
-    m = report.get("material", {})
-    if "confusion" in m:
-        png = md.with_name(md.stem + "-confusion.png")
-        confusion_png(m["confusion"], png, f"material confusion, run {report['run']}")
-        body += f"\n![material confusion]({png.name})\n"
-    if "trajectory" in plots:
-        png = md.with_name(md.stem + "-trajectory.png")
-        trajectory_png(*plots["trajectory"], png, ("ground truth", report["run"]))
-        body += f"\n![trajectory]({png.name})\n"
-    return body
-
-
-def trajectory_png(ref: np.ndarray, est: np.ndarray, png: Path, names: tuple[str, str]) -> None:
-    """Top view (x, y of the reference frame; z is up in the world and SLAM map frames)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 5))
-    ax.plot(ref[:, 0], ref[:, 1], lw=2, label=names[0], color="#f0a000")
-    ax.plot(est[:, 0], est[:, 1], lw=1, label=names[1], color="#0090e0")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(png, dpi=90)
-    plt.close(fig)
-
-
-def confusion_png(conf: dict, png: Path, title: str, xlabel: str = "predicted", ylabel: str = "truth") -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    labels, mat = conf["labels"], np.asarray(conf["matrix"])
-    fig, ax = plt.subplots(figsize=(6, 5))
-    ax.imshow(mat, cmap="Blues")
-    ax.set_xticks(range(len(labels)), labels, rotation=60, ha="right")
-    ax.set_yticks(range(len(labels)), labels)
-    for (i, j), v in np.ndenumerate(mat):
-        if v:
-            ax.text(j, i, str(v), ha="center", va="center", fontsize=7)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(png, dpi=90)
-    plt.close(fig)
+def _nan_none(x: float) -> float | None:
+    return None if x is None or np.isnan(x) else float(x)

@@ -404,3 +404,8 @@ def _first_time(sources: list[Source]) -> int:
     starts = [_summary(f)["start_ns"] for s in sources for f in s.files]
     starts = [s for s in starts if s is not None]
     return min(starts) if starts else 0
+
+
+def diff_rrd(session_path: str, run_a: str, run_b: str, out: Path, series: dict) -> dict:
+    """Both runs side by side in one recording, with the per-frame disagreement on the timeline."""
+    return view(session_path, [run_a, run_b], out=out, series={f"/diff/{k}": v for k, v in series.items()})

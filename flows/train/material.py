@@ -561,7 +561,7 @@ def dataset_crops_main(args) -> int:
 def eval_material_main(args) -> int:
     """`matlens eval material DATA --folds 5 [--arch ...] [--epochs ...] [--test ...] [--model M]
     [--json F] [--markdown F]`."""
-    from matlens.flows.analysis.eval import write_reports
+    from matlens.flows.report.files import write_reports
 
     data = [args.data] if isinstance(args.data, (str, Path)) else list(args.data)
     if args.model:

@@ -24,7 +24,7 @@ from .images import image_array
 from .materialnet import ModelError, encode, load
 from matlens.schemas.topics import BOX_MATERIALS, COLOR, COLOR_INFO, DEPTH, DETECTIONS
 
-DEFAULT_MODEL = "models/material.npz"  # relative paths are looked up in the cwd, then the project root
+DEFAULT_MODEL = "models/material.npz"  # relative paths are looked up in the cwd, then among the shipped files
 
 
 class Material(Stage):

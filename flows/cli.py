@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from matlens.schemas.errors import MatlensError
+from matlens.flows.progress import reporting, to_stderr
 from matlens.flows.log.session import SESSION_FILE, Session
 
 
@@ -383,7 +384,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.func(args) or 0
+        with reporting(to_stderr):
+            return args.func(args) or 0
     except MatlensError as exc:
         if args.debug:
             raise

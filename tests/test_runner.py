@@ -189,4 +189,4 @@ def test_cli_run_prints_stage_statuses(session, flow_file):
     proc = run_cli("run", str(session.root), "--flow", str(flow_file), "--run", "cli", check=True)
     assert "stats" in proc.stdout and "16 frames" in proc.stdout
     again = run_cli("run", str(session.root), "--flow", str(flow_file), "--run", "cli", check=True)
-    assert again.stdout.count("reused") >= 2
+    assert (again.stdout + again.stderr).count("reused") >= 2  # the status table and the runner's note

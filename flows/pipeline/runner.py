@@ -38,7 +38,7 @@ from matlens.flows.log.reader import PROVENANCE, LogReader
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.log.summary import channel_counts
 from matlens.flows.pipeline.parallel import ordered_map
-from matlens.flows.progress import Progress
+from matlens.flows.progress import Progress, note
 from matlens.flows.log.session import Session, code_version, file_digest, shipped_file, write_atomic
 
 TIMING_TYPE = "matlens_msgs/msg/StageTiming"
@@ -232,7 +232,7 @@ def run_flow(session: Session, flow: Flow, run: str, force: bool = False, worker
                            "frames": prov.get("frames", 0), "seconds": 0.0, "original_seconds": prov.get("seconds"),
                            "warnings": prov.get("warnings", [])}
             if not quiet:
-                print(f"{name}: reused {cached.relative_to(session.root)}")
+                note(f"{name}: reused {cached.relative_to(session.root)}")
         else:
             inputs = [session.mcap] + sorted({run_dir / f"{p}.mcap" for p in node.providers.values() if p != "session"})
             node.status = "run"

@@ -30,6 +30,7 @@ from matlens.flows.errors import ReportError
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.summary import summarize
 from matlens.schemas.topics import GT_POSE, SLAM_POSE, SLAM_TRAJECTORY, TF_STATIC
+from matlens.flows.progress import note
 
 TIMELINE = "message_log_time"
 STANDARD = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo",
@@ -384,7 +385,7 @@ def view(target: str, runs: list[str], out: Path | None = None, spawn: bool = Fa
     elif web:
         url = rec.serve_grpc()
         rr.serve_web_viewer(web_port=port, open_browser=False, connect_to=url)
-        print(f"serving the web viewer on http://localhost:{port} (Ctrl-C to stop)")
+        note(f"serving the web viewer on http://localhost:{port} (Ctrl-C to stop)")
     else:
         out.parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(out) + ".partial")

@@ -47,7 +47,7 @@ from matlens.stages.geometry import box_corners
 from matlens.stages.materialnet import ARCHS, DEPTH_ENCODING, MEAN, NORMAL_X, STD, ModelError, build, crop_box, encode, load, load_imagenet, loss, to_bytes
 
 from matlens.flows.errors import TrainError
-from matlens.flows.progress import Progress
+from matlens.flows.progress import Progress, note
 from matlens.flows.log.session import Session, shipped_file, write_atomic
 from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, GT_BOXES
 
@@ -366,7 +366,7 @@ def train(samples: Samples, cfg: TrainConfig, val: Samples | None = None, quiet:
         if not quiet:
             extra = (f"  val acc {entry['val_accuracy'] * 100:.1f} %  mean class {entry['val_mean_class'] * 100:.1f} %"
                      if "val_accuracy" in entry else "")
-            print(f"{label or cfg.arch} epoch {epoch + 1}: loss {entry['loss']:.4f}{extra}", file=sys.stderr)
+            note(f"{label or cfg.arch} epoch {epoch + 1}: loss {entry['loss']:.4f}{extra}")
         if step >= total:
             break
     if best_state is not None:

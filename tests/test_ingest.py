@@ -330,7 +330,7 @@ def _poses_of(path, topic="/external/trajectory"):
 
 @needs_tum
 def test_tum_trajectory_becomes_a_pose_sidecar_of_the_run(session, tmp_path):
-    from matlens.flows.pipeline.runner import read_provenance
+    from matlens.flows.log.summary import read_provenance
     from matlens.flows.log.session import file_digest
     from tests.trajfiles import write_tum
 

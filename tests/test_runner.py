@@ -15,7 +15,8 @@ import pytest
 from matlens.flows.pipeline.flowdef import load_flow
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.summary import summarize
-from matlens.flows.pipeline.runner import read_provenance, run_flow
+from matlens.flows.log.summary import read_provenance
+from matlens.flows.pipeline.runner import run_flow
 from matlens.schemas.topics import timing_topic
 from matlens.flows.log.session import Session
 from matlens.flows.sim.simulate import simulate

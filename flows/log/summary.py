@@ -7,7 +7,7 @@ import struct
 from pathlib import Path
 
 from mcap.opcode import Opcode
-from mcap.reader import SeekingReader
+from mcap.reader import SeekingReader, make_reader
 
 from matlens.flows.log.reader import PROVENANCE, RECORD_HEAD, Scan, check_magic, read_summary, scan_messages
 
@@ -78,6 +78,18 @@ def channel_counts(path: str | Path) -> dict[str, int] | None:
         return None
     counts = summary.statistics.channel_message_counts
     return {ch.topic: counts.get(cid, 0) for cid, ch in summary.channels.items()}
+
+
+def read_provenance(path: str | Path) -> dict | None:
+    """The provenance record of a sidecar, or None for a file without one (or unreadable)."""
+    try:
+        with open(path, "rb") as f:
+            for meta in make_reader(f).iter_metadata():
+                if meta.name == PROVENANCE:
+                    return parse_provenance(dict(meta.metadata))
+    except Exception:  # an unreadable or foreign file is simply not a cache hit
+        return None
+    return None
 
 
 def parse_provenance(data: dict[str, str]) -> dict:

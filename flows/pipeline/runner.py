@@ -26,7 +26,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
-from mcap.reader import make_reader
 
 from matlens.schemas import REGISTRY, TOPICS, messages
 from matlens.schemas.topics import timing_topic
@@ -34,9 +33,9 @@ from matlens.stages.base import Frame, Input, Stage, StageError, stage_class
 
 from matlens.flows.errors import FlowError
 from matlens.flows.pipeline.flowdef import Flow, StageSpec
-from matlens.flows.log.reader import PROVENANCE, LogReader
+from matlens.flows.log.reader import LogReader
 from matlens.flows.log.writer import LogWriter
-from matlens.flows.log.summary import channel_counts
+from matlens.flows.log.summary import channel_counts, read_provenance
 from matlens.flows.pipeline.parallel import ordered_map
 from matlens.flows.progress import Progress, note
 from matlens.flows.log.session import Session, code_version, file_digest, shipped_file, write_atomic
@@ -168,24 +167,6 @@ def session_key(session: Session) -> str:
     except OSError:
         pass  # a read-only session still runs, only slower next time
     return digest
-
-
-def read_provenance(path: Path) -> dict | None:
-    try:
-        with open(path, "rb") as f:
-            for meta in make_reader(f).iter_metadata():
-                if meta.name == PROVENANCE:
-                    return {k: _json_or_str(v) for k, v in meta.metadata.items()}
-    except Exception:  # an unreadable or foreign file is simply not a cache hit
-        return None
-    return None
-
-
-def _json_or_str(v: str):
-    try:
-        return json.loads(v)
-    except ValueError:
-        return v
 
 
 def _find_cached(session: Session, name: str, key: str, prefer: Path) -> Path | None:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import json
+import math
+import os
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
@@ -84,9 +87,11 @@ def cmd_info(args) -> int:
 def cmd_repair(args) -> int:
     from matlens.flows.log.repair import repair
 
-    result = repair(args.src, args.output)
+    result = repair(args.src, args.output, force=args.force)
     tail = f" (input: {result['stop']})" if result["stop"] else ""
     print(f"wrote {args.output}: {result['messages']} messages from {result['chunks']} complete chunks{tail}")
+    for what in result["dropped"]:
+        print(f"  dropped: {what}")
     return 0
 
 
@@ -94,7 +99,7 @@ def cmd_bundle(args) -> int:
     from matlens.flows.log.repair import bundle
 
     session = Session.open(args.session)
-    n = bundle(session.log(args.run), Path(args.output))
+    n = bundle(session.log(args.run), Path(args.output), force=args.force)
     print(f"wrote {args.output}: {n} messages from {session.name} and run {args.run}")
     return 0
 
@@ -143,6 +148,21 @@ def cmd_runs(args) -> int:
 def cmd_view(args) -> int:
     from matlens.flows.report.view import view
 
+    for name in ("start", "end"):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and 0 <= value <= 1e7):
+            raise MatlensError(f"--{name} must be within [0, 10000000] seconds from the start of the log, not {value!r}.")
+    if args.start is not None and args.end is not None and args.end <= args.start:
+        raise MatlensError(f"--end ({args.end}) must come after --start ({args.start}).")
+    if args.topics is not None:
+        import re
+
+        try:
+            re.compile(args.topics)
+        except re.error as exc:
+            raise MatlensError(f"--topics {args.topics!r} is not a regular expression ({exc}).") from None
+    if not 1 <= args.port <= 65535:
+        raise MatlensError(f"--port must be within [1, 65535], not {args.port}.")
     target = Path(args.target)
     out = Path(args.output) if args.output else None
     if out is None and not (args.spawn or args.web):
@@ -315,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", help="run name (default: the flow's name)")
     p.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE", help="override a parameter")
     p.add_argument("--force", action="store_true", help="rerun every stage, reusing nothing")
-    p.add_argument("--workers", type=int, default=1, help="worker processes for stateless stages")
+    p.add_argument("--workers", type=int, default=1, help="worker processes for stateless stages (1 to 64)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("runs", help="list the runs of a session")
@@ -349,12 +369,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("repair", help="recover every complete chunk of a cut MCAP file into a valid one")
     p.add_argument("src")
     p.add_argument("-o", "--output", required=True)
+    p.add_argument("--force", action="store_true", help="replace an existing output file (never a recording)")
     p.set_defaults(func=cmd_repair)
 
     p = sub.add_parser("bundle", help="merge a session and a run into one self-contained MCAP")
     p.add_argument("session")
     p.add_argument("run")
     p.add_argument("-o", "--output", required=True)
+    p.add_argument("--force", action="store_true", help="replace an existing output file (never a recording)")
     p.set_defaults(func=cmd_bundle)
 
     p = sub.add_parser("eval", help="a run against the session's ground truth (or: eval material DATA)")
@@ -414,19 +436,47 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+WRITE_ERRORS = {errno.ENOSPC: "the device is full", errno.EFBIG: "the file is too large for its file system",
+                errno.EROFS: "the file system is read-only", errno.EACCES: "permission denied",
+                errno.EPERM: "permission denied", errno.EDQUOT: "the disk quota is used up",
+                errno.EIO: "an input/output error"}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.func(args) or 0
+        status = args.func(args) or 0
+        sys.stdout.flush()  # a full device or closed pipe on stdout is reported here, not at exit
+        return status
     except MatlensError as exc:
         if args.debug:
             raise
         print(f"matlens: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # `matlens info ... | head`: the reader has what it wants; stop quietly, without a traceback
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    except OSError as exc:
+        if args.debug or exc.errno not in WRITE_ERRORS:
+            raise
+        _quiet_stdout()
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"matlens: error: cannot write{where}: {WRITE_ERRORS[exc.errno]}; nothing already recorded "
+              "was changed (free space or choose another place and run it again).", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("matlens: interrupted", file=sys.stderr)
         return 130
+
+
+def _quiet_stdout() -> None:
+    """If stdout itself failed, point it at /dev/null so the exit flush cannot fail again."""
+    try:
+        sys.stdout.flush()
+    except OSError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 if __name__ == "__main__":

@@ -11,7 +11,11 @@ message objects. `stateless = True` lets the runner batch frames over worker pro
 
 from __future__ import annotations
 
+import ast
 import importlib
+import importlib.util
+import math
+import sys
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -24,6 +28,9 @@ class StageError(MatlensError, ValueError):
 
 class ModelError(MatlensError, ValueError):
     """A model file a stage cannot use: not a model, a corrupt or oversized one, unknown outputs."""
+
+
+SANE = 1e6  # the bound of a number parameter that declares none: no stage needs more, allocations stay sane
 
 
 @dataclass(frozen=True)
@@ -53,10 +60,15 @@ class Param:
                 raise ValueError(value)
         except (TypeError, ValueError):
             raise StageError(f"{stage}.{self.name} must be a {self.type.__name__}, not {value!r}") from None
+        if self.type is float and not math.isfinite(value):
+            raise StageError(f"{stage}.{self.name} must be a finite number, not {value!r}")
         if self.choices is not None and value not in self.choices:
             raise StageError(f"{stage}.{self.name} must be one of {', '.join(map(str, self.choices))}, not {value!r}")
-        if (self.min is not None and value < self.min) or (self.max is not None and value > self.max):
-            raise StageError(f"{stage}.{self.name} must be within [{self.min}, {self.max}], not {value!r}")
+        if self.type in (int, float):
+            lo = self.min if self.min is not None else -SANE
+            hi = self.max if self.max is not None else SANE
+            if not lo <= value <= hi:
+                raise StageError(f"{stage}.{self.name} must be within [{lo:g}, {hi:g}], not {value!r}")
         return value
 
 
@@ -142,12 +154,18 @@ BUILTIN = {
 
 
 def stage_class(ref: str) -> type[Stage]:
-    """The class of a built-in stage name or a `module:Class` reference."""
+    """The class of a built-in stage name or a `module:Class` reference.
+
+    A plugin's module is code the flow file runs: before importing it, its source must define
+    a class of that name deriving from a Stage, so that a flow cannot import an arbitrary
+    module (`this:x`) for its side effects; after importing, the class must be a Stage."""
     path = BUILTIN.get(ref, ref)
     if ":" not in path:
         raise StageError(f"unknown stage {ref!r}; built-in stages: {', '.join(sorted(BUILTIN))} "
                          "(or name your own as package.module:Class)")
     module, _, qual = path.partition(":")
+    if path not in BUILTIN.values():
+        _check_plugin_source(ref, module, qual)
     try:
         cls = getattr(importlib.import_module(module), qual)
     except (ImportError, AttributeError) as exc:
@@ -155,3 +173,24 @@ def stage_class(ref: str) -> type[Stage]:
     if not (isinstance(cls, type) and issubclass(cls, Stage)):
         raise StageError(f"{ref!r} is not a matlens stage class")
     return cls
+
+
+def _check_plugin_source(ref: str, module: str, qual: str) -> None:
+    if not module or not all(part.isidentifier() for part in module.split(".")) or not qual.isidentifier():
+        raise StageError(f"stage {ref!r} must be written package.module:Class")
+    if module.split(".")[0] in sys.stdlib_module_names:
+        raise StageError(f"stage {ref!r} names a standard-library module; a plugin stage is a Stage subclass in your own module")
+    try:
+        spec = importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        spec = None
+    if spec is None or not spec.origin or not spec.origin.endswith(".py"):
+        raise StageError(f"cannot load stage {ref!r}: no Python source file for module {module!r} is importable")
+    try:
+        tree = ast.parse(open(spec.origin, "rb").read())
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise StageError(f"cannot load stage {ref!r}: {spec.origin} does not parse ({exc})") from None
+    for node in tree.body:
+        if isinstance(node, ast.ClassDef) and node.name == qual and node.bases:
+            return
+    raise StageError(f"{ref!r} is not a matlens stage class: {spec.origin} defines no class {qual} deriving from Stage")

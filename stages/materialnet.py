@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import zipfile
 
 import cv2
@@ -354,8 +355,55 @@ class Model:
         return self.net(torch.from_numpy(rgb), torch.from_numpy(depth))[0].numpy()
 
 
+MAX_MODEL_BYTES = 1 << 30   # all arrays together, uncompressed
+MAX_META_BYTES = 1 << 20
+LIMITS = {"width": (1 / 64, 1.0), "size": (16, 512), "margin": (0.0, 1.0), "classes": (1, 256)}
+
+
+def check_archive(data: bytes) -> None:
+    """Bound every member of the .npz from the zip directory and the .npy headers alone, before
+    anything is decompressed or allocated (a zip bomb or an 8 TiB array declared in 256 bytes)."""
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            infos = zf.infolist()
+            total = sum(i.file_size for i in infos)
+            if total > MAX_MODEL_BYTES:
+                raise ModelError(f"declares {total} bytes of arrays, more than the {MAX_MODEL_BYTES} a material model may hold")
+            for info in infos:
+                if info.filename == "__meta__.npy" and info.file_size > MAX_META_BYTES:
+                    raise ModelError(f"has {info.file_size} bytes of metadata, more than {MAX_META_BYTES}")
+                with zf.open(info) as f:
+                    version = np.lib.format.read_magic(f)
+                    header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                    shape, _, dtype = header(f)
+                if dtype.hasobject:
+                    raise ModelError(f"holds an object array ({info.filename}); weights are numbers, never pickles")
+                declared = math.prod(shape) * dtype.itemsize
+                if declared > info.file_size:
+                    raise ModelError(f"declares an array {info.filename} of {declared} bytes in {info.file_size}; the file is corrupt")
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, RuntimeError) as exc:
+        raise ModelError(f"is not a matlens material model (an .npz written by `matlens train material`): {exc}") from None
+
+
+def check_meta(meta: dict) -> None:
+    """Metadata numbers finite and within LIMITS, names known: before the network is built."""
+    for name in ("width", "margin", "size"):
+        v, (lo, hi) = meta.get(name), LIMITS[name]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+            raise ModelError(f"has metadata {name} = {v!r}, outside [{lo:g}, {hi:g}]; the file is corrupt or from another tool")
+    if meta["size"] != int(meta["size"]):
+        raise ModelError(f"has metadata size = {meta['size']!r}, not a whole number of pixels")
+    classes, (lo, hi) = meta.get("classes"), LIMITS["classes"]
+    if not isinstance(classes, list) or not lo <= len(classes) <= hi or not all(isinstance(c, str) for c in classes):
+        raise ModelError(f"has metadata classes that are not {lo} to {hi} names; the file is corrupt or from another tool")
+    if meta.get("arch") not in ARCHS or meta.get("backbone") not in BACKBONES:
+        raise ModelError(f"has arch {meta.get('arch')!r} / backbone {meta.get('backbone')!r}; known: "
+                         f"{', '.join(ARCHS)} / {', '.join(BACKBONES)}")
+
+
 def load(data: bytes) -> Model:
     """A model from checkpoint bytes; anything wrong raises ModelError with one sentence."""
+    check_archive(data)
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
@@ -369,6 +417,7 @@ def load(data: bytes) -> Model:
         raise ModelError("has unreadable metadata; the file is corrupt, retrain or re-download it") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ModelError(f"has format {meta.get('format') if isinstance(meta, dict) else None!r}, not {FORMAT}")
+    check_meta(meta)
     try:
         net = build(meta["arch"], meta["backbone"], float(meta["width"]), len(meta["classes"]))
         if meta.get("depth_encoding") != DEPTH_ENCODING:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from matlens.flows.errors import LogError
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.log.repair import repair
@@ -79,14 +80,23 @@ def test_truncated_files_never_crash_and_repair_recovers_complete_chunks(recordi
     for cut in cuts:
         cut_path = tmp_path / "cut.mcap"
         cut_path.write_bytes(data[:cut])
+        if cut == 0:  # an empty file is not an MCAP file at all
+            with pytest.raises(LogError, match="empty"):
+                summarize(cut_path)
+            continue
         info = summarize(cut_path)
         assert not info["complete"] and "repair" in info["problem"]
         n_complete = sum(1 for c in chunks if c.chunk_start_offset + c.chunk_length <= cut)
         assert info["chunks"] == n_complete, cut
         fixed = tmp_path / "fixed.mcap"
-        result = repair(cut_path, fixed)
-        got = sorted(_key(m) for m in LogReader([fixed]).messages())
         want = sorted(k for msgs in per_chunk[:n_complete] for k in msgs)
+        if not want:  # nothing to recover: one sentence, and no empty "repaired" file
+            with pytest.raises(LogError, match="nothing was written"):
+                repair(cut_path, fixed)
+            assert not fixed.exists()
+            continue
+        result = repair(cut_path, fixed, force=True)
+        got = sorted(_key(m) for m in LogReader([fixed]).messages())
         assert got == want, cut
         assert result["messages"] == len(want) and info["messages"] == len(want)
         assert summarize(fixed)["complete"]

@@ -10,7 +10,8 @@ import pytest
 from matlens.flows.log.reader import PROVENANCE, LogReader
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.log.summary import summarize
-from matlens.flows.log.session import Session
+from matlens.flows.errors import LogError
+from matlens.flows.log.session import Session, seal_run
 from matlens.schemas import REGISTRY
 from tests.conftest import run_cli
 
@@ -33,6 +34,7 @@ def _make_session(root, frames=20):
             w.write(f"/matlens/{stage}/timing", "matlens_msgs/msg/StageTiming", _timing(stage, i), T0 + i * FRAME + offset)
         w.close(provenance={"stage": stage, "stage_version": "1", "params": {"k": 3}, "inputs": {"session.mcap": "x"},
                             "code_version": "test", "frames": frames // 2, "seconds": 0.5})
+    seal_run(Session.open(root), "a")
     return Session.open(root)
 
 
@@ -62,7 +64,8 @@ def test_writer_renames_only_when_complete(tmp_path):
     assert not path.exists()
     partial = path.with_name("detect.mcap.partial")
     assert partial.exists() and summarize(partial)["messages"] == 1  # what was written is kept, readable
-    assert Session(tmp_path).sidecars("r") == []  # and never mistaken for a finished sidecar
+    with pytest.raises(LogError, match="not a finished run"):  # and never mistaken for a finished sidecar
+        Session(tmp_path).sidecars("r")
 
 
 def test_channels_are_ros2_with_qos_metadata(tmp_path):
@@ -118,6 +121,7 @@ def test_bundle_refuses_conflicting_topic_types(tmp_path):
     s = _make_session(tmp_path)
     with LogWriter(s.run_dir("a") / "bad.mcap") as w:
         w.write("/frames", "geometry_msgs/msg/PoseStamped", REGISTRY.new("geometry_msgs/msg/PoseStamped"), T0)
+    seal_run(s, "a")
     proc = run_cli("bundle", str(s.root), "a", "-o", str(tmp_path / "b.mcap"))
     assert proc.returncode == 2 and "/frames" in proc.stderr
     assert not (tmp_path / "b.mcap").exists()

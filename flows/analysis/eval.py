@@ -31,7 +31,7 @@ from matlens.schemas.topics import MATERIALS, OTHER, TrackingState
 
 from matlens.flows.errors import ReportError
 from matlens.flows.analysis.runlog import GT_POSE, RunLog, greedy_match, iou_matrix, read_run
-from matlens.flows.log.session import Session, write_atomic
+from matlens.flows.log.session import Session, check_output, write_atomic
 
 IOU = 0.5
 MIN_VISIBLE = 0.5
@@ -412,6 +412,9 @@ def confusion_text(conf: dict, markdown: bool, corner: str = "truth \\ pred") ->
 
 
 def write_reports(report: dict, text_fn, json_path: str | None, markdown_path: str | None, plots_fn=None) -> None:
+    for target in (json_path, markdown_path):
+        if target:
+            check_output(target)
     try:
         if json_path:
             write_atomic(Path(json_path), json.dumps(report, indent=2, default=_jsonable) + "\n")

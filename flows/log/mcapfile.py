@@ -150,7 +150,10 @@ class McapFileWriter:
 
     def _raise_writer_error(self) -> None:
         if self._error is not None:
-            raise OSError(f"writing the MCAP file failed: {self._error}") from self._error
+            err = self._error
+            if isinstance(err, OSError):  # keep errno (ENOSPC, EFBIG...) for the CLI's one sentence
+                raise OSError(err.errno, err.strerror, err.filename) from err
+            raise OSError(f"writing the MCAP file failed: {err}") from err
 
     def _write_loop(self) -> None:
         while True:

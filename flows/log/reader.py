@@ -7,18 +7,22 @@ record up to the last complete chunk.
 
 from __future__ import annotations
 
+import hashlib
 import heapq
 import io
+import mmap
+import re
 import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
 
-from mcap.data_stream import ReadDataStream
+from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
-from mcap.stream_reader import breakup_chunk
+from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
 
 
 from matlens.schemas import REGISTRY, Registry
@@ -28,6 +32,8 @@ from matlens.flows.errors import LogError
 MAGIC = b"\x89MCAP0\r\n"
 PROVENANCE = "matlens.provenance"
 RECORD_HEAD = struct.Struct("<BQ")
+FOOTER = struct.Struct("<BQQQI")  # opcode, length, summary start, summary offset start, summary crc
+CHUNK_HEAD = struct.Struct("<QQQI")  # message start, message end, uncompressed size, uncompressed crc
 
 
 @dataclass
@@ -73,45 +79,64 @@ class Scan:
     readable_bytes: int = 0
     ended_cleanly: bool = False
     stop: str = ""
+    dropped: list[tuple[int, int, str]] = field(default_factory=list)  # (start, end, why) skipped by resync
 
 
 def check_magic(path: Path) -> None:
     """Raise LogError unless `path` starts like an MCAP file (a cut-short magic is allowed)."""
-    if not path.exists():
-        raise LogError(f"{path} does not exist.")
     if path.is_dir():
         raise LogError(f"{path} is a directory, not an MCAP file.")
+    if not path.exists():
+        raise LogError(f"{path} does not exist.")
+    if not path.is_file():
+        raise LogError(f"{path} is not a regular file (a device or fifo), not an MCAP file.")
     with open(path, "rb") as f:
         head = f.read(len(MAGIC))
+    if not head:
+        raise LogError(f"{path} is empty (0 bytes), not an MCAP file.")
     if head != MAGIC[: len(head)]:
         raise LogError(f"{path} is not an MCAP file (its first bytes are not the MCAP magic).")
 
 
-def scan_messages(path: Path, scan: Scan) -> Iterator[Message]:
+def scan_messages(path: Path, scan: Scan, resync: bool = False) -> Iterator[Message]:
     """Yield every message of every complete record, stopping at the first cut or corrupt one.
 
-    Messages inside one chunk are yielded in log-time order; chunks in file order.
+    `resync` (repair): skip a corrupt record and go on at the next chunk whose CRC checks,
+    noting each skipped byte range in `scan.dropped`. Messages inside one chunk are yielded in
+    log-time order; chunks in file order.
     """
     with open(path, "rb") as f:
+        size = f.seek(0, io.SEEK_END)
+        f.seek(0)
         if f.read(len(MAGIC)) != MAGIC:
             scan.stop = "the file ends inside the MCAP magic"
             return
+        data = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if resync and size else None
         pos = len(MAGIC)
         while True:
+            f.seek(pos)
             head = f.read(RECORD_HEAD.size)
             if len(head) < RECORD_HEAD.size:
                 scan.stop = f"the file ends at byte {pos} without a footer"
                 return
             opcode, length = RECORD_HEAD.unpack(head)
-            body = f.read(length) if length <= (1 << 32) else b""
+            body = f.read(length) if length <= size - pos else b""
             if len(body) < length:
-                scan.stop = f"the record at byte {pos} is cut short (the file ends inside it)"
-                return
-            try:
-                records = _records_of(opcode, body)
-            except Exception as exc:  # a corrupt record: bad CRC, bad compression, bad lengths
-                scan.stop = f"the record at byte {pos} is corrupt ({type(exc).__name__})"
-                return
+                why = f"the record at byte {pos} is cut short (the file ends inside it, or its length is damaged)"
+            else:
+                try:
+                    records = _records_of(opcode, body)
+                    why = ""
+                except Exception as exc:  # a corrupt record: bad CRC, bad compression, bad lengths
+                    why = f"the record at byte {pos} is corrupt ({type(exc).__name__})"
+            if why:
+                nxt = _next_chunk(data, pos + 1) if data is not None else None
+                if nxt is None:
+                    scan.stop = why
+                    return
+                scan.dropped.append((pos, nxt, why))
+                pos = nxt
+                continue
             pos += RECORD_HEAD.size + length
             messages = []
             for rec in records:
@@ -135,10 +160,46 @@ def scan_messages(path: Path, scan: Scan) -> Iterator[Message]:
                 return
 
 
-def _records_of(opcode: int, body: bytes) -> list:
+_RESYNC = re.compile(bytes([ord("["), Opcode.CHUNK, Opcode.METADATA, Opcode.DATA_END, ord("]")]))
+
+
+def _next_chunk(data, start: int) -> int | None:
+    """The offset of the next record after `start` that can be trusted: a chunk that parses and
+    whose CRC checks, a metadata record that parses to exactly its length, or the data end."""
+    pos = start
+    while True:
+        m = _RESYNC.search(data, pos)
+        if m is None:
+            return None
+        pos = m.start()
+        if pos + RECORD_HEAD.size <= len(data):
+            opcode, length = RECORD_HEAD.unpack_from(data, pos)
+            end = pos + RECORD_HEAD.size + length
+            if end <= len(data) and _trusted(opcode, data[pos + RECORD_HEAD.size:end]):
+                return pos
+        pos += 1
+
+
+def _trusted(opcode: int, body: bytes) -> bool:
+    try:
+        if opcode == Opcode.DATA_END:
+            return len(body) == 4
+        if opcode == Opcode.CHUNK:
+            return len(body) >= CHUNK_HEAD.size and bool(_records_of(opcode, body, strict=True) is not None)
+        builder = RecordBuilder()
+        Metadata.read(ReadDataStream(io.BytesIO(body))).write(builder)
+        return len(builder.end()) == RECORD_HEAD.size + len(body)
+    except Exception:
+        return False
+
+
+def _records_of(opcode: int, body: bytes, strict: bool = False) -> list:
     stream = ReadDataStream(io.BytesIO(body))
     if opcode == Opcode.CHUNK:
-        return breakup_chunk(Chunk.read(stream), validate_crc=True)
+        chunk = Chunk.read(stream)
+        if strict and chunk.uncompressed_crc == 0:
+            raise ValueError("a chunk without a CRC cannot be trusted when resynchronising")
+        return breakup_chunk(chunk, validate_crc=True)
     if opcode == Opcode.MESSAGE:
         return [Message.read(stream, len(body))]
     reader = {Opcode.HEADER: Header.read, Opcode.SCHEMA: Schema.read, Opcode.CHANNEL: Channel.read,
@@ -146,12 +207,80 @@ def _records_of(opcode: int, body: bytes) -> list:
     return [reader(stream)] if reader else []
 
 
+def read_footer(f) -> tuple[int, int] | None:
+    """(summary start, file size) when the footer and its summary CRC check, else None."""
+    size = f.seek(0, io.SEEK_END)
+    if size < len(MAGIC) * 2 + FOOTER.size:
+        return None
+    f.seek(size - len(MAGIC) - FOOTER.size)
+    tail = f.read(FOOTER.size + len(MAGIC))
+    opcode, length, start, offsets, crc = FOOTER.unpack(tail[:FOOTER.size])
+    if tail[FOOTER.size:] != MAGIC or opcode != Opcode.FOOTER or length != FOOTER.size - RECORD_HEAD.size:
+        return None
+    if start == 0 or crc == 0:
+        return (start, size) if start == 0 or start < size else None
+    if not len(MAGIC) < start < size - FOOTER.size or not start <= offsets <= size - FOOTER.size:
+        return None
+    f.seek(start)
+    body = f.read(size - len(MAGIC) - start - 4)
+    return (start, size) if zlib.crc32(body) == crc else None
+
+
 def read_summary(f) -> object | None:
+    """The summary section, or None when the file has none or it does not check (killed
+    writer, damaged summary): such a file is read record by record."""
     try:
+        if read_footer(f) is None:
+            return None
         f.seek(0)
         return SeekingReader(f).get_summary()
     except Exception:  # no footer, bad summary offsets: treat as a file without summary
         return None
+
+
+def chunk_problem(path: Path, summary=None) -> str:
+    """'' when every chunk of a finished file reads and its CRC checks; else one sentence
+    naming the file and the byte offset of the first bad chunk."""
+    with open(path, "rb") as f:
+        summary = summary or read_summary(f)
+        if summary is None:
+            return ""
+        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            try:
+                f.seek(ci.chunk_start_offset)
+                head = f.read(RECORD_HEAD.size)
+                opcode, length = RECORD_HEAD.unpack(head)
+                if opcode != Opcode.CHUNK or length != ci.chunk_length - RECORD_HEAD.size:
+                    raise ValueError("not a chunk record")
+                get_chunk_data_stream(Chunk.read(ReadDataStream(io.BytesIO(f.read(length)))), validate_crc=True)
+            except Exception as exc:
+                return (f"{path}: the chunk at byte {ci.chunk_start_offset} is corrupt ({_why(exc)}); "
+                        f"`matlens repair {path} -o FIXED.mcap` keeps every intact chunk")
+    return ""
+
+
+def _why(exc: Exception) -> str:
+    return "CRC mismatch" if type(exc).__name__ == "CRCValidationError" else type(exc).__name__
+
+
+def log_digest(path: Path) -> str:
+    """A content digest of a finished file that is cheap to compute: the summary section (chunk
+    offsets, sizes, statistics) and the CRC of every chunk. Without a summary: the whole file."""
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        footer = read_footer(f)
+        summary = read_summary(f) if footer else None
+        if summary is None or not footer[0]:
+            f.seek(0)
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+            return "blake2b:" + h.hexdigest()
+        f.seek(footer[0])
+        h.update(f.read())
+        for ci in summary.chunk_indexes:
+            f.seek(ci.chunk_start_offset + RECORD_HEAD.size)
+            h.update(f.read(CHUNK_HEAD.size))
+    return "mcap:" + h.hexdigest()
 
 
 # ---- reading ----------------------------------------------------------------------------
@@ -183,11 +312,18 @@ class LogReader:
         with open(path, "rb") as f:
             summary = read_summary(f)
             if summary is not None and summary.chunk_indexes:
-                reader = SeekingReader(f)
-                for schema, channel, msg in reader.iter_messages(
-                        topics=sorted(topics) if topics is not None else None,
-                        starting_at=start, ending_before=end, log_time_order=True):
-                    yield log_message(schema, channel, msg, path, self.registry)
+                reader = SeekingReader(f, validate_crcs=True)
+                try:
+                    for schema, channel, msg in reader.iter_messages(
+                            topics=sorted(topics) if topics is not None else None,
+                            starting_at=start, ending_before=end, log_time_order=True):
+                        yield log_message(schema, channel, msg, path, self.registry)
+                except Exception as exc:  # a bad chunk: CRC, compression, lengths, indexes
+                    if isinstance(exc, LogError):
+                        raise
+                    raise LogError(chunk_problem(path, summary) or
+                                   f"{path} is damaged ({_why(exc)} while reading its chunks); "
+                                   f"`matlens repair {path} -o FIXED.mcap` keeps every intact chunk") from None
                 return
         scan = Scan()
         for msg in scan_messages(path, scan):

@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import functools
 import hashlib
+import json
+import os
 import subprocess
 from importlib import metadata, resources
 from pathlib import Path
+from typing import Iterator
 
 from matlens.flows.errors import LogError
+from matlens.flows.log.output import PARTIAL, SESSION_FILE, check_output, write_atomic  # noqa: F401 (re-exported)
 
-SESSION_FILE = "session.mcap"
+REPORT = "report.json"
+LOCK = ".lock"
 
 
 class Session:
@@ -24,6 +31,8 @@ class Session:
         path = Path(path)
         if path.is_file() and path.name == SESSION_FILE:
             path = path.parent
+        if path.is_file():
+            raise LogError(f"{path} is a file; give a session folder (one holding {SESSION_FILE}).")
         if not path.exists():
             raise LogError(f"{path} does not exist; give a session folder (one holding {SESSION_FILE}).")
         if not (path / SESSION_FILE).is_file():
@@ -32,7 +41,7 @@ class Session:
 
     @property
     def name(self) -> str:
-        return self.root.name
+        return self.root.resolve().name  # `matlens run .` names the folder, not ""
 
     @property
     def mcap(self) -> Path:
@@ -49,16 +58,113 @@ class Session:
         return sorted(p.name for p in self.runs_dir.iterdir() if p.is_dir()) if self.runs_dir.is_dir() else []
 
     def sidecars(self, run: str) -> list[Path]:
-        """The finished sidecars of a run (never `.partial` ones)."""
+        """The sidecars of a finished run: one whose report.json names exactly these files, with
+        these contents, over this session (a run killed midway or copied from elsewhere is refused)."""
         d = self.run_dir(run)
         if not d.is_dir():
             known = ", ".join(self.runs()) or "none yet"
             raise LogError(f"session {self.name} has no run {run!r} (runs: {known}).")
+        problem = run_problem(self, run)
+        if problem:
+            raise LogError(f"run {run} of session {self.name} is not a finished run ({problem}); "
+                           f"run it again with `matlens run {self.root} --run {run}`.")
         return sorted(d.glob("*.mcap"))
 
     def log(self, run: str | None = None) -> list[Path]:
         """session.mcap plus the sidecars of `run`: the files that read as one log."""
         return [self.mcap] + (self.sidecars(run) if run else [])
+
+
+def content_digest(path: Path) -> str:
+    """The identity of a log file in keys and reports (summary section and chunk CRCs)."""
+    from matlens.flows.log.reader import log_digest
+
+    return log_digest(path)
+
+
+def run_problem(session: Session, run: str) -> str:
+    """'' when the run's report matches its folder: same session, every sidecar it names
+    present with the digest it records, and no other sidecar; else what is wrong."""
+    d = session.run_dir(run)
+    try:
+        report = json.loads((d / REPORT).read_text())
+    except FileNotFoundError:
+        return f"it has no {REPORT}: it is running or was stopped"
+    except (OSError, ValueError):
+        return f"its {REPORT} is unreadable"
+    files = report.get("sidecars") if isinstance(report, dict) else None
+    if not isinstance(files, dict):
+        return f"its {REPORT} names no sidecars (written by an older matlens)"
+    if report.get("session_digest") != content_digest(session.mcap):
+        return "it was made from another session or an older recording"
+    present = {p.stem for p in d.glob("*.mcap")}
+    if present != set(files):
+        return f"its sidecars ({', '.join(sorted(present)) or 'none'}) differ from its report's"
+    for name, digest in files.items():
+        if content_digest(d / f"{name}.mcap") != digest:
+            return f"{name}.mcap changed after the run"
+    return ""
+
+
+def seal_run(session: Session, run: str, report: dict | None = None) -> dict:
+    """Mark a run finished: report.json, written last and atomically, names the session's digest
+    and the digest of every sidecar in the folder (what `run_problem` checks)."""
+    d = session.run_dir(run)
+    report = dict(report or {})
+    report["session_digest"] = content_digest(session.mcap)
+    report["sidecars"] = {p.stem: content_digest(p) for p in sorted(d.glob("*.mcap"))}
+    write_atomic(d / REPORT, json.dumps(report, indent=2) + "\n")
+    return report
+
+
+@contextlib.contextmanager
+def locked(folder: Path, what: str) -> Iterator[None]:
+    """An exclusive lock (flock on `<folder>/.lock`) held while a run or a recording writes
+    there; a second writer is refused at once instead of interleaving with the first."""
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise LogError(f"{what} is being written by another matlens process; wait for it to finish.") from None
+    try:
+        yield
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def new_session(out: Path) -> Iterator[Path]:
+    """The session.mcap a writer (simulate, import, record) may create: the session is locked,
+    and neither a recording nor a leftover `.partial` of a killed writer is there."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise LogError(f"{out} is a file; give a folder for the new session.")
+    path = out / SESSION_FILE
+    with locked(out, f"session {out}"):
+        if path.exists():
+            raise LogError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
+        partial = path.with_name(path.name + PARTIAL)
+        if partial.exists():
+            raise LogError(f"{partial} is left from a writer that was stopped hard; recover it with `matlens repair "
+                           f"{partial} -o {path}` or move it away before writing into {out}.")
+        yield path
+
+
+def writes_session(fn):
+    """Decorate a session writer (an `out` argument, the new session's folder) so that it runs
+    holding the session's lock, after `new_session`'s checks."""
+    import inspect
+
+    sig = inspect.signature(fn)
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        bound = sig.bind(*args, **kwargs)
+        with new_session(Path(bound.arguments["out"])):
+            return fn(*bound.args, **bound.kwargs)
+    return wrapper
 
 
 @functools.lru_cache(maxsize=None)
@@ -82,15 +188,6 @@ def code_version() -> str:
 def shipped_file(relative: str | Path) -> Path:
     """A file that ships inside the package (`models/material.npz`, `default.toml`), installed or not."""
     return Path(str(resources.files("matlens.flows").joinpath(str(relative))))
-
-
-def write_atomic(path: str | Path, data: str | bytes) -> None:
-    """Write `<path>.partial`, then rename it over `path`: an interrupted write never leaves a
-    half file where a whole one (or the previous version) was."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
-    tmp.replace(path)
 
 
 def file_digest(path: str | Path) -> str:

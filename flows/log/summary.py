@@ -9,7 +9,8 @@ from pathlib import Path
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 
-from matlens.flows.log.reader import PROVENANCE, RECORD_HEAD, Scan, check_magic, read_summary, scan_messages
+from matlens.flows.log.reader import (PROVENANCE, RECORD_HEAD, Scan, check_magic, chunk_problem, read_summary,
+                                     scan_messages)
 
 
 def summarize(path: str | Path) -> dict:
@@ -26,15 +27,30 @@ def summarize(path: str | Path) -> dict:
         if summary is not None:
             f.seek(0)
             reader = SeekingReader(f)
-            header = reader.get_header()
-            metadata = list(reader.iter_metadata())
-            counts, spans = _channel_spans(f, summary)
+            try:
+                header = reader.get_header()
+            except Exception:
+                header = None
+            try:
+                metadata = list(reader.iter_metadata())
+            except Exception:  # a damaged metadata record: the rest is still worth showing
+                metadata = []
+                out.update(complete=False, problem="a metadata record is damaged")
+            try:
+                counts, spans = _channel_spans(f, summary)
+            except Exception:  # a damaged message index: counts from the statistics record
+                counts, spans = {}, {}
+                out.update(complete=False, problem=f"{path}: a message index is damaged; "
+                           f"`matlens repair {path} -o FIXED.mcap` rebuilds them")
             channels = {cid: (summary.schemas.get(ch.schema_id), ch) for cid, ch in summary.channels.items()}
             stats = summary.statistics
             out["chunks"] = len(summary.chunk_indexes)
             out["uncompressed_bytes"] = sum(c.uncompressed_size for c in summary.chunk_indexes)
             if stats is not None and not spans:
                 counts = dict(stats.channel_message_counts)
+        damaged = chunk_problem(path, summary) if summary is not None else ""  # every chunk's CRC: a finished file can still be damaged
+        if damaged:
+            out.update(complete=False, problem=damaged)
     if summary is None:
         scan = Scan()
         counts, spans = {}, {}

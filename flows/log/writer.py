@@ -1,10 +1,9 @@
-"""Writing logs: one ros2 MCAP file under `<name>.partial`, renamed on `close()`, so a file
-without the `.partial` suffix is always whole."""
+"""Writing logs: one ros2 MCAP file under `<name>.partial` (created exclusively), fsynced and
+renamed on `close()`, so a file without the `.partial` suffix is always whole."""
 
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
@@ -12,6 +11,7 @@ from matlens.schemas import REGISTRY, Registry
 from matlens.schemas.topics import QOS_DEFAULT
 
 from matlens.flows.log.mcapfile import McapFileWriter
+from matlens.flows.log.output import PARTIAL, AtomicFile
 from matlens.flows.log.reader import PROVENANCE, LogMessage
 
 
@@ -19,14 +19,16 @@ class LogWriter:
     """Writes one ros2 MCAP file under a temporary name; `close()` makes it appear whole."""
 
     def __init__(self, path: str | Path, *, registry: Registry = REGISTRY, profile: str = "ros2",
-                 chunk_size: int = 4 << 20, compression: str = "zstd"):
+                 chunk_size: int = 4 << 20, compression: str = "zstd", unique: bool = False):
+        """`unique`: a fresh temporary name instead of `<name>.partial` (repair and bundle, whose
+        input may be that very `.partial`)."""
         from matlens.flows.log.session import code_version
 
         self.path = Path(path)
-        self.partial = self.path.with_name(self.path.name + ".partial")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._out = AtomicFile(self.path, None if unique else self.path.with_name(self.path.name + PARTIAL))
+        self.partial = self._out.tmp
         self._registry = registry
-        self._file = open(self.partial, "wb")
+        self._file = self._out.file
         self._writer = McapFileWriter(self._file, profile=profile, library=f"matlens {code_version()}",
                                       chunk_size=chunk_size, compression="" if compression == "none" else compression)
         self._schemas: dict[tuple[str, bytes], int] = {}
@@ -80,13 +82,25 @@ class LogWriter:
             self.add_metadata(PROVENANCE, {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True)
                                            for k, v in provenance.items()})
         self._finish()
-        os.replace(self.partial, self.path)
+        self._out.commit()
         return self.path
 
     def abort(self) -> Path:
         """Finish what was written as a valid file, but keep the `.partial` name: not whole."""
-        self._finish()
+        try:
+            self._finish()
+        except OSError:
+            pass  # the disk is full or gone: what is on it stays under the temporary name
+        self._out.keep()
         return self.partial
+
+    def discard(self) -> None:
+        """Remove the temporary file (an output nobody can recover anything from)."""
+        try:
+            self._finish()
+        except OSError:
+            pass
+        self._out.discard()
 
     def flush(self) -> None:
         """Put everything written so far on disk (a killed writer then loses at most the open chunk)."""
@@ -96,7 +110,6 @@ class LogWriter:
         if not self.closed:
             self.closed = True
             self._writer.finish()
-            self._file.close()
 
     def __enter__(self) -> "LogWriter":
         return self

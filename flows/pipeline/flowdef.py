@@ -78,12 +78,20 @@ def flow_path(ref: str) -> Path:
 def load_flow(ref: str, overrides: list[str] = ()) -> Flow:
     path = flow_path(ref)
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise FlowError(f"{path} is not UTF-8 text (byte {exc.start} is not); a flow is a TOML file.") from None
     except tomllib.TOMLDecodeError as exc:
         raise FlowError(f"{path} is not valid TOML ({exc}); fix the file.") from None
+    except OSError as exc:
+        raise FlowError(f"cannot read {path} ({exc.strerror}).") from None
     sections = raw.get("stages")
     if not isinstance(sections, dict) or not sections:
         raise FlowError(f"{path} has no [stages.<name>] sections; a flow needs at least one stage.")
+    bad = [name for name, body in sections.items() if not isinstance(body, dict)]
+    if bad:
+        raise FlowError(f"{path}: stages.{bad[0]} must be a [stages.{bad[0]}] table of parameters, not "
+                        f"{type(sections[bad[0]]).__name__} {sections[bad[0]]!r}.")
     values = {name: dict(body) for name, body in sections.items()}
     for item in overrides:
         key, eq, value = item.partition("=")

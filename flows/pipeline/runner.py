@@ -34,12 +34,13 @@ from matlens.stages.base import Frame, Input, Stage, StageError, stage_class
 
 from matlens.flows.errors import FlowError
 from matlens.flows.pipeline.flowdef import Flow, StageSpec
-from matlens.flows.log.reader import PROVENANCE, LogReader
+from matlens.flows.log.reader import PROVENANCE, LogReader, chunk_problem
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.log.summary import channel_counts
 from matlens.flows.pipeline.parallel import ordered_map
 from matlens.flows.progress import Progress
-from matlens.flows.log.session import Session, code_version, file_digest, shipped_file, write_atomic
+from matlens.flows.log.session import (REPORT, Session, code_version, content_digest, file_digest, locked,
+                                      run_problem, seal_run, shipped_file, write_atomic)
 
 TIMING_TYPE = "matlens_msgs/msg/StageTiming"
 BATCH = 8  # frames per task for parallel workers
@@ -133,6 +134,8 @@ def file_digests(spec: StageSpec) -> dict[str, str]:
     out = {}
     for name in spec.stage.file_params():
         path = file_path(spec.stage.config[name])
+        if path.is_dir():
+            raise FlowError(f"{spec.name}.{name}: {path} is a directory; give the path of the file.")
         if not path.is_file():
             raise FlowError(f"{spec.name}.{name}: {path} does not exist; give the path of the file.")
         out[name] = file_digest(path)
@@ -154,20 +157,9 @@ def stage_key(node: Planned, keys: dict[str, str]) -> str:
 
 
 def session_key(session: Session) -> str:
-    """The digest of session.mcap, cached next to it by size and modification time."""
-    stat = session.mcap.stat()
-    cache = session.root / ".session-digest"
-    stamp = f"{stat.st_size} {stat.st_mtime_ns}"
-    if cache.is_file():
-        cached_stamp, _, digest = cache.read_text().strip().partition("\n")
-        if cached_stamp == stamp:
-            return digest
-    digest = file_digest(session.mcap)
-    try:
-        cache.write_text(f"{stamp}\n{digest}\n")
-    except OSError:
-        pass  # a read-only session still runs, only slower next time
-    return digest
+    """The content digest of session.mcap (its summary section and chunk CRCs): cheap, and it
+    changes with the content, unlike size and modification time."""
+    return content_digest(session.mcap)
 
 
 def read_provenance(path: Path) -> dict | None:
@@ -193,8 +185,8 @@ def _find_cached(session: Session, name: str, key: str, prefer: Path) -> Path | 
     for path in candidates:
         if path.is_file():
             prov = read_provenance(path)
-            if prov and prov.get("key") == key:
-                return path
+            if prov and prov.get("key") == key and not chunk_problem(path):
+                return path  # a damaged sidecar is never a cache hit: the stage runs again
     return None
 
 
@@ -204,18 +196,32 @@ def run_flow(session: Session, flow: Flow, run: str, force: bool = False, worker
              quiet: bool = False) -> dict:
     if not run or "/" in run or run.startswith("."):
         raise FlowError(f"run name {run!r} must be a plain folder name.")
+    if not 1 <= workers <= 64:
+        raise FlowError(f"--workers must be within [1, 64], not {workers}.")
     topic_counts = channel_counts(session.mcap)
     if topic_counts is None:
         raise FlowError(f"{session.mcap} has no summary (was its recorder killed?); "
                         "`matlens repair` writes a valid copy to run on.")
     run_dir = session.run_dir(run)
+    with locked(run_dir, f"run {run} of session {session.name}"):
+        # Not finished from here on: a run killed below never leaves an old report beside new sidecars.
+        (run_dir / REPORT).unlink(missing_ok=True)
+        for stale in run_dir.glob("*.mcap.partial"):
+            stale.unlink()  # a killed run's half sidecar: derived data, recomputed
+        return _run_locked(session, flow, run, run_dir, topic_counts, force, workers, quiet)
+
+
+def _run_locked(session: Session, flow: Flow, run: str, run_dir: Path, topic_counts: dict, force: bool,
+                workers: int, quiet: bool) -> dict:
     external = external_sidecars(run_dir)
     nodes = plan(flow, set(topic_counts), {t: name for name, x in external.items() for t in x["topics"]})
-    run_dir.mkdir(parents=True, exist_ok=True)
     keys = {"session": session_key(session), **{name: x["key"] for name, x in external.items()}}
     for node in nodes:
         node.files = file_digests(node.spec)
         node.key = keys[node.spec.name] = stage_key(node, keys)
+    for leftover in run_dir.glob("*.mcap"):
+        if leftover.stem not in keys:
+            leftover.unlink()  # a sidecar of a stage this flow no longer has
     write_atomic(run_dir / "flow.toml", flow.to_toml({"code_version": code_version(), "session": session.name}))
     started = time.time()
     frames_of: dict[str, int] = {name: max(x["topics"].values(), default=0) for name, x in external.items()}
@@ -242,8 +248,7 @@ def run_flow(session: Session, flow: Flow, run: str, force: bool = False, worker
               "started": _iso(started), "finished": _iso(time.time()), "seconds": round(time.time() - started, 3),
               "stages": {n.spec.name: {"key": n.key, **n.report} for n in nodes},
               "external": {name: {"key": x["key"], "topics": sorted(x["topics"])} for name, x in external.items()}}
-    write_atomic(run_dir / "report.json", json.dumps(report, indent=2) + "\n")
-    return report
+    return seal_run(session, run, report)  # last: the run is finished
 
 
 def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topic_counts: dict, frames_of: dict,
@@ -453,11 +458,12 @@ def list_runs(session: Session) -> list[dict]:
     """Name, date, flow, stages (run or reused) and total time of each run of a session."""
     rows = []
     for run in session.runs():
-        report_path = session.run_dir(run) / "report.json"
-        if not report_path.is_file():
-            rows.append({"run": run, "finished": "", "flow": "?", "stages": {}, "seconds": None, "state": "incomplete"})
+        problem = run_problem(session, run)
+        if problem:
+            rows.append({"run": run, "finished": "", "flow": "?", "stages": {}, "seconds": None,
+                         "state": "incomplete", "problem": problem})
             continue
-        rep = json.loads(report_path.read_text())
+        rep = json.loads((session.run_dir(run) / REPORT).read_text())
         rows.append({"run": run, "finished": rep.get("finished", ""), "flow": rep.get("flow", "?"),
                      "stages": {k: v.get("status") for k, v in rep.get("stages", {}).items()},
                      "seconds": rep.get("seconds"), "state": "complete"})

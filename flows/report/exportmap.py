@@ -18,7 +18,7 @@ from matlens.schemas.topics import MATERIAL_COLORS
 
 from matlens.flows.errors import ReportError
 from matlens.flows.log.reader import LogReader
-from matlens.flows.log.session import Session, write_atomic
+from matlens.flows.log.session import Session, check_output, write_atomic
 from matlens.schemas.topics import MAP_VOXELS
 
 def final_map(session: Session, run: str, topic: str = MAP_VOXELS):
@@ -67,4 +67,5 @@ def export_map(session_path: str, run: str, out: str) -> int:
         raise ReportError(f"{out}: the map is written as PLY; give a file name ending in .ply.")
     if not path.parent.is_dir():
         raise ReportError(f"{path.parent} does not exist; create the folder first.")
+    check_output(path, session.log(run))
     return write_ply(final_map(session, run), path)

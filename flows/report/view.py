@@ -27,6 +27,7 @@ from matlens.stages.geometry import box_corners, matrix_to_quat, pose_matrix
 from matlens.stages.images import image_array
 
 from matlens.flows.errors import ReportError
+from matlens.flows.log.output import atomic_path, check_output
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.summary import summarize
 from matlens.schemas.topics import GT_POSE, SLAM_POSE, SLAM_TRAJECTORY, TF_STATIC
@@ -374,6 +375,8 @@ def view(target: str, runs: list[str], out: Path | None = None, spawn: bool = Fa
     import rerun as rr
 
     sources = sources_for(target, runs)
+    if out is not None and not (spawn or web):
+        check_output(out, [f for src in sources for f in src.files])
     t0 = _first_time(sources)
     start_ns = None if start is None else t0 + int(start * 1e9)
     end_ns = None if end is None else t0 + int(end * 1e9)
@@ -386,17 +389,21 @@ def view(target: str, runs: list[str], out: Path | None = None, spawn: bool = Fa
         rr.serve_web_viewer(web_port=port, open_browser=False, connect_to=url)
         print(f"serving the web viewer on http://localhost:{port} (Ctrl-C to stop)")
     else:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        rec.save(str(out) + ".partial")
+        with atomic_path(out) as tmp:  # a failed or interrupted view leaves no .rrd, whole or half
+            rec.save(str(tmp))
+            result = _write_all(viewer, rec, series)
+            rec.disconnect()
+        return result
+    return _write_all(viewer, rec, series)
+
+
+def _write_all(viewer: "Viewer", rec, series: dict | None) -> dict:
     result = viewer.write(rec)
     for entity, (times, values) in (series or {}).items():
         viewer.log_series(entity, times, values, rec)
         viewer.extra_series.append(entity)
     rec.send_blueprint(viewer.blueprint(), make_active=True)
     rec.flush()
-    if out is not None and not (spawn or web):
-        rec.disconnect()
-        Path(str(out) + ".partial").replace(out)
     return result
 
 

@@ -30,7 +30,7 @@ from matlens.flows.errors import SourceError
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.pipeline.parallel import ordered_map
 from matlens.flows.progress import Progress
-from matlens.flows.log.session import SESSION_FILE
+from matlens.flows.log.session import SESSION_FILE, writes_session
 from matlens.flows.sim.render import Camera, Renderer, part_mesh, structure_meshes
 from matlens.flows.sim.room import ROOMS, Room, build_room
 from matlens.schemas.topics import (COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, GT_BOXES, GT_INSTANCES, GT_OBJECTS, GT_POSE,
@@ -252,16 +252,33 @@ def _frames_in_order(args: tuple, frames: int, workers: int, local: FrameMaker) 
     return ordered_map(_worker_make, range(frames), workers, _worker_init, args)
 
 
+LIMITS = {"frames": (1, 100_000), "width": (16, 1920), "height": (16, 1080), "fps": (0.1, 240.0),
+          "voxel_size": (0.01, 1.0), "seed": (0, 2**32 - 1)}
+
+
+def check_limits(**values) -> None:
+    """Every number finite and within LIMITS before any allocation; the limits are in the sentence."""
+    for name, value in values.items():
+        lo, hi = LIMITS[name]
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise SourceError(f"--{name.replace('_', '-')} must be within [{lo}, {hi}], not {value!r}.")
+
+
 def simulate(out: Path, room_name: str = "conference", frames: int = 300, seed: int = 0, width: int = 640,
              height: int = 480, fps: float = 30.0, voxel_size: float = 0.05, workers: int = 2,
              quiet: bool = False) -> Path:
+    """A session of a room, checked first (nothing is created for a bad request), written under
+    the session's lock."""
     if room_name not in ROOMS:
         raise SourceError(f"unknown room {room_name!r}; choose one of {', '.join(ROOMS)}.")
-    if frames < 1 or width < 16 or height < 16 or fps <= 0 or voxel_size <= 0:
-        raise SourceError("--frames, --width, --height, --fps and --voxel-size must be positive (width and height at least 16).")
+    check_limits(frames=frames, width=width, height=height, fps=fps, voxel_size=voxel_size, seed=seed)
+    return _simulate(out, room_name, frames, seed, width, height, fps, voxel_size, workers, quiet)
+
+
+@writes_session
+def _simulate(out: Path, room_name: str, frames: int, seed: int, width: int, height: int, fps: float,
+              voxel_size: float, workers: int, quiet: bool) -> Path:
     path = Path(out) / SESSION_FILE
-    if path.exists():
-        raise SourceError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
     args = (room_name, frames, seed, width, height, fps)
     maker = FrameMaker(*args)
     room, t_ns = maker.room, maker.times_ns

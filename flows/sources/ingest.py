@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import re
 import struct
 import time
@@ -46,7 +47,7 @@ from matlens.flows.log.reader import LogReader
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.progress import Progress
 from matlens.flows.sources.realsense import depth_to_colour, register_depth, sdk_option, sdk_streams
-from matlens.flows.log.session import SESSION_FILE
+from matlens.flows.log.session import SESSION_FILE, writes_session
 from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, EXTERNAL_TRAJECTORY, GT_POSE, OPTICAL
 
 MAX_PAIR_GAP = 0.02  # seconds
@@ -117,6 +118,9 @@ def tum_camera(folder: Path, intrinsics: str | None):
             fx, fy, cx, cy = (float(v) for v in intrinsics.split(","))
         except ValueError:
             raise SourceError(f"--intrinsics {intrinsics!r} must be fx,fy,cx,cy.") from None
+        if not all(math.isfinite(v) and 0 <= v <= 1e5 for v in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
+            raise SourceError(f"--intrinsics {intrinsics!r}: every value must be finite and within [0, 100000] "
+                              "pixels (fx and fy above 0).")
         return (fx, fy, cx, cy), (0.0,) * 5
     name = folder.resolve().name.lower()
     m = re.search(r"(?:freiburg|fr)([123])", name)
@@ -126,10 +130,9 @@ def tum_camera(folder: Path, intrinsics: str | None):
     return TUM_CAMERAS[f"freiburg{m.group(1)}"]
 
 
+@writes_session
 def import_tum(src: Path, out: Path, intrinsics: str | None = None, quiet: bool = False) -> dict:
     path = out / SESSION_FILE
-    if path.exists():
-        raise SourceError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
     (fx, fy, cx, cy), dist = tum_camera(src, intrinsics)
     rgb, depth = read_list(src / "rgb.txt"), read_list(src / "depth.txt")
     pairs = associate([t for t, _ in rgb], [t for t, _ in depth])
@@ -255,6 +258,7 @@ def _k(msg) -> np.ndarray:
     return np.asarray(getattr(msg, "k", getattr(msg, "K", None)), dtype=np.float64)
 
 
+@writes_session
 def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topic: str | None = None,
                info_topic: str | None = None, quiet: bool = False) -> dict:
     """A ROS 1 bag, a ROS 2 bag (folder, .db3 or .mcap) from a realsense-ros camera or the
@@ -267,8 +271,6 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
     from rosbags.typesys import Stores, get_typestore
 
     path = out / SESSION_FILE
-    if path.exists():
-        raise SourceError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
     try:
         reader = AnyReader([src], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
@@ -448,6 +450,10 @@ def import_trajectory(session, run: str, file: Path, fmt: str, max_gap: float = 
 
     if not run or "/" in run or run.startswith("."):
         raise SourceError(f"run name {run!r} must be a plain folder name.")
+    if not (math.isfinite(max_gap) and 0 < max_gap <= 10):
+        raise SourceError(f"--max-gap must be within (0, 10] seconds, not {max_gap!r}.")
+    if file.is_dir():
+        raise SourceError(f"{file} is a directory; give a trajectory file.")
     if not file.is_file():
         raise SourceError(f"{file} does not exist; give a trajectory file.")
     stamps, poses = read_trajectory(file, fmt)
@@ -471,7 +477,9 @@ def import_trajectory(session, run: str, file: Path, fmt: str, max_gap: float = 
     key = "external:" + hashlib.blake2b(json.dumps({"params": params, "inputs": inputs}, sort_keys=True).encode(),
                                         digest_size=16).hexdigest()
     path = session.run_dir(run) / f"{EXTERNAL_SIDECAR}.mcap"
-    with LogWriter(path) as w:
+    from matlens.flows.log.session import locked
+
+    with locked(session.run_dir(run), f"run {run} of session {session.name}"), LogWriter(path) as w:
         for i, j in matched:
             t = frames[i]
             w.write(EXTERNAL_TRAJECTORY, "geometry_msgs/msg/PoseStamped",

@@ -43,7 +43,7 @@ from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, OPTICAL
 from matlens.flows.errors import SourceError
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.progress import Progress
-from matlens.flows.log.session import SESSION_FILE
+from matlens.flows.log.session import SESSION_FILE, writes_session
 
 QUEUE_FRAMES = 64  # about 2 s at 30 fps, 100 MB of 640 x 480 colour + depth
 NO_FRAMES_S = 5.0  # a live camera silent this long has stopped
@@ -51,13 +51,21 @@ NO_FRAMES_S = 5.0  # a live camera silent this long has stopped
 
 def record(out: Path, serial: str | None = None, duration: float | None = None, width: int = 640, height: int = 480,
            fps: int = 30, from_file: Path | None = None, real_time: bool = False, quiet: bool = False) -> dict:
+    """Checked first (nothing is created for a bad request), then recorded under the session's lock."""
+    import math
+
+    if duration is not None and not (math.isfinite(duration) and 0 < duration <= 86400):
+        raise SourceError(f"--duration must be within (0, 86400] seconds, not {duration!r}.")
+    if not (16 <= width <= 1920 and 16 <= height <= 1080 and 1 <= fps <= 90):
+        raise SourceError(f"--width must be within [16, 1920], --height [16, 1080] and --fps [1, 90], not "
+                          f"{width}x{height} at {fps}.")
+    return _record(out, serial, duration, width, height, fps, from_file, real_time, quiet)
+
+
+@writes_session
+def _record(out: Path, serial: str | None, duration: float | None, width: int, height: int, fps: int,
+            from_file: Path | None, real_time: bool, quiet: bool) -> dict:
     path = Path(out) / SESSION_FILE
-    if path.exists():
-        raise SourceError(f"{path} already exists; choose another folder (a recorded session is never overwritten).")
-    partial = path.with_name(path.name + ".partial")
-    if partial.exists():
-        raise SourceError(f"{partial} is left from a recorder that was stopped hard; recover it with `matlens repair "
-                        f"{partial} -o {path}` or move it away before recording into {path.parent}.")
     try:
         import pyrealsense2 as rs
     except ImportError:

@@ -523,8 +523,14 @@ def evaluate_model(model_path: str | Path, data, quiet: bool = False) -> dict:
 # ---- command line -----------------------------------------------------------------------
 
 def train_material_main(args) -> int:
-    if args.epochs < 1 or args.size < 32 or args.width <= 0 or not 0 <= args.val_fraction < 1:
-        raise TrainError("--epochs must be >= 1, --size >= 32, --width > 0 and --val-fraction in [0, 1).")
+    import math
+
+    finite = all(math.isfinite(v) for v in (args.width, args.margin, args.lr, args.val_fraction))
+    if (not finite or not 1 <= args.epochs <= 10_000 or not 32 <= args.size <= 512 or not 1 / 64 <= args.width <= 1
+            or not 0 <= args.val_fraction < 1 or not 0 <= args.margin <= 1 or not 0 < args.lr <= 10
+            or not 0 <= args.jitter <= 100):
+        raise TrainError("--epochs must be within [1, 10000], --size [32, 512], --width [1/64, 1], --margin [0, 1], "
+                         "--lr (0, 10], --jitter [0, 100] and --val-fraction [0, 1), all finite.")
     samples = load_samples(args.data, args.size, args.margin, args.materials_map, jitter=args.jitter, seed=args.seed)
     tr, va = validation_split(samples, args.val_fraction, args.seed)
     cfg = TrainConfig(arch=args.arch, backbone=args.backbone, width=args.width, epochs=args.epochs, batch=args.batch,

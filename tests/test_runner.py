@@ -12,6 +12,7 @@ import time
 
 import pytest
 
+from matlens.flows.errors import LogError
 from matlens.flows.pipeline.flowdef import load_flow
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.summary import summarize
@@ -76,7 +77,7 @@ def test_run_writes_sidecars_provenance_report_and_timing(session, flow_file):
     assert total["/test/total"] == 17  # one per frame plus the summary from finish()
     prov = stats["provenance"]
     assert prov["stage"] == "stats" and prov["params"] == {"gain": 2.0, "sleep": 0.0} and prov["frames"] == 16
-    assert prov["inputs"]["/camera/camera/color/image_raw"].startswith("blake2b:")
+    assert prov["inputs"]["/camera/camera/color/image_raw"].startswith("mcap:")  # content digest of session.mcap
     assert read_provenance(run_dir / "total.mcap")["inputs"] == {"/test/stats": prov["key"]}
     rep = json.loads((run_dir / "report.json").read_text())
     assert rep["stages"]["stats"]["frames"] == 16 and rep["stages"]["stats"]["ms_per_frame"]["p50"] >= 0
@@ -142,7 +143,8 @@ def test_a_killed_run_leaves_no_complete_sidecar_and_the_rerun_matches(session, 
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert partial.exists() and not (session.run_dir("r") / "stats.mcap").exists()
-    assert Session.open(session.root).sidecars("r") == []
+    with pytest.raises(LogError, match="not a finished run"):
+        Session.open(session.root).sidecars("r")
     report = run_flow(session, load_flow(str(slow)), "r", quiet=True)
     assert _statuses(report) == {"stats": "run", "total": "run"}
     for name in ("stats", "total"):

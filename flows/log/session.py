@@ -119,10 +119,12 @@ def seal_run(session: Session, run: str, report: dict | None = None) -> dict:
 
 @contextlib.contextmanager
 def locked(folder: Path, what: str) -> Iterator[None]:
-    """An exclusive lock (flock on `<folder>/.lock`) held while a run or a recording writes
-    there; a second writer is refused at once instead of interleaving with the first."""
+    """An exclusive lock (flock on `.<folder>.lock` beside the folder, which keeps the folder's
+    layout) held while a run or a recording writes there; a second writer is refused at once
+    instead of interleaving with the first."""
+    folder = Path(os.path.abspath(folder))
     folder.mkdir(parents=True, exist_ok=True)
-    fd = os.open(folder / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = os.open(folder.parent / f".{folder.name}{LOCK}", os.O_RDWR | os.O_CREAT, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:

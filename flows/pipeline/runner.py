@@ -203,6 +203,9 @@ def run_flow(session: Session, flow: Flow, run: str, force: bool = False, worker
         raise FlowError(f"{session.mcap} has no summary (was its recorder killed?); "
                         "`matlens repair` writes a valid copy to run on.")
     run_dir = session.run_dir(run)
+    external = external_sidecars(run_dir)
+    for node in plan(flow, set(topic_counts), {t: name for name, x in external.items() for t in x["topics"]}):
+        file_digests(node.spec)  # a bad flow fails here, before the run folder is touched
     with locked(run_dir, f"run {run} of session {session.name}"):
         # Not finished from here on: a run killed below never leaves an old report beside new sidecars.
         (run_dir / REPORT).unlink(missing_ok=True)

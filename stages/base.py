@@ -30,7 +30,7 @@ class ModelError(MatlensError, ValueError):
     """A model file a stage cannot use: not a model, a corrupt or oversized one, unknown outputs."""
 
 
-SANE = 1e6  # the bound of a number parameter that declares none: no stage needs more, allocations stay sane
+SANE = 1e8  # the bound of a number parameter that declares none: no stage needs more, allocations stay sane
 
 
 @dataclass(frozen=True)

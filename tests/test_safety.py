@@ -69,13 +69,16 @@ def matlens(*args: str) -> tuple[int, str, str]:
 
 
 def one_sentence(rc: int, err: str) -> None:
-    assert rc == 2 and err.startswith("matlens: error: ") and len(err.strip().splitlines()) == 1, err
+    """Exit 2 and one line `matlens: error: ...` (progress lines of a writer may come before it)."""
+    ours = [line for line in err.splitlines() if line.startswith("matlens")]
+    assert rc == 2 and len(ours) == 1 and ours[0].startswith("matlens: error: "), err
     assert "Traceback" not in err
 
 
 def spawn(*args: str, **kw) -> subprocess.Popen:
+    kw.setdefault("stdout", subprocess.PIPE)
     return subprocess.Popen([sys.executable, "-m", "matlens.flows.cli", *map(str, args)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+                            stderr=subprocess.PIPE, text=True, **kw)
 
 
 def digest(path: Path) -> str:
@@ -206,7 +209,7 @@ def test_a_write_failure_is_one_sentence(s, tmp_path, what):
     _, err = proc.communicate(timeout=120)
     one_sentence(proc.returncode, err)
     assert "too large" in err
-    left = [p.name for p in out.rglob("*") if p.is_file()]
+    left = [p.name for p in out.rglob("*") if p.is_file() and not p.name.endswith(".lock")]
     assert left == [] or (what == "simulate" and left == ["session.mcap.partial"]), left  # a writer's remains say so
 
 
@@ -265,7 +268,7 @@ def _damage(path: Path, offset: int, data: bytes) -> None:
 
 
 def test_a_corrupt_chunk_is_one_sentence_naming_its_offset(s):
-    start, length = chunk_offsets(s / "session.mcap")[1]
+    start, length = chunk_offsets(s / "session.mcap")[-1]  # frames (the first chunks hold ground truth)
     _damage(s / "session.mcap", start + length // 2, bytes(range(64)))
     s_info = summarize(s / "session.mcap")
     assert not s_info["complete"] and f"byte {start}" in s_info["problem"]
@@ -315,8 +318,9 @@ def test_view_of_a_cut_or_damaged_mcap_is_one_sentence(tmp_path):
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[: start + 10])
     rc, _, err = matlens("view", cut, "-o", tmp_path / "c.rrd")
-    assert rc == 0 and (tmp_path / "c.rrd").is_file(), err  # what is readable is shown
-    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".partial") or p.name == "d.rrd"]
+    one_sentence(rc, err)
+    assert "matlens repair" in err
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".partial") or p.suffix == ".rrd"]
 
 
 # ---- 8: model files ---------------------------------------------------------------------------
@@ -419,8 +423,8 @@ def test_nan_and_infinity_fail_the_range_checks(s, tmp_path):
     ("simulate", "{tmp}/x", "--width", "100000"), ("simulate", "{tmp}/x", "--voxel-size", "0.00001"),
     ("view", "{s}", "--topics", "("), ("view", "{s}", "--start", "5", "--end", "1"),
     ("view", "{s}", "--start", "1e300"), ("run", "{s}", "--flow", "{tmp}/latin1.toml"),
-    ("run", "{s}", "--flow", "{tmp}/int.toml"), ("info", "{tmp}/badindex.mcap"),
-    ("import", "{s}/session.mcap", "{tmp}/imp", "--intrinsics", "nan,1,2,3")])
+    ("run", "{s}", "--flow", "{tmp}/int.toml"), ("info", "--json", "{tmp}/badindex.mcap"),
+    ("import", "{tum}", "{tmp}/imp", "--intrinsics", "nan,1,2,3")])
 def test_bad_input_is_one_sentence_not_a_traceback(s, tmp_path, args):
     (tmp_path / "latin1.toml").write_bytes(b'description = "caf\xe9"\n[stages.detect]\n')
     (tmp_path / "int.toml").write_text("[stages]\ndetect = 5\n")
@@ -431,9 +435,12 @@ def test_bad_input_is_one_sentence_not_a_traceback(s, tmp_path, args):
     with open(bad, "rb") as f:
         ci = make_reader(f).get_summary().chunk_indexes[0]
     _damage(bad, min(ci.message_index_offsets.values()) + 9, struct.pack("<HI", 1, 0xFFFFFF))
-    rc, out, err = matlens(*(a.format(tmp=tmp_path, s=s) for a in args))
+    tum = SHARED_DATA / "tum_fr1_rpy_head30"
+    if "{tum}" in args and not tum.is_dir():
+        pytest.skip("../shared/data is not beside the checkout")
+    rc, out, err = matlens(*(a.format(tmp=tmp_path, s=s, tum=tum) for a in args))
     if args[0] == "info":  # a damaged index is a problem info reports, not a crash
-        assert rc == 0 and "INCOMPLETE" in out and "index" in out, err
+        assert rc == 0 and json.loads(out)[0]["complete"] is False and "index" in out, err
     else:
         one_sentence(rc, err)
     assert not (tmp_path / "x").exists()

@@ -216,7 +216,7 @@ def test_colour_is_textured_not_flat(frames):
     assert stds and np.median(stds) > 2.0
 
 
-@pytest.mark.parametrize("args, phrase", [(["--room", "attic"], "unknown room"), (["--frames", "0"], "positive")])
+@pytest.mark.parametrize("args, phrase", [(["--room", "attic"], "unknown room"), (["--frames", "0"], "within [1, 100000]")])
 def test_bad_arguments_exit_2(tmp_path, args, phrase):
     proc = run_cli("simulate", str(tmp_path / "x"), *args)
     assert proc.returncode == 2 and phrase in proc.stderr and "Traceback" not in proc.stderr

@@ -106,7 +106,10 @@ class AtomicFile:
         return self.tmp
 
     def discard(self) -> None:
-        self.file.close()
+        try:
+            self.file.close()
+        except OSError:
+            pass  # the flush of a full disk fails again; the file goes anyway
         self.tmp.unlink(missing_ok=True)
 
 

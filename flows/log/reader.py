@@ -245,6 +245,9 @@ def chunk_problem(path: Path, summary=None) -> str:
         summary = summary or read_summary(f)
         if summary is None:
             return ""
+        problem = header_problem(f, path, summary)
+        if problem:
+            return problem
         for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
             try:
                 f.seek(ci.chunk_start_offset)
@@ -256,6 +259,30 @@ def chunk_problem(path: Path, summary=None) -> str:
             except Exception as exc:
                 return (f"{path}: the chunk at byte {ci.chunk_start_offset} is corrupt ({_why(exc)}); "
                         f"`matlens repair {path} -o FIXED.mcap` keeps every intact chunk")
+    return ""
+
+
+def header_problem(f, path: Path, summary) -> str:
+    """'' when every chunk's header agrees with its index in the summary (times, sizes,
+    compression): one small read per chunk, so that zeroed bytes cannot pass as an empty or
+    unchecked chunk (a CRC of 0 means "not computed" to MCAP readers)."""
+    for ci in summary.chunk_indexes:
+        f.seek(ci.chunk_start_offset)
+        raw = f.read(RECORD_HEAD.size + CHUNK_HEAD.size + 4 + len(ci.compression) + 8)
+        try:
+            opcode, length = RECORD_HEAD.unpack_from(raw)
+            start, end, size, _ = CHUNK_HEAD.unpack_from(raw, RECORD_HEAD.size)
+            at = RECORD_HEAD.size + CHUNK_HEAD.size
+            (n,) = struct.unpack_from("<I", raw, at)
+            compression = raw[at + 4:at + 4 + n].decode()
+            (records,) = struct.unpack_from("<Q", raw, at + 4 + n)
+        except (struct.error, UnicodeDecodeError):
+            opcode = None
+        if opcode != Opcode.CHUNK or (length, start, end, size, compression, records) != (
+                ci.chunk_length - RECORD_HEAD.size, ci.message_start_time, ci.message_end_time, ci.uncompressed_size,
+                ci.compression, ci.compressed_size):
+            return (f"{path}: the chunk at byte {ci.chunk_start_offset} is corrupt (its header disagrees with the "
+                    f"summary); `matlens repair {path} -o FIXED.mcap` keeps every intact chunk")
     return ""
 
 
@@ -312,6 +339,10 @@ class LogReader:
         with open(path, "rb") as f:
             summary = read_summary(f)
             if summary is not None and summary.chunk_indexes:
+                problem = header_problem(f, path, summary)
+                if problem:
+                    raise LogError(problem)
+                f.seek(0)
                 reader = SeekingReader(f, validate_crcs=True)
                 try:
                     for schema, channel, msg in reader.iter_messages(

@@ -48,10 +48,10 @@ def _repair(src: Path, dst: Path) -> dict:
             count += 1
         for meta in scan.metadata:
             writer.add_metadata(meta.name, dict(meta.metadata))
+        writer.close()
     except BaseException:
-        writer.discard()
+        writer.discard()  # a full disk or an interrupt leaves no temporary file behind
         raise
-    writer.close()
     return {"messages": count, "chunks": scan.complete_chunks, "stop": scan.stop if not scan.ended_cleanly else "",
             "dropped": [f"bytes {a}..{b} ({why})" for a, b, why in scan.dropped]
             + ([f"{orphans} messages whose channel was in a dropped chunk"] if orphans else [])}
@@ -84,11 +84,11 @@ def bundle(paths: list[Path], dst: Path, force: bool = False) -> int:
             for meta in summarize(p)["metadata"]:
                 writer.add_metadata(meta["name"], {**meta["data"], "source": p.name} if meta["name"] == PROVENANCE
                                     else meta["data"])
+        writer.close()
     except ValueError as exc:
         writer.discard()
         raise LogError(f"cannot bundle: {exc}.") from None
     except BaseException:
         writer.discard()
         raise
-    writer.close()
     return n

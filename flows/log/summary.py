@@ -70,7 +70,7 @@ def summarize(path: str | Path) -> dict:
     for cid, (schema, ch) in sorted(channels.items(), key=lambda kv: kv[1][1].topic):
         n = counts.get(cid, 0)
         lo, hi = spans.get(cid, (None, None))
-        rate = (n - 1) / ((hi - lo) / 1e9) if n > 1 and hi > lo else None
+        rate = (n - 1) / ((hi - lo) / 1e9) if n > 1 and lo is not None and hi > lo else None
         rows.append({"topic": ch.topic, "type": schema.name if schema else "", "encoding": ch.message_encoding,
                      "count": n, "start_ns": lo, "end_ns": hi, "rate_hz": rate})
     out["channels"] = rows

@@ -28,7 +28,8 @@ from matlens.stages.images import image_array
 
 from matlens.flows.errors import ReportError
 from matlens.flows.log.output import atomic_path, check_output
-from matlens.flows.log.reader import LogReader
+from matlens.flows.errors import LogError
+from matlens.flows.log.reader import LogReader, chunk_problem, read_summary
 from matlens.flows.log.summary import summarize
 from matlens.schemas.topics import GT_POSE, SLAM_POSE, SLAM_TRAJECTORY, TF_STATIC
 
@@ -375,6 +376,14 @@ def view(target: str, runs: list[str], out: Path | None = None, spawn: bool = Fa
     import rerun as rr
 
     sources = sources_for(target, runs)
+    for path in {f for src in sources for f in src.files}:
+        with open(path, "rb") as f:
+            if read_summary(f) is None:  # Rerun's importer needs the summary section
+                raise LogError(f"{path} has no readable summary section (its writer was killed, or it is damaged); "
+                               f"`matlens repair {path} -o FIXED.mcap` writes a file that view can show.")
+        problem = chunk_problem(path)  # Rerun's importer would only log a bad chunk and go on
+        if problem:
+            raise LogError(problem)
     if out is not None and not (spawn or web):
         check_output(out, [f for src in sources for f in src.files])
     t0 = _first_time(sources)

@@ -55,6 +55,7 @@ uses = "tests.stagekit:Accumulate"
 """
 SWEEP = settings(max_examples=6, deadline=None, derandomize=True, database=None,
                  suppress_health_check=list(HealthCheck))
+FULL_SWEEP = settings(SWEEP, max_examples=150, derandomize=False)
 
 
 def matlens(*args: str) -> tuple[int, str, str]:
@@ -78,7 +79,7 @@ def one_sentence(rc: int, err: str) -> None:
 def spawn(*args: str, **kw) -> subprocess.Popen:
     kw.setdefault("stdout", subprocess.PIPE)
     return subprocess.Popen([sys.executable, "-m", "matlens.flows.cli", *map(str, args)], cwd=ROOT,
-                            stderr=subprocess.PIPE, text=True, **kw)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True, **kw)
 
 
 def digest(path: Path) -> str:
@@ -98,7 +99,8 @@ def wait_for(cond, proc: subprocess.Popen | None = None, timeout: float = 60) ->
 
 
 def kill(proc: subprocess.Popen) -> None:
-    os.kill(proc.pid, signal.SIGKILL)
+    """kill -9 of the command and its worker processes (its own process group)."""
+    os.killpg(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=30)
 
 
@@ -602,6 +604,25 @@ def test_bit_flips_never_crash_a_reader(base, which, fraction, flips):
     _sweep(base, flip)
 
 
+@pytest.mark.slow
+@FULL_SWEEP
+@given(which=st.integers(0, 2), fraction=st.floats(0.0, 1.0), flips=st.binary(min_size=1, max_size=1024),
+       cut=st.booleans())
+def test_full_sweep_of_cuts_and_flips(base, which, fraction, flips, cut):
+    """`pytest -m slow`: many more offsets, flip patterns and cuts than the sampled tests."""
+    def damage(s):
+        path = _target(s, which)
+        data = bytearray(path.read_bytes())
+        if cut:
+            path.write_bytes(bytes(data[: max(1, int(len(data) * fraction))]))
+            return
+        at = int(max(0, len(data) - len(flips)) * fraction)
+        for i, b in enumerate(flips[: len(data) - at]):
+            data[at + i] ^= b or 0x01
+        path.write_bytes(bytes(data))
+    _sweep(base, damage)
+
+
 # ---- kill -9 at several points -----------------------------------------------------------------
 
 @pytest.mark.parametrize("point", ["flow.toml", "stats.mcap.partial", "total.mcap.partial"])
@@ -618,10 +639,10 @@ def test_a_run_killed_at_any_point_leaves_nothing_that_looks_finished(s, point):
     assert run_problem(session, "k") == "" and report["stages"]["stats"]["frames"] == 12
 
 
-@pytest.mark.parametrize("after_bytes", [0, 20_000])
+@pytest.mark.parametrize("after_bytes", [pytest.param(0, marks=pytest.mark.slow), 20_000])
 def test_a_killed_simulate_leaves_a_partial_that_repair_recovers(tmp_path, after_bytes):
     out = tmp_path / "s"
-    proc = spawn("simulate", out, "--frames", "60", "--width", "160", "--height", "120", "--room", "swarm")
+    proc = spawn("simulate", out, "--frames", "40", "--width", "160", "--height", "120", "--room", "swarm")
     partial = out / "session.mcap.partial"
     wait_for(lambda: partial.exists() and partial.stat().st_size > after_bytes, proc, timeout=120)
     kill(proc)

@@ -8,10 +8,13 @@ from pathlib import Path
 import numpy as np
 
 from matlens.flows.errors import ReportError
-from matlens.flows.log.session import write_atomic
+from matlens.flows.log.session import check_output, write_atomic
 
 
 def write_reports(report: dict, text_fn, json_path: str | None, markdown_path: str | None, plots_fn=None) -> None:
+    for target in (json_path, markdown_path):
+        if target:
+            check_output(target)
     try:
         if json_path:
             write_atomic(Path(json_path), json.dumps(report, indent=2, default=_jsonable) + "\n")

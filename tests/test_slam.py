@@ -1,4 +1,5 @@
-"""The slam stage: pass-through is exact; tracking follows the ground truth; a blackout is LOST, not drift."""
+"""The slam stage: pass-through is exact; tracking follows the ground truth; a blackout is LOST, not drift;
+and its parts alone: the floor-plane position solve, the motion model, the prior, the one-plane check."""
 
 from __future__ import annotations
 
@@ -17,7 +18,16 @@ from matlens.flows.sim.simulate import mount, simulate
 from matlens.flows.analysis.trajectory import ate, from_pose_messages
 from matlens.schemas import REGISTRY
 from matlens.stages.base import StageError
-from matlens.stages.slam import LOST, MAP_POINTS, POSE, RELOCALIZED, STATE, TRACKING, TRAJECTORY, Slam
+from matlens.schemas.topics import SLAM_MAP_POINTS as MAP_POINTS
+from matlens.schemas.topics import SLAM_POSE as POSE
+from matlens.schemas.topics import SLAM_STATE as STATE
+from matlens.schemas.topics import SLAM_TRAJECTORY as TRAJECTORY
+from matlens.schemas.topics import TrackingState
+from matlens.stages.slam import Slam
+from matlens.stages.slam.camera import rgbd
+from matlens.stages.slam.rover import surface
+
+TRACKING, LOST, RELOCALIZED = TrackingState.TRACKING, TrackingState.LOST, TrackingState.RELOCALIZED
 
 FRAMES, BLACK = 90, range(40, 50)
 
@@ -186,18 +196,115 @@ def test_floor_and_wall_locks_undo_tilt_height_and_heading(sessions):
     stage = Slam(scale=1, loop_closure=False)
     stage.setup()
     stage.process(Frame(times[0], frames[times[0]]))  # the first keyframe: the floor and walls to hold
-    assert stage.floor is not None and stage.walls is not None
+    assert stage.locks.floor is not None and stage.locks.walls is not None
     _, gT = from_pose_messages([o for _, o in _truth(root / "s")])
     for i in (30, 60):
         truth = np.linalg.inv(gT[0]) @ gT[i]  # the camera in the stage's frame (the first camera)
-        up = stage.floor[0]
+        up = stage.locks.floor[0]
         turn = Rotation.from_rotvec(np.radians(1.5) * up) * Rotation.from_rotvec(np.radians(2.0) * truth[:3, 2])
         drifted = truth.copy()  # turned about the camera (heading, then roll) and lifted
         drifted[:3, :3], drifted[:3, 3] = turn.as_matrix() @ truth[:3, :3], truth[:3, 3] + 0.04 * up
-        image, _, _ = stage._rgbd(image_array(frames[times[i]][COLOR]), image_array(frames[times[i]][DEPTH]))
-        fixed = stage._level(image, drifted, stage._surface(image.depth))
+        c = stage.config
+        image, _, _ = rgbd(image_array(frames[times[i]][COLOR]), image_array(frames[times[i]][DEPTH]), c["scale"],
+                           c["depth_max"], c["min_valid"])
+        fixed = stage.locks.level(image, drifted, surface(image.depth, stage.camera.small(), c["depth_max"]),
+                                  seed=len(stage.keyframes))
         tilt = np.degrees(np.arccos(np.clip((fixed[:3, :3].T @ up) @ (truth[:3, :3].T @ up), -1, 1)))
         heading = np.degrees(Rotation.from_matrix(fixed[:3, :3] @ truth[:3, :3].T).as_rotvec() @ up)
         assert tilt < 0.2 and abs(heading) < 0.5, (i, tilt, heading)
         assert abs(up @ (fixed[:3, 3] - truth[:3, 3])) < 0.01, i
         assert np.allclose(fixed[:3, 3] - (up @ fixed[:3, 3]) * up, truth[:3, 3] - (up @ truth[:3, 3]) * up, atol=1e-9)
+
+
+# ---- the parts, alone (synthetic inputs, no files) ----------------------------------------
+
+def _turn(axis, degrees) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.radians(degrees) * np.asarray(axis, float)).as_matrix()
+
+
+def _edge(a, b, poses, w=1.0, t=None):
+    """(a, b, T_b_a, information) measuring p_a - p_b exactly (or as t, in b's frame)."""
+    T = np.linalg.inv(poses[b]) @ poses[a]
+    if t is not None:
+        T[:3, 3] = t
+    return a, b, T, np.diag([1.0, 1.0, 1.0, w, w, w])
+
+
+def test_floor_position_solve_recovers_a_known_layout():
+    """Three keyframes at known floor positions (turned about the floor normal), their poses
+    drifted along the floor: edges that measure the true offsets put them back, node 0 held."""
+    from matlens.stages.slam.posegraph import solve_positions
+
+    truth = []
+    for (x, y), heading in (((0.0, 0.0), 0), ((2.0, 0.5), 30), ((1.0, 2.0), 120)):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = _turn((0, 0, 1), heading), (x, y, 1.2)
+        truth.append(T)
+    edges = [_edge(1, 0, truth), _edge(2, 1, truth, w=5.0), _edge(2, 0, truth, w=0.2)]
+    drifted = [T.copy() for T in truth]
+    drifted[1][:3, 3] += (0.3, -0.2, 0.0)
+    drifted[2][:3, 3] += (-0.5, 0.4, 0.0)
+    E = np.eye(3)[:, :2]  # the floor is z = const
+    xy = solve_positions(drifted, edges, E)
+    assert np.allclose(xy, [T[:2, 3] for T in truth], atol=1e-9)
+
+
+def test_floor_position_solve_weights_disagreeing_edges():
+    """Two edges between the same keyframes that disagree: the answer is their information-weighted mean."""
+    from matlens.stages.slam.posegraph import solve_positions
+
+    poses = [np.eye(4), np.eye(4)]
+    edges = [_edge(1, 0, poses, w=1.0, t=(1.0, 0.0, 0.0)), _edge(1, 0, poses, w=3.0, t=(2.0, 0.0, 0.0))]
+    xy = solve_positions(poses, edges, np.eye(3)[:, :2])
+    assert np.allclose(xy, [[0.0, 0.0], [1.75, 0.0]], atol=1e-9)
+
+
+def _step_in_base(T_kf_frame, mount):
+    """The step of base_link from the keyframe (also the previous pose) to the frame, in base_link."""
+    return mount @ T_kf_frame @ np.linalg.inv(mount)
+
+
+def test_motion_model_removes_the_sideways_and_vertical_step():
+    """A step that went 3 cm sideways and 1 cm up: projected onto the rover's model it goes along
+    base_link's x axis only; an isotropic metric moves it least, a stiff rotation keeps its turn."""
+    from matlens.stages.slam.rover import onto_axis
+
+    mount = np.eye(4)  # base_link x forward, z up; the optical frame looks along x, y down
+    mount[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    step = np.eye(4)
+    step[:3, :3], step[:3, 3] = _turn((0, 0, 1), 2.0), (0.10, 0.03, 0.01)  # in base_link
+    T = np.linalg.inv(mount) @ step @ mount  # the same step of the optical frame
+    for hessian in (np.eye(6), np.diag([1e6, 1e6, 1e6, 1.0, 1.0, 1.0])):
+        moved = _step_in_base(onto_axis(T, np.eye(4), hessian, np.eye(4), mount), mount)
+        assert np.abs(moved[1:3, 3]).max() < 1e-9, moved
+        assert abs(moved[0, 3] - 0.10) < 0.01
+    stiff = _step_in_base(onto_axis(T, np.eye(4), np.diag([1e6, 1e6, 1e6, 1.0, 1.0, 1.0]), np.eye(4), mount), mount)
+    assert np.allclose(stiff[:3, :3], step[:3, :3], atol=1e-4)  # corrected by translation, not by turning
+
+
+def test_motion_prior_predicts_a_steady_motion():
+    from matlens.stages.slam.tracking import MotionPrior
+
+    step = np.eye(4)
+    step[:3, 3] = (0.01, 0.0, 0.02)
+    prior, pose = MotionPrior(), np.eye(4)
+    for i in range(8):
+        prior.accept(i, pose, i / 30)
+        pose = pose @ step
+    assert np.allclose(prior.predicted(), pose, atol=1e-12)
+    assert np.allclose(prior.coast(10), pose @ step @ step, atol=1e-12)
+    assert prior.plausible(pose, 8 / 30, max_speed=1.0, max_turn=45.0)
+    assert not prior.plausible(pose, 8 / 30, max_speed=0.1, max_turn=45.0)  # 2.2 cm in 1/30 s: 0.67 m/s
+
+
+def test_one_plane_refuses_a_rug_on_the_floor():
+    from matlens.stages.slam.rover import one_plane
+
+    rng = np.random.default_rng(0)
+    depth, column = rng.uniform(1.0, 4.0, 4000), rng.uniform(0, 640, 4000)
+    flat = rng.normal(0, 0.0005, 4000)
+    assert one_plane(flat, depth, column)
+    rug = flat + np.where(column < 320, 0.004, 0.0)  # the left half 4 mm higher
+    assert not one_plane(rug, depth, column)

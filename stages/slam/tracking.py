@@ -1,0 +1,133 @@
+"""Tracking: a frame registered to a keyframe by dense RGB-D odometry, the checks that make a
+pose verified, relocalisation, and the constant-velocity prior that seeds it all. Dense
+point-to-plane rather than ORB + PnP: DESIGN.md has the measurements."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+
+from .camera import Camera
+from .keyframes import Keyframe, OrbFeatures
+from .rover import onto_axis
+from .se3 import blend, rotation_deg
+
+od = o3d.t.pipelines.odometry
+METHODS = {"point_to_plane": od.Method.PointToPlane, "hybrid": od.Method.Hybrid, "intensity": od.Method.Intensity}
+
+
+class Tracker:
+    """Dense odometry against keyframes, and relocalisation when the prediction fails."""
+
+    def __init__(self, config: dict, camera: Camera, orb: OrbFeatures):
+        self.config, self.camera, self.orb = config, camera, orb
+
+    def odometry(self, source, target, init: np.ndarray):
+        """(T_target_source, fitness, inlier rmse) of dense RGB-D odometry, or None if it fails."""
+        c = self.config
+        try:
+            r = od.rgbd_odometry_multi_scale(source, target, self.camera.K_small, o3d.core.Tensor(init), 1000.0,
+                                             c["depth_max"], [od.OdometryConvergenceCriteria(n) for n in (10, 5, 3)],
+                                             METHODS[c["method"]], od.OdometryLossParams(0.07, 0.05, 0.1))
+        except RuntimeError:
+            return None
+        return r.transformation.numpy(), float(r.fitness), float(r.inlier_rmse)
+
+    def verified(self, image, kf: Keyframe, guess: np.ndarray, min_fitness: float | None = None,
+                 check_jump: bool = True, after: np.ndarray | None = None):
+        """(kf, T_kf_frame, fitness, rmse) when the odometry from `guess` passes every check;
+        `after` (the last verified pose) first moves it onto the rover's motion model."""
+        c = self.config
+        r = self.odometry(image, kf.image, guess)
+        if r is None:
+            return None
+        T, fitness, rmse = r
+        if after is not None:
+            T = onto_axis(T, kf.pose, kf.hessian, after, self.camera.mount)
+        if fitness < (c["min_fitness"] if min_fitness is None else min_fitness) or rmse > c["max_residual"]:
+            return None
+        if check_jump and np.linalg.norm(T[:3, 3] - guess[:3, 3]) > c["max_jump"]:
+            return None
+        return kf, T, fitness, rmse
+
+    def consistent(self, image, kf: Keyframe, T: np.ndarray) -> bool:
+        """Whether the odometry lands on the same pose from a seed 5 cm away: a registration
+        whose cost is flat along some direction (a bare wall and floor) does not, and is no proof."""
+        seed = T.copy()
+        seed[:3, 3] += (0.035, 0.0, 0.035)
+        r = self.odometry(image, kf.image, seed)
+        return r is not None and np.linalg.norm(r[0][:3, 3] - T[:3, 3]) < self.config["consistency"]
+
+    def relocalise(self, keyframes: list[Keyframe], image, rgb, depth, coast: np.ndarray, gap: int):
+        """Register a frame to the keyframes nearest the pose coasted from the last verified one
+        and to those sharing the most ORB matches, seeded by that prediction or by PnP; the first
+        one that passes the checks, twice from different seeds, wins. Seeded by the prediction, it
+        must also stay near it (the prediction's error grows with the frames since the last pose)."""
+        reach = self.config["max_jump"] * (1 + gap / 10)
+        near = sorted(keyframes, key=lambda k: np.linalg.norm(k.pose[:3, 3] - coast[:3, 3]))[:2]
+        tried = set()
+        for kf in near:
+            tried.add(kf.id)
+            r = self.verified(image, kf, np.linalg.inv(kf.pose) @ coast, check_jump=False)
+            if r is not None and np.linalg.norm((kf.pose @ r[1])[:3, 3] - coast[:3, 3]) <= reach \
+                    and self.consistent(image, kf, r[1]):
+                return r
+        uv, des, pts = self.orb.extract(rgb, depth)
+        for kf, seed in self.orb.matches(uv, des, pts, keyframes, exclude=tried, limit=2):
+            r = self.verified(image, kf, seed, check_jump=False)
+            if r is not None and self.consistent(image, kf, r[1]):
+                return r
+        return None
+
+
+class MotionPrior:
+    """The constant-velocity prediction: the mean motion per frame over the last few consecutive
+    verified frames (one noisy pose must not steer it)."""
+
+    def __init__(self):
+        self.prev: tuple[np.ndarray, int] | None = None  # (T_world_frame, frame index) of the last verified frame
+        self.time = 0.0                                  # its stamp, seconds
+        self.velocity = np.eye(4)
+        self.recent: list[np.ndarray] = []               # the last verified poses of consecutive frames
+
+    def accept(self, i: int, pose: np.ndarray, t: float) -> None:
+        """Record the verified pose of frame i (stamp t)."""
+        if self.prev is None or self.prev[1] != i - 1:
+            self.recent = []
+        self.recent = (self.recent + [pose])[-6:]
+        n = len(self.recent) - 1
+        self.velocity = blend(np.eye(4), np.linalg.inv(self.recent[0]) @ pose, 1 / n) if n else np.eye(4)
+        self.prev = (pose, i)
+        self.time = t
+
+    def predicted(self) -> np.ndarray:
+        """The pose of the frame after the last verified one."""
+        return self.prev[0] @ self.velocity
+
+    def coast(self, i: int) -> np.ndarray:
+        """The pose of frame i, coasted from the last verified one."""
+        return self.prev[0] @ np.linalg.matrix_power(self.velocity, i - self.prev[1])
+
+    def gap(self, i: int) -> int:
+        """Frames from the last verified one to frame i."""
+        return i - self.prev[1]
+
+    def plausible(self, pose: np.ndarray, t: float, max_speed: float, max_turn: float) -> bool:
+        """Whether the motion since the last verified frame is within what the camera can do."""
+        dt = max(t - self.time, 1e-3)
+        rel = np.linalg.inv(self.prev[0]) @ pose
+        return (np.linalg.norm(rel[:3, 3]) <= max_speed * dt + 0.01
+                and rotation_deg(rel[:3, :3]) <= max_turn * dt + 1.0)
+
+    def replace(self, i: int, pose: np.ndarray) -> None:
+        """Frame i's pose was corrected (a keyframe lock): the prediction follows the fix."""
+        if self.prev is not None and self.prev[1] == i:
+            self.prev, self.recent[-1] = (pose, i), pose
+
+    def follow(self, pose: np.ndarray) -> None:
+        """The map was corrected: the last verified frame now has this pose."""
+        if self.prev is not None:
+            self.prev = (pose, self.prev[1])
+
+    def reset(self) -> None:
+        self.prev, self.velocity, self.recent = None, np.eye(4), []

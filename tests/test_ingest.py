@@ -386,7 +386,7 @@ def test_runner_reads_the_external_sidecar_and_keys_stages_by_it(session, tmp_pa
 
 @needs_tum
 def test_slam_passthrough_takes_poses_from_the_external_trajectory(session, tmp_path):
-    pytest.importorskip("stages.slam")
+    pytest.importorskip("matlens.stages.slam")
     from matlens.flows.pipeline.flowdef import load_flow
     from matlens.flows.analysis.trajectory import write_tum
 

@@ -196,6 +196,16 @@ def cmd_import_trajectory(args) -> int:
 
 
 def cmd_eval(args) -> int:
+    if args.target == "detect":  # `matlens eval detect DIR`: the flow's detector on hand-labelled real frames
+        from matlens.flows.analysis.eval import write_reports
+        from matlens.flows.analysis.realset import eval_detect, format_detect
+
+        if len(args.rest) != 1:
+            raise MatlensError("give one folder holding a labels.json: matlens eval detect DIR [--flow F].")
+        report = eval_detect(args.rest[0], args.flow, args.set)
+        print(format_detect(report), end="")
+        write_reports(report, format_detect, args.json, args.markdown)
+        return 0
     if args.target == "material":  # `matlens eval material DATA`: cross-validation of the networks
         from matlens.flows.train.material import eval_material_main
 
@@ -358,8 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bundle)
 
     p = sub.add_parser("eval", help="a run against the session's ground truth (or: eval material DATA)")
-    p.add_argument("target", metavar="SESSION", help="a session folder, or the word `material`")
-    p.add_argument("rest", nargs="*", metavar="RUN", help="the run (or, after `material`, the crops folder)")
+    p.add_argument("target", metavar="SESSION", help="a session folder, or the word `material` or `detect`")
+    p.add_argument("rest", nargs="*", metavar="RUN",
+                   help="the run (after `material`: the crops folder; after `detect`: a folder with a labels.json)")
     p.add_argument("--json", metavar="F", help="also write the report as JSON")
     p.add_argument("--markdown", metavar="F", help="also write the report as Markdown with PNG plots")
     p.add_argument("--folds", type=int, default=5, help="eval material: cross-validation folds")
@@ -367,6 +378,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, help="eval material: training epochs per fold")
     p.add_argument("--test", nargs="+", metavar="DATA", help="eval material: train once on DATA, score on these folders")
     p.add_argument("--model", help="eval material: score this model file on DATA (per crop and per object)")
+    p.add_argument("--flow", default="default", help="eval detect: the flow whose detect stage runs")
+    p.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE",
+                   help="eval detect: override a parameter of the flow")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("diff", help="what changed between two runs over the same session")
@@ -391,19 +405,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, default=64, help="crop side in pixels")
     p.add_argument("--margin", type=float, default=0.15, help="context around the box, fraction of its size")
     p.add_argument("--batch", type=_positive_int, default=64)
-    p.add_argument("--lr", type=float, default=3e-3)
+    p.add_argument("--lr", type=float, help="peak learning rate (default 3e-3, or 3e-4 with --init)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads (1: deterministic and polite)")
     p.add_argument("--val-fraction", type=float, default=0.2, help="share of object instances held out for validation")
     p.add_argument("--imagenet", help="a torchvision ImageNet ResNet state dict (.pth) to start from (width 1)")
+    p.add_argument("--init", metavar="MODEL", help="fine-tune this model file (its arch, backbone, width, crop size "
+                   "and margin are used)")
     p.add_argument("--materials-map", help="category -> material TOML for Washington data")
     p.add_argument("--jitter", type=int, default=0, help="extra copies of each crop with its box moved by up to 10 %%")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("dataset", help="export training data: dataset crops SESSION... OUT")
     what = p.add_subparsers(dest="what", required=True, metavar="WHAT")
-    p = what.add_parser("crops", help="colour + depth crops of every ground-truth box, with a manifest")
+    p = what.add_parser("crops", help="colour + depth crops of every ground-truth box (or a run's detections), with a manifest")
     p.add_argument("sessions", nargs="+", metavar="SESSION", help="sessions with ground truth, then the output folder")
+    p.add_argument("--run", help="crop this run's detections instead, into OUT/unsorted/ to be sorted by hand")
     p.add_argument("--every", type=int, default=3, help="crop every n-th frame")
     p.add_argument("--margin", type=float, default=0.25, help="context kept around each box, fraction of its size")
     p.set_defaults(func=cmd_dataset)

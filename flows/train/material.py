@@ -48,7 +48,7 @@ from matlens.stages.materialnet import ARCHS, DEPTH_ENCODING, MEAN, NORMAL_X, ST
 
 from matlens.flows.errors import TrainError
 from matlens.flows.progress import Progress
-from matlens.flows.log.session import Session, shipped_file, write_atomic
+from matlens.flows.log.session import Session, file_digest, shipped_file, write_atomic
 from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, GT_BOXES
 
 MANIFEST = "manifest.jsonl"
@@ -82,24 +82,15 @@ def export_crops(sessions: list[str | Path], out: Path, every: int = 3, margin: 
         for session in opened:
             progress = None if quiet else Progress(f"crops {session.name}", None)
             (out / session.name).mkdir(exist_ok=True)
-            frame, group, group_time = -1, {}, None
             msgs = LogReader([session.mcap]).messages(topics=[COLOR, DEPTH, COLOR_INFO, GT_BOXES])
             seen_boxes = False
-            for m in itertools.chain(msgs, [None]):
-                if m is None or m.log_time != group_time:
-                    if GT_BOXES in group:
-                        seen_boxes = True
-                        frame += 1
-                        if frame % every == 0 and COLOR in group and DEPTH in group and COLOR_INFO in group:
-                            n += _crop_frame(session.name, frame, group_time, group, out, manifest, margin,
-                                             min_visible, min_side, image_array)
-                            if progress:
-                                progress.update()
-                    if m is None:
-                        break
-                    keep_info = group.get(COLOR_INFO)
-                    group, group_time = ({COLOR_INFO: keep_info} if keep_info is not None else {}), m.log_time
-                group[m.topic] = m
+            for frame, (log_time, group) in enumerate(_grouped(msgs, GT_BOXES)):
+                seen_boxes = True
+                if frame % every == 0 and COLOR in group and DEPTH in group and COLOR_INFO in group:
+                    n += _crop_frame(session.name, frame, log_time, group, out, manifest, margin,
+                                     min_visible, min_side, image_array)
+                    if progress:
+                        progress.update()
             if not seen_boxes:
                 raise TrainError(f"session {session.name} has no {GT_BOXES}; crops need a session with ground truth "
                                 "(`matlens simulate`).")
@@ -107,6 +98,21 @@ def export_crops(sessions: list[str | Path], out: Path, every: int = 3, margin: 
                 progress.close()
     (out / f"{MANIFEST}.partial").replace(out / MANIFEST)
     return n
+
+
+def _grouped(msgs, trigger: str):
+    """(log time, {topic: message}) for each log time that holds a `trigger` message; the
+    camera info is latched (it is written once, not with every frame)."""
+    group, group_time = {}, None
+    for m in itertools.chain(msgs, [None]):
+        if m is None or m.log_time != group_time:
+            if trigger in group:
+                yield group_time, group
+            if m is None:
+                return
+            keep_info = group.get(COLOR_INFO)
+            group, group_time = ({COLOR_INFO: keep_info} if keep_info is not None else {}), m.log_time
+        group[m.topic] = m
 
 
 def _crop_frame(session, frame, log_time, group, out, manifest, margin, min_visible, min_side, image_array) -> int:
@@ -119,17 +125,79 @@ def _crop_frame(session, frame, log_time, group, out, manifest, margin, min_visi
         sx, sy = b.bbox.size_x, b.bbox.size_y
         if b.material not in MATERIALS or b.visible_fraction < min_visible or min(sx, sy) < min_side:
             continue
-        box = box_corners(b.bbox)
-        a, t, c, d = crop_box(box, rgb.shape, margin)
-        stem = f"{session}/{frame:05d}_{b.id}"
-        cv2.imwrite(str(out / f"{stem}_rgb.png"), np.ascontiguousarray(rgb[t:d, a:c, ::-1]))
-        cv2.imwrite(str(out / f"{stem}_depth.png"), np.ascontiguousarray(depth[t:d, a:c]))
-        rec = {"rgb": f"{stem}_rgb.png", "depth": f"{stem}_depth.png", "material": b.material,
-               "instance": f"{session}/{b.id}", "session": session, "frame": frame, "log_time": log_time,
-               "class_id": b.class_id, "box": [box[0] - a, box[1] - t, box[2] - a, box[3] - t],
-               "K": [k[0], k[4], k[2] - a, k[5] - t]}
-        manifest.write(json.dumps(rec) + "\n")
+        rec = {"material": b.material, "instance": f"{session}/{b.id}", "session": session, "frame": frame,
+               "log_time": log_time, "class_id": b.class_id}
+        _write_crop(out, f"{session}/{frame:05d}_{b.id}", rgb, depth, k, box_corners(b.bbox), margin, rec, manifest)
         n += 1
+    return n
+
+
+def _write_crop(out: Path, stem: str, rgb, depth, k, box, margin: float, rec: dict, manifest) -> None:
+    """One crop's colour and depth PNGs and its manifest line (the box and intrinsics in crop pixels)."""
+    a, t, c, d = crop_box(box, rgb.shape, margin)
+    cv2.imwrite(str(out / f"{stem}_rgb.png"), np.ascontiguousarray(rgb[t:d, a:c, ::-1]))
+    cv2.imwrite(str(out / f"{stem}_depth.png"), np.ascontiguousarray(depth[t:d, a:c]))
+    rec = {"rgb": f"{stem}_rgb.png", "depth": f"{stem}_depth.png", **rec,
+           "box": [box[0] - a, box[1] - t, box[2] - a, box[3] - t], "K": [k[0], k[4], k[2] - a, k[5] - t]}
+    manifest.write(json.dumps(rec) + "\n")
+
+
+UNSORTED = "unsorted"
+
+
+def export_run_crops(session: str | Path, run: str, out: Path, every: int = 3, margin: float = 0.25,
+                     min_side: float = 32, quiet: bool = False) -> int:
+    """Crops of a run's detections (the real-session counterpart of `export_crops`), for labelling.
+
+    Every `every`-th detection frame, each box at least `min_side` px on both sides is cut as
+    the ground-truth export cuts it, into OUT/unsorted/, named by session, frame and detection
+    id. Its manifest line has material "" (nobody has said yet) and the material stage's label
+    and confidence as `predicted`, `confidence`. The user moves each crop's two PNGs into
+    OUT/<material>/; load_samples then takes a crop's material from the folder it lies in."""
+    from matlens.stages.images import image_array
+
+    from matlens.flows.log.reader import LogReader
+    from matlens.schemas.topics import BOX_MATERIALS, DETECTIONS
+
+    out = Path(out)
+    if (out / MANIFEST).exists():
+        raise TrainError(f"{out / MANIFEST} already exists; give a new folder for the crops.")
+    s = Session.open(session)
+    reader = LogReader(s.log(run))
+    (out / UNSORTED).mkdir(parents=True, exist_ok=True)
+    progress = None if quiet else Progress(f"crops {s.name} {run}", None)
+    n, seen = 0, False
+    msgs = reader.messages(topics=[COLOR, DEPTH, COLOR_INFO, DETECTIONS, BOX_MATERIALS])
+    with open(out / f"{MANIFEST}.partial", "w") as manifest:
+        for frame, (log_time, group) in enumerate(_grouped(msgs, DETECTIONS)):
+            seen = True
+            if frame % every or not (COLOR in group and DEPTH in group and COLOR_INFO in group):
+                continue
+            dets = group[DETECTIONS].decode(reader.registry).detections
+            mats = group.get(BOX_MATERIALS)
+            labels = {m.detection_id: (m.label, float(m.confidence))
+                      for m in (mats.decode(reader.registry).materials if mats is not None else [])}
+            rgb = image_array(group[COLOR].decode(reader.registry))
+            depth = image_array(group[DEPTH].decode(reader.registry))
+            k = np.asarray(group[COLOR_INFO].decode(reader.registry).k, dtype=np.float64)
+            for d in dets:
+                if min(d.bbox.size_x, d.bbox.size_y) < min_side:
+                    continue
+                label, conf = labels.get(d.id, ("", 0.0))
+                name = f"{s.name}_{run}_{frame:05d}_{d.id}"
+                rec = {"material": "", "predicted": label, "confidence": round(conf, 4),
+                       "instance": f"{s.name}/{run}/{frame:05d}_{d.id}", "session": s.name, "run": run,
+                       "frame": frame, "log_time": log_time,
+                       "class_id": d.results[0].hypothesis.class_id if d.results else ""}
+                _write_crop(out, f"{UNSORTED}/{name}", rgb, depth, k, box_corners(d.bbox), margin, rec, manifest)
+                n += 1
+            if progress:
+                progress.update()
+    if progress:
+        progress.close()
+    if not seen:
+        raise TrainError(f"run {run} of {s.name} has no {DETECTIONS}; run a flow with a detect stage first.")
+    (out / f"{MANIFEST}.partial").replace(out / MANIFEST)
     return n
 
 
@@ -169,9 +237,7 @@ def load_samples(paths: list[str | Path], size: int = 64, margin: float = 0.15, 
     for p in paths:
         p = Path(p)
         if (p / MANIFEST).is_file():
-            for line in (p / MANIFEST).read_text().splitlines():
-                r = json.loads(line)
-                records.append((p / r["rgb"], p / r["depth"], r["K"], r["box"], r["material"], r["instance"]))
+            records += _manifest_records(p)
         elif p.is_dir() and any(p.glob("*/*/*_crop.png")):
             records += _washington(p, materials_map or WASHINGTON_MAP, every)
         else:
@@ -203,6 +269,24 @@ def load_samples(paths: list[str | Path], size: int = 64, margin: float = 0.15, 
     label = np.repeat(np.array([MATERIALS.index(r[4]) for r in records], np.int64), copies)
     inst = np.repeat(np.array([r[5] for r in records]), copies)
     return Samples(rgb, depth, label, inst, size, margin)
+
+
+def _manifest_records(root: Path) -> list:
+    """Records of an exported crop folder. A crop the manifest leaves unlabelled (material "",
+    from `dataset crops --run`) takes the material of the OUT/<material>/ folder it was moved to,
+    and is skipped while it is still in unsorted/ (or was moved to other/, or deleted)."""
+    sorted_into = {f.name: m for m in MATERIALS if (root / m).is_dir() for f in (root / m).glob("*_rgb.png")}
+    out = []
+    for line in (root / MANIFEST).read_text().splitlines():
+        r = json.loads(line)
+        rgb, depth, material = root / r["rgb"], root / r["depth"], r["material"]
+        if material not in MATERIALS:
+            material = sorted_into.get(rgb.name)
+            if material is None:
+                continue
+            rgb, depth = root / material / rgb.name, root / material / depth.name
+        out.append((rgb, depth, r["K"], r["box"], material, r["instance"]))
+    return out
 
 
 def read_materials_map(path: str | Path) -> dict[str, str]:
@@ -286,6 +370,7 @@ class TrainConfig:
     threads: int = 1
     val_fraction: float = 0.2
     imagenet: str | None = None
+    init: str | None = None       # a model file to fine-tune (its arch, backbone and width win)
     max_steps: int | None = None  # stop after this many steps (tests)
 
 
@@ -317,8 +402,8 @@ def train(samples: Samples, cfg: TrainConfig, val: Samples | None = None, quiet:
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)
-    net = build(cfg.arch, cfg.backbone, cfg.width, len(MATERIALS))
-    if cfg.imagenet:
+    net = read_model(cfg.init).net.train() if cfg.init else build(cfg.arch, cfg.backbone, cfg.width, len(MATERIALS))
+    if cfg.imagenet and not cfg.init:
         try:
             state = torch.load(cfg.imagenet, map_location="cpu", weights_only=True)
             load_imagenet(net, state)
@@ -507,14 +592,19 @@ def format_table(result: dict) -> str:
 
 # ---- shipped model ----------------------------------------------------------------------
 
-def evaluate_model(model_path: str | Path, data, quiet: bool = False) -> dict:
-    """Per-crop and per-object scores of a model file on data folders."""
+def read_model(model_path: str | Path):
+    """A model file, loaded (errors as one TrainError sentence)."""
     try:
-        model = load(Path(model_path).read_bytes())
+        return load(Path(model_path).read_bytes())
     except OSError as exc:
         raise TrainError(f"cannot read model {model_path}: {exc.strerror}.") from None
     except ModelError as exc:
         raise TrainError(f"model {model_path} {exc}.") from None
+
+
+def evaluate_model(model_path: str | Path, data, quiet: bool = False) -> dict:
+    """Per-crop and per-object scores of a model file on data folders."""
+    model = read_model(model_path)
     samples = load_samples(data, model.size, model.margin, quiet=quiet)
     logits = predict(model.net, samples)
     return {"crops": accuracy(samples.label, logits.argmax(1)), "objects": per_object(samples, logits)}
@@ -525,11 +615,22 @@ def evaluate_model(model_path: str | Path, data, quiet: bool = False) -> dict:
 def train_material_main(args) -> int:
     if args.epochs < 1 or args.size < 32 or args.width <= 0 or not 0 <= args.val_fraction < 1:
         raise TrainError("--epochs must be >= 1, --size >= 32, --width > 0 and --val-fraction in [0, 1).")
+    init = None
+    if getattr(args, "init", None):  # fine-tuning: the network, crop size and margin are the model's own
+        init = read_model(args.init)
+        if list(init.classes) != list(MATERIALS):
+            raise TrainError(f"model {args.init} has classes {', '.join(init.classes)}, not the ten materials; "
+                             "it cannot be fine-tuned here.")
+        m = init.meta
+        args.arch, args.backbone, args.width, args.size, args.margin = (m["arch"], m["backbone"], float(m["width"]),
+                                                                        init.size, init.margin)
+    if args.lr is None:  # a tenth of the from-scratch rate keeps what the model knew
+        args.lr = 3e-4 if init is not None else 3e-3
     samples = load_samples(args.data, args.size, args.margin, args.materials_map, jitter=args.jitter, seed=args.seed)
     tr, va = validation_split(samples, args.val_fraction, args.seed)
     cfg = TrainConfig(arch=args.arch, backbone=args.backbone, width=args.width, epochs=args.epochs, batch=args.batch,
                       lr=args.lr, seed=args.seed, threads=args.threads, val_fraction=args.val_fraction,
-                      imagenet=args.imagenet)
+                      imagenet=args.imagenet, init=args.init if init is not None else None)
     val = samples.subset(va) if len(va) else None
     net, history = train(samples.subset(tr), cfg, val)
     meta = {"arch": args.arch, "backbone": args.backbone, "width": args.width, "classes": list(MATERIALS),
@@ -538,6 +639,9 @@ def train_material_main(args) -> int:
             "command": "matlens " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
             "data": [str(d) for d in args.data], "data_digest": samples.digest(), "samples": len(samples),
             "instances": len(set(samples.instance)), "seed": args.seed, "jitter": args.jitter, "history": history}
+    if init is not None:
+        meta["init"] = {"model": str(args.init), "digest": file_digest(args.init), "command": init.meta.get("command"),
+                        "data": init.meta.get("data")}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     save(out, net, meta)
@@ -553,6 +657,13 @@ def dataset_crops_main(args) -> int:
     *sessions, out = args.sessions
     if args.every < 1 or args.margin < 0:
         raise TrainError("--every must be >= 1 and --margin >= 0.")
+    if getattr(args, "run", None):
+        if len(sessions) != 1:
+            raise TrainError("--run names a run of one session: give one session and then the output folder.")
+        n = export_run_crops(sessions[0], args.run, Path(out), args.every, args.margin)
+        print(f"wrote {n} crops of run {args.run}'s detections to {Path(out) / UNSORTED}; move each crop's two PNGs "
+              f"into {out}/<material>/, then `matlens train material {out} --init MODEL --out NEW`")
+        return 0
     n = export_crops(sessions, Path(out), args.every, args.margin)
     print(f"wrote {n} crops from {len(sessions)} sessions to {out}")
     return 0

@@ -433,7 +433,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # `dataset crops SESSION --run RUN OUT`: argparse stops a list of positionals at an option
+        if getattr(args, "sessions", None) is None or any(e.startswith("-") for e in extra):
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+        args.sessions += extra
     try:
         return args.func(args) or 0
     except MatlensError as exc:

@@ -48,6 +48,7 @@ class Detect(Stage):
         Param("plane_fraction", float, 0.08, "a plane must cover this share of valid depth", min=0.0, max=1.0),
         Param("min_area", int, 400, "smallest proposal, pixels at full resolution", min=1),
         Param("colour_threshold", float, 0.09, "colour departure from a plane that makes a proposal", min=0.0),
+        Param("max_boxes", int, 15, "depth backend: most proposals per frame, best scores first", min=1),
     )
 
     def inputs(self) -> list[Input]:
@@ -173,9 +174,10 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
     # depth discontinuities cut the surface into pieces: where neighbours differ by > 4 % of depth,
     # the far pixel (the occluded side) becomes boundary, so thin things in front (legs) survive
     edge = np.zeros_like(valid)
-    dx, dy = np.diff(z, axis=1), np.diff(z, axis=0)
-    jump_x = np.abs(dx) > 0.04 * np.minimum(z[:, 1:], z[:, :-1]) + 0.01
-    jump_y = np.abs(dy) > 0.04 * np.minimum(z[1:, :], z[:-1, :]) + 0.01
+    dx, dy = np.diff(raw, axis=1), np.diff(raw, axis=0)
+    # (only between two valid pixels: a hole's rim is the surface around it, not a depth edge)
+    jump_x = (np.abs(dx) > 0.04 * np.minimum(raw[:, 1:], raw[:, :-1]) + 0.01) & valid[:, 1:] & valid[:, :-1]
+    jump_y = (np.abs(dy) > 0.04 * np.minimum(raw[1:, :], raw[:-1, :]) + 0.01) & valid[1:, :] & valid[:-1, :]
     edge[:, 1:] |= jump_x & (dx > 0)
     edge[:, :-1] |= jump_x & (dx < 0)
     edge[1:, :] |= jump_y & (dy > 0)
@@ -190,15 +192,35 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
     for mask in planes:  # things flush with a plane, told apart by colour
         for departs in _colour_departures(col, mask, c["colour_threshold"]):
             props += _components(departs, min_area, 0.8)
-    holes = ~valid & ~ndimage.binary_dilation(edge, iterations=2)
+    # no return: glass, and black glossy screens; the speckle of stray returns inside a screen
+    # is closed over first, so one screen is one hole, not a dozen
+    holes = ndimage.binary_closing(~valid, iterations=2, border_value=1) & ~ndimage.binary_dilation(edge, iterations=2)
     holes = ndimage.binary_opening(holes, iterations=2)
     props += [p for p in _components(holes, min_area, 0.5) if not _touches_border(p[0], w, h)]
     if not props:
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
-    boxes = np.array([p[0] for p in props], np.float32) * s
+    boxes = _to_image_border(np.array([p[0] for p in props], np.float32), valid) * s
     scores = np.array([p[1] for p in props], np.float32)
-    keep = nms(boxes, scores, 0.7)
+    keep = nms(boxes, scores, 0.7)[:c["max_boxes"]]
     return boxes[keep], scores[keep]
+
+
+def _to_image_border(boxes: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Boxes that reach a band of the image where the sensor returns no depth at all (a Kinect's
+    registered depth lacks its top rows and right columns, a D435's its left columns) carried
+    on to the image edge: the object goes on where the depth stops."""
+    h, w = valid.shape
+    rows, cols = valid.mean(1) > 0.05, valid.mean(0) > 0.05
+    if not rows.any() or not cols.any():
+        return boxes
+    top, bottom = int(np.argmax(rows)), h - int(np.argmax(rows[::-1]))
+    left, right = int(np.argmax(cols)), w - int(np.argmax(cols[::-1]))
+    out = boxes.copy()
+    out[:, 0] = np.where(out[:, 0] <= left + 1, 0, out[:, 0])
+    out[:, 1] = np.where(out[:, 1] <= top + 1, 0, out[:, 1])
+    out[:, 2] = np.where(out[:, 2] >= right - 1, w, out[:, 2])
+    out[:, 3] = np.where(out[:, 3] >= bottom - 1, h, out[:, 3])
+    return out
 
 
 def plane_tolerance(z):
@@ -206,8 +228,34 @@ def plane_tolerance(z):
     return 0.01 + 0.003 * z**2
 
 
-def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60):
-    """Masks of the dominant planes, largest first (RANSAC, then a least-squares refit)."""
+def _plane_band(flat, n, d, remaining, tol_base):
+    """Per-pixel distance from the plane still counted on it, widened to the plane's own noise.
+
+    The sensor model (plane_tolerance) is the floor of it; real depth spreads wider (a D435's
+    error at 2 m, a desk not flat to the millimetre), so the spread of the pixels near the
+    plane, as a multiple of z^2 (the stereo / structured-light error law), sets the band:
+    1 cm + 2.5 robust sigma, at most twice the model's."""
+    res = np.abs(flat @ n + d)
+    zz = np.maximum(flat[:, 2], 0.1) ** 2
+    near = remaining & (res < 2 * tol_base)
+    if near.sum() < 50:
+        return tol_base
+    sigma = 1.4826 * np.median(res[near] / zz[near])
+    return np.clip(0.01 + 2.5 * sigma * zz, tol_base, 2 * tol_base)
+
+
+def _extent(sel: np.ndarray) -> float:
+    """The larger of a plane's two in-plane sizes, metres (5th to 95th percentile of its pixels)."""
+    sub = sel[:: max(1, len(sel) // 4000)]
+    centre = sub.mean(0)
+    axes = np.linalg.svd(sub - centre, full_matrices=False)[2][:2]
+    proj = (sub - centre) @ axes.T
+    return float((np.percentile(proj, 95, axis=0) - np.percentile(proj, 5, axis=0)).max())
+
+
+def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max_object=0.8):
+    """Masks of the dominant planes, largest first (RANSAC, then a least-squares refit); planes
+    under `max_object` metres across are left to the object components."""
     found = []
     remaining = valid.copy()
     n_valid = int(valid.sum())
@@ -239,11 +287,15 @@ def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60):
             centre = sel.mean(0)
             n = np.linalg.svd(sel - centre, full_matrices=False)[2][-1]
             dd = -float(n @ centre)
-        mask = (remaining.reshape(-1) & (np.abs(flat @ n + dd) < tol_map.reshape(-1))).reshape(valid.shape)
+        tol = _plane_band(flat, n, dd, remaining.reshape(-1), tol_map.reshape(-1))
+        mask = (remaining.reshape(-1) & (np.abs(flat @ n + dd) < tol)).reshape(valid.shape)
         if mask.sum() < min_fraction * n_valid:
             break
         remaining &= ~mask
-        centre = flat[mask.reshape(-1)].mean(0)
+        sel = flat[mask.reshape(-1)]
+        if _extent(sel) < max_object:
+            continue  # a plane smaller than this is an object's face (a monitor, a box side), not background
+        centre = sel.mean(0)
         if (abs(n[1]) > 0.85 and n[1] > 0) or (abs(n[1]) <= 0.85 and n @ centre > 0):
             n, dd = -n, -dd  # up for floors, towards the camera for walls: d is then how far back it lies
         found.append((mask, n, dd))

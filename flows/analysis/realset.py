@@ -105,10 +105,9 @@ def detect_stage(flow_ref: str = "default", overrides: list[str] = ()):
     from matlens.flows.pipeline.flowdef import load_flow
     from matlens.flows.pipeline.runner import file_digests, load_files
     from matlens.stages.base import stage_class
-    from matlens.stages.detect import Detect
 
     flow = load_flow(flow_ref, list(overrides))
-    specs = [s for s in flow.stages if isinstance(s.stage, Detect)]
+    specs = [s for s in flow.stages if s.stage.name == "detect"]  # the built-in one, or a module:Class of that name
     if not specs:
         raise ReportError(f"flow {flow.name} has no detect stage; give a flow with one (e.g. --flow default).")
     spec = specs[0]

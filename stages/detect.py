@@ -25,7 +25,7 @@ from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DETECTIONS, SLAM_ST
 
 class Detect(Stage):
     name = "detect"
-    version = "1"
+    version = "2"  # 2: the depth backend tuned on real frames (tests/data/real) as well as on renders
     stateless = True
     params = (
         Param("backend", str, "depth", "depth (no weights) or yolo", choices=("depth", "yolo")),
@@ -48,6 +48,8 @@ class Detect(Stage):
         Param("plane_fraction", float, 0.08, "a plane must cover this share of valid depth", min=0.0, max=1.0),
         Param("min_area", int, 400, "smallest proposal, pixels at full resolution", min=1),
         Param("colour_threshold", float, 0.09, "colour departure from a plane that makes a proposal", min=0.0),
+        Param("split", int, 3, "depth backend: opening (pixels of the stride grid) that splits touching objects; 0: off",
+              min=0, max=10),
         Param("max_boxes", int, 15, "depth backend: most proposals per frame, best scores first", min=1),
     )
 
@@ -189,14 +191,27 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
     floor = next(((n, d) for n, d, centre in fits if abs(n[1]) > 0.85 and centre[1] > 0.1), None)
     props += _components(surface, min_area, 1.0, pts=pts, floor=floor, camera=(fx, fy, cx, cy),
                          planes=[(n, d) for n, d, _ in fits])
+    # things side by side on a desk touch without a depth step between them: the surface opened
+    # by a few pixels cuts the narrow bridges, and its pieces are proposed beside the whole
+    opened = ndimage.binary_opening(surface, iterations=c["split"]) if c["split"] else None
+    if opened is not None:
+        props += [(b, 0.9 * sc) for b, sc in _components(opened, min_area, 1.0, pts=pts, floor=floor,
+                                                           camera=(fx, fy, cx, cy), planes=[(n, d) for n, d, _ in fits])]
     for mask in planes:  # things flush with a plane, told apart by colour
         for departs in _colour_departures(col, mask, c["colour_threshold"]):
             props += _components(departs, min_area, 0.8)
     # no return: glass, and black glossy screens; the speckle of stray returns inside a screen
     # is closed over first, so one screen is one hole, not a dozen
+    # is closed over first, so one screen is one hole, not a dozen. Only holes inside the sensor's
+    # footprint count, and one that reaches its edge only if it is small (a screen at the top of
+    # the view; a big one is what lies out of range)
+    foot = _footprint(valid)
     holes = ndimage.binary_closing(~valid, iterations=2, border_value=1) & ~ndimage.binary_dilation(edge, iterations=2)
-    holes = ndimage.binary_opening(holes, iterations=2)
-    props += [p for p in _components(holes, min_area, 0.5) if not _touches_border(p[0], w, h)]
+    holes = ndimage.binary_opening(holes & foot, iterations=2)
+    fx0, fy0, fx1, fy1 = _bounds(foot)
+    props += [p for p in _components(holes, min_area, 0.5)
+              if not _touches_border(np.subtract(p[0], [fx0, fy0, fx0, fy0]), fx1 - fx0, fy1 - fy0)
+              or (p[0][2] - p[0][0]) * (p[0][3] - p[0][1]) < 0.3 * h * w]
     if not props:
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
     boxes = _to_image_border(np.array([p[0] for p in props], np.float32), valid) * s
@@ -205,16 +220,31 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
     return boxes[keep], scores[keep]
 
 
+def _bounds(foot: np.ndarray) -> tuple[int, int, int, int]:
+    """x0, y0, x1, y1 of the sensor's footprint (the whole image when it has no depth at all)."""
+    ys, xs = np.nonzero(foot)
+    if len(xs) == 0:
+        return 0, 0, foot.shape[1], foot.shape[0]
+    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+
+
+def _footprint(valid: np.ndarray) -> np.ndarray:
+    """The image less its dead bands: rows and columns at the sides with (almost) no depth at all."""
+    rows, cols = valid.mean(1) > 0.05, valid.mean(0) > 0.05
+    foot = np.zeros_like(valid)
+    if rows.any() and cols.any():
+        top, bottom = int(np.argmax(rows)), len(rows) - int(np.argmax(rows[::-1]))
+        left, right = int(np.argmax(cols)), len(cols) - int(np.argmax(cols[::-1]))
+        foot[top:bottom, left:right] = True
+    return foot
+
+
 def _to_image_border(boxes: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Boxes that reach a band of the image where the sensor returns no depth at all (a Kinect's
     registered depth lacks its top rows and right columns, a D435's its left columns) carried
     on to the image edge: the object goes on where the depth stops."""
     h, w = valid.shape
-    rows, cols = valid.mean(1) > 0.05, valid.mean(0) > 0.05
-    if not rows.any() or not cols.any():
-        return boxes
-    top, bottom = int(np.argmax(rows)), h - int(np.argmax(rows[::-1]))
-    left, right = int(np.argmax(cols)), w - int(np.argmax(cols[::-1]))
+    left, top, right, bottom = _bounds(_footprint(valid))
     out = boxes.copy()
     out[:, 0] = np.where(out[:, 0] <= left + 1, 0, out[:, 0])
     out[:, 1] = np.where(out[:, 1] <= top + 1, 0, out[:, 1])
@@ -241,7 +271,7 @@ def _plane_band(flat, n, d, remaining, tol_base):
     if near.sum() < 50:
         return tol_base
     sigma = 1.4826 * np.median(res[near] / zz[near])
-    return np.clip(0.01 + 2.5 * sigma * zz, tol_base, 2 * tol_base)
+    return np.clip(0.01 + 2.5 * sigma * zz, tol_base, 1.5 * tol_base)
 
 
 def _extent(sel: np.ndarray) -> float:

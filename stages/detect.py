@@ -8,6 +8,14 @@ have no depth of their own, so each plane's colour is modelled (a quadratic in t
 coordinates absorbs shading and vignetting) and regions that depart from it become proposals
 too; and closed holes in the depth (glass returns nothing) are proposals. Class `object`.
 
+Tuned on real frames (`matlens eval detect tests/data/real`) as well as on renders: a plane's
+band follows its own residuals on the z^2 law (real desks are not flat to the millimetre, a
+D435 at 2 m is noisier than the model), a plane under 0.8 m across is an object's face (a
+monitor), depth edges are taken on the raw depth and only between two returns (a hole's rim
+is surface), holes count inside the sensor's footprint with their speckle closed (a black
+screen), boxes that reach the sensor's dead border go on to the image edge, touching objects
+are split by an opening, and at most `max_boxes` proposals are kept, by score.
+
 `yolo` runs an exported YOLOv5/YOLOv8 model (see stages/yolo.py).
 """
 
@@ -195,7 +203,7 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
     # by a few pixels cuts the narrow bridges, and its pieces are proposed beside the whole
     opened = ndimage.binary_opening(surface, iterations=c["split"]) if c["split"] else None
     if opened is not None:
-        props += [(b, 0.9 * sc) for b, sc in _components(opened, min_area, 1.0, pts=pts, floor=floor,
+        props += [(b, 0.6 * sc) for b, sc in _components(opened, min_area, 1.0, pts=pts, floor=floor,
                                                            camera=(fx, fy, cx, cy), planes=[(n, d) for n, d, _ in fits])]
     for mask in planes:  # things flush with a plane, told apart by colour
         for departs in _colour_departures(col, mask, c["colour_threshold"]):

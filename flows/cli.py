@@ -177,7 +177,7 @@ def cmd_import_trajectory(args) -> int:
 
 def cmd_eval(args) -> int:
     if args.target == "detect":  # `matlens eval detect DIR`: the flow's detector on hand-labelled real frames
-        from matlens.flows.analysis.eval import write_reports
+        from matlens.flows.report.files import write_reports
         from matlens.flows.analysis.realset import eval_detect, format_detect
 
         if len(args.rest) != 1:

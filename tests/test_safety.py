@@ -195,24 +195,28 @@ def test_output_onto_a_device_or_special_file_is_refused(s, tmp_path):
     assert not any(p.name.endswith(".partial") for p in tmp_path.iterdir())
 
 
-@pytest.mark.parametrize("what", ["repair", "bundle", "simulate"])
+@pytest.mark.parametrize("what", ["repair", "bundle", "run", pytest.param("simulate", marks=pytest.mark.slow)])
 def test_a_write_failure_is_one_sentence(s, tmp_path, what):
     """EFBIG (a file-size limit) while writing: one sentence, and no output or temporary file."""
     def limit():
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+        size = 1500 if what == "run" else 20_000
+        resource.setrlimit(resource.RLIMIT_FSIZE, (size, size))
 
     out = tmp_path / "out"
     out.mkdir()
     args = {"repair": ("repair", s / "session.mcap", "-o", out / "x.mcap"),
             "bundle": ("bundle", s, "a", "-o", out / "x.mcap"),
-            "simulate": ("simulate", out / "new", "--frames", "3", "--width", "64", "--height", "48")}[what]
+            "simulate": ("simulate", out / "new", "--frames", "3", "--width", "64", "--height", "48"),
+            "run": ("run", s, "--flow", s.parent / "flow.toml", "--run", "w", "--force")}[what]
     proc = spawn(*args, preexec_fn=limit)
     _, err = proc.communicate(timeout=120)
     one_sentence(proc.returncode, err)
     assert "too large" in err
     left = [p.name for p in out.rglob("*") if p.is_file() and not p.name.endswith(".lock")]
     assert left == [] or (what == "simulate" and left == ["session.mcap.partial"]), left  # a writer's remains say so
+    if what == "run":
+        assert run_problem(Session.open(s), "w")  # and the run is not taken as finished
 
 
 def test_info_into_a_closed_pipe_or_a_full_device(s):
@@ -539,7 +543,8 @@ def test_a_zero_byte_file_is_refused(tmp_path):
 
 
 def test_eval_refuses_a_run_copied_from_another_session(s, tmp_path):
-    simulate(tmp_path / "b", "swarm", frames=4, seed=9, width=64, height=48, quiet=True)
+    (tmp_path / "b").mkdir()
+    many_chunks(tmp_path / "b" / "session.mcap", n=4)  # another session: any other recording
     shutil.copytree(s / "runs" / "a", tmp_path / "b" / "runs" / "a")
     rc, _, err = matlens("eval", tmp_path / "b", "a")
     one_sentence(rc, err)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import hashlib
 import heapq
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 import io
 import mmap
 import re
@@ -18,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
 
+import lz4.frame
+import zstandard
 from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
@@ -287,7 +291,7 @@ def header_problem(f, path: Path, summary) -> str:
 
 
 def _why(exc: Exception) -> str:
-    return "CRC mismatch" if type(exc).__name__ == "CRCValidationError" else type(exc).__name__
+    return "CRC mismatch" if "CRC" in type(exc).__name__ + str(exc) else type(exc).__name__
 
 
 def log_digest(path: Path) -> str:
@@ -342,6 +346,9 @@ class LogReader:
                 problem = header_problem(f, path, summary)
                 if problem:
                     raise LogError(problem)
+                if _in_time_order(summary.chunk_indexes):
+                    yield from self._chunks_ahead(f, path, summary, topics, start, end)
+                    return
                 f.seek(0)
                 reader = SeekingReader(f, validate_crcs=True)
                 try:
@@ -364,6 +371,69 @@ class LogReader:
             if (start is not None and msg.log_time < start) or (end is not None and msg.log_time >= end):
                 continue
             yield log_message(scan.schemas.get(channel.schema_id), channel, msg, path, self.registry)
+
+
+    def _chunks_ahead(self, f, path: Path, summary, topics, start, end) -> Iterator[LogMessage]:
+        """Chunks that follow each other in time, each decompressed and CRC-checked on a worker
+        thread one chunk ahead (zstd and crc32 release the GIL) while this one is consumed: the
+        check costs the reader almost nothing."""
+        wanted = {cid for cid, ch in summary.channels.items() if topics is None or ch.topic in topics}
+        chunks = [ci for ci in summary.chunk_indexes if (end is None or ci.message_start_time < end)
+                  and (start is None or ci.message_end_time >= start)
+                  and (not ci.message_index_offsets or wanted & set(ci.message_index_offsets))]
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-read") as pool:
+            pending = deque(pool.submit(_load_chunk, f, ci) for ci in chunks[:2])
+            for k, ci in enumerate(chunks):
+                try:
+                    data = pending.popleft().result()
+                except Exception as exc:
+                    raise LogError(f"{path}: the chunk at byte {ci.chunk_start_offset} is corrupt ({_why(exc)}); "
+                                   f"`matlens repair {path} -o FIXED.mcap` keeps every intact chunk") from None
+                if k + 2 < len(chunks):
+                    pending.append(pool.submit(_load_chunk, f, chunks[k + 2]))
+                msgs = []
+                pos = 0
+                while pos + RECORD_HEAD.size <= len(data):
+                    opcode, length = RECORD_HEAD.unpack_from(data, pos)
+                    if opcode == Opcode.MESSAGE:
+                        cid, seq, log_time, pub = _MESSAGE.unpack_from(data, pos + RECORD_HEAD.size)
+                        if cid in wanted and (start is None or log_time >= start) and (end is None or log_time < end):
+                            body = pos + RECORD_HEAD.size + _MESSAGE.size
+                            msgs.append(Message(channel_id=cid, log_time=log_time, publish_time=pub, sequence=seq,
+                                                data=data[body:pos + RECORD_HEAD.size + length]))
+                    pos += RECORD_HEAD.size + length
+                msgs.sort(key=lambda m: m.log_time)
+                for m in msgs:
+                    ch = summary.channels[m.channel_id]
+                    yield log_message(summary.schemas.get(ch.schema_id), ch, m, path, self.registry)
+
+
+_MESSAGE = struct.Struct("<HIQQ")
+
+
+def _in_time_order(chunks) -> bool:
+    """Chunks in file order whose time ranges do not overlap: read one after another."""
+    ordered = sorted(chunks, key=lambda c: c.chunk_start_offset)
+    return all(a.message_end_time < b.message_start_time for a, b in zip(ordered, ordered[1:])) and ordered == \
+        sorted(chunks, key=lambda c: c.message_start_time)
+
+
+def _load_chunk(f, ci) -> bytes:
+    """A chunk's records, decompressed, with its CRC checked (on the one worker thread, the
+    only one that reads `f` while chunks are read ahead)."""
+    f.seek(ci.chunk_start_offset + RECORD_HEAD.size)
+    chunk = Chunk.read(ReadDataStream(io.BytesIO(f.read(ci.chunk_length - RECORD_HEAD.size))))
+    if chunk.compression == "zstd":
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise ValueError(f"unknown chunk compression {chunk.compression!r}")
+    if len(data) != chunk.uncompressed_size or (chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc):
+        raise ValueError("CRC mismatch")
+    return data
 
 
 def log_message(schema, channel, msg, path, registry: Registry | None = None) -> LogMessage:

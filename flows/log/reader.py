@@ -22,11 +22,16 @@ from typing import Iterable, Iterator
 
 import lz4.frame
 import zstandard
+
+try:  # ISA-L's crc32 is the same CRC at about ten times zlib's speed: checking chunks stays cheap
+    from isal.isal_zlib import crc32
+except ImportError:  # pragma: no cover
+    from zlib import crc32
 from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
-from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
+from mcap.stream_reader import breakup_chunk
 
 
 from matlens.schemas import REGISTRY, Registry
@@ -254,12 +259,7 @@ def chunk_problem(path: Path, summary=None) -> str:
             return problem
         for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
             try:
-                f.seek(ci.chunk_start_offset)
-                head = f.read(RECORD_HEAD.size)
-                opcode, length = RECORD_HEAD.unpack(head)
-                if opcode != Opcode.CHUNK or length != ci.chunk_length - RECORD_HEAD.size:
-                    raise ValueError("not a chunk record")
-                get_chunk_data_stream(Chunk.read(ReadDataStream(io.BytesIO(f.read(length)))), validate_crc=True)
+                _load_chunk(f, ci)
             except Exception as exc:
                 return (f"{path}: the chunk at byte {ci.chunk_start_offset} is corrupt ({_why(exc)}); "
                         f"`matlens repair {path} -o FIXED.mcap` keeps every intact chunk")
@@ -431,7 +431,7 @@ def _load_chunk(f, ci) -> bytes:
         data = chunk.data
     else:
         raise ValueError(f"unknown chunk compression {chunk.compression!r}")
-    if len(data) != chunk.uncompressed_size or (chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc):
+    if len(data) != chunk.uncompressed_size or (chunk.uncompressed_crc and crc32(data) != chunk.uncompressed_crc):
         raise ValueError("CRC mismatch")
     return data
 

@@ -184,6 +184,8 @@ def _find_cached(session: Session, name: str, key: str, prefer: Path) -> Path | 
     candidates = [prefer] + sorted(session.runs_dir.glob(f"*/{name}.mcap"))
     for path in candidates:
         if path.is_file():
+            if path != prefer and run_problem(session, path.parent.name):
+                continue  # another run's sidecar counts only when that run is finished
             prov = read_provenance(path)
             if prov and prov.get("key") == key and not chunk_problem(path):
                 return path  # a damaged sidecar is never a cache hit: the stage runs again

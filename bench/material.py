@@ -1,9 +1,10 @@
-"""Material classification speed of the shipped model: crops/s at batch 1 and batch 32.
+"""Material classification speed of the shipped models: crops/s at batch 1 and batch 32, the
+default (EfficientNet-Lite0 RGB stream) beside the CA ResNet-18 x0.25 it replaced.
 
 A crop's time is its encoding (crop, resize, depth normals) plus its share of the network
 call; the anchor is the network alone on already encoded crops at batch 32, so the ratio
 says how much of the time the encoding and small batches cost. Crops are the ground-truth
-boxes of a simulated office session (640x480). `--model F` times another model file.
+boxes of a simulated office session (640x480). `--model F` (repeatable) times other model files.
 """
 
 from __future__ import annotations
@@ -32,11 +33,12 @@ CROPS = 256
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--model", default=str(ROOT / "models" / "material.npz"))
+    ap.add_argument("--model", action="append", help="model files (default the shipped material.npz and "
+                    "material-resnet.npz)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the stage's default is 1)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    model = load(Path(args.model).read_bytes())
+    paths = args.model or [ROOT / "flows" / "models" / "material.npz", ROOT / "flows" / "models" / "material-resnet.npz"]
     with tempfile.TemporaryDirectory() as tmp:
         simulate(Path(tmp) / "s", "office", 16, seed=3, fps=2.0, quiet=True)
         frames = {}
@@ -49,17 +51,22 @@ def main() -> None:
         for b in f["/groundtruth/boxes"].boxes:
             jobs.append((rgb, depth, (k[0], k[4], k[2], k[5]), box_corners(b.bbox)))
     jobs = (jobs * (CROPS // max(1, len(jobs)) + 1))[:CROPS]
+    for path in paths:
+        bench(load(Path(path).read_bytes()), jobs)
+
+
+def bench(model, jobs) -> None:
     print(f"material: {CROPS} crops of a 640x480 office session, {model.meta['arch']} {model.meta['backbone']} "
-          f"x{model.meta['width']} at {model.size} px, {torch.get_num_threads()} torch threads")
+          f"x{model.meta['width']} at {model.size} px ({model.meta.get('crop', 'box')} crops), {torch.get_num_threads()} torch threads")
 
     def run(batch: int) -> float:
         t0 = time.perf_counter()
         for s in range(0, CROPS, batch):
-            enc = [encode(*j, model.size, model.margin) for j in jobs[s:s + batch]]
+            enc = [model.encode(*j) for j in jobs[s:s + batch]]
             model.logits(np.stack([e[0] for e in enc]), np.stack([e[1] for e in enc]))
         return CROPS / (time.perf_counter() - t0)
 
-    enc = [encode(*j, model.size, model.margin) for j in jobs]
+    enc = [model.encode(*j) for j in jobs]
     rgb, depth = np.stack([e[0] for e in enc]), np.stack([e[1] for e in enc])
     run(32)  # warm up
     t0 = time.perf_counter()

@@ -366,7 +366,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arch", action="append", help="eval material: architectures to compare (default all)")
     p.add_argument("--epochs", type=int, help="eval material: training epochs per fold")
     p.add_argument("--test", nargs="+", metavar="DATA", help="eval material: train once on DATA, score on these folders")
-    p.add_argument("--model", help="eval material: score this model file on DATA (per crop and per object)")
+    p.add_argument("--model", help="eval material: score this model file on DATA (per crop and per object, or per box "
+                   "of DATA/labels.json; default models/material.npz there)")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("diff", help="what changed between two runs over the same session")
@@ -385,7 +386,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", nargs="+", help="crop folders (`matlens dataset crops`) or Washington RGB-D Object folders")
     p.add_argument("--out", required=True, help="model file to write (.npz)")
     p.add_argument("--arch", default="ca", choices=("rgb", "depth", "late", "ca"))
-    p.add_argument("--backbone", default="resnet18", choices=("resnet18", "resnet34", "resnet50"))
+    p.add_argument("--backbone", default="resnet18", choices=("resnet18", "resnet34", "resnet50", "efficientnet-lite0"),
+                   help="efficientnet-lite0: the RGB stream is the ImageNet classifier (weights from its PyPI wheel), "
+                        "its object probabilities mapped to materials a prior")
     p.add_argument("--width", type=float, default=0.25, help="channel width multiplier (1 = torchvision's)")
     p.add_argument("--epochs", type=int, default=8)
     p.add_argument("--size", type=int, default=64, help="crop side in pixels")
@@ -398,6 +401,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imagenet", help="a torchvision ImageNet ResNet state dict (.pth) to start from (width 1)")
     p.add_argument("--materials-map", help="category -> material TOML for Washington data")
     p.add_argument("--jitter", type=int, default=0, help="extra copies of each crop with its box moved by up to 10 %%")
+    p.add_argument("--context", type=float, default=0.0, help="jittered copies draw their margin from margin +- this")
+    p.add_argument("--crop", choices=("box", "square"), help="crop shape (default: square for EfficientNet, else box)")
+    p.add_argument("--val", nargs="+", metavar="DATA", help="held-out crop folders (other rooms) for early stopping "
+                   "and the temperature, instead of --val-fraction")
+    p.add_argument("--classifier-lr", type=float, default=0.1,
+                   help="EfficientNet: the ImageNet classifier layer's learning rate, times --lr (0 freezes it)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("dataset", help="export training data: dataset crops SESSION... OUT")

@@ -21,7 +21,7 @@ from matlens.schemas.topics import OTHER
 from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import box_corners
 from .images import image_array
-from .materialnet import ModelError, encode, load
+from .materialnet import ModelError, load
 from matlens.schemas.topics import BOX_MATERIALS, COLOR, COLOR_INFO, DEPTH, DETECTIONS
 
 DEFAULT_MODEL = "models/material.npz"  # relative paths are looked up in the cwd, then the project root
@@ -29,7 +29,7 @@ DEFAULT_MODEL = "models/material.npz"  # relative paths are looked up in the cwd
 
 class Material(Stage):
     name = "material"
-    version = "1"
+    version = "2"  # 2: the model's crop shape and calibrated temperature
     stateless = True
     params = (
         Param("model", str, DEFAULT_MODEL, "material model (.npz from `matlens train material`)", file=True),
@@ -77,7 +77,7 @@ class Material(Stage):
             k = np.asarray(info.k, dtype=np.float64)
             K = (k[0], k[4], k[2], k[5])
             for d in dets:
-                r, dd = encode(rgb, depth, K, box_corners(d.bbox), m.size, m.margin)
+                r, dd = m.encode(rgb, depth, K, box_corners(d.bbox))
                 rgbs.append(r)
                 depths.append(dd)
             counts.append(len(dets))

@@ -47,11 +47,15 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 from .base import ModelError
+from .efficientnet import MEAN as EFF_MEAN, STD as EFF_STD, EfficientNetLite
 
 FORMAT = "matlens-material-1"
 ARCHS = ("rgb", "depth", "late", "ca")
-BACKBONES = {"resnet18": ("basic", (2, 2, 2, 2)), "resnet34": ("basic", (3, 4, 6, 3)),
-             "resnet50": ("bottleneck", (3, 4, 6, 3))}
+RESNETS = {"resnet18": ("basic", (2, 2, 2, 2)), "resnet34": ("basic", (3, 4, 6, 3)),
+           "resnet50": ("bottleneck", (3, 4, 6, 3))}
+EFFICIENTNETS = ("efficientnet-lite0",)
+BACKBONES = (*RESNETS, *EFFICIENTNETS)
+PRIOR_FLOOR = 1e-3  # probability mass each material keeps in the ImageNet prior
 DEPTH_ENCODING = "zrel-zabs-normals-valid"
 DEPTH_CHANNELS = 6
 NORMAL_X = 2  # index of the normal's x component among the depth channels (negated by a mirror flip)
@@ -109,7 +113,7 @@ class ResNet(nn.Module):
 
     def __init__(self, backbone: str, width: float, in_channels: int, classes: int):
         super().__init__()
-        kind, depths = BACKBONES[backbone]
+        kind, depths = RESNETS[backbone]
         block = BasicBlock if kind == "basic" else Bottleneck
         planes = [max(8, round(64 * width * 2**i)) for i in range(4)]
         stem = planes[0]
@@ -144,42 +148,98 @@ def _pool(x):
 
 # ---- networks -----------------------------------------------------------------------------
 
+class ImageNetPrior(nn.Module):
+    """The ImageNet classifier's 1000 probabilities mapped to materials, as log-probabilities.
+
+    `table` (materials x 1000, a buffer, so it travels in the model file) is 1 where an
+    ImageNet class is made of that material (models/imagenet_materials.toml); each material's
+    prior is the summed probability of its classes plus PRIOR_FLOOR, renormalised. `scale`
+    (learned, starts at 1) weighs the prior against the learned logits."""
+
+    def __init__(self, classes: int):
+        super().__init__()
+        self.register_buffer("table", torch.zeros(classes, 1000))
+        self.scale = nn.Parameter(torch.ones(()))
+
+    def forward(self, imagenet_logits):
+        q = torch.softmax(imagenet_logits, 1) @ self.table.t() + PRIOR_FLOOR
+        return self.scale * torch.log(q / q.sum(1, keepdim=True))
+
+
+def _stream(backbone: str, width: float, modality: str, classes: int) -> nn.Module:
+    if backbone in RESNETS:
+        return ResNet(backbone, width, 3 if modality == "rgb" else DEPTH_CHANNELS, classes)
+    if modality == "rgb":  # the ImageNet classifier itself (its 1000 logits feed the prior)
+        return EfficientNetLite(1000, backbone.split("-")[1])
+    return ResNet("resnet18", width, DEPTH_CHANNELS, classes)  # depth: a small ResNet from scratch
+
+
 class SingleNet(nn.Module):
     def __init__(self, modality: str, backbone: str, width: float, classes: int):
         super().__init__()
         self.modality = modality
-        setattr(self, modality, ResNet(backbone, width, 3 if modality == "rgb" else DEPTH_CHANNELS, classes))
+        self.prior = None
+        setattr(self, modality, _stream(backbone, width, modality, classes))
+        if backbone in EFFICIENTNETS and modality == "rgb":
+            self.prior = ImageNetPrior(classes)
+            self.head = _zero_linear(self.rgb.channels[-1], classes)
 
     def forward(self, rgb, depth):
-        return [getattr(self, self.modality)(rgb if self.modality == "rgb" else depth)]
+        stream = getattr(self, self.modality)
+        x = rgb if self.modality == "rgb" else depth
+        if not hasattr(self, "head"):
+            return [stream(x)]
+        f = stream.levels(x)[-1]
+        y = self.head(_pool(f))
+        if self.prior is not None:
+            y = y + self.prior(stream._fc(_pool(f)))
+        return [y]
+
+
+def _zero_linear(cin: int, cout: int) -> nn.Linear:
+    """A linear layer that starts at zero: training starts from what the prior says."""
+    layer = nn.Linear(cin, cout)
+    nn.init.zeros_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
 
 
 class LateNet(nn.Module):
     def __init__(self, backbone: str, width: float, classes: int):
         super().__init__()
-        self.rgb = ResNet(backbone, width, 3, classes)
-        self.depth = ResNet(backbone, width, DEPTH_CHANNELS, classes)
-        c = self.rgb.channels[-1]
-        self.head = nn.Sequential(nn.Linear(2 * c, c), nn.ReLU(), nn.Dropout(0.2), nn.Linear(c, classes))
+        self.rgb = _stream(backbone, width, "rgb", classes)
+        self.depth = _stream(backbone, width, "depth", classes)
+        cr, cd = self.rgb.channels[-1], self.depth.channels[-1]
+        c = max(cd, min(cr, 256))
+        self.head = nn.Sequential(nn.Linear(cr + cd, c), nn.ReLU(), nn.Dropout(0.2), nn.Linear(c, classes))
+        self.prior = ImageNetPrior(classes) if backbone in EFFICIENTNETS else None
+        if self.prior is not None:
+            nn.init.zeros_(self.head[-1].weight)
+            nn.init.zeros_(self.head[-1].bias)
 
     def forward(self, rgb, depth):
-        f = torch.cat([_pool(self.rgb.levels(rgb)[-1]), _pool(self.depth.levels(depth)[-1])], 1)
-        return [self.head(f)]
+        fr = self.rgb.levels(rgb)[-1]
+        f = torch.cat([_pool(fr), _pool(self.depth.levels(depth)[-1])], 1)
+        y = self.head(f)
+        if self.prior is not None:
+            y = y + self.prior(self.rgb._fc(_pool(fr)))
+        return [y]
 
 
 class CAFuse(nn.Module):
     """One level: cross-modal residuals, modal side classifiers, fused level classifier."""
 
-    def __init__(self, c: int, classes: int):
+    def __init__(self, c: int, classes: int, cd: int | None = None):
         super().__init__()
-        self.d2r = nn.Sequential(nn.Conv2d(c, c, 1, bias=False), nn.BatchNorm2d(c))
-        self.r2d = nn.Sequential(nn.Conv2d(c, c, 1, bias=False), nn.BatchNorm2d(c))
+        cd = c if cd is None else cd  # the depth stream's channels (an EfficientNet RGB stream has others)
+        self.d2r = nn.Sequential(nn.Conv2d(cd, c, 1, bias=False), nn.BatchNorm2d(c))
+        self.r2d = nn.Sequential(nn.Conv2d(c, cd, 1, bias=False), nn.BatchNorm2d(cd))
         for seq in (self.d2r, self.r2d):
             nn.init.zeros_(seq[1].weight)
-        self.fuse = nn.Sequential(nn.Conv2d(2 * c, c, 1, bias=False), nn.BatchNorm2d(c), nn.ReLU())
+        self.fuse = nn.Sequential(nn.Conv2d(c + cd, cd, 1, bias=False), nn.BatchNorm2d(cd), nn.ReLU())
         self.side_rgb = nn.Linear(c, classes)
-        self.side_depth = nn.Linear(c, classes)
-        self.level = nn.Linear(c, classes)
+        self.side_depth = nn.Linear(cd, classes)
+        self.level = nn.Linear(cd, classes)
 
     def forward(self, fr, fd):
         r = F.relu(fr + self.d2r(fd))
@@ -191,14 +251,27 @@ class CAFuse(nn.Module):
 class CANet(nn.Module):
     def __init__(self, backbone: str, width: float, classes: int):
         super().__init__()
-        self.rgb = ResNet(backbone, width, 3, classes)
-        self.depth = ResNet(backbone, width, DEPTH_CHANNELS, classes)
-        self.fusion = nn.ModuleList(CAFuse(c, classes) for c in self.rgb.channels)
+        self.rgb = _stream(backbone, width, "rgb", classes)
+        self.depth = _stream(backbone, width, "depth", classes)
+        self.fusion = nn.ModuleList(CAFuse(c, classes, cd) for c, cd in zip(self.rgb.channels, self.depth.channels))
+        self.prior = ImageNetPrior(classes) if backbone in EFFICIENTNETS else None
+        if self.prior is not None:  # the learned levels start at zero: training starts from the prior
+            for m in self.fusion:
+                for layer in (m.level, m.side_rgb):
+                    nn.init.zeros_(layer.weight)
+                    nn.init.zeros_(layer.bias)
 
     def forward(self, rgb, depth):
-        """[final (shallowest cascaded) prediction, deeper cascaded predictions..., side logits...]"""
+        """[final (shallowest cascaded) prediction, deeper cascaded predictions..., side logits...]
+
+        With an EfficientNet RGB stream the ImageNet prior is the deepest term of the cascade
+        (and the base of the RGB side classifiers): the levels learn what it lacks."""
         fr, fd = self.rgb.levels(rgb), self.depth.levels(depth)
         outs = [m(a, b) for m, a, b in zip(self.fusion, fr, fd)]
+        if self.prior is not None:
+            p = self.prior(self.rgb._fc(_pool(fr[-1])))
+            outs = [(level, sr + p, sd) for level, sr, sd in outs]
+            outs[-1] = (outs[-1][0] + p, outs[-1][1], outs[-1][2])
         cascade, y = [], None
         for level, _, _ in reversed(outs):  # deep to shallow
             y = level if y is None else level + y
@@ -256,21 +329,47 @@ def load_imagenet(net: nn.Module, state: dict) -> list[str]:
 
 # ---- inputs -------------------------------------------------------------------------------
 
-def crop_box(box, shape, margin: float) -> tuple[int, int, int, int]:
-    """Integer crop (x1, y1, x2, y2) of a box (x1, y1, x2, y2) grown by `margin` each side."""
+def crop_box(box, shape, margin: float, square: bool = False) -> tuple[int, int, int, int]:
+    """Integer crop (x1, y1, x2, y2) of a box (x1, y1, x2, y2) grown by `margin` each side.
+
+    `square`: a square of the grown box's longer side around its centre, moved inside the
+    image where it fits and clipped where it does not (the ImageNet classifier needs the
+    object's aspect kept)."""
     x1, y1, x2, y2 = (float(v) for v in box)
     mx, my = margin * (x2 - x1), margin * (y2 - y1)
     h, w = shape[:2]
-    a, b = int(max(0, np.floor(x1 - mx))), int(max(0, np.floor(y1 - my)))
-    c, d = int(min(w, np.ceil(x2 + mx))), int(min(h, np.ceil(y2 + my)))
+    x1, y1, x2, y2 = x1 - mx, y1 - my, x2 + mx, y2 + my
+    if square:
+        side = max(x2 - x1, y2 - y1)
+        x1 = min(max(0.0, (x1 + x2 - side) / 2), max(0.0, w - side))
+        y1 = min(max(0.0, (y1 + y2 - side) / 2), max(0.0, h - side))
+        x2, y2 = x1 + side, y1 + side
+    a, b = int(max(0, np.floor(x1))), int(max(0, np.floor(y1)))
+    c, d = int(min(w, np.ceil(x2))), int(min(h, np.ceil(y2)))
     return a, b, max(c, a + 1), max(d, b + 1)
 
 
-def encode_rgb(rgb: np.ndarray, size: int) -> np.ndarray:
-    """3 x size x size float32, ImageNet-normalised."""
-    x = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
-    x = (x - np.array(MEAN, np.float32)) / np.array(STD, np.float32)
+def encode_rgb(rgb: np.ndarray, size: int, norm: str = "imagenet") -> np.ndarray:
+    """3 x size x size float32: RGB / 255 with the ImageNet mean and std (`imagenet`), or
+    (x - 127) / 128 as the EfficientNet-Lite weights expect (`tf`)."""
+    small = norm == "tf" and min(rgb.shape[:2]) < size  # as efficientnet.encode_rgb: enlarge linearly
+    x = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_LINEAR if small else cv2.INTER_AREA).astype(np.float32)
+    mean, std = norm_constants(norm)
+    x = (x - mean) / std
     return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+def norm_constants(norm: str) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, std) on 0..255 RGB of a normalisation name."""
+    if norm == "tf":
+        return np.array(EFF_MEAN, np.float32), np.array(EFF_STD, np.float32)
+    if norm == "imagenet":
+        return np.array(MEAN, np.float32) * 255.0, np.array(STD, np.float32) * 255.0
+    raise ModelError(f"has an unknown colour normalisation {norm!r}")
+
+
+def backbone_norm(backbone: str) -> str:
+    return "tf" if backbone in EFFICIENTNETS else "imagenet"
 
 
 def encode_depth(depth_mm: np.ndarray, K: tuple[float, float, float, float], size: int) -> np.ndarray:
@@ -318,11 +417,13 @@ def _edge_difference(a: np.ndarray, axis: int) -> np.ndarray:
     return d
 
 
-def encode(rgb: np.ndarray, depth_mm: np.ndarray, K, box, size: int, margin: float):
-    """Both inputs of one box of a frame (K = (fx, fy, cx, cy) of the frame)."""
-    a, b, c, d = crop_box(box, rgb.shape, margin)
+def encode(rgb: np.ndarray, depth_mm: np.ndarray, K, box, size: int, margin: float, square: bool = False,
+           norm: str = "imagenet"):
+    """Both inputs of one box of a frame (K = (fx, fy, cx, cy) of the frame). The one crop
+    function: the material stage, `matlens eval material` and training all cut through here."""
+    a, b, c, d = crop_box(box, rgb.shape, margin, square)
     fx, fy, cx, cy = K
-    return (encode_rgb(rgb[b:d, a:c], size),
+    return (encode_rgb(rgb[b:d, a:c], size, norm),
             encode_depth(depth_mm[b:d, a:c], (fx, fy, cx - a, cy - b), size))
 
 
@@ -345,13 +446,21 @@ class Model:
         self.meta, self.net = meta, net
         self.classes = list(meta["classes"])
         self.size, self.margin = int(meta["size"]), float(meta["margin"])
+        self.square = meta.get("crop", "box") == "square"
+        self.norm = meta.get("rgb_norm", "imagenet")
+        self.temperature = float(meta.get("temperature", 1.0))
+
+    def encode(self, rgb: np.ndarray, depth_mm: np.ndarray, K, box):
+        """Both inputs of one box, cut as this model was trained (see `encode`)."""
+        return encode(rgb, depth_mm, K, box, self.size, self.margin, self.square, self.norm)
 
     @torch.no_grad()
     def logits(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """N x classes logits of N encoded crops (N x 3 x S x S, N x 6 x S x S)."""
+        """N x classes logits of N encoded crops (N x 3 x S x S, N x 6 x S x S), divided by the
+        model's calibrated temperature (so their softmax is the calibrated probability)."""
         if len(rgb) == 0:
             return np.zeros((0, len(self.classes)), np.float32)
-        return self.net(torch.from_numpy(rgb), torch.from_numpy(depth))[0].numpy()
+        return self.net(torch.from_numpy(rgb), torch.from_numpy(depth))[0].numpy() / np.float32(self.temperature)
 
 
 def load(data: bytes) -> Model:
@@ -371,6 +480,9 @@ def load(data: bytes) -> Model:
         raise ModelError(f"has format {meta.get('format') if isinstance(meta, dict) else None!r}, not {FORMAT}")
     try:
         net = build(meta["arch"], meta["backbone"], float(meta["width"]), len(meta["classes"]))
+        norm_constants(meta.get("rgb_norm", "imagenet"))
+        if not float(meta.get("temperature", 1.0)) > 0:
+            raise ModelError("has a temperature that is not positive; the file is corrupt")
         if meta.get("depth_encoding") != DEPTH_ENCODING:
             raise ModelError(f"uses depth encoding {meta.get('depth_encoding')!r}; this matlens reads {DEPTH_ENCODING}")
         if not all(isinstance(v, np.ndarray) and v.dtype.kind in "fiub" for v in arrays.values()):

@@ -17,7 +17,8 @@ from matlens.flows.log.reader import LogReader
 from matlens.flows.pipeline.runner import run_flow
 from matlens.flows.log.session import Session
 from matlens.flows.sim.simulate import simulate
-from matlens.flows.train.material import Samples, TrainConfig, cross_validate, evaluate_model, export_crops, format_table, instance_folds, load_samples, predict, train
+from matlens.flows.train.material import (Samples, TrainConfig, cross_validate, evaluate_model, evaluate_real, export_crops,
+                                          fit_temperature, format_table, instance_folds, load_samples, predict, train)
 from matlens.schemas.topics import MATERIALS, OTHER
 from matlens.stages.base import StageError
 from matlens.flows.train.material import save
@@ -25,7 +26,8 @@ from matlens.stages.material import Material
 from matlens.stages.materialnet import ARCHS, ModelError, build, encode_depth, load, load_imagenet, loss
 from tests.conftest import ROOT
 
-SHIPPED = ROOT / "models" / "material.npz"
+SHIPPED = ROOT / "flows" / "models" / "material.npz"
+REAL = ROOT / "tests" / "data" / "real"
 
 
 @pytest.fixture(scope="module")
@@ -174,7 +176,7 @@ def test_shipped_model_on_a_held_out_seed(data):
     assert scores["crops"]["accuracy"] >= 0.8, scores["crops"]
     meta = load(SHIPPED.read_bytes()).meta
     assert meta["command"].startswith("matlens train material") and meta["data_digest"]
-    assert SHIPPED.stat().st_size <= 10e6
+    assert SHIPPED.stat().st_size <= 25e6
 
 
 @pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped model yet")
@@ -233,3 +235,47 @@ def test_cli_train_and_bad_data(data, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "matlens.flows.cli", "train", "material", str(tmp_path), "--out",
                           str(tmp_path / "x.npz")], check=False, capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "manifest.jsonl" in bad.stderr
+
+
+@pytest.mark.parametrize("arch", ["rgb", "late", "ca"])
+def test_efficientnet_backbone_starts_from_the_imagenet_prior(arch, data, tmp_path):
+    """An EfficientNet model starts as the ImageNet classifier mapped to materials, trains, and
+    reloads exactly with its table and temperature from the file alone."""
+    s = load_samples([data[0] / "crops"], size=64, square=True, norm="tf", quiet=True).subset(np.arange(12))
+    cfg = TrainConfig(arch=arch, backbone="efficientnet-lite0", width=0.125, epochs=1, batch=6, max_steps=2)
+    net, _ = train(s, cfg, quiet=True)
+    table = net.prior.table.numpy()
+    assert table.shape == (len(MATERIALS), 1000) and table.sum() > 300 and table.sum(0).max() == 1
+    assert not any(v.requires_grad for k, v in net.rgb.named_parameters() if not k.startswith("_fc."))
+    meta = {"arch": arch, "backbone": "efficientnet-lite0", "width": 0.125, "classes": list(MATERIALS), "size": 64,
+            "margin": 0.15, "crop": "square", "rgb_norm": "tf", "temperature": 2.0,
+            "depth_encoding": "zrel-zabs-normals-valid"}
+    save(tmp_path / "e.npz", net, meta)
+    model = load((tmp_path / "e.npz").read_bytes())
+    np.testing.assert_allclose(model.logits(s.rgb[:4].astype(np.float32), s.depth[:4].astype(np.float32)) * 2.0,
+                               predict(net, s.subset(np.arange(4))), rtol=1e-4, atol=1e-4)
+    assert model.square and model.norm == "tf"
+
+
+def test_temperature_fit():
+    rng = np.random.default_rng(0)
+    label = rng.integers(0, 3, 4000)
+    z = rng.normal(0, 1, (4000, 3))
+    z[np.arange(4000), label] += 2.0  # the true log-odds are 2 z: on 3 z, T comes out near 1.5
+    assert 1.3 < fit_temperature(z * 3, label) < 1.7
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped model yet")
+def test_eval_material_on_the_real_set(tmp_path):
+    out = tmp_path / "real.json"
+    proc = subprocess.run([sys.executable, "-m", "matlens.flows.cli", "eval", "material", str(REAL), "--json", str(out)],
+                          check=False, capture_output=True, text=True, cwd=tmp_path,
+                          env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads(out.read_text())
+    assert set(r) >= {"boxes", "accuracy", "confident_wrong", "per_material", "per_box"} and r["boxes"] == 38
+    assert sum(m["boxes"] for m in r["per_material"].values()) == 38 and r["per_material"]["plastic"]["boxes"] == 19
+    assert "boxes right" in proc.stdout and "confidently wrong" in proc.stdout
+    # the crops are the stage's: scoring through the stage code path gives the same labels
+    direct = evaluate_real(SHIPPED, REAL)
+    assert [b["predicted"] for b in direct["per_box"]] == [b["predicted"] for b in r["per_box"]]

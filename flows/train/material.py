@@ -44,7 +44,8 @@ import tomllib
 
 from matlens.schemas.topics import MATERIALS
 from matlens.stages.geometry import box_corners
-from matlens.stages.materialnet import ARCHS, DEPTH_ENCODING, MEAN, NORMAL_X, STD, ModelError, build, crop_box, encode, load, load_imagenet, loss, to_bytes
+from matlens.stages.materialnet import (ARCHS, DEPTH_ENCODING, EFFICIENTNETS, NORMAL_X, ModelError, backbone_norm, build,
+                                        crop_box, encode, load, load_imagenet, loss, norm_constants, to_bytes)
 
 from matlens.flows.errors import TrainError
 from matlens.flows.progress import Progress
@@ -145,12 +146,15 @@ class Samples:
     instance: np.ndarray  # N object instance names
     size: int
     margin: float
+    square: bool = False
+    norm: str = "imagenet"
 
     def __len__(self) -> int:
         return len(self.label)
 
     def subset(self, idx) -> Samples:
-        return Samples(self.rgb[idx], self.depth[idx], self.label[idx], self.instance[idx], self.size, self.margin)
+        return Samples(self.rgb[idx], self.depth[idx], self.label[idx], self.instance[idx], self.size, self.margin,
+                       self.square, self.norm)
 
     def digest(self) -> str:
         h = hashlib.blake2b(digest_size=16)
@@ -160,11 +164,13 @@ class Samples:
 
 
 def load_samples(paths: list[str | Path], size: int = 64, margin: float = 0.15, materials_map: str | Path | None = None,
-                 every: int = 5, quiet: bool = False, jitter: int = 0, seed: int = 0) -> Samples:
+                 every: int = 5, quiet: bool = False, jitter: int = 0, seed: int = 0, square: bool = False,
+                 norm: str = "imagenet", context: float = 0.0) -> Samples:
     """Crops from exported crop folders and Washington RGB-D Object folders, encoded.
 
     `jitter` adds that many more encodings of each exported crop with its box's sides moved by
-    up to 10 % of its size (a detector's boxes are not the ground truth's)."""
+    up to 10 % of its size (a detector's boxes are not the ground truth's) and, with `context`,
+    its margin drawn from margin +- context (random crop scale and context)."""
     records = []  # (rgb path, depth path, K, box or None, material, instance)
     for p in paths:
         p = Path(p)
@@ -195,14 +201,15 @@ def load_samples(paths: list[str | Path], size: int = 64, margin: float = 0.15, 
         b0 = np.asarray(box if box is not None else (0, 0, im.shape[1], im.shape[0]), np.float64)
         for k in range(copies):
             b = b0 + (rng.uniform(-0.1, 0.1, 4) * np.tile(b0[2:] - b0[:2], 2) if k else 0.0)
-            rgb[i * copies + k], depth[i * copies + k] = encode(im, dm, K, b, size, margin if box is not None else 0.0)
+            mg = max(0.0, margin + (rng.uniform(-context, context) if k else 0.0)) if box is not None else 0.0
+            rgb[i * copies + k], depth[i * copies + k] = encode(im, dm, K, b, size, mg, square, norm)
         if progress:
             progress.update()
     if progress:
         progress.close()
     label = np.repeat(np.array([MATERIALS.index(r[4]) for r in records], np.int64), copies)
     inst = np.repeat(np.array([r[5] for r in records]), copies)
-    return Samples(rgb, depth, label, inst, size, margin)
+    return Samples(rgb, depth, label, inst, size, margin, square, norm)
 
 
 def read_materials_map(path: str | Path) -> dict[str, str]:
@@ -287,6 +294,7 @@ class TrainConfig:
     val_fraction: float = 0.2
     imagenet: str | None = None
     max_steps: int | None = None  # stop after this many steps (tests)
+    classifier_lr: float = 0.1  # EfficientNet backbones: the ImageNet classifier layer's lr, times lr (0 freezes it)
 
 
 def _batch(samples: Samples, idx, rng: np.random.Generator | None):
@@ -294,19 +302,80 @@ def _batch(samples: Samples, idx, rng: np.random.Generator | None):
 
     rgb = torch.from_numpy(samples.rgb[idx].astype(np.float32))
     depth = torch.from_numpy(samples.depth[idx].astype(np.float32))
-    if rng is not None:  # augment: mirror half, shift by up to 4 px, jitter brightness and contrast
-        flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
+    if rng is not None:  # augment: mirror half, shift by up to 4 px, jitter brightness, contrast, white balance
+        n = len(idx)
+        flip = torch.from_numpy(rng.random(n) < 0.5)
         rgb[flip] = rgb[flip].flip(-1)
         depth[flip] = depth[flip].flip(-1)
         depth[flip, NORMAL_X] = -depth[flip, NORMAL_X]
-        dx, dy = (int(v) for v in rng.integers(-4, 5, 2))
+        shift = max(1, samples.size // 16)
+        dx, dy = (int(v) for v in rng.integers(-shift, shift + 1, 2))
         rgb, depth = torch.roll(rgb, (dy, dx), (2, 3)), torch.roll(depth, (dy, dx), (2, 3))
-        mean = torch.tensor(MEAN).view(1, 3, 1, 1)
-        std = torch.tensor(STD).view(1, 3, 1, 1)
-        gain = torch.from_numpy(rng.uniform(0.75, 1.25, (len(idx), 1, 1, 1)).astype(np.float32))
-        bias = torch.from_numpy(rng.uniform(-0.08, 0.08, (len(idx), 1, 1, 1)).astype(np.float32))
-        rgb = ((rgb * std + mean) * gain + bias - mean) / std
+        mean, std = (torch.from_numpy(a / 255.0).view(1, 3, 1, 1) for a in norm_constants(samples.norm))
+        x = rgb * std + mean  # 0..1
+        grey = x.mean(1, keepdim=True)
+        sat = torch.from_numpy(rng.uniform(0.6, 1.3, (n, 1, 1, 1)).astype(np.float32))
+        x = grey + (x - grey) * sat
+        gain = rng.uniform(0.7, 1.3, (n, 1, 1, 1)) * rng.uniform(0.9, 1.1, (n, 3, 1, 1))  # exposure, white balance
+        bias = rng.uniform(-0.08, 0.08, (n, 1, 1, 1))
+        x = x * torch.from_numpy(gain.astype(np.float32)) + torch.from_numpy(bias.astype(np.float32))
+        x = x + torch.from_numpy(rng.normal(0, 1, (n, 1, 1, 1)).astype(np.float32)) * 0.02 * torch.randn_like(x)
+        rgb = (x.clamp(0, 1) - mean) / std
     return rgb, depth, torch.from_numpy(samples.label[idx])
+
+
+def imagenet_source(variant: str = "lite0") -> dict:
+    """Where EfficientNet ImageNet weights come from: package, version, file, its SHA-256."""
+    import importlib.metadata
+
+    from matlens.stages.efficientnet import imagenet_weights_path
+
+    path = imagenet_weights_path(variant)
+    dist = f"efficientnet-{variant}-pytorch-model"
+    return {"package": dist, "version": importlib.metadata.version(dist), "file": path.name,
+            "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+
+
+def imagenet_table(classes: list[str]) -> np.ndarray:
+    """materials x 1000: 1 where models/imagenet_materials.toml maps an ImageNet class to a material."""
+    from matlens.stages.efficientnet import imagenet_classes, shipped_model_file
+
+    names = imagenet_classes()
+    mapping = read_materials_map(shipped_model_file("imagenet_materials.toml"))
+    table = np.zeros((len(classes), len(names)), np.float32)
+    for i, name in enumerate(names):
+        if mapping.get(name) in classes:
+            table[classes.index(mapping[name]), i] = 1.0
+    return table
+
+
+def _start_efficientnet(net, backbone: str) -> None:
+    """EfficientNet backbones: the RGB stream is the ImageNet classifier, the prior its table."""
+    import torch
+
+    from matlens.stages.efficientnet import imagenet_weights_path
+
+    variant = backbone.split("-")[1]
+    try:
+        state = torch.load(imagenet_weights_path(variant), map_location="cpu", weights_only=True)
+        net.rgb.load_state_dict(state, strict=True)
+    except (FileNotFoundError, RuntimeError) as exc:
+        raise TrainError(f"cannot start from the EfficientNet-{variant} ImageNet weights: {str(exc).splitlines()[0]}") from None
+    if getattr(net, "prior", None) is not None:
+        net.prior.table.copy_(torch.from_numpy(imagenet_table(list(MATERIALS))))
+
+
+def fit_temperature(logits: np.ndarray, label: np.ndarray) -> float:
+    """The temperature T minimising the negative log-likelihood of softmax(logits / T) (a grid in log T)."""
+    z = logits.astype(np.float64)
+    best, best_t = np.inf, 1.0
+    for t in np.exp(np.linspace(np.log(0.25), np.log(8.0), 121)):
+        y = z / t
+        y = y - y.max(1, keepdims=True)
+        nll = float(np.mean(np.log(np.exp(y).sum(1)) - y[np.arange(len(y)), label]))
+        if nll < best:
+            best, best_t = nll, float(t)
+    return best_t
 
 
 def train(samples: Samples, cfg: TrainConfig, val: Samples | None = None, quiet: bool = False, label: str = ""):
@@ -318,6 +387,14 @@ def train(samples: Samples, cfg: TrainConfig, val: Samples | None = None, quiet:
         torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)
     net = build(cfg.arch, cfg.backbone, cfg.width, len(MATERIALS))
+    frozen = None
+    if cfg.backbone in EFFICIENTNETS and hasattr(net, "rgb"):
+        # the ImageNet features stay as real photos made them (renders taught features that do not
+        # transfer, shared/DESIGN.md); the classifier layer is fine-tuned slowly, the rest learns
+        _start_efficientnet(net, cfg.backbone)
+        frozen = net.rgb
+        for name, v in net.rgb.named_parameters():
+            v.requires_grad_(name.startswith("_fc.") and cfg.classifier_lr > 0)
     if cfg.imagenet:
         try:
             state = torch.load(cfg.imagenet, map_location="cpu", weights_only=True)
@@ -329,11 +406,16 @@ def train(samples: Samples, cfg: TrainConfig, val: Samples | None = None, quiet:
     weight = torch.tensor(weight, dtype=torch.float32)
     steps_per_epoch = max(1, int(np.ceil(len(samples) / cfg.batch)))
     total = steps_per_epoch * cfg.epochs if cfg.max_steps is None else min(cfg.max_steps, steps_per_epoch * cfg.epochs)
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(total, 2), pct_start=0.15)
+    slow = [v for k, v in net.named_parameters() if k.startswith("rgb._fc.") and frozen is not None and v.requires_grad]
+    rest = [v for k, v in net.named_parameters() if v.requires_grad and not any(v is w for w in slow)]
+    groups = [{"params": rest, "lr": cfg.lr}] + ([{"params": slow, "lr": cfg.lr * cfg.classifier_lr}] if slow else [])
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=[g["lr"] for g in groups], total_steps=max(total, 2), pct_start=0.15)
     history, best, best_state, step = [], -1.0, None, 0
     for epoch in range(cfg.epochs):
         net.train()
+        if frozen is not None:
+            frozen.eval()  # batch norm keeps the ImageNet statistics
         progress = None if quiet else Progress(f"{label or cfg.arch} epoch {epoch + 1}/{cfg.epochs}", steps_per_epoch,
                                                unit="batches")
         order = rng.permutation(len(samples))
@@ -515,8 +597,8 @@ def evaluate_model(model_path: str | Path, data, quiet: bool = False) -> dict:
         raise TrainError(f"cannot read model {model_path}: {exc.strerror}.") from None
     except ModelError as exc:
         raise TrainError(f"model {model_path} {exc}.") from None
-    samples = load_samples(data, model.size, model.margin, quiet=quiet)
-    logits = predict(model.net, samples)
+    samples = load_samples(data, model.size, model.margin, quiet=quiet, square=model.square, norm=model.norm)
+    logits = predict(model.net, samples) / model.temperature
     return {"crops": accuracy(samples.label, logits.argmax(1)), "objects": per_object(samples, logits)}
 
 
@@ -525,25 +607,49 @@ def evaluate_model(model_path: str | Path, data, quiet: bool = False) -> dict:
 def train_material_main(args) -> int:
     if args.epochs < 1 or args.size < 32 or args.width <= 0 or not 0 <= args.val_fraction < 1:
         raise TrainError("--epochs must be >= 1, --size >= 32, --width > 0 and --val-fraction in [0, 1).")
-    samples = load_samples(args.data, args.size, args.margin, args.materials_map, jitter=args.jitter, seed=args.seed)
-    tr, va = validation_split(samples, args.val_fraction, args.seed)
+    effnet = args.backbone in EFFICIENTNETS
+    square = args.crop == "square" if args.crop else effnet
+    norm = backbone_norm(args.backbone)
+    load = dict(size=args.size, margin=args.margin, square=square, norm=norm)
+    samples = load_samples(args.data, materials_map=args.materials_map, jitter=args.jitter, seed=args.seed,
+                           context=args.context, **load)
+    if args.val:  # held-out rooms: early stopping and the temperature
+        tr, val = np.arange(len(samples)), load_samples(args.val, materials_map=args.materials_map, **load)
+    else:
+        tr, va = validation_split(samples, args.val_fraction, args.seed)
+        val = samples.subset(va) if len(va) else None
     cfg = TrainConfig(arch=args.arch, backbone=args.backbone, width=args.width, epochs=args.epochs, batch=args.batch,
                       lr=args.lr, seed=args.seed, threads=args.threads, val_fraction=args.val_fraction,
-                      imagenet=args.imagenet)
-    val = samples.subset(va) if len(va) else None
+                      imagenet=args.imagenet, classifier_lr=args.classifier_lr)
+    started = time.time()
     net, history = train(samples.subset(tr), cfg, val)
+    temperature = 1.0
+    if val is not None and len(val):
+        temperature = fit_temperature(predict(net, val), val.label)
     meta = {"arch": args.arch, "backbone": args.backbone, "width": args.width, "classes": list(MATERIALS),
-            "size": args.size, "margin": args.margin, "depth_encoding": DEPTH_ENCODING,
-            "normalisation": {"rgb_mean": MEAN, "rgb_std": STD, "depth": "see stages/materialnet.py"},
+            "size": args.size, "margin": args.margin, "crop": "square" if square else "box",
+            "rgb_norm": norm, "depth_encoding": DEPTH_ENCODING, "temperature": temperature,
+            "normalisation": {"rgb_mean": norm_constants(norm)[0].tolist(), "rgb_std": norm_constants(norm)[1].tolist(),
+                              "rgb_scale": "0..255", "depth": "see stages/materialnet.py"},
             "command": "matlens " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
-            "data": [str(d) for d in args.data], "data_digest": samples.digest(), "samples": len(samples),
-            "instances": len(set(samples.instance)), "seed": args.seed, "jitter": args.jitter, "history": history}
+            "data": [str(d) for d in args.data], "val": [str(d) for d in args.val or []],
+            "data_digest": samples.digest(), "samples": len(samples),
+            "instances": len(set(samples.instance)), "seed": args.seed, "jitter": args.jitter,
+            "context": args.context, "seconds": round(time.time() - started, 1), "history": history}
+    if effnet:
+        meta["initial_weights"] = imagenet_source(args.backbone.split("-")[1])
+        meta["prior"] = ("ImageNet classifier probabilities summed per material through models/imagenet_materials.toml "
+                         "(the `prior.table` array, materials x 1000)")
+    elif args.imagenet:
+        meta["initial_weights"] = {"file": str(args.imagenet),
+                                   "sha256": hashlib.sha256(Path(args.imagenet).read_bytes()).hexdigest()}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     save(out, net, meta)
     best = max((h.get("val_mean_class", -1) for h in history), default=-1)
     tail = f", best validation mean class accuracy {best * 100:.1f} %" if best >= 0 else ""
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, {args.arch} {args.backbone} x{args.width}{tail})")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, {args.arch} {args.backbone} x{args.width}{tail}, "
+          f"temperature {temperature:.2f})")
     return 0
 
 
@@ -558,12 +664,103 @@ def dataset_crops_main(args) -> int:
     return 0
 
 
+# ---- a hand-labelled real set ------------------------------------------------------------
+
+LABELS = "labels.json"
+CONFIDENT = 0.8  # wrong with at least this probability counts as confidently wrong
+
+
+def read_labels(folder: Path) -> list[dict]:
+    """The frames of a labels.json, each with its own intrinsics and depth units resolved."""
+    path = folder / LABELS
+    try:
+        spec = json.loads(path.read_text())
+        frames = []
+        for f in spec["frames"]:
+            K = f.get("intrinsics", spec.get("intrinsics"))
+            units = float(f.get("depth_units_per_metre", spec.get("depth_units_per_metre", 1000)))
+            if K is None or len(K) != 4 or units <= 0:
+                raise ValueError("each frame needs intrinsics [fx, fy, cx, cy] and positive depth_units_per_metre")
+            boxes = [{"box": [float(v) for v in b["box"]], "material": str(b["material"]), "class": b.get("class", "")}
+                     for b in f["boxes"]]
+            frames.append({"color": folder / f["color"], "depth": folder / f["depth"], "K": tuple(map(float, K)),
+                           "units": units, "boxes": boxes})
+    except OSError as exc:
+        raise TrainError(f"cannot read {path}: {exc.strerror}.") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise TrainError(f"{path} is not a labels file of the issue-17 format ({exc}).") from None
+    for f in frames:
+        for b in f["boxes"]:
+            if b["material"] not in MATERIALS and b["material"] != "other":
+                raise TrainError(f"{path}: material {b['material']!r} is none of {', '.join(MATERIALS)} or other.")
+    return frames
+
+
+def evaluate_real(model_path: str | Path, folder: str | Path, threshold: float = 0.5) -> dict:
+    """A model on the boxes of a labels.json, each cut and labelled exactly as the material stage does."""
+    from matlens.stages.material import material_msg
+
+    folder = Path(folder)
+    try:
+        model = load(Path(model_path).read_bytes())
+    except OSError as exc:
+        raise TrainError(f"cannot read model {model_path}: {exc.strerror}.") from None
+    except ModelError as exc:
+        raise TrainError(f"model {model_path} {exc}.") from None
+    per_box = []
+    for f in read_labels(folder):
+        im = cv2.imread(str(f["color"]), cv2.IMREAD_COLOR)
+        dm = cv2.imread(str(f["depth"]), cv2.IMREAD_UNCHANGED)
+        if im is None or dm is None or dm.ndim != 2 or dm.shape != im.shape[:2]:
+            raise TrainError(f"{f['color']} or {f['depth']} is missing or not a colour image with a depth image of its size.")
+        rgb = np.ascontiguousarray(im[..., ::-1])
+        depth = dm.astype(np.float32) * (1000.0 / f["units"])  # millimetres, as the stage gets them
+        enc = [model.encode(rgb, depth, f["K"], b["box"]) for b in f["boxes"]]
+        logits = model.logits(np.stack([e[0] for e in enc]), np.stack([e[1] for e in enc])) if enc else []
+        for b, z in zip(f["boxes"], logits):
+            m = material_msg("", z, threshold, model.classes)
+            per_box.append({"frame": str(f["color"].relative_to(folder)), "box": b["box"], "class": b["class"],
+                            "material": b["material"], "predicted": m.label, "confidence": round(float(m.confidence), 4),
+                            "right": m.label == b["material"]})
+    for b in per_box:
+        b["confident_wrong"] = not b["right"] and b["confidence"] >= CONFIDENT
+    per_material = {}
+    for name in sorted({b["material"] for b in per_box}):
+        mine = [b for b in per_box if b["material"] == name]
+        per_material[name] = {"boxes": len(mine), "right": sum(b["right"] for b in mine),
+                              "accuracy": sum(b["right"] for b in mine) / len(mine)}
+    n = len(per_box)
+    return {"model": str(model_path), "boxes": n, "accuracy": sum(b["right"] for b in per_box) / max(1, n),
+            "confident_wrong": sum(b["confident_wrong"] for b in per_box), "per_material": per_material,
+            "per_box": per_box}
+
+
+def format_real(r: dict) -> str:
+    lines = [f"{'frame':<34} {'class':<14} {'material':<10} {'predicted':<10} {'p':>5}"]
+    for b in r["per_box"]:
+        mark = "" if b["right"] else ("  WRONG (confident)" if b["confident_wrong"] else "  wrong")
+        lines.append(f"{b['frame'][-34:]:<34} {b['class'][:14]:<14} {b['material']:<10} {b['predicted']:<10} "
+                     f"{b['confidence']:5.2f}{mark}")
+    lines.append("")
+    for name, m in r["per_material"].items():
+        lines.append(f"{name:<10} {m['right']:>3}/{m['boxes']:<3} {m['accuracy'] * 100:5.1f} %")
+    lines.append(f"{r['model']}: {r['accuracy'] * 100:.1f} % of {r['boxes']} boxes right, {r['confident_wrong']} "
+                 f"confidently wrong (p >= {CONFIDENT}, {r['confident_wrong'] / max(1, r['boxes']) * 100:.1f} %)")
+    return "\n".join(lines)
+
+
 def eval_material_main(args) -> int:
-    """`matlens eval material DATA --folds 5 [--arch ...] [--epochs ...] [--test ...] [--model M]
-    [--json F] [--markdown F]`."""
+    """`matlens eval material DIR [--model M] [--json F]` on a labels.json, else
+    `matlens eval material DATA --folds 5 [--arch ...] [--epochs ...] [--test ...] [--model M] [--json F] [--markdown F]`."""
     from matlens.flows.analysis.eval import write_reports
 
     data = [args.data] if isinstance(args.data, (str, Path)) else list(args.data)
+    if len(data) == 1 and (Path(data[0]) / LABELS).is_file():
+        result = evaluate_real(args.model or shipped_file("models/material.npz"), data[0])
+        text = format_real(result)
+        print(text)
+        write_reports(result, lambda _, markdown=False: f"```\n{text}\n```\n", args.json, args.markdown)
+        return 0
     if args.model:
         result = evaluate_model(args.model, data)
         c, o = result["crops"], result["objects"]

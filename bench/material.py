@@ -1,5 +1,5 @@
 """Material classification speed of the shipped models: crops/s at batch 1 and batch 32, the
-default (EfficientNet-Lite0 RGB stream) beside the CA ResNet-18 x0.25 it replaced.
+default CA ResNet-18 x0.25 beside the EfficientNet-Lite0 model (material-effnet-rgb.npz).
 
 A crop's time is its encoding (crop, resize, depth normals) plus its share of the network
 call; the anchor is the network alone on already encoded crops at batch 32, so the ratio
@@ -34,11 +34,11 @@ CROPS = 256
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", action="append", help="model files (default the shipped material.npz and "
-                    "material-resnet.npz)")
+                    "material-effnet-rgb.npz)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the stage's default is 1)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    paths = args.model or [ROOT / "flows" / "models" / "material.npz", ROOT / "flows" / "models" / "material-resnet.npz"]
+    paths = args.model or [ROOT / "flows" / "models" / "material.npz", ROOT / "flows" / "models" / "material-effnet-rgb.npz"]
     with tempfile.TemporaryDirectory() as tmp:
         simulate(Path(tmp) / "s", "office", 16, seed=3, fps=2.0, quiet=True)
         frames = {}

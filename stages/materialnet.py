@@ -20,10 +20,24 @@ Backbones: ResNet-18/34/50 with torchvision's parameter names inside each stream
 (`rgb.conv1.weight`, `depth.layer1.0.conv1.weight`, ..., `rgb.fc`), and a width multiplier
 (0.25 makes a CPU-sized model). At width 1 a torchvision ImageNet state-dict file loads into
 the streams; the depth stream's first convolution gets the mean of the RGB filters.
+`efficientnet-lite0`: the RGB stream is the ImageNet classifier (stages/efficientnet.py, its
+four levels at strides 4-32 with 24, 40, 112, 1280 channels) and the depth stream a ResNet-18 at
+the width multiplier, from scratch (its levels have the same strides). What real photos taught
+the classifier enters as a prior (`ImageNetPrior`): its 1000 probabilities summed per material
+through a materials x 1000 table (models/imagenet_materials.toml, stored in the model file as
+the `prior.table` array), as log-probabilities times a learned scale. The learned classifiers
+start at zero and add to it: `rgb` one linear layer on the pooled features, `late` the fully
+connected head on both streams, `ca` the deepest level of the cascade and every RGB side
+classifier. A model trained from the classifier therefore starts as the classifier's own
+material prediction and learns what it lacks (depth, the render's materials).
 
 Inputs: the box plus `margin` (a fraction of its size, each side, clipped at the image border)
 is cropped and resized to size x size without keeping the aspect (the squeeze keeps every
-pixel). Colour: RGB / 255 normalised with the ImageNet mean and std. Depth ("zrel-zabs-normals-
+pixel), or, for `crop = "square"` models (the EfficientNet ones: ImageNet photos are not
+squeezed), a square of the grown box's longer side around its centre, moved inside the image.
+`encode` is the one crop function: the stage, training and `matlens eval material` all cut
+through it (`Model.encode` with the model's own settings). Colour: RGB / 255 normalised with
+the ImageNet mean and std, or (x - 127) / 128 for EfficientNet (`rgb_norm = "tf"`). Depth ("zrel-zabs-normals-
 valid", 6 channels): the depth relative to the crop's median valid depth (metres, clipped to
 +-1), the median depth / 5 m (the crop's scale, as the resized crop has lost it), the camera-
 frame surface normal (3 channels, from the back-projected points with the intrinsics, by
@@ -32,7 +46,9 @@ returned something). Invalid pixels (0, glass) are 0 in every other channel.
 
 Checkpoint: an .npz read with allow_pickle=False: every state-dict tensor as an array under its
 name, plus `__meta__`, the UTF-8 bytes of a JSON object (format, arch, backbone, width, classes,
-size, margin, depth encoding, normalisation, training command, data digest, figures).
+size, margin, crop, depth encoding, normalisation, temperature, training command, initial
+weights, data digest, figures). `temperature` (fitted on held-out rooms by `matlens train
+material`) divides the logits in `Model.logits`, so the stage's probabilities are calibrated.
 """
 
 from __future__ import annotations

@@ -49,6 +49,7 @@ from matlens.stages.geometry import box_corners
 from matlens.stages.materialnet import (ARCHS, DEPTH_ENCODING, EFFICIENTNETS, NORMAL_X, ModelError, backbone_norm, build,
                                         crop_box, encode, load, load_imagenet, loss, norm_constants, to_bytes)
 
+from matlens.flows.analysis.realset import LABELS_FILE, read_labelled_set
 from matlens.flows.errors import TrainError
 from matlens.flows.progress import Progress, note
 from matlens.flows.log.session import Session, file_digest, shipped_file, write_atomic
@@ -784,62 +785,24 @@ def dataset_crops_main(args) -> int:
 
 # ---- a hand-labelled real set ------------------------------------------------------------
 
-LABELS = "labels.json"
 CONFIDENT = 0.8  # wrong with at least this probability counts as confidently wrong
-
-
-def read_labels(folder: Path) -> list[dict]:
-    """The frames of a labels.json, each with its own intrinsics and depth units resolved."""
-    path = folder / LABELS
-    try:
-        spec = json.loads(path.read_text())
-        frames = []
-        for f in spec["frames"]:
-            K = f.get("intrinsics", spec.get("intrinsics"))
-            units = float(f.get("depth_units_per_metre", spec.get("depth_units_per_metre", 1000)))
-            if K is None or len(K) != 4 or units <= 0:
-                raise ValueError("each frame needs intrinsics [fx, fy, cx, cy] and positive depth_units_per_metre")
-            boxes = [{"box": [float(v) for v in b["box"]], "material": str(b["material"]), "class": b.get("class", "")}
-                     for b in f["boxes"]]
-            frames.append({"color": folder / f["color"], "depth": folder / f["depth"], "K": tuple(map(float, K)),
-                           "units": units, "boxes": boxes})
-    except OSError as exc:
-        raise TrainError(f"cannot read {path}: {exc.strerror}.") from None
-    except (ValueError, KeyError, TypeError) as exc:
-        raise TrainError(f"{path} is not a labels file of the issue-17 format ({exc}).") from None
-    for f in frames:
-        for b in f["boxes"]:
-            if b["material"] not in MATERIALS and b["material"] != "other":
-                raise TrainError(f"{path}: material {b['material']!r} is none of {', '.join(MATERIALS)} or other.")
-    return frames
 
 
 def evaluate_real(model_path: str | Path, folder: str | Path, threshold: float = 0.5) -> dict:
     """A model on the boxes of a labels.json, each cut and labelled exactly as the material stage does."""
     from matlens.stages.material import material_msg
 
-    folder = Path(folder)
-    try:
-        model = load(Path(model_path).read_bytes())
-    except OSError as exc:
-        raise TrainError(f"cannot read model {model_path}: {exc.strerror}.") from None
-    except ModelError as exc:
-        raise TrainError(f"model {model_path} {exc}.") from None
+    model = read_model(model_path)
     per_box = []
-    for f in read_labels(folder):
-        im = cv2.imread(str(f["color"]), cv2.IMREAD_COLOR)
-        dm = cv2.imread(str(f["depth"]), cv2.IMREAD_UNCHANGED)
-        if im is None or dm is None or dm.ndim != 2 or dm.shape != im.shape[:2]:
-            raise TrainError(f"{f['color']} or {f['depth']} is missing or not a colour image with a depth image of its size.")
-        rgb = np.ascontiguousarray(im[..., ::-1])
-        depth = dm.astype(np.float32) * (1000.0 / f["units"])  # millimetres, as the stage gets them
-        enc = [model.encode(rgb, depth, f["K"], b["box"]) for b in f["boxes"]]
+    for f in read_labelled_set(folder).frames:  # the loader eval detect uses too
+        depth = f.depth_mm.astype(np.float32)  # millimetres, as the stage gets them
+        enc = [model.encode(f.rgb, depth, f.intrinsics, b.box) for b in f.boxes]
         logits = model.logits(np.stack([e[0] for e in enc]), np.stack([e[1] for e in enc])) if enc else []
-        for b, z in zip(f["boxes"], logits):
+        for b, z in zip(f.boxes, logits):
             m = material_msg("", z, threshold, model.classes)
-            per_box.append({"frame": str(f["color"].relative_to(folder)), "box": b["box"], "class": b["class"],
-                            "material": b["material"], "predicted": m.label, "confidence": round(float(m.confidence), 4),
-                            "right": m.label == b["material"]})
+            per_box.append({"frame": f.name, "box": list(b.box), "class": b.cls, "material": b.material,
+                            "predicted": m.label, "confidence": round(float(m.confidence), 4),
+                            "right": m.label == b.material})
     for b in per_box:
         b["confident_wrong"] = not b["right"] and b["confidence"] >= CONFIDENT
     per_material = {}
@@ -873,7 +836,7 @@ def eval_material_main(args) -> int:
     from matlens.flows.report.files import write_reports
 
     data = [args.data] if isinstance(args.data, (str, Path)) else list(args.data)
-    if len(data) == 1 and (Path(data[0]) / LABELS).is_file():
+    if len(data) == 1 and (Path(data[0]) / LABELS_FILE).is_file():
         result = evaluate_real(args.model or shipped_file("models/material.npz"), data[0])
         text = format_real(result)
         print(text)

@@ -164,8 +164,15 @@ def writes_session(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         bound = sig.bind(*args, **kwargs)
-        with new_session(Path(bound.arguments["out"])):
-            return fn(*bound.args, **bound.kwargs)
+        out = Path(bound.arguments["out"])
+        existed = out.exists()
+        try:
+            with new_session(out):
+                return fn(*bound.args, **bound.kwargs)
+        except BaseException:
+            if not existed and out.is_dir() and not any(out.iterdir()):
+                out.rmdir()  # a writer that failed before writing leaves no empty session folder
+            raise
     return wrapper
 
 

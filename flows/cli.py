@@ -161,9 +161,15 @@ def cmd_record(args) -> int:
     from matlens.flows.sources.record import record
 
     r = record(Path(args.out), args.serial, args.duration, args.width, args.height, args.fps,
-               Path(args.from_file) if args.from_file else None, args.real_time)
+               Path(args.from_file) if args.from_file else None, args.real_time,
+               replay=Path(args.replay) if args.replay else None, view=args.view, flow=args.flow,
+               repeat=args.repeat)
     print(f"wrote {r['path']}: {r['frames']} frames over {r['seconds']:.1f} s, {r['bytes'] / 1e6:.1f} MB, "
           f"dropped {r['dropped_queue']} (writer behind) + {r['dropped_camera']} (camera)")
+    if "view" in r:
+        v = r["view"]
+        print(f"live view: {v['shown']} frames shown, {v['skipped']} skipped (the viewer was busy)"
+              + (f", wrote {v['path']}" if v.get("path") else ""))
     return 0
 
 
@@ -290,11 +296,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out", help="session folder to create")
     p.add_argument("--serial", help="the camera's serial number (default: the only one connected)")
     p.add_argument("--duration", type=float, help="seconds to record (default: until Ctrl-C)")
-    p.add_argument("--width", type=int, default=640)
-    p.add_argument("--height", type=int, default=480)
-    p.add_argument("--fps", type=int, default=30)
+    p.add_argument("--width", type=int, help="colour and depth width (default 640; with --replay the session's)")
+    p.add_argument("--height", type=int, help="default 480 (with --replay the session's)")
+    p.add_argument("--fps", type=int, help="default 30 (with --replay the session's)")
     p.add_argument("--from-file", help="play a RealSense recording through the same pipeline instead of a camera")
-    p.add_argument("--real-time", action="store_true", help="play --from-file at its recorded pace, like a camera")
+    p.add_argument("--replay", metavar="SESSION",
+                   help="play a session through a software D435 (unaligned depth) on the live camera path")
+    p.add_argument("--repeat", type=int, default=1, help="with --replay: play the session N times end to end")
+    p.add_argument("--real-time", action="store_true",
+                   help="play --from-file or --replay at its recorded pace, like a camera (it may then drop frames)")
+    p.add_argument("--view", metavar="spawn|web|FILE.rrd",
+                   help="stream colour, depth and the camera to Rerun while recording (preview frames may be skipped)")
+    p.add_argument("--flow", help="with --view: run this flow's stateless stages (detect, material) on the newest frame")
     p.set_defaults(func=cmd_record)
 
     p = sub.add_parser("import-trajectory", help="an external SLAM trajectory (TUM or KITTI file) as a pose sidecar of a run")

@@ -27,7 +27,7 @@ import re
 
 import numpy as np
 
-from matlens.stages.geometry import pose_matrix
+from matlens.stages.geometry import pose_matrix, transform
 
 SDK_IMAGE = re.compile(r"^/device_(\d+)/sensor_(\d+)/(Depth|Color)_(\d+)/image/data$")
 
@@ -90,3 +90,63 @@ def register_depth(depth_mm: np.ndarray, k_depth, k_colour, T_colour_depth: np.n
             np.minimum.at(buf, (y0[m] + dy) * wc + x0[m] + dx, z_mm[m])
     buf[buf == np.iinfo(np.uint32).max] = 0
     return buf.reshape(hc, wc).astype(np.uint16)
+
+
+# The real D435 of ../shared/data/realsense (serial 728612070259), as its SDK bag stores it:
+# depth intrinsics at 640 x 480 (fx, fy, cx, cy) and the depth -> colour extrinsic (x, y, z, qx, qy, qz, qw).
+D435_DEPTH_640 = (390.43145752, 390.43145752, 331.38787842, 242.18734741)
+D435_COLOUR_FROM_DEPTH = (0.01431131362915039, 0.000602306448854506, 0.000610804301686585,
+                          -5.319880231421298e-05, 0.0064634308469817235, 0.005154853722821664, 0.9999658465385437)
+
+
+def d435_depth_camera(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """(3 x 3 depth intrinsics, 4 x 4 T_colour_depth) of a D435 whose depth stream is width x height."""
+    fx, fy, cx, cy = D435_DEPTH_640
+    s = width / 640.0
+    k = np.array([[fx * s, 0, cx * s], [0, fy * s, cy * height / 480.0], [0, 0, 1.0]])
+    return k, transform(D435_COLOUR_FROM_DEPTH[:3], D435_COLOUR_FROM_DEPTH[3:])
+
+
+def unregister_depth(aligned_mm: np.ndarray, k_colour, k_depth, T_colour_depth: np.ndarray,
+                     depth_shape: tuple[int, int]) -> np.ndarray:
+    """What the depth camera saw, from depth aligned to colour: the inverse of `register_depth`."""
+    return depth_unaligner(k_colour, aligned_mm.shape, k_depth, T_colour_depth, depth_shape)(aligned_mm)
+
+
+def depth_unaligner(k_colour, colour_shape: tuple[int, int], k_depth, T_colour_depth: np.ndarray,
+                    depth_shape: tuple[int, int]):
+    """A function from aligned depth (uint16 mm) to the depth camera's image, for one camera pair.
+
+    An aligned pixel holds the depth camera's z (rs.align's convention), so each colour pixel's
+    point is taken on its ray where that z holds, and its value lands unchanged on the depth pixel
+    it projects to (the nearest wins). Depth pixels outside the colour camera's view stay 0.
+    On the ray r (in depth-camera axes, r = R^T K_c^-1 (u, v, 1)) the point with depth-camera z
+    is p = r (z + t_z) / r_z - t (t = R^T t_colour), so u_d = a + b / z per pixel with a and b
+    fixed by the geometry: they are computed once here, leaving two multiply-adds per frame."""
+    kc, kd = np.asarray(k_colour, np.float64).reshape(3, 3), np.asarray(k_depth, np.float64).reshape(3, 3)
+    hc, wc = colour_shape
+    h, w = depth_shape
+    v, u = np.mgrid[0:hc, 0:wc].astype(np.float64)
+    Rt = T_colour_depth[:3, :3].T
+    t = Rt @ T_colour_depth[:3, 3]
+    r = np.einsum("ij,jhw->ihw", Rt, np.stack([(u - kc[0, 2]) / kc[0, 0], (v - kc[1, 2]) / kc[1, 1], np.ones_like(u)]))
+    ax, ay = r[0] / r[2], r[1] / r[2]  # x / z and y / z of p before the translation
+    # u_d = f_x (ax (z + t_z) - t_x) / z + c_x  =  (f_x ax + c_x) + f_x (ax t_z - t_x) / z; z in mm below
+    a_u, b_u = (kd[0, 0] * ax + kd[0, 2] + 0.5).astype(np.float32), (1000 * kd[0, 0] * (ax * t[2] - t[0])).astype(np.float32)
+    a_v, b_v = (kd[1, 1] * ay + kd[1, 2] + 0.5).astype(np.float32), (1000 * kd[1, 1] * (ay * t[2] - t[1])).astype(np.float32)
+    behind = r[2] <= 0
+
+    def unalign(aligned_mm: np.ndarray) -> np.ndarray:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = np.float32(1.0) / aligned_mm.astype(np.float32)  # inf where there is no depth
+            ud = np.floor(a_u + b_u * inv)
+            vd = np.floor(a_v + b_v * inv)
+        keep = (aligned_mm > 0) & ~behind & (ud >= 0) & (vd >= 0) & (ud < w) & (vd < h)
+        index = vd[keep].astype(np.int64) * w + ud[keep].astype(np.int64)
+        zk = aligned_mm[keep]
+        order = np.argsort(zk, kind="stable")[::-1]  # farthest first, so the nearest is written last
+        out = np.zeros(h * w, np.uint16)
+        out[index[order]] = zk[order]
+        return out.reshape(h, w)
+
+    return unalign

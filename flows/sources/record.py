@@ -49,22 +49,41 @@ QUEUE_FRAMES = 64  # about 2 s at 30 fps, 100 MB of 640 x 480 colour + depth
 NO_FRAMES_S = 5.0  # a live camera silent this long has stopped
 
 
-def record(out: Path, serial: str | None = None, duration: float | None = None, width: int = 640, height: int = 480,
-           fps: int = 30, from_file: Path | None = None, real_time: bool = False, quiet: bool = False) -> dict:
-    """Checked first (nothing is created for a bad request), then recorded under the session's lock."""
+def record(out: Path, serial: str | None = None, duration: float | None = None, width: int | None = None,
+           height: int | None = None, fps: int | None = None, from_file: Path | None = None, real_time: bool = False,
+           quiet: bool = False, replay: Path | None = None, view: str | None = None, flow: str | None = None,
+           repeat: int = 1) -> dict:
+    """Checked first (nothing is created for a bad request), then recorded under the session's lock.
+
+    width, height and fps default to 640 x 480 at 30 for a camera and to the session's own for
+    `replay` (a software D435 playing a session, `repeat` times over); `view` streams a preview to
+    Rerun ("spawn", "web" or an .rrd path), with `flow`'s stateless stages on the newest frame."""
     import math
 
     if duration is not None and not (math.isfinite(duration) and 0 < duration <= 86400):
         raise SourceError(f"--duration must be within (0, 86400] seconds, not {duration!r}.")
-    if not (16 <= width <= 1920 and 16 <= height <= 1080 and 1 <= fps <= 90):
+    if from_file is not None and replay is not None:
+        raise SourceError("give either --from-file or --replay, not both.")
+    if not (1 <= repeat <= 10000) or (repeat > 1 and replay is None):
+        raise SourceError(f"--repeat plays a --replay session 1 to 10000 times, not {repeat!r}.")
+    if replay is None:
+        width, height, fps = width or 640, height or 480, fps or 30
+    if not all(v is None or lo <= v <= hi for v, lo, hi in ((width, 16, 1920), (height, 16, 1080), (fps, 1, 90))):
         raise SourceError(f"--width must be within [16, 1920], --height [16, 1080] and --fps [1, 90], not "
                           f"{width}x{height} at {fps}.")
-    return _record(out, serial, duration, width, height, fps, from_file, real_time, quiet)
+    if flow is not None and view is None:
+        raise SourceError("--flow runs stages for the live view only; give --view spawn|web|FILE.rrd too.")
+    if view is not None:
+        from matlens.flows.report.live import check_view
+
+        check_view(view, Path(out))
+    return _record(out, serial, duration, width, height, fps, from_file, real_time, quiet, replay, view, flow, repeat)
 
 
 @writes_session
-def _record(out: Path, serial: str | None, duration: float | None, width: int, height: int, fps: int,
-            from_file: Path | None, real_time: bool, quiet: bool) -> dict:
+def _record(out: Path, serial: str | None, duration: float | None, width: int | None, height: int | None,
+            fps: int | None, from_file: Path | None, real_time: bool, quiet: bool, replay: Path | None = None,
+            view: str | None = None, flow: str | None = None, repeat: int = 1) -> dict:
     path = Path(out) / SESSION_FILE
     try:
         import pyrealsense2 as rs
@@ -72,6 +91,25 @@ def _record(out: Path, serial: str | None, duration: float | None, width: int, h
         raise SourceError("pyrealsense2 is not installed (PyPI has it for x86-64 Linux and Windows; elsewhere build "
                         "librealsense with its Python bindings), so matlens cannot record.") from None
 
+    stop = threading.Event()
+    main = threading.current_thread() is threading.main_thread()  # signal handlers live in the main thread only
+    handlers = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    try:  # from here a signal only sets `stop`: no moment leaves a half-written file behind
+        return _open_and_capture(rs, path, stop, serial, duration, width, height, fps, from_file, real_time, quiet,
+                                 replay, view, flow, repeat)
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+
+
+def _open_and_capture(rs, path: Path, stop: threading.Event, serial, duration, width, height, fps, from_file,
+                      real_time, quiet, replay, view, flow, repeat) -> dict:
+    camera = None
+    if replay is not None:
+        from matlens.flows.sources.replay import SoftwareD435
+
+        camera = SoftwareD435(rs, Path(replay), real_time, repeat)
+        width, height, fps = width or camera.width, height or camera.height, fps or camera.fps
     pipeline, config = rs.pipeline(), rs.config()
     if from_file is not None:
         from_file = Path(from_file)
@@ -79,11 +117,15 @@ def _record(out: Path, serial: str | None, duration: float | None, width: int, h
             raise SourceError(f"{from_file} does not exist; give a RealSense recording (.bag or .db3).")
         config.enable_device_from_file(str(from_file), repeat_playback=False)
     else:
-        serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
+        devices = [camera.device] if camera else list(rs.context().query_devices())
+        serials = [d.get_info(rs.camera_info.serial_number) for d in devices]
         if not serials:
-            raise SourceError("no RealSense camera is connected; plug in the D435 or play a recording with --from-file FILE.")
+            raise SourceError("no RealSense camera is connected; plug in the D435, play a recording with --from-file "
+                              "FILE or a session with --replay SESSION.")
         if serial and serial not in serials:
             raise SourceError(f"no RealSense camera with serial {serial} is connected (connected: {', '.join(serials)}).")
+        if camera:
+            pipeline.set_device(camera.device)  # see replay.py: librealsense forgets `add_to` devices
         if serial:
             config.enable_device(serial)
         config.enable_stream(rs.stream.depth, width, height, rs.format.z16, fps)
@@ -93,6 +135,7 @@ def _record(out: Path, serial: str | None, duration: float | None, width: int, h
     except RuntimeError as exc:
         what = f"{from_file} cannot be played" if from_file else f"the camera cannot stream {width}x{height} at {fps} fps"
         raise SourceError(f"{what} ({exc}).") from None
+    preview = None
     try:
         device = profile.get_device()
         playback = device.as_playback() if from_file is not None else None
@@ -101,47 +144,72 @@ def _record(out: Path, serial: str | None, duration: float | None, width: int, h
         depth_scale = device.first_depth_sensor().get_depth_scale()
         colour = profile.get_stream(rs.stream.color).as_video_stream_profile()
         profile.get_stream(rs.stream.depth)
-    except RuntimeError as exc:
+        info = _camera_info(rs, colour.get_intrinsics())
+        if view is not None:
+            from matlens.flows.report.live import LiveView
+
+            preview = LiveView(view, info, flow, path.parent.name)
+    except BaseException as exc:
         pipeline.stop()
-        raise SourceError(f"the {'recording' if from_file else 'camera'} lacks a colour or depth stream ({exc}).") from None
-    info = _camera_info(rs, colour.get_intrinsics())
-    about = {"source": str(from_file.resolve()) if from_file else "camera", "depth_scale": repr(depth_scale)}
+        if isinstance(exc, RuntimeError):
+            raise SourceError(f"the {'recording' if from_file else 'camera'} lacks a colour or depth stream ({exc}).") from None
+        raise
+    source = str(from_file.resolve()) if from_file else camera.source if camera else "camera"
+    about = {"source": source, "depth_scale": repr(depth_scale)}
     for key in ("name", "serial_number", "firmware_version"):
         if device.supports(getattr(rs.camera_info, key)):
             about[key] = device.get_info(getattr(rs.camera_info, key))
 
     sink = _Writer(path, info, depth_scale, about)
-    stop = threading.Event()
-    main = threading.current_thread() is threading.main_thread()  # signal handlers live in the main thread only
-    handlers = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
     progress = None if quiet else Progress("record", None)
     counts = {"frames": 0, "dropped_queue": 0, "dropped_camera": 0}
+    if playback is not None:
+        ended = lambda: playback.current_status() == rs.playback_status.stopped  # noqa: E731
+    else:
+        ended = camera.ended if camera else None
+    view_result = None
     try:
-        _capture(rs, pipeline, rs.align(rs.stream.color), playback, sink, stop, duration, counts, progress,
-                 live=from_file is None or real_time)
+        if camera:
+            camera.start()
+        _capture(rs, pipeline, rs.align(rs.stream.color), ended, sink, stop, duration, counts, progress,
+                 live=(from_file is None and camera is None) or real_time, pace=camera.pace if camera else None,
+                 preview=preview)
     finally:
-        for s, h in handlers.items():
-            signal.signal(s, h)
+        if camera:
+            camera.stop()
         pipeline.stop()
-        result = sink.finish(counts)
+        try:
+            result = sink.finish(counts, interrupted=stop.is_set())
+        finally:
+            if preview:
+                view_result = preview.close()
+    if view_result is not None:
+        result["view"] = view_result
+    if camera:
+        result["feeder_cpu_s"] = camera.feeder_cpu_s
     if progress:
         progress.close()
     return result
 
 
-def _capture(rs, pipeline, align, playback, sink: _Writer, stop: threading.Event, duration: float | None,
-             counts: dict, progress, live: bool) -> None:
+def _capture(rs, pipeline, align, ended, sink: _Writer, stop: threading.Event, duration: float | None,
+             counts: dict, progress, live: bool, pace=None, preview=None) -> None:
+    """`ended` tells a played source has nothing more (None for a camera); `pace` tells a software
+    camera that played without real time that its frameset was taken; `preview` gets every recorded
+    frame without ever waiting."""
     clock, first_t, last_n, silent_since = None, None, None, time.monotonic()
     while not stop.is_set() and sink.error is None:
         ok, frames = pipeline.try_wait_for_frames(200)
         if not ok:
-            if playback is not None:
-                if playback.current_status() == rs.playback_status.stopped:
+            if ended is not None:
+                if ended():
                     return
             elif time.monotonic() - silent_since > NO_FRAMES_S:
                 raise SourceError(f"the camera sent no frames for {NO_FRAMES_S:.0f} s; check its USB 3 connection.")
             continue
         silent_since = time.monotonic()
+        if pace is not None:
+            pace()
         aligned = align.process(frames)
         c, d = aligned.get_color_frame(), aligned.get_depth_frame()
         if not c or not d:
@@ -158,7 +226,7 @@ def _capture(rs, pipeline, align, playback, sink: _Writer, stop: threading.Event
         first_t = t if first_t is None else first_t
         if duration is not None and t - first_t >= duration * 1e9:
             return
-        item = (t, np.asanyarray(c.get_data()).copy(), np.asanyarray(d.get_data()).copy())
+        item = (t, np.asanyarray(c.get_data()).copy(), np.asanyarray(d.get_data()).copy(), time.monotonic())
         if not live:
             sink.queue.put(item)
         else:
@@ -168,6 +236,8 @@ def _capture(rs, pipeline, align, playback, sink: _Writer, stop: threading.Event
                 counts["dropped_queue"] += 1
                 continue
         counts["frames"] += 1
+        if preview is not None:
+            preview.offer(item)
         if progress:
             dropped = counts["dropped_queue"] + counts["dropped_camera"]
             progress.update(1, f"{dropped} dropped  {sink.bytes_written() / 1e6:.1f} MB written")
@@ -202,6 +272,7 @@ class _Writer:
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
         self.error: BaseException | None = None
         self.first = self.last = None
+        self.latency: list[float] = []  # seconds from capture to written, per frame
         self._thread = threading.Thread(target=self._run, name="matlens-record-writer", daemon=True)
         self._thread.start()
 
@@ -227,7 +298,7 @@ class _Writer:
             except BaseException as exc:  # disk full, ...: stop the capture, keep what was written
                 self.error = exc
 
-    def _write(self, t: int, rgb: np.ndarray, raw: np.ndarray) -> None:
+    def _write(self, t: int, rgb: np.ndarray, raw: np.ndarray, taken: float) -> None:
         depth = raw if abs(self.mm - 1.0) < 1e-6 else np.round(raw * self.mm).clip(0, 65535).astype(np.uint16)
         hdr = messages.header(t, OPTICAL)
         self.info.header = hdr
@@ -238,8 +309,9 @@ class _Writer:
         w.write(DEPTH_INFO, "sensor_msgs/msg/CameraInfo", self.info, t, t)
         self.first = t if self.first is None else self.first
         self.last = t
+        self.latency.append(time.monotonic() - taken)
 
-    def finish(self, counts: dict) -> dict:
+    def finish(self, counts: dict, interrupted: bool = False) -> dict:
         """Write what is queued, then close the file (or keep it `.partial` if writing failed)."""
         self.queue.put(None)
         self._thread.join()
@@ -250,8 +322,12 @@ class _Writer:
         if counts["frames"] == 0:
             self.log.abort()
             os.unlink(self.log.partial)
+            if interrupted:
+                raise SourceError("stopped before the first frame, so nothing was recorded.")
             raise SourceError("no complete colour and depth frameset arrived, so nothing was recorded.")
         self.log.add_metadata("matlens.record", {**self.about, **{k: str(v) for k, v in counts.items()}})
         path = self.log.close()
         span = (self.last - self.first) / 1e9
-        return {**counts, "path": path, "seconds": span, "bytes": path.stat().st_size}
+        lat = np.array(self.latency) * 1000
+        return {**counts, "path": path, "seconds": span, "bytes": path.stat().st_size,
+                "latency_ms": {"p50": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}}

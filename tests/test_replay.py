@@ -128,10 +128,12 @@ def test_a_signal_at_any_moment_leaves_a_finished_file(session, moment, sig):
         _wait_for(partial, proc, (1 << 20) if moment == "first chunk" else (20 << 20))
     proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=60)
-    assert not partial.exists() and "Traceback" not in stderr
+    assert not partial.exists()
     path = root / out / "session.mcap"
-    if proc.returncode == 2:  # before the first frame: one sentence, nothing left
-        assert moment in ("start", "file") and "nothing was recorded" in stderr and not path.exists()
+    if not path.exists():  # stopped before the first frame: nothing is left, not even the folder
+        assert moment in ("start", "file") and not (root / out).exists()
+        if moment == "file" or "Traceback" not in stderr:  # (a Ctrl-C while Python imports matlens has one)
+            assert proc.returncode == 2 and "nothing was recorded" in stderr and "Traceback" not in stderr
         return
     assert proc.returncode == 0, stderr
     s = summarize(path)

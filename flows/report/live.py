@@ -2,6 +2,7 @@
 
 The recorder hands every recorded frame to `LiveView.offer`, which never waits: the preview
 keeps only the newest frame in a one-slot queue, and its own thread logs that frame to Rerun
+(at most MAX_HZ a second)
 (colour, depth and the colour camera's pinhole, on the same `message_log_time` timeline as
 `matlens view`). A viewer slower than the camera therefore skips preview frames (counted), never
 recorded ones, and the recording is the same with or without a view: the preview only reads
@@ -31,6 +32,7 @@ from matlens.flows.log.output import check_output
 
 TIMELINE = "message_log_time"  # as `matlens view`, so a live .rrd and a viewed session line up
 WEB_PORT = 9090
+MAX_HZ = 10.0  # preview frames a second at most: the rest of the core stays the recorder's
 
 
 def check_view(view: str, out: Path) -> None:
@@ -68,6 +70,7 @@ class LiveView:
         self.slot: queue.Queue = queue.Queue(maxsize=1)
         self.shown = self.skipped = 0
         self.error: BaseException | None = None
+        self.stopping = threading.Event()
         self._thread = threading.Thread(target=self._run, name="matlens-live-view", daemon=True)
         self._thread.start()
 
@@ -85,8 +88,13 @@ class LiveView:
                     pass
 
     def _run(self) -> None:
+        import time
+
+        next_at = 0.0
         while True:
+            self.stopping.wait(max(0.0, next_at - time.monotonic()))
             item = self.slot.get()
+            next_at = time.monotonic() + 1.0 / MAX_HZ
             if item is None:
                 return
             if self.error is not None:
@@ -131,6 +139,7 @@ class LiveView:
                                                           labels=labels, colors=colors))
 
     def close(self) -> dict:
+        self.stopping.set()
         self.slot.put(None)  # after the frame in the slot, which is shown
         self._thread.join()
         self.rec.flush()

@@ -22,6 +22,10 @@ Decisions:
   A killed recorder leaves `session.mcap.partial`, every complete chunk of which
   `matlens repair OUT/session.mcap.partial -o OUT/session.mcap` recovers; a new recording into
   that folder refuses to start until that is done, so the remains are never overwritten.
+- Chunks are lz4-compressed, not zstd as elsewhere: the recorder is the one writer with a
+  real-time budget, and on a 640x480 RGB-D stream lz4 costs about half of zstd level 1's CPU
+  for files about a third larger (bench/record.py; every MCAP reader, Rerun's included, takes
+  both). `matlens bundle` or any matlens writer recompresses with zstd.
 - Lens distortion: the SDK's Brown-Conrady variants become "plumb_bob" with the SDK's five
   coefficients (zero on the D435's colour stream).
 """
@@ -47,6 +51,8 @@ from matlens.flows.log.session import SESSION_FILE, writes_session
 
 QUEUE_FRAMES = 64  # about 2 s at 30 fps, 100 MB of 640 x 480 colour + depth
 NO_FRAMES_S = 5.0  # a live camera silent this long has stopped
+COMPRESSION = "lz4"  # chunks: see the module docstring
+CAMERA_QUEUE = 30  # framesets librealsense holds for a busy capture loop (1 s at 30 fps, 45 MB at 640x480)
 
 
 def record(out: Path, serial: str | None = None, duration: float | None = None, width: int | None = None,
@@ -130,8 +136,13 @@ def _open_and_capture(rs, path: Path, stop: threading.Event, serial, duration, w
             config.enable_device(serial)
         config.enable_stream(rs.stream.depth, width, height, rs.format.z16, fps)
         config.enable_stream(rs.stream.color, width, height, rs.format.rgb8, fps)
+    live = (from_file is None and camera is None) or real_time
+    # A live source hands framesets to librealsense's own queue from its own thread: the camera
+    # callback never waits on Python; a hiccup of the capture loop up to CAMERA_QUEUE frames long
+    # costs nothing, a longer one drops the oldest (counted from the frame counter).
+    frames_in = rs.frame_queue(CAMERA_QUEUE, keep_frames=True) if live else None
     try:
-        profile = pipeline.start(config)
+        profile = pipeline.start(config, frames_in) if live else pipeline.start(config)
     except RuntimeError as exc:
         what = f"{from_file} cannot be played" if from_file else f"the camera cannot stream {width}x{height} at {fps} fps"
         raise SourceError(f"{what} ({exc}).") from None
@@ -171,9 +182,9 @@ def _open_and_capture(rs, path: Path, stop: threading.Event, serial, duration, w
     try:
         if camera:
             camera.start()
-        _capture(rs, pipeline, rs.align(rs.stream.color), ended, sink, stop, duration, counts, progress,
-                 live=(from_file is None and camera is None) or real_time, pace=camera.pace if camera else None,
-                 preview=preview)
+        wait = (lambda: _next_frameset(frames_in)) if live else (lambda: pipeline.try_wait_for_frames(200))
+        _capture(wait, rs.align(rs.stream.color), ended, sink, stop, duration, counts, progress, live=live,
+                 pace=camera.pace if camera else None, preview=preview)
     finally:
         if camera:
             camera.stop()
@@ -192,14 +203,19 @@ def _open_and_capture(rs, path: Path, stop: threading.Event, serial, duration, w
     return result
 
 
-def _capture(rs, pipeline, align, ended, sink: _Writer, stop: threading.Event, duration: float | None,
+def _next_frameset(frames_in):
+    ok, frame = frames_in.try_wait_for_frame(200)
+    return (True, frame.as_frameset()) if ok else (False, None)
+
+
+def _capture(wait, align, ended, sink: _Writer, stop: threading.Event, duration: float | None,
              counts: dict, progress, live: bool, pace=None, preview=None) -> None:
-    """`ended` tells a played source has nothing more (None for a camera); `pace` tells a software
+    """`wait` gives the next frameset (ok, frames) or times out; `ended` tells a played source has nothing more (None for a camera); `pace` tells a software
     camera that played without real time that its frameset was taken; `preview` gets every recorded
     frame without ever waiting."""
     clock, first_t, last_n, silent_since = None, None, None, time.monotonic()
     while not stop.is_set() and sink.error is None:
-        ok, frames = pipeline.try_wait_for_frames(200)
+        ok, frames = wait()
         if not ok:
             if ended is not None:
                 if ended():
@@ -221,7 +237,7 @@ def _capture(rs, pipeline, align, ended, sink: _Writer, stop: threading.Event, d
             counts["dropped_camera"] += n - last_n - 1
         last_n = n
         if clock is None:
-            clock = _clock_offset(rs, c)
+            clock = _clock_offset(c)
         t = int(round(c.get_timestamp() * 1e6)) + clock
         first_t = t if first_t is None else first_t
         if duration is not None and t - first_t >= duration * 1e9:
@@ -243,8 +259,10 @@ def _capture(rs, pipeline, align, ended, sink: _Writer, stop: threading.Event, d
             progress.update(1, f"{dropped} dropped  {sink.bytes_written() / 1e6:.1f} MB written")
 
 
-def _clock_offset(rs, frame) -> int:
+def _clock_offset(frame) -> int:
     """Nanoseconds to add to this camera's timestamps to get host time (see the module docstring)."""
+    import pyrealsense2 as rs
+
     if frame.get_frame_timestamp_domain() != rs.timestamp_domain.hardware_clock:
         return 0
     arrival = rs.frame_metadata_value.time_of_arrival
@@ -266,7 +284,7 @@ class _Writer:
     """The writer thread: queued (log time, colour, raw depth) become session messages."""
 
     def __init__(self, path: Path, info, depth_scale: float, about: dict):
-        self.log = LogWriter(path)
+        self.log = LogWriter(path, compression=COMPRESSION)
         self.info, self.about = info, about
         self.mm = depth_scale * 1000.0
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)

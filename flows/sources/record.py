@@ -155,16 +155,20 @@ def _open_and_capture(rs, path: Path, stop: threading.Event, serial, duration, w
         depth_scale = device.first_depth_sensor().get_depth_scale()
         colour = profile.get_stream(rs.stream.color).as_video_stream_profile()
         profile.get_stream(rs.stream.depth)
-        info = _camera_info(rs, colour.get_intrinsics())
-        if view is not None:
-            from matlens.flows.report.live import LiveView
-
-            preview = LiveView(view, info, flow, path.parent.name)
-    except BaseException as exc:
+    except RuntimeError as exc:
         pipeline.stop()
-        if isinstance(exc, RuntimeError):
-            raise SourceError(f"the {'recording' if from_file else 'camera'} lacks a colour or depth stream ({exc}).") from None
-        raise
+        raise SourceError(f"the {'recording' if from_file else 'camera'} lacks a colour or depth stream ({exc}).") from None
+    info = _camera_info(rs, colour.get_intrinsics())
+    if view is not None:
+        from matlens.flows.report.live import LiveView
+
+        try:
+            preview = LiveView(view, info, flow, path.parent.name)
+        except BaseException as exc:
+            pipeline.stop()
+            if isinstance(exc, (RuntimeError, OSError)):
+                raise SourceError(f"the live view cannot start ({exc}); record without --view.") from None
+            raise
     source = str(from_file.resolve()) if from_file else camera.source if camera else "camera"
     about = {"source": source, "depth_scale": repr(depth_scale)}
     for key in ("name", "serial_number", "firmware_version"):

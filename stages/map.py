@@ -89,6 +89,35 @@ def smooth_depth(z: np.ndarray, n: int, sigma: float) -> np.ndarray:
     return np.where(keep, 1.0 / np.where(keep, mean, 1.0), 0.0).astype(np.float32)
 
 
+def _finest(detections, min_score: float) -> list:
+    """The detections to map: those scored at least `min_score`, less every box that holds two
+    or more of the others (each 80 % inside it). The depth detector proposes touching objects
+    both as one box and as their pieces; mapping both merges the objects into one."""
+    dets = [d for d in detections if not len(d.results) or d.results[0].hypothesis.score >= min_score]
+    if len(dets) < 3:
+        return dets
+    b = np.array([box_corners(d.bbox) for d in dets], np.float64)
+    area = np.maximum((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]), 1e-9)
+    w = np.clip(np.minimum(b[:, None, 2], b[None, :, 2]) - np.maximum(b[:, None, 0], b[None, :, 0]), 0, None)
+    h = np.clip(np.minimum(b[:, None, 3], b[None, :, 3]) - np.maximum(b[:, None, 1], b[None, :, 1]), 0, None)
+    inside = (w * h) / area[None, :] >= 0.8  # inside[i, j]: box j lies within box i
+    np.fill_diagonal(inside, False)
+    inside &= area[:, None] > area[None, :]
+    return [d for d, n in zip(dets, inside.sum(1)) if n < 2]
+
+
+def _stands_out(rgb: np.ndarray, patch: np.ndarray, rest: np.ndarray) -> bool:
+    """Whether the median colour of points `patch` departs from that of points `rest` (the same
+    plane's kind elsewhere in the frame) by hue (rg-chromaticity 0.03 apart: brown door, grey
+    wall) or brightness (a third): shading alone moves a wall's brightness by a few per cent.
+    Without enough of the rest to compare with, it cannot be told apart: no."""
+    if len(rest) < 50 or not len(patch):
+        return False
+    a, b = np.median(rgb[patch], 0) + 1.0, np.median(rgb[rest], 0) + 1.0
+    hue = np.linalg.norm(a[:2] / a.sum() - b[:2] / b.sum())
+    return bool(hue > 0.03 or abs(np.log(a.sum() / b.sum())) > np.log(1.35))
+
+
 class MapObject:
     """A persistent 3D object: per-voxel evidence and fused material log-probabilities."""
 
@@ -151,7 +180,7 @@ def backproject(depth: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int, sm
 
 class Map(Stage):
     name = "map"
-    version = "2"
+    version = "3"  # 3: boxes holding two or more others are not mapped (see _finest)
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -171,6 +200,7 @@ class Map(Stage):
         Param("gap", float, 0.08, "smallest depth gap between an object and its background, metres", min=0.0),
         Param("wall_fraction", float, 0.05, "share of a frame's points a wall must hold", min=0.001, max=1.0),
         Param("floor_clearance", float, 0.03, "height above the floor that counts as floor, metres", min=0.0),
+        Param("min_score", float, 0.3, "detections scored below this are not mapped", min=0.0, max=1.0),
         Param("assoc_overlap", float, 0.2, "share of a detection's voxels an object must hold", min=0.0, max=1.0),
         Param("assoc_distance", float, 0.3, "farthest centroid for association without overlap, metres", min=0.0),
         Param("member_ratio", float, 0.5, "hits / seen for a voxel to be an object's", min=0.0, max=1.0),
@@ -237,7 +267,7 @@ class Map(Stage):
         dets = frame.get(c["detections_topic"])
         mats = frame.get(c["materials_topic"])
         if dets is not None and len(pts):
-            self._objects_from(dets, mats, pts, z, pu, pv, structure, on_floor, frame_keys, inverse)
+            self._objects_from(dets, mats, pts, z, pu, pv, rgb, structure, on_floor, frame_keys, inverse)
         self.processed += 1
         kept = self.confirmed()
         out = [Output(OBJECTS, self._object_array(self.last_header, kept))]
@@ -349,7 +379,7 @@ class Map(Stage):
         return flags
 
     # ---- lifting and association ----------------------------------------------------
-    def _lift(self, box, z, pu, pv, structure, on_floor, pkeys):
+    def _lift(self, box, z, pu, pv, structure, on_floor, pkeys, rgb):
         """Indices of the points of one detection that belong to the object (None: too few)."""
         c = self.config
         x1, y1, x2, y2 = box_corners(box)
@@ -359,8 +389,13 @@ class Map(Stage):
         flush = structure[idx]
         floor_share = on_floor[idx][flush].mean() if flush.any() else 0.0
         if flush.mean() > 0.85 and max(floor_share, 1 - floor_share) >= 0.9:
-            # nothing but one plane (a poster, a door, a mat): the object is that patch of plane;
-            # wall and floor both (a desk seen through its legs) is not a flush object
+            # nothing but one plane (a poster, a door, a mat): the object is that patch of plane,
+            # if its colour departs from the rest of that structure (a strip of wall between a
+            # corner and a door is a plane's face to the detector, and no object); wall and
+            # floor both (a desk seen through its legs) is not a flush object
+            kind = on_floor if floor_share >= 0.9 else structure & ~on_floor
+            if rgb is not None and not _stands_out(rgb, idx[flush], np.setdiff1d(np.flatnonzero(kind), idx)):
+                return None
             idx, contact = idx[flush], idx[:0]
         else:
             idx, contact = idx[~flush], idx[flush]
@@ -379,7 +414,7 @@ class Map(Stage):
         near = np.unique((pkeys[idx][:, None] + _NEIGHBOUR_STEPS[None]).reshape(-1))
         return np.concatenate([idx, contact[np.isin(pkeys[contact], near)]])
 
-    def _objects_from(self, dets, mats, pts, z, pu, pv, structure, on_floor, frame_keys, inverse) -> None:
+    def _objects_from(self, dets, mats, pts, z, pu, pv, rgb, structure, on_floor, frame_keys, inverse) -> None:
         c = self.config
         probs = {}
         if mats is not None:
@@ -390,8 +425,8 @@ class Map(Stage):
                     probs[m.detection_id] = np.array([p[i] if i >= 0 else 0.0 for i in where])
         lifted = []
         pkeys = frame_keys[inverse]
-        for det in dets.detections:
-            idx = self._lift(det.bbox, z, pu, pv, structure, on_floor, pkeys)
+        for det in _finest(dets.detections, c["min_score"]):
+            idx = self._lift(det.bbox, z, pu, pv, structure, on_floor, pkeys, rgb)
             if idx is None:
                 continue
             keys = frame_keys[np.unique(inverse[idx])]

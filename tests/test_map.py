@@ -257,6 +257,34 @@ def test_metrics_score_ground_truth_as_perfect_under_a_transform(run):
     assert acc == pytest.approx(1 - (oid == first).sum() / (oid > 0).sum())
 
 
+def test_label_precision_sees_labelled_walls_and_floor(run):
+    """Ground truth as the map, then its walls and floor labelled too: precision and the false
+    labels by structure match a brute-force count (a k-d tree, Chebyshev distance)."""
+    from scipy.spatial import cKDTree
+
+    gt_vox, gt_obj = _last(run, GT[0]), _last(run, GT[1])
+    partner = {int(o.id): int(o.id) for o in gt_obj.objects}
+    clean = mapmetrics.label_scores(gt_vox, gt_vox, partner)
+    assert clean["precision"] == 1.0 and clean["accuracy_on_objects"] == 1.0
+    assert not any(clean["false"].values())
+    ijk, oid = np.asarray(gt_vox.ijk).reshape(-1, 3), np.asarray(gt_vox.objects)
+    labels = np.asarray(gt_vox.labels).copy()
+    labels[oid == 0] = MATERIALS.index("metal")   # every wall and floor voxel labelled metal
+    walls = REGISTRY.new("matlens_msgs/msg/VoxelLabels", voxel_size=gt_vox.voxel_size, classes=list(gt_vox.classes),
+                         ijk=gt_vox.ijk, labels=labels, segments=gt_vox.segments, objects=gt_vox.objects,
+                         rgb=gt_vox.rgb, final=True)
+    res = mapmetrics.label_scores(walls, gt_vox, partner)
+    near = cKDTree(ijk[oid > 0]).query(ijk[oid == 0], p=np.inf)[0] <= 1
+    far = ijk[oid == 0][~near]
+    floor = far[:, 2] <= ijk[oid == 0][:, 2].min() + 1
+    assert res["labelled"] == len(ijk)
+    assert res["precision"] == pytest.approx(1 - len(far) / len(ijk))
+    assert res["false"]["floor"] == floor.sum() > 0
+    assert res["false"]["wall"] + res["false"]["ceiling"] == (~floor).sum() > 0
+    assert res["false"]["free"] == res["false"]["other_object"] == 0
+    assert res["accuracy_on_objects"] < 1.0  # structure voxels beside objects are on-object, and wrong
+
+
 def test_export_map_writes_the_final_labelled_cloud(session, run, tmp_path):
     out = tmp_path / "map.ply"
     run_cli("export-map", str(session.root), "oracle", "-o", str(out), check=True)
@@ -277,3 +305,39 @@ def test_export_map_writes_the_final_labelled_cloud(session, run, tmp_path):
 def test_bad_scales_are_refused():
     with pytest.raises(StageError, match="coarse to fine"):
         Map(scales="1,2,4").setup()
+
+
+def test_a_box_holding_its_pieces_is_not_mapped():
+    """The depth detector proposes two touching boxes as one box and as its two pieces: the map
+    takes the pieces (else the two objects merge), and nothing scored below min_score."""
+    from matlens.stages.detect import detection_array
+    from matlens.stages.map import _finest
+
+    header = REGISTRY.new("std_msgs/msg/Header")
+    boxes = np.array([[100, 100, 300, 200], [100, 100, 195, 200], [205, 100, 300, 200], [400, 50, 500, 150],
+                      [410, 60, 450, 100], [0, 0, 20, 20]], np.float32)
+    scores = np.array([0.9, 0.5, 0.5, 0.8, 0.7, 0.2], np.float32)
+    dets = detection_array(header, boxes, scores, ["object"] * len(boxes)).detections
+    kept = [d.id for d in _finest(dets, 0.3)]
+    # the pair's whole box goes; a box with one box inside it (a face on a thing) stays
+    assert kept == [dets[i].id for i in (1, 2, 3, 4)]
+    assert [d.id for d in _finest(dets, 0.0)] == [dets[i].id for i in (1, 2, 3, 4, 5)]
+
+
+def test_a_patch_of_wall_is_an_object_only_if_its_colour_departs():
+    from matlens.stages.map import _stands_out
+
+    rng = np.random.default_rng(0)
+    grey = np.array([95.0, 94.0, 90.0]) + rng.normal(0, 3, (400, 3))
+    patch, rest = np.arange(100), np.arange(100, 400)
+    assert not _stands_out(grey, patch, rest)
+    shaded = grey.copy()
+    shaded[patch] *= 0.85                       # the same wall in a corner's shade
+    assert not _stands_out(shaded, patch, rest)
+    door = grey.copy()
+    door[patch] = np.array([52.0, 30.0, 18.0]) + rng.normal(0, 3, (100, 3))
+    assert _stands_out(door, patch, rest)
+    dark = grey.copy()
+    dark[patch] *= 0.5                          # a black poster on the grey wall
+    assert _stands_out(dark, patch, rest)
+    assert not _stands_out(door, patch, rest[:40])  # too little wall to compare with

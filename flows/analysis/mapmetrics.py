@@ -18,6 +18,13 @@ otherwise) and falls into one ground-truth cell. Labels are compared by class na
 - Matching: predicted and ground-truth objects are paired one to one by the Hungarian method
   on that IoU; a ground-truth object with observed voxels (at least `min_observed`) and no
   partner scores IoU 0 and a wrong material; unobserved ones are listed but left out of means.
+- Labels (what the two figures above cannot see, a wall labelled metal): over every labelled
+  map voxel, `precision` is the share within one cell of a ground-truth object voxel, and
+  `accuracy_on_objects` the share of those whose label is the material of the nearest such
+  voxel. The false labels are broken down by what they landed on: floor, ceiling, wall (the
+  structure voxels, object id 0, by height), or nothing in the ground truth (`free`: flying depth).
+  Apart from those, `other_object` counts the voxels of a map object that lie on a
+  ground-truth object other than the one it was matched to (two objects merged into one).
 - Box IoU, as the thesis reports it, is given too: the predicted object's axis-aligned box
   in the world frame against the true oriented box, by sampling (it penalises the unseen
   backs of things, so it reads lower than the voxel IoU on a surface map).
@@ -170,7 +177,62 @@ def box_iou(cells: np.ndarray, cell_size: float, gt_obj, samples: int = 40) -> f
     return int((in_pred & in_gt).sum()) / union if union else 0.0
 
 
+def _lookup(sorted_keys: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """Index into sorted_keys of the cell itself or, failing that, of a neighbour within one
+    cell (the first of the 27 offsets, the cell itself first); -1 where none is."""
+    found = np.full(len(cells), -1, np.int64)
+    if not len(sorted_keys):
+        return found
+    for step in _NEIGHBOURS[np.argsort(np.abs(_NEIGHBOURS).sum(1), kind="stable")]:
+        todo = np.flatnonzero(found < 0)
+        if not len(todo):
+            break
+        k = pack(cells[todo] + step)
+        pos = np.minimum(np.searchsorted(sorted_keys, k), len(sorted_keys) - 1)
+        hit = sorted_keys[pos] == k
+        found[todo[hit]] = pos[hit]
+    return found
+
+
+def label_scores(pred, gt, partner: dict, T_world_map=None) -> dict:
+    """Precision of the labelled map voxels and where the false ones landed (module docstring)."""
+    labels = np.asarray(pred.labels, np.int64)
+    labelled = labels < len(pred.classes)
+    n = int(labelled.sum())
+    false = {"floor": 0, "wall": 0, "ceiling": 0, "other_object": 0, "free": 0}
+    if not n:
+        return {"labelled": 0, "precision": None, "accuracy_on_objects": None, "false": false}
+    cells = predicted_cells(pred, float(gt.voxel_size), T_world_map)[labelled]
+    pids = np.asarray(pred.objects, np.int64)[labelled]
+    guess = _names(pred, labels[labelled])
+    gt_ijk, gt_obj = _ijk(gt), np.asarray(gt.objects, np.int64)
+    obj = gt_obj != 0
+    okeys = pack(gt_ijk[obj])
+    order = np.argsort(okeys)
+    near = _lookup(okeys[order], cells)
+    on = near >= 0
+    under = np.where(on, gt_obj[obj][order][np.maximum(near, 0)], 0)
+    truth = _names(gt, np.asarray(gt.labels, np.int64)[obj][order][np.maximum(near, 0)])
+    right = on & (truth == guess)
+    false["other_object"] = int(sum(1 for g, p in zip(under[on], pids[on]) if p and partner.get(int(g)) != int(p)))
+    skeys = pack(gt_ijk[~obj])
+    sorder = np.argsort(skeys)
+    snear = _lookup(skeys[sorder], cells[~on])
+    height = gt_ijk[~obj][:, 2]
+    lo, hi = (int(height.min()), int(height.max())) if len(height) else (0, 0)
+    k = np.where(snear >= 0, gt_ijk[~obj][sorder][np.maximum(snear, 0), 2], 0)
+    hit = snear >= 0
+    false["floor"] = int((hit & (k <= lo + 1)).sum())
+    false["ceiling"] = int((hit & (k >= hi - 1) & (k > lo + 1)).sum())
+    false["wall"] = int(hit.sum()) - false["floor"] - false["ceiling"]
+    false["free"] = int((~hit).sum())
+    return {"labelled": n, "precision": float(on.mean()),
+            "accuracy_on_objects": float(right.sum() / on.sum()) if on.any() else None, "false": false}
+
+
 def evaluate(pred_voxels, pred_objects, gt_voxels, gt_objects, T_world_map=None) -> dict:
     """All map figures at once, as `matlens eval` reports them."""
+    objects = object_scores(pred_voxels, pred_objects, gt_voxels, gt_objects, T_world_map)
+    partner = {o["id"]: o["matched"] for o in objects["objects"] if o["matched"]}
     return {"voxels": voxel_accuracy(pred_voxels, gt_voxels, T_world_map),
-            **object_scores(pred_voxels, pred_objects, gt_voxels, gt_objects, T_world_map)}
+            "labels": label_scores(pred_voxels, gt_voxels, partner, T_world_map), **objects}

@@ -147,6 +147,41 @@ def cmd_view(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    import csv
+    import io
+
+    from matlens.flows.analysis.inventory import inventory, load, plan_points
+    from matlens.flows.log.session import check_output, write_atomic
+    from matlens.flows.report.files import write_reports
+    from matlens.flows.report.plots import plan_png
+    from matlens.flows.report.tables import CSV_COLUMNS, format_inventory, inventory_csv_rows
+
+    for target in (args.csv, args.plan):
+        if target:
+            check_output(target)
+    name, log = load(args.session, args.run)
+    inv = inventory(name, args.run, log)
+    plan = args.plan or (str(Path(args.markdown).with_suffix("")) + "-plan.png" if args.markdown else None)
+    if plan:
+        plan_png(plan_points(log), inv["objects"], Path(plan), f"{name} / {args.run}")
+    if args.json == "-":
+        json.dump(inv, sys.stdout, indent=2)
+        print()
+    else:
+        print(format_inventory(inv, plan=plan), end="")
+    rel = Path(plan).name if plan and args.markdown and Path(plan).parent == Path(args.markdown).parent else plan
+    write_reports(inv, lambda r, markdown: format_inventory(r, markdown, rel), None if args.json == "-" else args.json,
+                  args.markdown)
+    if args.csv:
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(CSV_COLUMNS)
+        w.writerows(inventory_csv_rows(inv))
+        write_atomic(Path(args.csv), buf.getvalue())
+    return 0
+
+
 def cmd_import(args) -> int:
     from matlens.flows.sources.ingest import import_source
 
@@ -371,6 +406,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE",
                    help="eval detect: override a parameter of the flow")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("report", help="the room inventory of a run: objects, materials, sizes, a top-down plan")
+    p.add_argument("session")
+    p.add_argument("run")
+    p.add_argument("--json", metavar="F", help="also write it as JSON (- for standard output instead of the table)")
+    p.add_argument("--markdown", metavar="F", help="also write it as Markdown, with the plan beside it")
+    p.add_argument("--csv", metavar="F", help="also write the objects as CSV")
+    p.add_argument("--plan", metavar="F.png", help="the top-down plan of the map, coloured by material")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("diff", help="what changed between two runs over the same session")
     p.add_argument("session")

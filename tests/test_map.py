@@ -341,3 +341,38 @@ def test_a_patch_of_wall_is_an_object_only_if_its_colour_departs():
     dark[patch] *= 0.5                          # a black poster on the grey wall
     assert _stands_out(dark, patch, rest)
     assert not _stands_out(door, patch, rest[:40])  # too little wall to compare with
+
+
+def test_report_lists_the_maps_objects_with_their_true_materials(session, run, tmp_path):
+    """`matlens report` on the oracle run: every object it lists sits inside a ground-truth
+    object of the material it names (the oracle's boxes carry true materials), and the CSV,
+    JSON and Markdown say the same."""
+    import csv
+    import json
+
+    from matlens.stages.geometry import pose_matrix
+
+    files = {k: tmp_path / f"inv.{k}" for k in ("csv", "md", "png")}
+    proc = run_cli("report", str(session.root), "oracle", "--json", "-", "--csv", str(files["csv"]),
+                   "--markdown", str(files["md"]), "--plan", str(files["png"]), check=True)
+    inv = json.loads(proc.stdout)
+    gt = _last(run, GT[1])
+    assert len(inv["objects"]) >= 2 and sum(inv["materials"].values()) == len(inv["objects"])
+    for o in inv["objects"]:
+        p = np.asarray(o["position_m"])
+        inside = []
+        for g in gt.objects:
+            T = pose_matrix(g.bbox.center.position, g.bbox.center.orientation)
+            local = (p - T[:3, 3]) @ T[:3, :3]
+            half = np.array([g.bbox.size.x, g.bbox.size.y, g.bbox.size.z]) / 2 + 0.08
+            if np.all(np.abs(local) <= half):
+                inside.append(g.material)
+        assert o["material"] in inside, (o, inside)
+        assert 0 <= o["first_seen_s"] <= o["last_seen_s"] <= 60 / 30 and o["observations"] >= 1
+    rows = list(csv.DictReader(files["csv"].open()))
+    assert [int(r["id"]) for r in rows] == [o["id"] for o in inv["objects"]]
+    assert [float(r["size_z_m"]) for r in rows] == [o["size_m"][2] for o in inv["objects"]]
+    assert "inv-plan.png" not in files["md"].read_text() and "inv.png" in files["md"].read_text()
+    assert files["png"].stat().st_size > 5000
+    bad = run_cli("report", str(session.root), "nosuchrun")
+    assert bad.returncode == 2 and "no run 'nosuchrun'" in bad.stderr

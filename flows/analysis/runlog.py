@@ -43,6 +43,7 @@ class RunLog:
     poses: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)  # topic -> t -> 4x4
     states: dict[int, int] = field(default_factory=dict)
     objects: object = None        # last /matlens/objects (ObjectArray)
+    object_seen: dict[int, tuple[int, int]] = field(default_factory=dict)  # id -> first, last observed log time
     voxels: object = None         # final /matlens/map/voxels (VoxelLabels)
     voxel_snapshots: int = 0
     gt_objects: object = None
@@ -71,6 +72,15 @@ def _gt_boxes(msg) -> Boxes:
     return Boxes([x.id for x in b], np.array([box_corners(x.bbox) for x in b], float).reshape(-1, 4),
                  [x.class_id for x in b], np.ones(len(b)), [x.material for x in b],
                  np.array([x.visible_fraction for x in b], float))
+
+
+def _note_seen(log: RunLog, before, now, t: int) -> None:
+    """An object is seen at t when it first appears or its observation count grows."""
+    counts = {o.id: o.observations for o in before.objects} if before is not None else {}
+    for o in now.objects:
+        if o.id not in counts or o.observations > counts[o.id]:
+            first = log.object_seen.get(o.id, (t, t))[0]
+            log.object_seen[o.id] = (first, t)
 
 
 def read_run(session: Session, run: str | None, colour_topic: str = COLOR) -> RunLog:
@@ -104,6 +114,7 @@ def read_files(files: list[Path], colour_topic: str = COLOR) -> RunLog:
         elif m.topic == SLAM_STATE:
             log.states[t] = int(msg.state)
         elif m.topic == OBJECTS:
+            _note_seen(log, log.objects, msg, t)
             log.objects = msg
         elif m.topic == MAP_VOXELS:
             log.voxel_snapshots += 1

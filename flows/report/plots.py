@@ -91,3 +91,35 @@ def diff_plots(report: dict, md: Path, series: dict, plots: dict) -> str:
         trajectory_png(*plots["trajectory"], png, (report["a"], report["b"]))
         body += f"\n![trajectories]({png.name})\n"
     return body
+
+
+def plan_png(points, objects: list[dict], png: Path, title: str) -> None:
+    """Top-down plan of the final map: voxels coloured by material (unlabelled ones pale), each
+    object's id, class and material at its centroid."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from matlens.schemas.topics import MATERIAL_COLORS
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    if points is not None and len(points[0]):
+        x, y, names, size = points
+        i, j = np.floor((x - x.min()) / size).astype(int), np.floor((y - y.min()) / size).astype(int)
+        grid = np.ones((j.max() + 1, i.max() + 1, 3))
+        order = np.argsort(names != "unlabelled", kind="stable")  # a labelled voxel wins its column
+        grid[j[order], i[order]] = np.array([MATERIAL_COLORS.get(n, (215, 215, 215)) for n in names[order]]) / 255
+        ax.imshow(grid, origin="lower", interpolation="nearest",
+                  extent=(x.min() - size / 2, x.min() + (i.max() + 0.5) * size,
+                          y.min() - size / 2, y.min() + (j.max() + 0.5) * size))
+    for o in objects:
+        px, py = o["position_m"][:2]
+        ax.annotate(f"{o['id']} {o['class']} · {o['material']}", (px, py), fontsize=7, ha="center",
+                    bbox={"boxstyle": "round,pad=0.2", "fc": "white", "alpha": 0.7, "lw": 0})
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)

@@ -217,3 +217,44 @@ def format_summary(s: dict) -> str:
         for name, digest in (prov.get("inputs") or {}).items():
             lines.append(f"    input: {name} {digest}")
     return "\n".join(lines)
+
+
+INVENTORY_COLUMNS = ("id", "class", "material", "confidence", "size_m", "position_m", "first_seen_s", "last_seen_s",
+                     "observations")
+
+
+def inventory_rows(inv: dict) -> list[list]:
+    """One row per object; sizes and positions as x x y x z and (x, y, z) in metres."""
+    return [[o["id"], o["class"], o["material"], o["confidence"], " x ".join(f"{v:.2f}" for v in o["size_m"]),
+             "(" + ", ".join(f"{v:.2f}" for v in o["position_m"]) + ")", o["first_seen_s"], o["last_seen_s"],
+             o["observations"]] for o in inv["objects"]]
+
+
+CSV_COLUMNS = ("id", "class", "material", "confidence", "size_x_m", "size_y_m", "size_z_m", "x_m", "y_m", "z_m",
+               "first_seen_s", "last_seen_s", "observations")
+
+
+def inventory_csv_rows(inv: dict) -> list[list]:
+    """The objects with every number in a column of its own, for spreadsheets."""
+    return [[o["id"], o["class"], o["material"], "" if o["confidence"] is None else round(o["confidence"], 4),
+             *o["size_m"], *o["position_m"], o["first_seen_s"], o["last_seen_s"], o["observations"]]
+            for o in inv["objects"]]
+
+
+def format_inventory(inv: dict, markdown: bool = False, plan: str | None = None) -> str:
+    h = (lambda s: f"\n## {s}\n") if markdown else (lambda s: f"\n{s}\n{'=' * len(s)}")
+    title = f"inventory of run {inv['run']} on session {inv['session']}: {len(inv['objects'])} objects"
+    out = [f"# {title}" if markdown else title]
+    out.append(h(f"Objects (map frame {inv['frame_id'] or '-'}; seconds from the first frame)"))
+    out.append(table(list(INVENTORY_COLUMNS), inventory_rows(inv), markdown) if inv["objects"] else "no objects")
+    materials = list(inv["materials"])
+    out.append(h("Counts per class and material"))
+    out.append(table(["class"] + materials + ["total"],
+                     [[c] + [row.get(m, 0) for m in materials] + [sum(row.values())] for c, row in
+                      sorted(inv["counts"].items())] + [["total"] + [inv["materials"][m] for m in materials]
+                                                        + [len(inv["objects"])]], markdown))
+    if inv["unsure"]:
+        out.append(f"\n{inv['unsure']} objects are `other`: no material was sure enough.")
+    if plan:
+        out.append(f"\n![top-down plan]({plan})" if markdown else f"\nplan: {plan}")
+    return "\n".join(out) + "\n"

@@ -205,8 +205,9 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
     if opened is not None:
         props += [(b, 0.6 * sc) for b, sc in _components(opened, min_area, 1.0, pts=pts, floor=floor,
                                                            camera=(fx, fy, cx, cy), planes=[(n, d) for n, d, _ in fits])]
+    smooth_col = ndimage.uniform_filter(col, size=(3, 3, 1)) if planes else None
     for mask in planes:  # things flush with a plane, told apart by colour
-        for departs in _colour_departures(col, mask, c["colour_threshold"]):
+        for departs in _colour_departures(smooth_col, mask, c["colour_threshold"]):
             props += _components(departs, min_area, 0.8)
     # no return: glass, and black glossy screens; the speckle of stray returns inside a screen
     # is closed over first, so one screen is one hole, not a dozen
@@ -282,6 +283,12 @@ def _plane_band(flat, n, d, remaining, tol_base):
     return np.clip(0.01 + 2.5 * sigma * zz, tol_base, 1.5 * tol_base)
 
 
+def _least_normal(centred: np.ndarray) -> np.ndarray:
+    """The direction of least spread of centred points: the plane's normal (the eigenvector of
+    the 3 x 3 scatter matrix, as the SVD's last right singular vector, without an N x 3 SVD)."""
+    return np.linalg.eigh(centred.T @ centred)[1][:, 0]
+
+
 def _extent(sel: np.ndarray) -> float:
     """The larger of a plane's two in-plane sizes, metres (5th to 95th percentile of its pixels)."""
     sub = sel[:: max(1, len(sel) // 4000)]
@@ -299,11 +306,11 @@ def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max
     n_valid = int(valid.sum())
     z = pts[..., 2]
     tol_map = plane_tolerance(z)
+    flat = pts.reshape(-1, 3).astype(np.float64)  # once: every plane test below is in float64
     for _ in range(max_planes + 2):
         idx = np.flatnonzero(remaining)
         if len(idx) < max(50, min_fraction * n_valid):
             break
-        flat = pts.reshape(-1, 3)
         sample = flat[idx[rng.integers(0, len(idx), (iterations, 3))]]  # K x 3 x 3
         normal = np.cross(sample[:, 1] - sample[:, 0], sample[:, 2] - sample[:, 0])
         norm = np.linalg.norm(normal, axis=1)
@@ -323,7 +330,7 @@ def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max
             if len(sel) < 3:
                 break
             centre = sel.mean(0)
-            n = np.linalg.svd(sel - centre, full_matrices=False)[2][-1]
+            n = _least_normal(sel - centre)
             dd = -float(n @ centre)
         tol = _plane_band(flat, n, dd, remaining.reshape(-1), tol_map.reshape(-1))
         mask = (remaining.reshape(-1) & (np.abs(flat @ n + dd) < tol)).reshape(valid.shape)
@@ -345,7 +352,8 @@ def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max
 
 
 def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float) -> list[np.ndarray]:
-    """Plane pixels whose colour departs from the plane's own (robust quadratic colour model).
+    """Plane pixels whose colour (`col`, averaged over 3 x 3 pixels) departs from the plane's
+    own (robust quadratic colour model, fitted by its normal equations: 6 x 6, not N x 6).
 
     The model starts from the plane's commonest colour. A plane can be two-coloured (a door
     filling half of the view beside its wall fits the same plane within the noise): when the
@@ -357,7 +365,7 @@ def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float) -> l
     h, w = mask.shape
     x, y = u / w - 0.5, v / h - 0.5
     A = np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], 1)
-    target = ndimage.uniform_filter(col, size=(3, 3, 1))[v, u]
+    target = col[v, u]
     todo = np.ones(len(u), bool)
     out = []
     for _ in range(2):
@@ -368,7 +376,8 @@ def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float) -> l
         for _ in range(3):
             if inlier.sum() < 12:
                 return out
-            coef, *_ = np.linalg.lstsq(A[inlier], target[inlier], rcond=None)
+            Ai = A[inlier]
+            coef = np.linalg.solve(Ai.T @ Ai + 1e-9 * np.eye(6), Ai.T @ target[inlier])
             resid = np.linalg.norm(target - A @ coef, axis=1)
             inlier = resid < threshold
         departs = np.zeros_like(mask)

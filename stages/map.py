@@ -118,6 +118,52 @@ def _stands_out(rgb: np.ndarray, patch: np.ndarray, rest: np.ndarray) -> bool:
     return bool(hue > 0.03 or abs(np.log(a.sum() / b.sum())) > np.log(1.35))
 
 
+class _PlainStructure:
+    """Tells an object that is only a piece of wall or floor (a strip of wall a detection
+    took for a face, a slab behind what stood in front of it) from a poster, a door or a mat:
+    most (60 %) of its voxels are structure in most of their frames, and their median colour
+    does not stand out from the structure voxels of the same kind (floor or not) within
+    `REACH` metres around it. The map's voxels are read once per call of `confirmed`."""
+
+    REACH = 1.0
+
+    def __init__(self, stage: "Map"):
+        self.stage = stage
+        self.vm = stage.vmap
+        self.ready = False
+
+    def _prepare(self) -> None:
+        vm, c = self.vm, self.stage.config
+        self.structure = (vm.structure * 2 >= vm.obs) & (vm.obs >= c["min_voxel_obs"])
+        self.ijk = unpack(vm.keys)
+        floor = self.stage.floor_height() if self.stage.up is not None else None
+        height = ((self.ijk + 0.5) * vm.voxel_size) @ self.stage.up if floor is not None else None
+        self.floorish = height < floor + c["floor_clearance"] + vm.voxel_size if floor is not None \
+            else np.zeros(len(vm.keys), bool)
+        self.colours = vm.colours().astype(np.float64)
+        self.ready = True
+
+    def __call__(self, keys: np.ndarray) -> bool:
+        vm = self.vm
+        if len(vm.keys) == 0:
+            return False
+        rows = np.minimum(np.searchsorted(vm.keys, keys), len(vm.keys) - 1)
+        rows = rows[vm.keys[rows] == keys]  # an object's voxel may have left the bounded map
+        if len(rows) < 10:
+            return False
+        if not self.ready:
+            self._prepare()
+        struct = rows[self.structure[rows]]
+        if len(struct) < 0.6 * len(rows):
+            return False
+        reach = int(np.ceil(self.REACH / vm.voxel_size))
+        lo, hi = self.ijk[rows].min(0) - reach, self.ijk[rows].max(0) + reach
+        near = np.all((self.ijk >= lo) & (self.ijk <= hi), 1) & self.structure
+        near[rows] = False
+        kind = self.floorish[struct].mean() >= 0.5
+        return not _stands_out(self.colours, struct, np.flatnonzero(near & (self.floorish == kind)))
+
+
 class MapObject:
     """A persistent 3D object: per-voxel evidence and fused material log-probabilities."""
 
@@ -180,7 +226,7 @@ def backproject(depth: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int, sm
 
 class Map(Stage):
     name = "map"
-    version = "3"  # 3: boxes holding two or more others are not mapped (see _finest)
+    version = "3"  # 3: boxes holding their pieces, detections under min_score and plain wall or floor are not mapped
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -502,15 +548,17 @@ class Map(Stage):
         return ijk, labels, segments, ids, vm.colours(keep), owner
 
     def confirmed(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """{object index: (member keys, scores)} of the objects the map shows. An object whose
+        """{object index: (member keys, scores)} of the objects the map shows. An object made of
+        wall or floor of the colour around it is no object (_PlainStructure). One whose
         voxels are for the most part (40 %) another's of the same class seen in more frames is
         a duplicate (a detection lifted onto the wall behind, a view association missed) and
         is left out rather than merged, so its stray voxels do not join the other."""
         c = self.config
         kept: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        plain = _PlainStructure(self)
         for o in sorted(range(len(self.objects)), key=lambda i: -self.objects[i].observations):
             mk, ms = self.objects[o].members(c["member_ratio"], c["min_hits"])
-            if not len(mk):
+            if not len(mk) or plain(mk):
                 continue
             if any(self.objects[k].cls == self.objects[o].cls and np.isin(mk, km, assume_unique=True).mean() >= 0.4
                    for k, (km, _) in kept.items()):

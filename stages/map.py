@@ -108,22 +108,23 @@ def _finest(detections, min_score: float) -> list:
 
 def _stands_out(rgb: np.ndarray, patch: np.ndarray, rest: np.ndarray) -> bool:
     """Whether the median colour of points `patch` departs from that of points `rest` (the same
-    plane's kind elsewhere in the frame) by hue (rg-chromaticity 0.03 apart: brown door, grey
-    wall) or brightness (a third): shading alone moves a wall's brightness by a few per cent.
+    kind of structure elsewhere) by hue (rg-chromaticity 0.004 apart: a brown door on a grey
+    wall is 0.2, an off-white board on an off-white wall 0.008, a wall in a corner's shade
+    0.0005: shading scales all three channels) or by brightness (a third).
     Without enough of the rest to compare with, it cannot be told apart: no."""
     if len(rest) < 50 or not len(patch):
         return False
     a, b = np.median(rgb[patch], 0) + 1.0, np.median(rgb[rest], 0) + 1.0
     hue = np.linalg.norm(a[:2] / a.sum() - b[:2] / b.sum())
-    return bool(hue > 0.03 or abs(np.log(a.sum() / b.sum())) > np.log(1.35))
+    return bool(hue > 0.004 or abs(np.log(a.sum() / b.sum())) > np.log(1.35))
 
 
 class _PlainStructure:
     """Tells an object that is only a piece of wall or floor (a strip of wall a detection
     took for a face, a slab behind what stood in front of it) from a poster, a door or a mat:
     most (60 %) of its voxels are structure in most of their frames, and their median colour
-    does not stand out from the structure voxels of the same kind (floor or not) within
-    `REACH` metres around it. The map's voxels are read once per call of `confirmed`."""
+    does not stand out from the structure voxels of the same kind (floor, up to 15 cm above
+    it, or wall) within `REACH` metres around it. The map's voxels are read once per call of `confirmed`."""
 
     REACH = 1.0
 
@@ -138,8 +139,8 @@ class _PlainStructure:
         self.ijk = unpack(vm.keys)
         floor = self.stage.floor_height() if self.stage.up is not None else None
         height = ((self.ijk + 0.5) * vm.voxel_size) @ self.stage.up if floor is not None else None
-        self.floorish = height < floor + c["floor_clearance"] + vm.voxel_size if floor is not None \
-            else np.zeros(len(vm.keys), bool)
+        # within 15 cm of the floor: floor (its noise reaches a few voxels up), else wall
+        self.floorish = height < floor + 0.15 if floor is not None else np.zeros(len(vm.keys), bool)
         self.colours = vm.colours().astype(np.float64)
         self.ready = True
 

@@ -337,6 +337,9 @@ def test_a_patch_of_wall_is_an_object_only_if_its_colour_departs():
     door = grey.copy()
     door[patch] = np.array([52.0, 30.0, 18.0]) + rng.normal(0, 3, (100, 3))
     assert _stands_out(door, patch, rest)
+    board = grey.copy()
+    board[patch] = np.array([98.0, 98.0, 97.0]) + rng.normal(0, 3, (100, 3))  # off-white on off-white
+    assert _stands_out(board, patch, rest)
     dark = grey.copy()
     dark[patch] *= 0.5                          # a black poster on the grey wall
     assert _stands_out(dark, patch, rest)

@@ -124,7 +124,7 @@ class _PlainStructure:
     took for a face, a slab behind what stood in front of it) from a poster, a door or a mat:
     most (60 %) of its voxels are structure in most of their frames, and their median colour
     does not stand out from the structure voxels of the same kind (floor, up to 15 cm above
-    it, or wall) within `REACH` metres around it. The map's voxels are read once per call of `confirmed`."""
+    it, or wall) within `REACH` metres around it that no object took. The map's voxels are read once per call of `confirmed`."""
 
     REACH = 1.0
 
@@ -135,7 +135,11 @@ class _PlainStructure:
 
     def _prepare(self) -> None:
         vm, c = self.vm, self.stage.config
+        hit = [o.keys for o in self.stage.objects]
+        claimed = np.isin(vm.keys, np.concatenate(hit)) if hit else np.zeros(len(vm.keys), bool)
+        # the structure to compare with: what no object ever took (a door's voxels are structure too)
         self.structure = (vm.structure * 2 >= vm.obs) & (vm.obs >= c["min_voxel_obs"])
+        self.free = self.structure & ~claimed
         self.ijk = unpack(vm.keys)
         floor = self.stage.floor_height() if self.stage.up is not None else None
         height = ((self.ijk + 0.5) * vm.voxel_size) @ self.stage.up if floor is not None else None
@@ -159,8 +163,7 @@ class _PlainStructure:
             return False
         reach = int(np.ceil(self.REACH / vm.voxel_size))
         lo, hi = self.ijk[rows].min(0) - reach, self.ijk[rows].max(0) + reach
-        near = np.all((self.ijk >= lo) & (self.ijk <= hi), 1) & self.structure
-        near[rows] = False
+        near = np.all((self.ijk >= lo) & (self.ijk <= hi), 1) & self.free
         kind = self.floorish[struct].mean() >= 0.5
         return not _stands_out(self.colours, struct, np.flatnonzero(near & (self.floorish == kind)))
 

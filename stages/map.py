@@ -89,6 +89,85 @@ def smooth_depth(z: np.ndarray, n: int, sigma: float) -> np.ndarray:
     return np.where(keep, 1.0 / np.where(keep, mean, 1.0), 0.0).astype(np.float32)
 
 
+def _finest(detections, min_score: float) -> list:
+    """The detections to map: those scored at least `min_score`, less every box that holds two
+    or more of the others (each 80 % inside it). The depth detector proposes touching objects
+    both as one box and as their pieces; mapping both merges the objects into one."""
+    dets = [d for d in detections if not len(d.results) or d.results[0].hypothesis.score >= min_score]
+    if len(dets) < 3:
+        return dets
+    b = np.array([box_corners(d.bbox) for d in dets], np.float64)
+    area = np.maximum((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]), 1e-9)
+    w = np.clip(np.minimum(b[:, None, 2], b[None, :, 2]) - np.maximum(b[:, None, 0], b[None, :, 0]), 0, None)
+    h = np.clip(np.minimum(b[:, None, 3], b[None, :, 3]) - np.maximum(b[:, None, 1], b[None, :, 1]), 0, None)
+    inside = (w * h) / area[None, :] >= 0.8  # inside[i, j]: box j lies within box i
+    np.fill_diagonal(inside, False)
+    inside &= area[:, None] > area[None, :]
+    return [d for d, n in zip(dets, inside.sum(1)) if n < 2]
+
+
+def _stands_out(rgb: np.ndarray, patch: np.ndarray, rest: np.ndarray) -> bool:
+    """Whether the median colour of points `patch` departs from that of points `rest` (the same
+    kind of structure elsewhere) by hue (rg-chromaticity 0.004 apart: a brown door on a grey
+    wall is 0.2, an off-white board on an off-white wall 0.008, a wall in a corner's shade
+    0.0005: shading scales all three channels) or by brightness (a third).
+    Without enough of the rest to compare with, it cannot be told apart: no."""
+    if len(rest) < 50 or not len(patch):
+        return False
+    a, b = np.median(rgb[patch], 0) + 1.0, np.median(rgb[rest], 0) + 1.0
+    hue = np.linalg.norm(a[:2] / a.sum() - b[:2] / b.sum())
+    return bool(hue > 0.004 or abs(np.log(a.sum() / b.sum())) > np.log(1.35))
+
+
+class _PlainStructure:
+    """Tells an object that is only a piece of wall or floor (a strip of wall a detection
+    took for a face, a slab behind what stood in front of it) from a poster, a door or a mat:
+    most (60 %) of its voxels are structure in most of their frames, and their median colour
+    does not stand out from the structure voxels of the same kind (floor, up to 15 cm above
+    it, or wall) within `REACH` metres around it that no object took. The map's voxels are read once per call of `confirmed`."""
+
+    REACH = 1.0
+
+    def __init__(self, stage: "Map"):
+        self.stage = stage
+        self.vm = stage.vmap
+        self.ready = False
+
+    def _prepare(self) -> None:
+        vm, c = self.vm, self.stage.config
+        hit = [o.keys for o in self.stage.objects]
+        claimed = np.isin(vm.keys, np.concatenate(hit)) if hit else np.zeros(len(vm.keys), bool)
+        # the structure to compare with: what no object ever took (a door's voxels are structure too)
+        self.structure = (vm.structure * 2 >= vm.obs) & (vm.obs >= c["min_voxel_obs"])
+        self.free = self.structure & ~claimed
+        self.ijk = unpack(vm.keys)
+        floor = self.stage.floor_height() if self.stage.up is not None else None
+        height = ((self.ijk + 0.5) * vm.voxel_size) @ self.stage.up if floor is not None else None
+        # within 15 cm of the floor: floor (its noise reaches a few voxels up), else wall
+        self.floorish = height < floor + 0.15 if floor is not None else np.zeros(len(vm.keys), bool)
+        self.colours = vm.colours().astype(np.float64)
+        self.ready = True
+
+    def __call__(self, keys: np.ndarray) -> bool:
+        vm = self.vm
+        if len(vm.keys) == 0:
+            return False
+        rows = np.minimum(np.searchsorted(vm.keys, keys), len(vm.keys) - 1)
+        rows = rows[vm.keys[rows] == keys]  # an object's voxel may have left the bounded map
+        if len(rows) < 10:
+            return False
+        if not self.ready:
+            self._prepare()
+        struct = rows[self.structure[rows]]
+        if len(struct) < 0.6 * len(rows):
+            return False
+        reach = int(np.ceil(self.REACH / vm.voxel_size))
+        lo, hi = self.ijk[rows].min(0) - reach, self.ijk[rows].max(0) + reach
+        near = np.all((self.ijk >= lo) & (self.ijk <= hi), 1) & self.free
+        kind = self.floorish[struct].mean() >= 0.5
+        return not _stands_out(self.colours, struct, np.flatnonzero(near & (self.floorish == kind)))
+
+
 class MapObject:
     """A persistent 3D object: per-voxel evidence and fused material log-probabilities."""
 
@@ -151,7 +230,7 @@ def backproject(depth: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int, sm
 
 class Map(Stage):
     name = "map"
-    version = "2"
+    version = "3"  # 3: boxes holding their pieces, detections under min_score and plain wall or floor are not mapped
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -171,6 +250,7 @@ class Map(Stage):
         Param("gap", float, 0.08, "smallest depth gap between an object and its background, metres", min=0.0),
         Param("wall_fraction", float, 0.05, "share of a frame's points a wall must hold", min=0.001, max=1.0),
         Param("floor_clearance", float, 0.03, "height above the floor that counts as floor, metres", min=0.0),
+        Param("min_score", float, 0.3, "detections scored below this are not mapped", min=0.0, max=1.0),
         Param("assoc_overlap", float, 0.2, "share of a detection's voxels an object must hold", min=0.0, max=1.0),
         Param("assoc_distance", float, 0.3, "farthest centroid for association without overlap, metres", min=0.0),
         Param("member_ratio", float, 0.5, "hits / seen for a voxel to be an object's", min=0.0, max=1.0),
@@ -237,7 +317,7 @@ class Map(Stage):
         dets = frame.get(c["detections_topic"])
         mats = frame.get(c["materials_topic"])
         if dets is not None and len(pts):
-            self._objects_from(dets, mats, pts, z, pu, pv, structure, on_floor, frame_keys, inverse)
+            self._objects_from(dets, mats, pts, z, pu, pv, rgb, structure, on_floor, frame_keys, inverse)
         self.processed += 1
         kept = self.confirmed()
         out = [Output(OBJECTS, self._object_array(self.last_header, kept))]
@@ -349,7 +429,7 @@ class Map(Stage):
         return flags
 
     # ---- lifting and association ----------------------------------------------------
-    def _lift(self, box, z, pu, pv, structure, on_floor, pkeys):
+    def _lift(self, box, z, pu, pv, structure, on_floor, pkeys, rgb):
         """Indices of the points of one detection that belong to the object (None: too few)."""
         c = self.config
         x1, y1, x2, y2 = box_corners(box)
@@ -359,8 +439,13 @@ class Map(Stage):
         flush = structure[idx]
         floor_share = on_floor[idx][flush].mean() if flush.any() else 0.0
         if flush.mean() > 0.85 and max(floor_share, 1 - floor_share) >= 0.9:
-            # nothing but one plane (a poster, a door, a mat): the object is that patch of plane;
-            # wall and floor both (a desk seen through its legs) is not a flush object
+            # nothing but one plane (a poster, a door, a mat): the object is that patch of plane,
+            # if its colour departs from the rest of that structure (a strip of wall between a
+            # corner and a door is a plane's face to the detector, and no object); wall and
+            # floor both (a desk seen through its legs) is not a flush object
+            kind = on_floor if floor_share >= 0.9 else structure & ~on_floor
+            if rgb is not None and not _stands_out(rgb, idx[flush], np.setdiff1d(np.flatnonzero(kind), idx)):
+                return None
             idx, contact = idx[flush], idx[:0]
         else:
             idx, contact = idx[~flush], idx[flush]
@@ -379,7 +464,7 @@ class Map(Stage):
         near = np.unique((pkeys[idx][:, None] + _NEIGHBOUR_STEPS[None]).reshape(-1))
         return np.concatenate([idx, contact[np.isin(pkeys[contact], near)]])
 
-    def _objects_from(self, dets, mats, pts, z, pu, pv, structure, on_floor, frame_keys, inverse) -> None:
+    def _objects_from(self, dets, mats, pts, z, pu, pv, rgb, structure, on_floor, frame_keys, inverse) -> None:
         c = self.config
         probs = {}
         if mats is not None:
@@ -390,8 +475,8 @@ class Map(Stage):
                     probs[m.detection_id] = np.array([p[i] if i >= 0 else 0.0 for i in where])
         lifted = []
         pkeys = frame_keys[inverse]
-        for det in dets.detections:
-            idx = self._lift(det.bbox, z, pu, pv, structure, on_floor, pkeys)
+        for det in _finest(dets.detections, c["min_score"]):
+            idx = self._lift(det.bbox, z, pu, pv, structure, on_floor, pkeys, rgb)
             if idx is None:
                 continue
             keys = frame_keys[np.unique(inverse[idx])]
@@ -467,15 +552,17 @@ class Map(Stage):
         return ijk, labels, segments, ids, vm.colours(keep), owner
 
     def confirmed(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """{object index: (member keys, scores)} of the objects the map shows. An object whose
+        """{object index: (member keys, scores)} of the objects the map shows. An object made of
+        wall or floor of the colour around it is no object (_PlainStructure). One whose
         voxels are for the most part (40 %) another's of the same class seen in more frames is
         a duplicate (a detection lifted onto the wall behind, a view association missed) and
         is left out rather than merged, so its stray voxels do not join the other."""
         c = self.config
         kept: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        plain = _PlainStructure(self)
         for o in sorted(range(len(self.objects)), key=lambda i: -self.objects[i].observations):
             mk, ms = self.objects[o].members(c["member_ratio"], c["min_hits"])
-            if not len(mk):
+            if not len(mk) or plain(mk):
                 continue
             if any(self.objects[k].cls == self.objects[o].cls and np.isin(mk, km, assume_unique=True).mean() >= 0.4
                    for k, (km, _) in kept.items()):

@@ -87,6 +87,49 @@ def cmd_run(args) -> int:
     return 0
 
 
+def _json_out(report: dict, target: str | None, text: str) -> None:
+    """The table on stdout, and the JSON in a file; with `--json -` the JSON on stdout, the table on stderr."""
+    from matlens.flows.report.files import write_reports
+
+    if target == "-":
+        print(text, end="", file=sys.stderr)
+        json.dump(report, sys.stdout, indent=2)
+        print()
+    else:
+        print(text, end="")
+        write_reports(report, None, target, None)
+
+
+def cmd_batch(args) -> int:
+    from matlens.flows.pipeline.batch import run_batch
+    from matlens.flows.report.tables import format_batch
+
+    if args.workers is not None and not 1 <= args.workers <= 1024:
+        raise MatlensError(f"--workers must be within [1, 1024], not {args.workers}.")
+    if args.workers is not None and args.ray != "local":
+        raise MatlensError("--workers sets the CPUs of a Ray started here; use it with `--ray local` "
+                           "(a cluster has the CPUs its nodes have).")
+    if args.range_frames is not None and args.range_frames < 1:
+        raise MatlensError(f"--range-frames must be at least 1, not {args.range_frames}.")
+    report = run_batch(args.sessions, args.flow, args.set, args.ray, args.workers, args.force, args.range_frames)
+    _json_out(report, args.json, format_batch(report))
+    return 2 if report["failed"] else 0
+
+
+def cmd_diff_batch(args) -> int:
+    from matlens.flows.analysis.diff import diff_batch
+    from matlens.flows.report.tables import format_diff_batch
+
+    if len(args.items) < 3:
+        raise MatlensError("diff-batch needs at least one session and two run names: SESSION... RUN_A RUN_B.")
+    from matlens.flows.pipeline.batch import expand_sessions
+
+    sessions = expand_sessions(args.items[:-2])
+    report = diff_batch(sessions, args.items[-2], args.items[-1])
+    _json_out(report, args.json, format_diff_batch(report))
+    return 0
+
+
 def cmd_runs(args) -> int:
     from matlens.flows.pipeline.runner import list_runs
 
@@ -313,6 +356,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="rerun every stage, reusing nothing")
     p.add_argument("--workers", type=int, default=1, help="worker processes for stateless stages (1 to 64)")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("batch", help="many sessions x flows, each pair what `matlens run` does; locally or on Ray")
+    p.add_argument("sessions", nargs="+", metavar="SESSION", help="session folders or globs ('recordings/*')")
+    p.add_argument("--flow", action="append", default=[], help="a flow name or .toml file; repeat for several (default: default)")
+    p.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE", help="override a parameter of every flow")
+    p.add_argument("--ray", metavar="ADDRESS", help="run on Ray: `local` starts one here, else a cluster address")
+    p.add_argument("--workers", type=int, help="with --ray local: the CPUs of that Ray (default: all cores)")
+    p.add_argument("--force", action="store_true", help="rerun every stage, reusing nothing")
+    p.add_argument("--range-frames", type=int,
+                   help="on Ray: a stateless stage of a longer session runs as tasks of this many frames (default 64)")
+    p.add_argument("--json", metavar="F", help="also write the table as JSON (`-`: JSON on stdout, table on stderr)")
+    p.set_defaults(func=cmd_batch)
+
+    p = sub.add_parser("diff-batch", help="one table of the per-session diffs of two runs, with mean and worst")
+    p.add_argument("items", nargs="+", metavar="SESSION... RUN_A RUN_B")
+    p.add_argument("--json", metavar="F", help="also write it as JSON (`-`: JSON on stdout, table on stderr)")
+    p.set_defaults(func=cmd_diff_batch)
 
     p = sub.add_parser("runs", help="list the runs of a session")
     p.add_argument("session")

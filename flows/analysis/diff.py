@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from matlens.schemas.topics import MATERIALS, OTHER
+from matlens.schemas.errors import MatlensError
 
 from matlens.flows.errors import ReportError
 from matlens.flows.analysis.eval import aligned_paths, pose_errors, timing_row
@@ -288,3 +289,41 @@ def failing(report: dict, expression: str) -> list[str]:
         if _OPS[op](values[path], float(number)):
             held.append(f"{path} = {values[path]:.4g} {op} {number}")
     return held
+
+
+# ---- over a fleet ---------------------------------------------------------------------------
+
+# metric -> (where in a diff report, the worse direction)
+BATCH_METRICS = {"detection_agreement": (("detection", "agreement"), "low"),
+                 "material_agreement": (("material", "agreement"), "low"),
+                 "ate_rmse_m": (("poses", "ate_m", "rmse"), "high"),
+                 "map_label_agreement": (("map", "label_agreement"), "low")}
+
+
+def diff_batch(sessions: list[str], run_a: str, run_b: str) -> dict:
+    """One row per session of `diff_runs` (a session that cannot be diffed is a row with its
+    reason, the others go on), then the mean and the worst session of every metric."""
+    rows = []
+    for s in sessions:
+        row = {"session": str(s), "error": None}
+        try:
+            report, _ = diff_runs(s, run_a, run_b)
+        except MatlensError as exc:
+            row["error"] = str(exc)
+            report = {}
+        for metric, (path, _) in BATCH_METRICS.items():
+            value = report
+            for k in path:
+                value = value.get(k) if isinstance(value, dict) else None
+            row[metric] = float(value) if isinstance(value, (int, float)) else None
+        rows.append(row)
+    summary = {}
+    for metric, (_, worse) in BATCH_METRICS.items():
+        have = [r for r in rows if r[metric] is not None]
+        if not have:
+            summary[metric] = {"mean": None, "worst": None, "worst_session": None, "sessions": 0}
+            continue
+        worst = (min if worse == "low" else max)(have, key=lambda r: r[metric])
+        summary[metric] = {"mean": float(np.mean([r[metric] for r in have])), "worst": worst[metric],
+                           "worst_session": worst["session"], "sessions": len(have)}
+    return {"a": run_a, "b": run_b, "sessions": rows, "summary": summary}

@@ -55,6 +55,14 @@ class Planned:
     report: dict = field(default_factory=dict)
 
 
+@dataclass
+class Split:
+    """How `matlens batch` runs a long stateless stage: ranges of `frames` frames, each
+    `process_range(item)`, mapped by `map(fn, items)` in order (Ray tasks)."""
+    frames: int
+    map: object  # Callable[[Callable, Iterable], Iterator]: results in the order of the items
+
+
 # ---- planning ---------------------------------------------------------------------------
 
 def plan(flow: Flow, session_topics: set[str], external: dict[str, str] | None = None) -> list[Planned]:
@@ -176,7 +184,9 @@ def _find_cached(session: Session, name: str, key: str, prefer: Path) -> Path | 
 # ---- running ----------------------------------------------------------------------------
 
 def run_flow(session: Session, flow: Flow, run: str, force: bool = False, workers: int = 1,
-             quiet: bool = False) -> dict:
+             quiet: bool = False, split: Split | None = None) -> dict:
+    """Run `flow` over `session` into runs/<run>/; `split` (from `matlens batch`) runs each
+    stateless stage over frame ranges on other workers instead of in this process."""
     if not run or "/" in run or run.startswith("."):
         raise FlowError(f"run name {run!r} must be a plain folder name.")
     if not 1 <= workers <= 64:
@@ -194,11 +204,11 @@ def run_flow(session: Session, flow: Flow, run: str, force: bool = False, worker
         (run_dir / REPORT).unlink(missing_ok=True)
         for stale in run_dir.glob("*.mcap.partial"):
             stale.unlink()  # a killed run's half sidecar: derived data, recomputed
-        return _run_locked(session, flow, run, run_dir, topic_counts, force, workers, quiet)
+        return _run_locked(session, flow, run, run_dir, topic_counts, force, workers, quiet, split)
 
 
 def _run_locked(session: Session, flow: Flow, run: str, run_dir: Path, topic_counts: dict, force: bool,
-                workers: int, quiet: bool) -> dict:
+                workers: int, quiet: bool, split: Split | None = None) -> dict:
     external = external_sidecars(run_dir)
     nodes = plan(flow, set(topic_counts), {t: name for name, x in external.items() for t in x["topics"]})
     keys = {"session": session_key(session), **{name: x["key"] for name, x in external.items()}}
@@ -228,7 +238,7 @@ def _run_locked(session: Session, flow: Flow, run: str, run_dir: Path, topic_cou
         else:
             inputs = [session.mcap] + sorted({run_dir / f"{p}.mcap" for p in node.providers.values() if p != "session"})
             node.status = "run"
-            node.report = _run_stage(node, inputs, target, keys, topic_counts, frames_of, workers, quiet)
+            node.report = _run_stage(node, inputs, target, keys, topic_counts, frames_of, workers, quiet, split)
         frames_of[name] = int(node.report.get("frames") or 0)
     report = {"session": session.name, "run": run, "flow": flow.name, "code_version": code_version(),
               "started": _iso(started), "finished": _iso(time.time()), "seconds": round(time.time() - started, 3),
@@ -238,7 +248,7 @@ def _run_locked(session: Session, flow: Flow, run: str, run_dir: Path, topic_cou
 
 
 def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topic_counts: dict, frames_of: dict,
-               workers: int, quiet: bool) -> dict:
+               workers: int, quiet: bool, split: Split | None = None) -> dict:
     spec, stage = node.spec, node.spec.stage
     declared = stage.inputs()
     trigger = next((i for i in declared if i.trigger), next(i for i in declared if not i.latched))
@@ -252,7 +262,12 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topi
     try:
         frames = _frames(LogReader(inputs), declared, trigger, stage)
         batch = max(1, int(stage.config.get("batch", 1)))
-        if stage.stateless and workers > 1:
+        ranged = stage.stateless and split is not None and (total or 0) > split.frames
+        if ranged:
+            per = -(-split.frames // batch) * batch  # whole batches: batch boundaries as in one process
+            items = (_range_item(node, inputs, declared, r) for r in _batched(frames, per))
+            results = (r for done in split.map(process_range, items) for r in done)
+        elif stage.stateless and workers > 1:
             batches = (_raw_batch(b) for b in _batched(frames, max(BATCH, batch)))
             results = (r for done in ordered_map(_worker_process, batches, workers, _worker_init,
                                                   (spec.uses, spec.params)) for r in done)
@@ -270,7 +285,7 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topi
             last_time = log_time
             if progress:
                 progress.update()
-        if stage.stateless and workers > 1 and type(stage).finish is not Stage.finish:
+        if (ranged or stage.stateless and workers > 1) and type(stage).finish is not Stage.finish:
             _setup(stage)  # the workers did the frames; finish() runs here
         for out in stage.finish():
             t = out.log_time if out.log_time is not None else last_time
@@ -295,12 +310,14 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topi
     return report
 
 
-def _frames(reader: LogReader, declared: list[Input], trigger: Input, stage: Stage):
+def _frames(reader: LogReader, declared: list[Input], trigger: Input, stage: Stage, start: int | None = None,
+            end: int | None = None, latest: dict | None = None):
     """Yield (log_time, {topic: LogMessage}) per trigger message: all inputs with its log time,
-    and the latest message of latched inputs. Frames missing a required input are skipped."""
+    and the latest message of latched inputs (`latest` seeds them when reading from `start`).
+    Frames missing a required input are skipped."""
     latched = {i.topic for i in declared if i.latched}
     required = [i.topic for i in declared if i.required and not i.latched]
-    latest: dict = {}
+    latest = dict(latest or {})
     group: dict = {}
     group_time = None
     skipped = 0
@@ -316,7 +333,7 @@ def _frames(reader: LogReader, declared: list[Input], trigger: Input, stage: Sta
         msgs.update(group)
         return group_time, msgs
 
-    for m in reader.messages(topics=[i.topic for i in declared]):
+    for m in reader.messages(topics=[i.topic for i in declared], start=start, end=end):
         if m.log_time != group_time:
             frame = flush()
             if frame:
@@ -373,6 +390,42 @@ def _batched(frames, size: int):
             batch = []
     if batch:
         yield batch
+
+
+def _range_item(node: Planned, inputs: list[Path], declared: list[Input], frames: list) -> tuple:
+    """What a worker needs to redo this range of frames from the files themselves: the time span
+    and, per latched input, the log time of the message the first frame saw."""
+    latched = {i.topic for i in declared if i.latched}
+    seeds = {t: m.log_time for t, m in frames[0][1].items() if t in latched}
+    paths = [str(Path(p).resolve()) for p in inputs]
+    return node.spec.uses, node.spec.params, node.files, paths, frames[0][0], frames[-1][0] + 1, seeds
+
+
+_RANGE_STAGES: dict = {}  # set-up stages of this worker process, reused by its next ranges
+
+
+def process_range(item: tuple) -> list[tuple]:
+    """One range of a stateless stage, read from the log files (a shared path on a cluster):
+    the same (log_time, encoded, seconds, warnings) per frame as the single process gives."""
+    uses, params, files, paths, start, end, seeds = item
+    cache_key = json.dumps([uses, params, files], sort_keys=True)
+    stage = _RANGE_STAGES.get(cache_key)
+    if stage is None:
+        stage = stage_class(uses)(**params)
+        _setup(stage)
+        _RANGE_STAGES.clear()  # one stage at a time: a worker moves on to the next stage's ranges
+        _RANGE_STAGES[cache_key] = stage
+    stage.warnings = []  # warnings of this range only; the runner merges them
+    reader = LogReader(paths)
+    latest = {}
+    for topic, t in seeds.items():
+        for m in reader.messages([topic], t, t + 1):
+            latest[topic] = m
+    declared = stage.inputs()
+    trigger = next((i for i in declared if i.trigger), next(i for i in declared if not i.latched))
+    size = max(1, int(stage.config.get("batch", 1)))
+    frames = _frames(reader, declared, trigger, stage, start, end, latest)
+    return [r for b in _batched(frames, size) for r in _process_frames(stage, b)]
 
 
 def _raw_batch(batch: list) -> list:

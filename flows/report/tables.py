@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from datetime import datetime, timezone
+from pathlib import Path
 
 import numpy as np
 
@@ -217,3 +218,38 @@ def format_summary(s: dict) -> str:
         for name, digest in (prov.get("inputs") or {}).items():
             lines.append(f"    input: {name} {digest}")
     return "\n".join(lines)
+
+
+def format_batch(r: dict) -> str:
+    """The end table of `matlens batch`: one row per (session, flow) pair."""
+    rows = []
+    for p in r["pairs"]:
+        ran = [k for k, v in p["stages"].items() if v == "run"]
+        reused = [k for k, v in p["stages"].items() if v == "reused"]
+        rows.append([Path(p["session"]).name, p["run"] or p["flow"], ", ".join(ran) or "-", ", ".join(reused) or "-",
+                     f"{p['seconds']:.1f}", p["status"]])
+    out = [table(["session", "flow", "run", "reused", "seconds", "status"], rows)]
+    for p in r["pairs"]:
+        if p["error"]:
+            out.append(f"{Path(p['session']).name} x {p['flow']}: {p['error']}")
+    out.append(f"{r['ok']} of {len(r['pairs'])} pairs finished in {r['seconds']:.1f} s on {r['where']}"
+               + (f"; {r['failed']} failed" if r["failed"] else ""))
+    return "\n".join(out) + "\n"
+
+
+def format_diff_batch(r: dict) -> str:
+    """`matlens diff-batch`: per-session diffs of two runs, then their mean and worst."""
+    metrics = list(r["summary"])
+    rows = [[Path(s["session"]).name] + [s[m] for m in metrics] for s in r["sessions"]]
+    rows.append(["mean"] + [r["summary"][m]["mean"] for m in metrics])
+    rows.append(["worst"] + [r["summary"][m]["worst"] for m in metrics])
+    out = [f"diff of runs {r['a']} (A) and {r['b']} (B) over {len(r['sessions'])} sessions",
+           table(["session"] + metrics, rows)]
+    for m in metrics:
+        w = r["summary"][m]
+        if w["worst_session"]:
+            out.append(f"worst {m}: {Path(w['worst_session']).name}")
+    for s in r["sessions"]:
+        if s["error"]:
+            out.append(f"{Path(s['session']).name}: {s['error']}")
+    return "\n".join(out) + "\n"

@@ -195,6 +195,9 @@ def connect(address: str, workers: int | None = None):
     quiet = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
     try:
         if address == "local":
+            # Ray runs its workers at nice 15; here they get the priority `matlens run` has (measured on
+            # a shared 2-core machine: niced workers were starved, 2 workers 0.85x the speed of 1)
+            os.environ.setdefault("RAY_worker_niceness", "0")
             ray.init(num_cpus=workers or os.cpu_count(), **quiet)
         else:
             ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)

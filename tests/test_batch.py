@@ -155,11 +155,13 @@ def test_ray_batch_matches_run_then_reuses_everything(made, tmp_path, ray_local)
         one, _ = diff_runs(tmp_path / name, *FLOWS)
         assert one["material"]["compared"] > 20  # boxes with materials in both runs
         assert rows[name]["material_agreement"] == one["material"]["agreement"]
+        assert rows[name]["map_label_agreement"] == one["map"]["label_agreement"]
         assert rows[name]["detection_agreement"] == 1.0  # detect is shared: the same sidecar
         assert rows[name]["ate_rmse_m"] == pytest.approx(0.0, abs=1e-9)  # so is slam
     values = [rows[n]["material_agreement"] for n in ("kitchen", "office")]
     m = table["summary"]["material_agreement"]
     assert m["mean"] == pytest.approx(sum(values) / 2) and m["worst"] == min(values) and m["sessions"] == 2
+    assert m["worst_session"] == rows[min(("kitchen", "office"), key=lambda n: rows[n]["material_agreement"])]["session"]
 
 
 def _holder(path: Path) -> int | None:

@@ -228,7 +228,7 @@ def format_batch(r: dict) -> str:
         reused = [k for k, v in p["stages"].items() if v == "reused"]
         rows.append([Path(p["session"]).name, p["run"] or p["flow"], ", ".join(ran) or "-", ", ".join(reused) or "-",
                      f"{p['seconds']:.1f}", p["status"]])
-    out = [table(["session", "flow", "run", "reused", "seconds", "status"], rows)]
+    out = [table(["session", "flow", "stages run", "reused", "seconds", "status"], rows)]
     for p in r["pairs"]:
         if p["error"]:
             out.append(f"{Path(p['session']).name} x {p['flow']}: {p['error']}")

@@ -46,7 +46,12 @@ DEPTH = f"{CAMERA_NS}/aligned_depth_to_color/image_raw"
 COLOR_INFO = f"{CAMERA_NS}/color/camera_info"
 DEPTH_INFO = f"{CAMERA_NS}/aligned_depth_to_color/camera_info"
 TF_STATIC = "/tf_static"
+TF = "/tf"
 OPTICAL = "camera_color_optical_frame"  # the frame of colour, aligned depth and their camera info
+BASE_LINK = "base_link"        # the rover's body (REP 105), the root of the /tf_static mount
+MAP_FRAME = "map"              # slam's map: base_link at the first frame
+WORLD_FRAME = "world"          # the simulator's (ground truth) frame
+BASE_LINK_GT = "base_link_gt"  # the ground-truth body, its own tree under world so both show at once
 GT_POSE = "/groundtruth/pose"
 GT_BOXES = "/groundtruth/boxes"
 GT_INSTANCES = "/groundtruth/instances"
@@ -61,6 +66,8 @@ SLAM_TRAJECTORY = "/matlens/slam/trajectory"
 SLAM_MAP_POINTS = "/matlens/slam/map_points"
 OBJECTS = "/matlens/objects"
 MAP_VOXELS = "/matlens/map/voxels"
+MAP_MARKERS = "/matlens/map/markers"
+DETECTION_ANNOTATIONS = "/matlens/detections/annotations"
 
 
 def timing_topic(stage_name: str) -> str:
@@ -79,6 +86,8 @@ TOPICS = [
           "view", "intrinsics of the aligned depth (the colour camera's)"),
     Topic("/tf_static", "tf2_msgs/msg/TFMessage", "simulate, record, import", "slam, map, view",
           "base_link -> camera_link -> camera_color_optical_frame mounting, latched"),
+    Topic("/tf", "tf2_msgs/msg/TFMessage", "slam (map -> base_link), simulate (world -> base_link_gt)", "RViz, Foxglove",
+          "REP 105 transforms per frame: slam's trajectory and the ground truth, two trees"),
     Topic("/groundtruth/pose", "geometry_msgs/msg/PoseStamped", "simulate, import (TUM)",
           "slam (pass-through), eval, view", "pose of camera_color_optical_frame in the world frame, per frame"),
     Topic("/external/trajectory", "geometry_msgs/msg/PoseStamped", "import-trajectory (runs/<run>/trajectory.mcap)",
@@ -106,6 +115,10 @@ TOPICS = [
           "persistent 3D objects with fused materials, at each keyframe"),
     Topic("/matlens/map/voxels", "matlens_msgs/msg/VoxelLabels", "map", "eval, diff, view, export-map",
           "voxel labels: snapshots of the evolving map and the final map"),
+    Topic("/matlens/map/markers", "visualization_msgs/msg/MarkerArray", "map", "RViz, Foxglove",
+          "each voxel snapshot drawn: DELETEALL, voxels as CUBE_LIST by material, object boxes with text labels"),
+    Topic("/matlens/detections/annotations", "foxglove_msgs/msg/ImageAnnotations", "material, oracle", "Foxglove",
+          "boxes and `class score material confidence` labels over the colour image"),
     Topic("/matlens/<stage>/timing", "matlens_msgs/msg/StageTiming", "run (every stage)", "view, diff",
           "wall time the stage spent on each frame"),
 ]

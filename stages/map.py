@@ -63,6 +63,8 @@ from .geometry import box_corners, pose_matrix
 from .images import image_array
 from .voxels import NEIGHBOUR_STEPS as _NEIGHBOUR_STEPS
 from .voxels import VoxelMap, mscc, unpack
+from matlens.schemas.rosviz import map_markers
+from matlens.schemas.topics import MAP_MARKERS
 from matlens.schemas.topics import (BOX_MATERIALS, COLOR, COLOR_INFO, DEPTH, DETECTIONS, MAP_VOXELS, OBJECTS, SLAM_STATE,
                                     SLAM_TRAJECTORY, TrackingState)
 
@@ -149,9 +151,16 @@ def backproject(depth: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int, sm
     return cam @ T[:3, :3].T + T[:3, 3], z, u, v
 
 
+def drawn(out: list[Output]) -> list[Output]:
+    """`out` plus, with each voxel snapshot, a MarkerArray of it and the objects beside it, for
+    RViz and Foxglove (built from the messages alone, so it follows whatever the map computes)."""
+    objects = next((o.msg for o in out if o.topic == OBJECTS), None)
+    return out + [Output(MAP_MARKERS, map_markers(o.msg, objects), o.log_time) for o in out if o.topic == MAP_VOXELS]
+
+
 class Map(Stage):
     name = "map"
-    version = "2"
+    version = "3"
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -190,7 +199,8 @@ class Map(Stage):
                 Input(c["state_topic"], required=False)]
 
     def outputs(self) -> dict[str, str]:
-        return {OBJECTS: "matlens_msgs/msg/ObjectArray", MAP_VOXELS: "matlens_msgs/msg/VoxelLabels"}
+        return {OBJECTS: "matlens_msgs/msg/ObjectArray", MAP_VOXELS: "matlens_msgs/msg/VoxelLabels",
+                MAP_MARKERS: "visualization_msgs/msg/MarkerArray"}
 
     def setup(self) -> None:
         c = self.config
@@ -243,14 +253,14 @@ class Map(Stage):
         out = [Output(OBJECTS, self._object_array(self.last_header, kept))]
         if c["snapshot_every"] and self.processed % c["snapshot_every"] == 0:
             out.append(Output(MAP_VOXELS, self.voxel_labels(self.last_header, kept, final=False)))
-        return out
+        return drawn(out)
 
     def finish(self) -> list[Output]:
         if self.last_header is None or not self.processed:
             return []
         kept = self.confirmed()
-        return [Output(OBJECTS, self._object_array(self.last_header, kept), self.last_time),
-                Output(MAP_VOXELS, self.voxel_labels(self.last_header, kept, final=True), self.last_time)]
+        return drawn([Output(OBJECTS, self._object_array(self.last_header, kept), self.last_time),
+                      Output(MAP_VOXELS, self.voxel_labels(self.last_header, kept, final=True), self.last_time)])
 
     def _points(self, frame: Frame, T: np.ndarray):
         """Valid depth pixels as map-frame points, with depth, pixel coordinates and colour."""

@@ -22,14 +22,15 @@ from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import box_corners
 from .images import image_array
 from .materialnet import ModelError, load
-from matlens.schemas.topics import BOX_MATERIALS, COLOR, COLOR_INFO, DEPTH, DETECTIONS
+from matlens.schemas.rosviz import image_annotations
+from matlens.schemas.topics import BOX_MATERIALS, COLOR, COLOR_INFO, DEPTH, DETECTION_ANNOTATIONS, DETECTIONS
 
 DEFAULT_MODEL = "models/material.npz"  # relative paths are looked up in the cwd, then among the shipped files
 
 
 class Material(Stage):
     name = "material"
-    version = "2"  # 2: the model's crop shape and calibrated temperature
+    version = "3"  # 2: the model's crop shape and calibrated temperature; 3: /matlens/detections/annotations
     stateless = True
     params = (
         Param("model", str, DEFAULT_MODEL, "material model (.npz from `matlens train material`)", file=True),
@@ -46,7 +47,8 @@ class Material(Stage):
                 Input(c["info_topic"], latched=True)]
 
     def outputs(self) -> dict[str, str]:
-        return {BOX_MATERIALS: "matlens_msgs/msg/MaterialArray"}
+        return {BOX_MATERIALS: "matlens_msgs/msg/MaterialArray",
+                DETECTION_ANNOTATIONS: "foxglove_msgs/msg/ImageAnnotations"}
 
     def setup(self) -> None:
         if not self.config["model"]:
@@ -89,7 +91,7 @@ class Material(Stage):
             start += n
             msg = REGISTRY.new("matlens_msgs/msg/MaterialArray", header=dets.header, classes=list(m.classes),
                                materials=mats)
-            out.append([Output(BOX_MATERIALS, msg)])
+            out.append([Output(BOX_MATERIALS, msg), Output(DETECTION_ANNOTATIONS, image_annotations(dets, msg))])
         return out
 
 

@@ -15,11 +15,12 @@ from matlens.schemas import REGISTRY
 from matlens.schemas.topics import MATERIALS, OTHER
 
 from .base import Frame, Input, Output, Param, Stage
-from matlens.schemas.topics import BOX_MATERIALS, DETECTIONS, GT_BOXES
+from matlens.schemas.rosviz import image_annotations
+from matlens.schemas.topics import BOX_MATERIALS, DETECTION_ANNOTATIONS, DETECTIONS, GT_BOXES
 
 class Oracle(Stage):
     name = "oracle"
-    version = "1"
+    version = "2"  # 2: /matlens/detections/annotations
     stateless = True
     params = (
         Param("boxes_topic", str, GT_BOXES, "ground-truth boxes"),
@@ -32,7 +33,8 @@ class Oracle(Stage):
         return [Input(self.config["boxes_topic"], trigger=True)]
 
     def outputs(self) -> dict[str, str]:
-        return {DETECTIONS: "vision_msgs/msg/Detection2DArray", BOX_MATERIALS: "matlens_msgs/msg/MaterialArray"}
+        return {DETECTIONS: "vision_msgs/msg/Detection2DArray", BOX_MATERIALS: "matlens_msgs/msg/MaterialArray",
+                DETECTION_ANNOTATIONS: "foxglove_msgs/msg/ImageAnnotations"}
 
     def process(self, frame: Frame) -> list[Output]:
         c = self.config
@@ -47,9 +49,10 @@ class Oracle(Stage):
             dets.append(REGISTRY.new("vision_msgs/msg/Detection2D", header=gt.header, results=[hyp], bbox=box.bbox,
                                      id=box.id))
             mats.append(material_of(box.id, box.material, c["confidence_logit"]))
-        return [Output(DETECTIONS, REGISTRY.new("vision_msgs/msg/Detection2DArray", header=gt.header, detections=dets)),
-                Output(BOX_MATERIALS, REGISTRY.new("matlens_msgs/msg/MaterialArray", header=gt.header,
-                                                     classes=list(MATERIALS), materials=mats))]
+        det_msg = REGISTRY.new("vision_msgs/msg/Detection2DArray", header=gt.header, detections=dets)
+        mat_msg = REGISTRY.new("matlens_msgs/msg/MaterialArray", header=gt.header, classes=list(MATERIALS), materials=mats)
+        return [Output(DETECTIONS, det_msg), Output(BOX_MATERIALS, mat_msg),
+                Output(DETECTION_ANNOTATIONS, image_annotations(det_msg, mat_msg))]
 
 
 def material_of(detection_id: str, material: str, logit: float):

@@ -59,7 +59,7 @@ def test_same_seed_same_bytes_in_one_or_two_processes(tmp_path):
     simulate(tmp_path / "b", "kitchen", frames=10, seed=9, width=96, height=72, workers=2, quiet=True)
     simulate(tmp_path / "c", "kitchen", frames=10, seed=10, width=96, height=72, workers=1, quiet=True)
     a, b, c = (_payloads(tmp_path / x / "session.mcap") for x in "abc")
-    assert len(a) == 10 * 7 + 3 and a == b
+    assert len(a) == 10 * 8 + 3 and a == b  # 8 channels per frame (with /tf), 3 latched
     differ = {topic for (topic, _, da), (_, _, dc) in zip(a, c) if da != dc}
     assert {COLOR, DEPTH, "/groundtruth/objects", "/groundtruth/pose"} <= differ
 

@@ -19,7 +19,8 @@ from tests.conftest import ROOT, fill
 
 CUSTOM = [t for t in REGISTRY.types() if t.startswith(("matlens_msgs/", "vision_msgs/"))]
 STANDARD = ["sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo", "sensor_msgs/msg/CompressedImage",
-            "sensor_msgs/msg/PointCloud2", "geometry_msgs/msg/PoseStamped", "tf2_msgs/msg/TFMessage"]
+            "sensor_msgs/msg/PointCloud2", "geometry_msgs/msg/PoseStamped", "tf2_msgs/msg/TFMessage",
+            "visualization_msgs/msg/MarkerArray", "foxglove_msgs/msg/ImageAnnotations"]
 ALL = CUSTOM + STANDARD
 T0 = 1_700_000_000_000_000_000
 

@@ -24,6 +24,7 @@ from scipy import ndimage
 
 from matlens.schemas import REGISTRY, messages
 from matlens.schemas.messages import matrix_to_quat
+from matlens.schemas.rosviz import tf_message, transform
 from matlens.schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
 
 from matlens.flows.errors import SourceError
@@ -34,7 +35,7 @@ from matlens.flows.log.session import SESSION_FILE, writes_session
 from matlens.flows.sim.render import Camera, Renderer, part_mesh, structure_meshes
 from matlens.flows.sim.room import ROOMS, Room, build_room
 from matlens.schemas.topics import (COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, GT_BOXES, GT_INSTANCES, GT_OBJECTS, GT_POSE,
-                                    GT_VOXELS, OPTICAL, QOS_LATCHED, TF_STATIC)
+                                    GT_VOXELS, OPTICAL, QOS_LATCHED, TF, TF_STATIC, BASE_LINK_GT, WORLD_FRAME)
 
 MAX_SPEED, MAX_TURN = 1.0, 0.5           # rover limits (thesis table 4.1)
 DRIVE_SPEED, DRIVE_TURN = 0.9, 0.42       # what the simulated driver stays under
@@ -226,7 +227,9 @@ class FrameMaker:
                 (COLOR_INFO, "sensor_msgs/msg/CameraInfo", info),
                 (DEPTH_INFO, "sensor_msgs/msg/CameraInfo", info),
                 (GT_POSE, "geometry_msgs/msg/PoseStamped",
-                 messages.pose_stamped(messages.header(t, "world"), pose)),
+                 messages.pose_stamped(messages.header(t, WORLD_FRAME), pose)),
+                (TF, "tf2_msgs/msg/TFMessage",  # the ground truth as its own tree (REP 105 names, _gt)
+                 tf_message(transform(messages.header(t, WORLD_FRAME), BASE_LINK_GT, self.motion.T_world_base[i]))),
                 (GT_INSTANCES, "sensor_msgs/msg/Image", messages.image(hdr, frame.instances, "16UC1")),
                 (GT_BOXES, "matlens_msgs/msg/LabeledBox2DArray",
                  boxes_of(frame.instances, self.room, self.renderer, pose, hdr))]

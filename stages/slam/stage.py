@@ -8,8 +8,9 @@ import numpy as np
 
 from matlens.schemas import REGISTRY
 from matlens.schemas.messages import header, point_cloud, pose_stamped
-from matlens.schemas.topics import (COLOR, COLOR_INFO, DEPTH, GT_POSE, SLAM_MAP_POINTS, SLAM_POSE, SLAM_STATE,
-                                    SLAM_TRAJECTORY, TF_STATIC, TrackingState)
+from matlens.schemas.rosviz import tf_message, transform
+from matlens.schemas.topics import (BASE_LINK, COLOR, COLOR_INFO, DEPTH, GT_POSE, MAP_FRAME, SLAM_MAP_POINTS, SLAM_POSE,
+                                    SLAM_STATE, SLAM_TRAJECTORY, TF, TF_STATIC, TrackingState)
 
 from ..base import Frame, Input, Output, Param, Stage, StageError
 from ..geometry import pose_matrix
@@ -27,6 +28,17 @@ def tracking_state(hdr, state: int, keyframe: bool, kf_id: int, inliers: int, re
                         keyframe_id=int(kf_id), inliers=int(inliers), residual=float(residual))
 
 
+def tf_of(trajectory: list[Output], mount: np.ndarray) -> list[Output]:
+    """/tf of a trajectory of optical-frame poses: `<pose frame> -> base_link` per frame (REP 105;
+    the pose frame is `map`, or `world` when ground truth is passed through), at each pose's log time."""
+    out = []
+    for o in trajectory:
+        T = pose_matrix(o.msg.pose.position, o.msg.pose.orientation) @ np.linalg.inv(mount)
+        hdr = header(o.msg.header.stamp, o.msg.header.frame_id or MAP_FRAME)
+        out.append(Output(TF, tf_message(transform(hdr, BASE_LINK, T)), o.log_time))
+    return out
+
+
 class Passthrough:
     """Republishes the poses of `pose_topic` as they are, TRACKING, with keyframe flags by the
     tracking's translation/rotation rule."""
@@ -36,9 +48,13 @@ class Passthrough:
         self.passed: list[tuple[int, object]] = []  # (log time, message)
         self.last_kf_pose = None
         self.kf_count = -1
+        self.mount = None
 
     def process(self, frame: Frame) -> list[Output]:
         msg = frame.messages[self.config["pose_topic"]]
+        if self.mount is None:
+            self.mount = mount_from_tf(frame.messages.get(self.config["tf_topic"]))
+            self.mount = np.eye(4) if self.mount is None else self.mount
         T = pose_matrix(msg.pose.position, msg.pose.orientation)
         key = self.last_kf_pose is None or is_new_keyframe(np.linalg.inv(self.last_kf_pose) @ T, 1.0, self.config)
         if key:
@@ -49,12 +65,13 @@ class Passthrough:
                 Output(SLAM_STATE, tracking_state(msg.header, TrackingState.TRACKING, key, self.kf_count, 0, 0.0))]
 
     def finish(self) -> list[Output]:
-        return [Output(SLAM_TRAJECTORY, msg, t) for t, msg in self.passed]
+        out = [Output(SLAM_TRAJECTORY, msg, t) for t, msg in self.passed]
+        return out + tf_of(out, self.mount if self.mount is not None else np.eye(4))
 
 
 class Slam(Stage):
     name = "slam"
-    version = "3"
+    version = "4"  # 4: /tf (map -> base_link) of the trajectory
     stateless = False
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",
@@ -100,13 +117,13 @@ class Slam(Stage):
     def inputs(self) -> list[Input]:
         c = self.config
         if c["mode"] == "passthrough":
-            return [Input(c["pose_topic"], trigger=True)]
+            return [Input(c["pose_topic"], trigger=True), Input(c["tf_topic"], required=False, latched=True)]
         return [Input(c["rgb_topic"], trigger=True), Input(c["depth_topic"]), Input(c["info_topic"], latched=True),
                 Input(c["tf_topic"], required=False, latched=True)]
 
     def outputs(self) -> dict[str, str]:
         out = {SLAM_POSE: "geometry_msgs/msg/PoseStamped", SLAM_STATE: "matlens_msgs/msg/TrackingState",
-               SLAM_TRAJECTORY: "geometry_msgs/msg/PoseStamped"}
+               SLAM_TRAJECTORY: "geometry_msgs/msg/PoseStamped", TF: "tf2_msgs/msg/TFMessage"}
         if self.config["mode"] == "track":
             out[SLAM_MAP_POINTS] = "sensor_msgs/msg/PointCloud2"
         return out
@@ -180,7 +197,7 @@ class Slam(Stage):
         out = [Output(SLAM_TRAJECTORY, self._pose_msg(hdr, self.keyframes[kid].pose @ T), t)
                for t, hdr, kid, T in self.frames]
         t, hdr = self.frames[-1][:2]
-        return out + self._map_out(hdr, t)
+        return out + tf_of(out, self.camera.mount) + self._map_out(hdr, t)
 
     # ---- the parts, joined --------------------------------------------------------------
     def _calibrate(self, frame: Frame) -> None:

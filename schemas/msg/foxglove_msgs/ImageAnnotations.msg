@@ -1,0 +1,4 @@
+# Shapes and text Foxglove draws over the image whose timestamp they carry.
+CircleAnnotation[] circles
+PointsAnnotation[] points
+TextAnnotation[] texts

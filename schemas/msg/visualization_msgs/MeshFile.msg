@@ -1,0 +1,3 @@
+# A mesh carried inside a MESH_RESOURCE marker.
+string filename
+uint8[] data

@@ -56,11 +56,16 @@ def cmd_repair(args) -> int:
 
 
 def cmd_bundle(args) -> int:
-    from matlens.flows.log.repair import bundle
+    from matlens.flows.log.repair import bundle, bundle_rosbag2
 
+    if (args.output is None) == (args.rosbag2 is None):
+        raise MatlensError("bundle writes one output: give -o F.mcap or --rosbag2 DIR.")
     session = Session.open(args.session)
-    n = bundle(session.log(args.run), Path(args.output), force=args.force)
-    print(f"wrote {args.output}: {n} messages from {session.name} and run {args.run}")
+    if args.rosbag2 is not None:
+        n = bundle_rosbag2(session.log(args.run), Path(args.rosbag2), force=args.force)
+    else:
+        n = bundle(session.log(args.run), Path(args.output), force=args.force)
+    print(f"wrote {args.output or args.rosbag2}: {n} messages from {session.name} and run {args.run}")
     return 0
 
 
@@ -351,7 +356,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bundle", help="merge a session and a run into one self-contained MCAP")
     p.add_argument("session")
     p.add_argument("run")
-    p.add_argument("-o", "--output", required=True)
+    p.add_argument("-o", "--output", help="the MCAP file to write")
+    p.add_argument("--rosbag2", metavar="DIR", help="write a rosbag2 folder instead (metadata.yaml + the MCAP), "
+                   "for ros2 bag info/play")
     p.add_argument("--force", action="store_true", help="replace an existing output file (never a recording)")
     p.set_defaults(func=cmd_bundle)
 

@@ -151,3 +151,49 @@ def test_annotations_draw_every_detection(run, read):
             colour = np.array(MATERIAL_COLORS[mat.label]) / 255
             assert np.allclose([loop.outline_color.r, loop.outline_color.g, loop.outline_color.b], colour)
     assert boxes > 0
+
+
+def test_bundle_rosbag2_is_a_rosbag2_folder(run, tmp_path):
+    import yaml
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import Reader
+
+    from tests.conftest import run_cli
+
+    out = tmp_path / "bag"
+    proc = run_cli("bundle", str(run.root), "default", "--rosbag2", str(out), check=True)
+    files = sorted(p.name for p in out.iterdir())
+    assert files == ["bag_0.mcap", "metadata.yaml"], files
+    # every message of the session and the run, counted by the mcap library on the log's own files
+    counts: dict[str, int] = {}
+    for path in run.log("default"):
+        with open(path, "rb") as f:
+            for _, channel, _ in make_reader(f).iter_messages():
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    total = sum(counts.values())
+    assert f"{total} messages" in proc.stdout
+    with AnyReader([out]) as r:
+        assert sum(1 for _ in r.messages()) == total
+        assert {c.topic for c in r.connections} == set(counts)
+        tf = [c for c in r.connections if c.topic == TF]
+        assert len(tf) == 1 and sum(1 for _ in r.messages(connections=tf)) == counts[TF]
+    info = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert set(info) == {"version", "storage_identifier", "duration", "starting_time", "message_count",
+                         "topics_with_message_count", "compression_format", "compression_mode",
+                         "relative_file_paths", "files"}
+    assert info["storage_identifier"] == "mcap" and info["relative_file_paths"] == ["bag_0.mcap"]
+    assert info["message_count"] == total == info["files"][0]["message_count"]
+    assert {t["topic_metadata"]["name"]: t["message_count"] for t in info["topics_with_message_count"]} == counts
+    for t in info["topics_with_message_count"]:
+        qos = yaml.safe_load(t["topic_metadata"]["offered_qos_profiles"])
+        assert qos[0]["reliability"] == 1 and t["topic_metadata"]["serialization_format"] == "cdr"
+    with Reader(out) as bag:  # rosbags' rosbag2 reader: times and QoS as it parses them
+        assert bag.message_count == total and bag.duration == info["duration"]["nanoseconds"] + 1
+        assert bag.start_time == info["starting_time"]["nanoseconds_since_epoch"]
+        static = next(c for c in bag.connections if c.topic == "/tf_static")
+        assert static.ext.offered_qos_profiles[0].durability.value == 1  # latched, as in the MCAP
+    again = run_cli("bundle", str(run.root), "default", "--rosbag2", str(out))
+    assert again.returncode == 2 and "--force" in again.stderr
+    run_cli("bundle", str(run.root), "default", "--rosbag2", str(out), "--force", check=True)
+    both = run_cli("bundle", str(run.root), "default", "--rosbag2", str(out), "-o", str(tmp_path / "x.mcap"))
+    assert both.returncode == 2 and "one output" in both.stderr

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import shutil
 from pathlib import Path
+
+from mcap.reader import SeekingReader
 
 from matlens.flows.errors import LogError
 from matlens.flows.log.reader import PROVENANCE, LogReader, Scan, check_magic, log_message, scan_messages
@@ -92,3 +96,67 @@ def bundle(paths: list[Path], dst: Path, force: bool = False) -> int:
         writer.discard()
         raise
     return n
+
+
+ROSBAG2_VERSION = 5  # rosbag2's format of Humble: the newest that every distribution since reads
+
+
+def bundle_rosbag2(paths: list[Path], folder: Path, force: bool = False) -> int:
+    """A rosbag2 folder of several logs: `<folder name>_0.mcap` (the bundle) and the
+    `metadata.yaml` rosbag2 writes for MCAP storage, so `ros2 bag info/play` and rosbags'
+    AnyReader open it. Written beside it as `<folder>.partial` and renamed when whole."""
+    folder = Path(folder)
+    if folder.exists() and not (folder.is_dir() and (not any(folder.iterdir()) or force and
+                                                    (folder / "metadata.yaml").is_file())):
+        why = "is not a folder" if not folder.is_dir() else (
+            "is not a rosbag2 folder" if not (folder / "metadata.yaml").is_file() else "already exists; give --force to replace it")
+        raise LogError(f"{folder} {why}; give another folder for the rosbag2 output.")
+    if any(_inside(p, folder) for p in paths):
+        raise LogError(f"{folder} holds an input of this command; write the rosbag2 folder elsewhere.")
+    tmp = folder.with_name(folder.name + ".partial")
+    if tmp.exists():
+        raise LogError(f"{tmp} already exists (left by a killed bundle, or another one is running); remove it first.")
+    tmp.mkdir(parents=True)
+    try:
+        mcap = tmp / f"{folder.name}_0.mcap"
+        n = bundle(paths, mcap)
+        (tmp / "metadata.yaml").write_text(rosbag2_metadata(mcap))
+        if folder.exists():
+            shutil.rmtree(folder)
+        tmp.rename(folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return n
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    try:
+        return Path(path).resolve().is_relative_to(folder.resolve())
+    except OSError:
+        return False
+
+
+def rosbag2_metadata(mcap: Path) -> str:
+    """metadata.yaml of a one-file rosbag2 of MCAP storage, as rosbag2 writes it (format 5):
+    counts and time span from the file's summary, each topic's QoS from its channel metadata."""
+    with open(mcap, "rb") as f:
+        summary = SeekingReader(f).get_summary()
+    stats = summary.statistics
+    start, end, count = stats.message_start_time, stats.message_end_time, stats.message_count
+    counts = stats.channel_message_counts
+    q = json.dumps  # a JSON string is a YAML double-quoted scalar
+    lines = ["rosbag2_bagfile_information:", f"  version: {ROSBAG2_VERSION}", "  storage_identifier: mcap",
+             f"  duration:\n    nanoseconds: {end - start}",
+             f"  starting_time:\n    nanoseconds_since_epoch: {start}",
+             f"  message_count: {count}", "  topics_with_message_count:"]
+    for cid, ch in sorted(summary.channels.items()):
+        schema = summary.schemas.get(ch.schema_id)
+        lines += ["    - topic_metadata:", f"        name: {q(ch.topic)}", f"        type: {q(schema.name if schema else '')}",
+                  f"        serialization_format: {q(ch.message_encoding)}",
+                  f"        offered_qos_profiles: {q(ch.metadata.get('offered_qos_profiles', ''))}",
+                  f"      message_count: {counts.get(cid, 0)}"]
+    lines += ['  compression_format: ""', '  compression_mode: ""', "  relative_file_paths:", f"    - {q(mcap.name)}",
+              "  files:", f"    - path: {q(mcap.name)}", f"      starting_time:\n        nanoseconds_since_epoch: {start}",
+              f"      duration:\n        nanoseconds: {end - start}", f"      message_count: {count}"]
+    return "\n".join(lines) + "\n"

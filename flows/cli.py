@@ -159,6 +159,13 @@ def cmd_import(args) -> int:
                            depth_topic=args.depth_topic, info_topic=args.info_topic)
     extra = f", {result['frames_without_pose']} without ground-truth pose" if result["frames_without_pose"] else ""
     print(f"wrote {result['path']}: {result['frames']} frame pairs{extra}")
+    if result.get("camera"):
+        print(f"  camera topics normalised: {', '.join(result['camera'])}")
+    for topic, c in sorted(result.get("copied", {}).items()):
+        note = " (merged into one latched message)" if topic == "/tf_static" else ""
+        print(f"  copied {topic} [{c['type']}]: {c['messages']} messages{note}")
+    for topic in result.get("replaced", []):
+        print(f"  replaced {topic} by the normalised camera topic of that name")
     return 0
 
 

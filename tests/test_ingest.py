@@ -270,7 +270,7 @@ def test_sdk_bag_imports_as_colour_with_registered_depth(sdk_session, sdk_bag):
     from matlens.stages.images import image_array
 
     msgs = sdk_bag[0]
-    (t, f), = [(t, f) for t, f in _frames(sdk_session).items()]
+    (t, f), = [(t, f) for t, f in _frames(sdk_session).items() if "/camera/camera/color/image_raw" in f]
     colour = msgs[f"{SDK_COLOUR}/image/data"][0]
     assert t == 1534232519786 * 10**6  # hardware clock anchored at the frame's time of arrival (2018-08-14)
     assert np.array_equal(f["/camera/camera/color/image_raw"].data.reshape(480, 640, 3), image_array(colour))
@@ -286,8 +286,15 @@ def test_sdk_bag_imports_as_colour_with_registered_depth(sdk_session, sdk_bag):
     assert subprocess.run([rerun, "mcap", "check", str(sdk_session)], capture_output=True).returncode == 0
     factory = DecoderFactory()
     with open(sdk_session, "rb") as fh:
-        assert sum(factory.decoder_for(c.message_encoding, s)(m.data) is not None
-                   for s, c, m in make_reader(fh).iter_messages()) == 4
+        counts = {}
+        for s, c, m in make_reader(fh).iter_messages():
+            assert factory.decoder_for(c.message_encoding, s)(m.data) is not None
+            counts[c.topic] = counts.get(c.topic, 0) + 1
+    # the four camera topics, and every other channel of the bag as it was (the SDK's options, metadata, extrinsics)
+    normalised = {f"{SDK_COLOUR}/image/data", f"{SDK_DEPTH}/image/data", f"{SDK_COLOUR}/info/camera_info"}
+    assert {k: v for k, v in counts.items() if not k.startswith("/camera/")} == \
+        {k: len(v) for k, v in msgs.items() if k not in normalised}
+    assert sum(v for k, v in counts.items() if k.startswith("/camera/")) == 4
 
 
 def _frames(path):
@@ -420,3 +427,101 @@ def test_bad_trajectories_are_one_sentence(session, tmp_path):
     proc = run_cli("import-trajectory", str(session.root), "bad", str(far), "--format", "tum")
     assert proc.returncode == 2 and "within 20 ms" in proc.stderr
     assert not (session.run_dir("bad") / "trajectory.mcap").exists()
+
+
+# ---- every channel of the source is kept --------------------------------------------------
+
+def _write_ros2_mcap(folder):
+    """A ROS 2 MCAP of a rover (rosbags' rosbag2 writer, MCAP storage): the realsense-ros camera
+    topics plus IMU, JointState, /rosout, and a /tf_static mount split over two publishers."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    T = store.types
+    Time, Vec, Quat = T["builtin_interfaces/msg/Time"], T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
+    hdr = lambda t, f="camera_color_optical_frame": T["std_msgs/msg/Header"](stamp=Time(sec=t // 10**9, nanosec=t % 10**9), frame_id=f)
+    frames = _bag_frames()
+    t0 = frames[0][0]
+
+    def tf(parent, child, xyz, q):
+        return T["geometry_msgs/msg/TransformStamped"](header=hdr(t0, parent), child_frame_id=child, transform=T[
+            "geometry_msgs/msg/Transform"](translation=Vec(x=xyz[0], y=xyz[1], z=xyz[2]), rotation=Quat(x=q[0], y=q[1], z=q[2], w=q[3])))
+
+    half = np.sqrt(0.5)
+    statics = [T["tf2_msgs/msg/TFMessage"](transforms=[tf("base_link", "camera_link", (0.1, 0.0, 0.4), (0, 0, 0, 1))]),
+               T["tf2_msgs/msg/TFMessage"](transforms=[tf("camera_link", "camera_color_optical_frame", (0, 0, 0),
+                                                          (-0.5, 0.5, -0.5, 0.5))])]
+    written = {"/imu": [], "/joint_states": [], "/rosout": []}
+    with Writer(folder, version=8, storage_plugin=StoragePlugin.MCAP) as w:
+        c = {name: w.add_connection(name, typ, typestore=store) for name, typ in [
+            ("/camera/camera/color/image_raw", "sensor_msgs/msg/Image"),
+            ("/camera/camera/aligned_depth_to_color/image_raw", "sensor_msgs/msg/Image"),
+            ("/camera/camera/color/camera_info", "sensor_msgs/msg/CameraInfo"),
+            ("/imu", "sensor_msgs/msg/Imu"), ("/joint_states", "sensor_msgs/msg/JointState"),
+            ("/rosout", "rcl_interfaces/msg/Log"), ("/tf_static", "tf2_msgs/msg/TFMessage")]}
+        for k, msg in enumerate(statics):
+            w.write(c["/tf_static"], t0 + k, store.serialize_cdr(msg, "tf2_msgs/msg/TFMessage"))
+        for i, (t, rgb, depth) in enumerate(frames):
+            h, wd = depth.shape
+            colour = T["sensor_msgs/msg/Image"](header=hdr(t), height=h, width=wd, encoding="rgb8", is_bigendian=0,
+                                                step=wd * 3, data=rgb.reshape(-1))
+            dep = T["sensor_msgs/msg/Image"](header=hdr(t), height=h, width=wd, encoding="16UC1", is_bigendian=0,
+                                             step=wd * 2, data=depth.view(np.uint8).reshape(-1))
+            roi = T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+            info = T["sensor_msgs/msg/CameraInfo"](header=hdr(t), height=h, width=wd, distortion_model="plumb_bob",
+                                                   d=np.zeros(5), k=np.array([30.0, 0, 16, 0, 30, 12, 0, 0, 1]),
+                                                   r=np.eye(3).reshape(-1), p=np.zeros(12), binning_x=0, binning_y=0, roi=roi)
+            for topic, msg, typ in (("/camera/camera/color/image_raw", colour, "sensor_msgs/msg/Image"),
+                                    ("/camera/camera/aligned_depth_to_color/image_raw", dep, "sensor_msgs/msg/Image"),
+                                    ("/camera/camera/color/camera_info", info, "sensor_msgs/msg/CameraInfo")):
+                w.write(c[topic], t, store.serialize_cdr(msg, typ))
+            for j in range(3):  # IMU at three times the frame rate, between frames
+                ti = t + j * 11_000_000 + 1
+                imu = T["sensor_msgs/msg/Imu"](header=hdr(ti, "imu_link"), orientation=Quat(x=0, y=0, z=0, w=1),
+                                               orientation_covariance=np.zeros(9), angular_velocity=Vec(x=0.01 * i, y=j, z=0),
+                                               angular_velocity_covariance=np.zeros(9),
+                                               linear_acceleration=Vec(x=0, y=0, z=9.81), linear_acceleration_covariance=np.zeros(9))
+                w.write(c["/imu"], ti, store.serialize_cdr(imu, "sensor_msgs/msg/Imu"))
+                written["/imu"].append((ti, 0.01 * i, j))
+            js = T["sensor_msgs/msg/JointState"](header=hdr(t, ""), name=["left_wheel", "right_wheel"],
+                                                 position=np.array([0.1 * i, -0.1 * i]), velocity=np.zeros(2), effort=np.zeros(0))
+            w.write(c["/joint_states"], t + 5, store.serialize_cdr(js, "sensor_msgs/msg/JointState"))
+            written["/joint_states"].append((t + 5, 0.1 * i))
+            log = T["rcl_interfaces/msg/Log"](stamp=Time(sec=t // 10**9, nanosec=t % 10**9), level=20, name="rover",
+                                              msg=f"frame {i}", file="rover.py", function="spin", line=i)
+            w.write(c["/rosout"], t + 7, store.serialize_cdr(log, "rcl_interfaces/msg/Log"))
+            written["/rosout"].append((t + 7, f"frame {i}"))
+    return frames, written
+
+
+def test_ros2_mcap_imports_with_every_channel(tmp_path):
+    from matlens.stages.slam.camera import mount_from_tf
+
+    frames, written = _write_ros2_mcap(tmp_path / "rover")
+    (src,) = (tmp_path / "rover").glob("*.mcap")
+    out = tmp_path / "s"
+    proc = run_cli("import", str(src), str(out), check=True)
+    for topic in ("/imu", "/joint_states", "/rosout", "/tf_static"):
+        assert f"copied {topic} " in proc.stdout, proc.stdout
+    got = {}
+    for m, obj in LogReader([out / "session.mcap"]).decoded():
+        got.setdefault(m.topic, []).append((m.log_time, m.type, obj))
+    assert set(got) == {"/camera/camera/color/image_raw", "/camera/camera/aligned_depth_to_color/image_raw",
+                        "/camera/camera/color/camera_info", "/camera/camera/aligned_depth_to_color/camera_info",
+                        "/imu", "/joint_states", "/rosout", "/tf_static"}
+    assert [(t, o.angular_velocity.x, o.angular_velocity.y) for t, _, o in got["/imu"]] == written["/imu"]
+    assert [(t, o.position[0]) for t, _, o in got["/joint_states"]] == written["/joint_states"]
+    assert list(got["/joint_states"][0][2].name) == ["left_wheel", "right_wheel"]
+    assert [(t, o.msg) for t, _, o in got["/rosout"]] == written["/rosout"]
+    assert got["/rosout"][0][1] == "rcl_interfaces/msg/Log"
+    # the two static publishers merged, at the first frame, so slam finds base_link -> optical
+    (tf_t, _, tf), = got["/tf_static"]
+    assert tf_t == frames[0][0]
+    M = mount_from_tf(tf)
+    R_link_optical = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # optical z forward = camera_link x
+    assert M is not None and np.allclose(M[:3, 3], [0.1, 0, 0.4]) and np.allclose(M[:3, :3], R_link_optical, atol=1e-9)
+    with open(out / "session.mcap", "rb") as f:  # other tools decode the copied channels too
+        factory = DecoderFactory()
+        for schema, channel, message in make_reader(f).iter_messages(topics=["/rosout"]):
+            assert factory.decoder_for(channel.message_encoding, schema)(message.data).name == "rover"

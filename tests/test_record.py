@@ -26,10 +26,12 @@ RGB, DEPTH, INFO = ("/camera/camera/color/image_raw", "/camera/camera/aligned_de
 
 
 def frames_of(path: Path) -> dict:
+    """{log time: {topic: message}} of the log times with a colour frame (import also keeps the
+    bag's other channels, at their own times)."""
     by_time = {}
     for m, obj in LogReader([path]).decoded():
         by_time.setdefault(m.log_time, {})[m.topic] = obj
-    return by_time
+    return {t: f for t, f in by_time.items() if RGB in f}
 
 
 def rerun_check(path: Path) -> None:

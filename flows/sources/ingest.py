@@ -46,9 +46,12 @@ from matlens.flows.errors import SourceError
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.progress import Progress
-from matlens.flows.sources.realsense import depth_to_colour, register_depth, sdk_option, sdk_streams
+from matlens.flows.sources.realsense import (depth_to_colour, register_depth, sdk_option, sdk_streams,
+                                             transform_matrix)
 from matlens.flows.log.session import SESSION_FILE, writes_session
-from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, EXTERNAL_TRAJECTORY, GT_POSE, OPTICAL
+from matlens.schemas import rosviz
+from matlens.schemas.topics import (COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, EXTERNAL_TRAJECTORY, GT_POSE, OPTICAL,
+                                    QOS_DEFAULT, QOS_LATCHED, TF_STATIC)
 
 MAX_PAIR_GAP = 0.02  # seconds
 # Kinect intrinsics (fx, fy, cx, cy) and RGB distortion (k1, k2, p1, p2, k3) of the TUM sequences.
@@ -296,9 +299,15 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
         colours, depths, info, first = [], [], None, {}
         by_topic = {v: k for k, v in sdk_extra.items() if v}
         wanted = [c for c in reader.connections if c.topic in (colour_t, depth_t, info_t) or c.topic in by_topic]
-        for conn, t, raw in reader.messages(connections=wanted):
+        kept = Kept(reader, {colour_t, depth_t, info_t})
+        colour_bag_t0 = None
+        for conn, t, raw in reader.messages(connections=wanted + kept.static_connections):
             if conn.topic in (colour_t, depth_t):  # pass 1 keeps stamps only: a bag may not fit in memory
                 (colours if conn.topic == colour_t else depths).append(_raw_stamp(raw, reader.is2) or t)
+                colour_bag_t0 = t if colour_bag_t0 is None and conn.topic == colour_t else colour_bag_t0
+                continue
+            if conn.topic == TF_STATIC:
+                kept.note_static(conn, raw)
                 continue
             kind = by_topic.get(conn.topic)
             if (conn.topic == info_t and info is not None) or (kind != "colour_meta" and kind in first):
@@ -323,8 +332,12 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
         partner_c, partner_d = dict(pairs), {j: i for i, j in pairs}
         held_c, held_d, seen = {}, {}, {colour_t: 0, depth_t: 0}
         images = [c for c in wanted if c.topic in (colour_t, depth_t)]
+        kept.shift = colours[0] + offset - colour_bag_t0 if offset else 0
         with LogWriter(path) as w:
-            for conn, _, raw in reader.messages(connections=images):  # pass 2: each pair written once both are read
+            for conn, t, raw in reader.messages(connections=images + kept.connections):  # pass 2: each pair written
+                if conn.topic not in seen:                                               # once both are read
+                    kept.copy(w, conn, t, raw)
+                    continue
                 k = seen[conn.topic]
                 seen[conn.topic] += 1
                 if conn.topic == colour_t and k in partner_c:
@@ -336,9 +349,11 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
                 else:
                     continue
                 if i in held_c and j in held_d:
+                    kept.frame(w, colours[i] + offset)
                     _write_frame(w, colours[i] + offset, held_c.pop(i), held_d.pop(j), info, register, depth_t)
                     if progress:
                         progress.update()
+            kept.frame(w, colours[0] + offset)  # no pair at all: what was kept still gets written
             w.add_metadata("matlens.import", {"source": str(src.resolve()), "kind": "realsense-sdk" if sdk_extra else "bag",
                                               "frames": str(len(pairs)), "colour_topic": colour_t, "depth_topic": depth_t,
                                               "info_topic": info_t, "clock_offset_ns": str(offset)})
@@ -346,7 +361,78 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
         reader.close()
     if progress:
         progress.close()
-    return {"frames": len(pairs), "frames_without_pose": 0, "path": path}
+    return {"frames": len(pairs), "frames_without_pose": 0, "path": path, "camera": [colour_t, depth_t, info_t],
+            "copied": kept.counts, "replaced": sorted(kept.replaced)}
+
+
+class Kept:
+    """Every channel of a bag besides the camera topics the frames are made of, copied into the
+    session as it is: CDR bytes (ROS 1 messages converted by rosbags), the ROS 2 schema text of
+    its type, latched QoS for /tf_static and latched ROS 1 topics. The source's /tf_static
+    messages are merged, as a tf2 listener would (the latest transform per child frame), into one
+    latched message at the first frame, so that slam finds a mount split over several
+    publishers. A source topic of the name of a camera topic matlens writes is replaced by it.
+    `shift` moves the bag's receive times onto the session's clock (the SDK's host time)."""
+
+    def __init__(self, reader, camera: set[str]):
+        self.reader = reader
+        written = {COLOR, DEPTH, COLOR_INFO, DEPTH_INFO}
+        others = [c for c in reader.connections if c.topic not in camera]
+        self.replaced = {c.topic for c in others if c.topic in written}
+        self.static_connections = [c for c in others if c.topic == TF_STATIC]
+        self.connections = [c for c in others if c.topic not in written and c.topic != TF_STATIC]
+        self.counts: dict[str, dict] = {}
+        self.static: dict[str, object] = {}  # child frame -> rosbags TransformStamped
+        self.pending: list[tuple] = []  # messages before the first frame: written once its time is known
+        self.first: int | None = None
+        self.shift = 0
+        self.ros2 = reader.typestore
+        if not reader.is2:  # the bag's own types, with ROS 2's Header (no seq), as rosbags-convert does
+            from rosbags.typesys import Stores, get_typestore
+
+            self.ros2 = get_typestore(Stores.EMPTY)
+            self.ros2.register({**reader.typestore.fielddefs,
+                                "std_msgs/msg/Header": get_typestore(Stores.ROS2_HUMBLE).fielddefs["std_msgs/msg/Header"]})
+
+    def note_static(self, conn, raw: bytes) -> None:
+        for tr in self.reader.deserialize(raw, conn.msgtype).transforms:
+            self.static[tr.child_frame_id] = tr
+        self._count(conn)
+
+    def _count(self, conn) -> dict:
+        return self.counts.setdefault(conn.topic, {"type": conn.msgtype, "messages": 0})
+
+    def copy(self, w: LogWriter, conn, t: int, raw: bytes) -> None:
+        if self.first is None:
+            self.pending.append((conn, t, raw))
+        else:
+            self._write(w, conn, t, raw)
+
+    def frame(self, w: LogWriter, log_time: int) -> None:
+        """Before the first frame: the merged /tf_static at its log time, then what came before it."""
+        if self.first is not None:
+            return
+        self.first = log_time
+        if self.static:
+            tf = REGISTRY.new("tf2_msgs/msg/TFMessage", transforms=[
+                rosviz.transform(messages.header(log_time, tr.header.frame_id), tr.child_frame_id,
+                                 transform_matrix(tr.transform)) for tr in self.static.values()])
+            w.channel(TF_STATIC, "tf2_msgs/msg/TFMessage", metadata={"offered_qos_profiles": QOS_LATCHED})
+            w.write(TF_STATIC, "tf2_msgs/msg/TFMessage", tf, log_time, log_time)
+        for conn, t, raw in self.pending:
+            self._write(w, conn, t, raw)
+        self.pending = []
+
+    def _write(self, w: LogWriter, conn, t: int, raw: bytes) -> None:
+        count = self._count(conn)
+        if not count["messages"]:
+            latched = bool(getattr(conn.ext, "latching", 0))
+            text = REGISTRY.schema_text(conn.msgtype) if conn.msgtype in REGISTRY else \
+                self.ros2.generate_msgdef(conn.msgtype, ros_version=2)[0]
+            w.channel(conn.topic, conn.msgtype, text, {"offered_qos_profiles": QOS_LATCHED if latched else QOS_DEFAULT})
+        data = bytes(raw if self.reader.is2 else self.ros2.ros1_to_cdr(raw, conn.msgtype))
+        w.write(conn.topic, conn.msgtype, data, max(0, t + self.shift), max(0, t + self.shift))
+        count["messages"] += 1
 
 
 def _write_frame(w: LogWriter, t: int, cmsg, dmsg, info, register, depth_t: str) -> None:

@@ -12,12 +12,16 @@ from pathlib import Path
 
 from matlens.schemas.errors import MatlensError
 from matlens.flows.progress import reporting, to_stderr
+from matlens.flows.log.rosbag import as_mcap, is_ros_log
 from matlens.flows.log.session import SESSION_FILE, Session
 
 
 def _log_paths(arg: str) -> list[Path]:
-    """A LOG argument: an .mcap file, a session folder (with all its runs) or a run folder."""
+    """A LOG argument: an .mcap file, a session folder (with all its runs) or a run folder; a ROS 1
+    bag or a rosbag2 folder or .db3 is read as a temporary MCAP (flows/log/rosbag.py)."""
     p = Path(arg)
+    if is_ros_log(p) and not (p / SESSION_FILE).is_file():
+        return [as_mcap(p)]
     if p.is_dir():
         if (p / SESSION_FILE).is_file():
             s = Session(p)
@@ -29,16 +33,36 @@ def _log_paths(arg: str) -> list[Path]:
     return [p]
 
 
+def _emit_json(data, where: str) -> None:
+    """`--json` (or `--json -`): JSON on standard output; `--json F`: into the file F."""
+    if where == "-":
+        json.dump(data, sys.stdout, indent=2, default=str)
+        print()
+    else:
+        from matlens.flows.log.session import write_atomic
+
+        write_atomic(Path(where), json.dumps(data, indent=2, default=str) + "\n")
+
+
+def _size(p: Path) -> int:
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else p.stat().st_size
+
+
 def cmd_info(args) -> int:
     from matlens.flows.log.summary import summarize
     from matlens.flows.report.tables import format_summary
 
-    paths = [p for arg in args.logs for p in _log_paths(arg)]
-    summaries = [summarize(p) for p in paths]
+    summaries = []
+    for arg in args.logs:
+        for p in _log_paths(arg):
+            s = summarize(p)
+            if is_ros_log(Path(arg)) and not (Path(arg) / SESSION_FILE).is_file():  # name the bag, not the copy
+                s.update(path=str(arg), bytes=_size(Path(arg)), chunks=0,
+                         profile="ros1 bag" if Path(arg).suffix == ".bag" else "rosbag2")
+            summaries.append(s)
     if args.json:
-        json.dump(summaries, sys.stdout, indent=2)
-        print()
-    else:
+        _emit_json(summaries, args.json)
+    if args.json != "-":
         for s in summaries:
             print(format_summary(s))
     return 0
@@ -98,8 +122,7 @@ def cmd_runs(args) -> int:
     session = Session.open(args.session)
     rows = list_runs(session)
     if args.json:
-        json.dump(rows, sys.stdout, indent=2)
-        print()
+        _emit_json(rows, args.json)
         return 0
     if not rows:
         print(f"{session.name} has no runs yet (start one with `matlens run {args.session}`)")
@@ -108,6 +131,22 @@ def cmd_runs(args) -> int:
         secs = f"{r['seconds']:.1f} s" if r["seconds"] is not None else r["state"]
         print(f"{r['run']:<16} {r['finished'] or '-':<26} flow {r['flow']:<12} {secs:>9}  {stages}")
     return 0
+
+
+def _latest_run(session: Session) -> list[str]:
+    """The most recently finished complete run, as a --run list (empty: the session has none)."""
+    from matlens.flows.pipeline.runner import list_runs
+
+    done = [r for r in list_runs(session) if r["state"] == "complete"]
+    return [max(done, key=lambda r: (r["finished"], r["run"]))["run"]] if done else []
+
+
+def _rerun_command() -> str | None:
+    """The absolute path of the `rerun` beside this Python (the venv's), else the one on PATH."""
+    import shutil
+
+    found = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
+    return os.path.abspath(found) if found else None
 
 
 def cmd_view(args) -> int:
@@ -130,17 +169,33 @@ def cmd_view(args) -> int:
         raise MatlensError(f"--port must be within [1, 65535], not {args.port}.")
     target = Path(args.target)
     out = Path(args.output) if args.output else None
+    shown = target
+    if is_ros_log(target) and not (target / SESSION_FILE).is_file():
+        if args.run:
+            raise MatlensError("--run applies to a session folder, not to a ROS bag.")
+        shown = as_mcap(target)  # read through rosbags, shown like any MCAP
+        if out is None and not (args.spawn or args.web):
+            out = target.parent / (target.stem + ".rrd")
+    elif not target.is_file():
+        if args.run and args.no_runs:
+            raise MatlensError("give --run or --no-runs, not both.")
+        if not args.run and not args.no_runs:
+            args.run = _latest_run(Session.open(target))
     if out is None and not (args.spawn or args.web):
         if target.is_file():
             out = target.with_suffix(".rrd")
         else:
             base = Session.open(target)
             out = (base.run_dir(args.run[-1]) if args.run else base.root) / ("-".join(args.run or ["session"]) + ".rrd")
-    result = view(str(target), args.run, out, args.spawn, args.web, args.port, args.topics, args.start, args.end)
+    result = view(str(shown), args.run, out, args.spawn, args.web, args.port, args.topics, args.start, args.end)
+    if args.run:
+        print(f"showing run {' and '.join(args.run)} of {target} (--run picks another, --no-runs the raw session)")
     for topic, why in sorted(result["skipped"].items()):
         print(f"  not shown: {topic} ({why})")
     if out is not None and not (args.spawn or args.web):
-        print(f"wrote {out}; open it with: .venv/bin/rerun {out}")
+        rerun = _rerun_command()
+        print(f"wrote {out}; open it with: {rerun} {out.resolve()}" if rerun else
+              f"wrote {out}; open it with Rerun 0.41 (pip install rerun-sdk==0.41.*): rerun {out.resolve()}")
     elif args.web:
         import time
 
@@ -187,6 +242,12 @@ def cmd_import_trajectory(args) -> int:
     return 0
 
 
+def _print_unless_json(text: str, args) -> None:
+    """The table on standard output, unless `--json -` puts the JSON there."""
+    if getattr(args, "json", None) != "-":
+        print(text, end="")
+
+
 def cmd_eval(args) -> int:
     if args.target == "detect":  # `matlens eval detect DIR`: the flow's detector on hand-labelled real frames
         from matlens.flows.report.files import write_reports
@@ -195,7 +256,7 @@ def cmd_eval(args) -> int:
         if len(args.rest) != 1:
             raise MatlensError("give one folder holding a labels.json: matlens eval detect DIR [--flow F].")
         report = eval_detect(args.rest[0], args.flow, args.set)
-        print(format_detect(report), end="")
+        _print_unless_json(format_detect(report), args)
         write_reports(report, format_detect, args.json, args.markdown)
         return 0
     if args.target == "material":  # `matlens eval material DATA`: cross-validation of the networks
@@ -214,7 +275,7 @@ def cmd_eval(args) -> int:
         raise MatlensError("give a session and one run: matlens eval SESSION RUN (or matlens eval material DATA).")
     plots: dict = {}
     report = evaluate(args.target, args.rest[0], plots)
-    print(format_report(report), end="")
+    _print_unless_json(format_report(report), args)
     write_reports(report, format_report, args.json, args.markdown, lambda r, md: eval_plots(r, md, plots))
     return 0
 
@@ -229,7 +290,7 @@ def cmd_diff(args) -> int:
     plots: dict = {}
     report, series = diff_runs(args.session, args.run_a, args.run_b, plots)
     held = failing(report, args.fail_on) if args.fail_on else []
-    print(format_diff(report), end="")
+    _print_unless_json(format_diff(report), args)
     write_reports(report, format_diff, args.json, args.markdown, lambda r, md: diff_plots(r, md, series, plots))
     if args.rrd:
         diff_rrd(args.session, args.run_a, args.run_b, Path(args.rrd), series)
@@ -273,9 +334,20 @@ def _positive_int(text: str) -> int:
     return value
 
 
+class _Version(argparse.Action):
+    """`matlens --version`: the package version and, in a checkout, its commit (looked up only when asked)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from matlens.flows.log.session import code_version
+
+        print(f"matlens {code_version()}")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="matlens", description="RGB-D material mapping as an MCAP dataflow.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    parser.add_argument("--version", action=_Version, nargs=0, help="print the version and exit")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("simulate", help="a synthetic D435 session of a room, with ground truth")
@@ -328,12 +400,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("runs", help="list the runs of a session")
     p.add_argument("session")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", nargs="?", const="-", metavar="F", help="JSON instead of the table: - (the default) "
+                   "to standard output, or a file")
     p.set_defaults(func=cmd_runs)
 
     p = sub.add_parser("view", help="a session, its runs or any .mcap as a Rerun recording")
-    p.add_argument("target", help="a session folder or an .mcap file")
-    p.add_argument("--run", action="append", default=[], help="a run to show (twice: side by side)")
+    p.add_argument("target", help="a session folder, an .mcap file, a ROS 1 .bag or a rosbag2 folder or .db3")
+    p.add_argument("--run", action="append", default=[], help="a run to show (twice: side by side; default: the "
+                   "latest finished run)")
+    p.add_argument("--no-runs", action="store_true", help="the raw session alone, without any run")
     p.add_argument("-o", "--output", help="the .rrd to write (default: next to the run or session)")
     p.add_argument("--spawn", action="store_true", help="open a Rerun viewer instead of writing a file")
     p.add_argument("--web", action="store_true", help="serve the web viewer")
@@ -345,7 +420,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("info", help="channels, types, counts, rates, span and provenance of logs")
     p.add_argument("logs", nargs="+", metavar="LOG", help="an .mcap file, a session folder or a run folder")
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--json", nargs="?", const="-", metavar="F", help="JSON: - (the default) to standard output "
+                   "instead of the tables, or into a file beside them")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("export-map", help="the final labelled map of a run as a PLY point cloud")
@@ -373,7 +449,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("target", metavar="SESSION", help="a session folder, or the word `material` or `detect`")
     p.add_argument("rest", nargs="*", metavar="RUN",
                    help="the run (after `material`: the crops folder; after `detect`: a folder with a labels.json)")
-    p.add_argument("--json", metavar="F", help="also write the report as JSON")
+    p.add_argument("--json", metavar="F", help="also write the report as JSON (-: to standard output, instead of "
+                   "the table)")
     p.add_argument("--markdown", metavar="F", help="also write the report as Markdown with PNG plots")
     p.add_argument("--folds", type=int, default=5, help="eval material: cross-validation folds")
     p.add_argument("--arch", action="append", help="eval material: architectures to compare (default all)")
@@ -390,7 +467,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("session")
     p.add_argument("run_a")
     p.add_argument("run_b")
-    p.add_argument("--json", metavar="F")
+    p.add_argument("--json", metavar="F", help="also write the report as JSON (-: to standard output, instead of "
+                   "the table)")
     p.add_argument("--markdown", metavar="F", help="Markdown with PNG plots")
     p.add_argument("--rrd", metavar="F", help="both runs side by side with the disagreement on the timeline")
     p.add_argument("--fail-on", metavar="EXPR", help="exit 1 when e.g. 'material.agreement < 0.95' holds (or is not measured)")

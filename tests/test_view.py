@@ -111,10 +111,11 @@ def test_a_foreign_ros2_mcap(tmp_path):
         w.finish()
     out = tmp_path / "foreign.rrd"
     proc = run_cli("view", str(path), "-o", str(out), check=True)
-    assert "not shown: /chatter" in proc.stdout
+    assert "not shown" not in proc.stdout  # std_msgs/String goes through Rerun's own importer
     _verify(out)
-    rows, _, _ = _read_rrd(out)
+    rows, _, static = _read_rrd(out)
     assert rows["/cam/color/image_raw"] == 5
+    assert rows["/chatter"] == 5
 
 
 def test_time_range_and_topic_filter(session, tmp_path):
@@ -177,3 +178,79 @@ def test_web_viewer_renders_the_recording_in_headless_chromium(session, tmp_path
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
+
+
+FOREIGN_TYPES = {"/imu": "sensor_msgs/msg/Imu", "/joint_states": "sensor_msgs/msg/JointState",
+                 "/gps/fix": "sensor_msgs/msg/NavSatFix", "/range": "sensor_msgs/msg/Range",
+                 "/battery": "sensor_msgs/msg/BatteryState", "/temperature": "sensor_msgs/msg/Temperature",
+                 "/magnetic": "sensor_msgs/msg/MagneticField", "/pressure": "sensor_msgs/msg/FluidPressure",
+                 "/illuminance": "sensor_msgs/msg/Illuminance", "/humidity": "sensor_msgs/msg/RelativeHumidity",
+                 "/scan": "sensor_msgs/msg/LaserScan", "/rosout": "rcl_interfaces/msg/Log",
+                 "/tf": "tf2_msgs/msg/TFMessage", "/odom": "nav_msgs/msg/Odometry",
+                 "/cmd_vel": "geometry_msgs/msg/TwistStamped", "/status": "std_msgs/msg/String",
+                 "/image": "sensor_msgs/msg/Image"}
+
+
+def _default(store, name: str, rng):
+    """A rosbags message of `name` with small values in every field (ROS 2 Humble's types)."""
+    consts, fields = store.fielddefs[name]
+    cls = store.types[name]
+
+    def value(node):
+        kind, spec = node
+        if kind == 1:  # a base type
+            t = spec[0]
+            return "x" if t == "string" else (bool(rng.integers(2)) if t == "bool" else
+                                              (float(rng.random()) if t.startswith("float") else int(rng.integers(1, 9))))
+        if kind == 2:
+            return _default(store, spec, rng)
+        sub, n = spec
+        if sub[0] == 1 and sub[1][0] != "string":
+            dtype = {"float64": np.float64, "float32": np.float32, "uint8": np.uint8, "int8": np.int8}.get(sub[1][0], np.int32)
+            return (rng.random(n or 3) * 5).astype(dtype)
+        return [value(sub) for _ in range(n or 2)]
+
+    return cls(**{f: value(node) for f, node in fields})
+
+
+def test_view_of_a_foreign_mcap_has_every_entity_rerun_makes(tmp_path):
+    """A ROS 2 MCAP of many standard types (rosbags' writer): matlens view keeps at least every
+    entity `rerun mcap convert` makes of it."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    rng = np.random.default_rng(0)
+    with Writer(tmp_path / "bag", version=8, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {t: w.add_connection(t, ty, typestore=store) for t, ty in FOREIGN_TYPES.items()}
+        for i in range(3):
+            for topic, ty in FOREIGN_TYPES.items():
+                msg = _default(store, ty, rng)
+                if ty == "sensor_msgs/msg/Image":
+                    msg.height, msg.width, msg.encoding, msg.step = 2, 2, "rgb8", 6
+                    msg.data = rng.integers(0, 255, 12).astype(np.uint8)
+                if hasattr(msg, "header"):
+                    msg.header.stamp.sec, msg.header.stamp.nanosec = 1_700_000_000 + i, 0
+                w.write(conns[topic], (1_700_000_000 + i) * 10**9, store.serialize_cdr(msg, ty))
+    (src,) = (tmp_path / "bag").glob("*.mcap")
+    rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
+    theirs = tmp_path / "theirs.rrd"
+    subprocess.run([rerun, "mcap", "convert", str(src), "-o", str(theirs)], check=True, capture_output=True, timeout=300)
+    ours = tmp_path / "ours.rrd"
+    proc = run_cli("view", str(src), "-o", str(ours), check=True)
+    _verify(ours)
+
+    def entities(path):
+        return {str(c.entity_path) for c in rc.RrdReader(path).stream()} - {"/__properties"}
+
+    # every channel entity (not the blueprint containers, nor the file properties matlens leaves out)
+    mine, ref = entities(ours), {e for e in entities(theirs) if not e.startswith(("/container/", "/__mcap"))}
+    assert ref <= mine, sorted(ref - mine)
+    assert len(ref) >= len(FOREIGN_TYPES)
+    for topic in ("/imu", "/rosout", "/joint_states", "/gps/fix", "/battery"):
+        assert topic in mine and "not shown: " + topic not in proc.stdout
+    # a ROS 1 bag and a rosbag2 folder are shown the same way, read through rosbags
+    bag_view = tmp_path / "bag.rrd"
+    run_cli("view", str(tmp_path / "bag"), "-o", str(bag_view), check=True)
+    assert ref <= entities(bag_view)
+    assert "rosbag2" in run_cli("info", str(tmp_path / "bag"), check=True).stdout

@@ -12,11 +12,14 @@ from matlens.flows.log.session import check_output, write_atomic
 
 
 def write_reports(report: dict, text_fn, json_path: str | None, markdown_path: str | None, plots_fn=None) -> None:
+    """`json_path` "-": the JSON on standard output."""
     for target in (json_path, markdown_path):
-        if target:
+        if target and target != "-":
             check_output(target)
     try:
-        if json_path:
+        if json_path == "-":
+            print(json.dumps(report, indent=2, default=_jsonable))
+        elif json_path:
             write_atomic(Path(json_path), json.dumps(report, indent=2, default=_jsonable) + "\n")
         if markdown_path:
             md = Path(markdown_path)

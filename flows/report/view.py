@@ -1,7 +1,9 @@
 """`matlens view`: a log as a Rerun recording, on the log-time timeline of its frames.
 
-Standard ROS 2 channels (images, depth, camera info, static transforms, point clouds) go
-through Rerun's own MCAP importer (`rerun.chunk.McapReader`), untouched by Python. matlens
+Every channel matlens does not draw itself goes through Rerun's own MCAP importer
+(`rerun.chunk.McapReader`), untouched by Python: images, camera info, transforms, point
+clouds, and whatever else that importer understands (IMU, /rosout text logs, JointState,
+NavSatFix, ...); a channel it makes nothing of is listed once as not shown. matlens
 draws its own channels: detections and materials as boxes over the colour image ("class ·
 material probability", coloured by material), ground-truth boxes, 3D objects, voxel maps as
 coloured points, trajectories, the camera placed by its pose, and time series of stage
@@ -31,7 +33,8 @@ from matlens.flows.log.output import atomic_path, check_output
 from matlens.flows.errors import LogError
 from matlens.flows.log.reader import LogReader, chunk_problem, read_summary
 from matlens.flows.log.summary import summarize
-from matlens.schemas.topics import GT_POSE, SLAM_POSE, SLAM_TRAJECTORY, TF_STATIC
+from matlens.schemas.topics import (DETECTION_ANNOTATIONS, GT_POSE, MAP_MARKERS, SLAM_POSE, SLAM_TRAJECTORY, TF,
+                                    TF_STATIC)
 from matlens.flows.progress import note
 
 TIMELINE = "message_log_time"
@@ -42,6 +45,9 @@ SEMANTIC = ("vision_msgs/msg/Detection2DArray", "matlens_msgs/msg/MaterialArray"
             "matlens_msgs/msg/StageTiming", "geometry_msgs/msg/PoseStamped")
 LABELS = list(MATERIALS) + [OTHER]
 POSE_PREFERENCE = (SLAM_TRAJECTORY, SLAM_POSE, GT_POSE)
+# matlens' drawings for other tools: view draws the same from the channels they are made of
+# (and /tf of a log with poses, which view places the rover by)
+DRAWN_BY_MATLENS = (MAP_MARKERS, DETECTION_ANNOTATIONS)
 
 
 @dataclass
@@ -104,23 +110,27 @@ class Viewer:
         """Standard channels through Rerun's MCAP importer, under the source's prefix."""
         from rerun.chunk import McapReader
 
+        own_poses = any(t in source.topics for t in POSE_PREFERENCE)
         for path in source.files:
             types = _types_of(path)
-            topics = [t for t, ty in types.items() if ty in STANDARD and self._wanted(t) and not _is_depth(t, ty)]
-            for t, ty in types.items():
-                if ty not in STANDARD and ty not in SEMANTIC:
-                    self.skipped[t] = f"{ty or 'no schema'}: no view for this type"
+            topics = [t for t, ty in types.items() if ty not in SEMANTIC and self._wanted(t) and not _is_depth(t, ty)
+                      and t not in DRAWN_BY_MATLENS and not (own_poses and t == TF)]
             if not topics:
                 continue
             reader = McapReader(path, include_topic_regex=[f"^{re.escape(t)}$" for t in topics],
                                 start_time_ns=self.start, end_time_ns=self.end)
+            shown: set[str] = set()
             for chunk in reader.stream():
                 entity = str(chunk.entity_path)
                 if entity.startswith("/__mcap"):
                     continue
+                shown.add(entity.replace("\\", ""))  # Rerun escapes spaces in entity paths
                 if source.prefix:
                     chunk = chunk.with_entity_path(source.prefix + entity)
                 self.rr.send_chunks(chunk, recording=rec)
+            for t in topics:  # what Rerun's importer made nothing of, listed once
+                if types[t] not in STANDARD and not any(e in (t, t + "/") or e.startswith(t + "/") for e in shown):
+                    self.skipped[t] = f"{types[t] or 'no schema'}: neither Rerun's MCAP importer nor matlens shows this type"
             for t in topics:
                 if types[t] == "sensor_msgs/msg/Image" and "color" in t and source.name not in self.image_entity:
                     self.image_entity[source.name] = source.prefix + t

@@ -44,6 +44,7 @@ from matlens.stages.images import image_array
 from matlens.flows.analysis import trajectory
 from matlens.flows.errors import SourceError
 from matlens.flows.log.reader import LogReader
+from matlens.flows.log.rosbag import Converter
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.progress import Progress
 from matlens.flows.sources.realsense import (depth_to_colour, register_depth, sdk_option, sdk_streams,
@@ -51,7 +52,7 @@ from matlens.flows.sources.realsense import (depth_to_colour, register_depth, sd
 from matlens.flows.log.session import SESSION_FILE, writes_session
 from matlens.schemas import rosviz
 from matlens.schemas.topics import (COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, EXTERNAL_TRAJECTORY, GT_POSE, OPTICAL,
-                                    QOS_DEFAULT, QOS_LATCHED, TF_STATIC)
+                                    QOS_LATCHED, TF_STATIC)
 
 MAX_PAIR_GAP = 0.02  # seconds
 # Kinect intrinsics (fx, fy, cx, cy) and RGB distortion (k1, k2, p1, p2, k3) of the TUM sequences.
@@ -386,13 +387,7 @@ class Kept:
         self.pending: list[tuple] = []  # messages before the first frame: written once its time is known
         self.first: int | None = None
         self.shift = 0
-        self.ros2 = reader.typestore
-        if not reader.is2:  # the bag's own types, with ROS 2's Header (no seq), as rosbags-convert does
-            from rosbags.typesys import Stores, get_typestore
-
-            self.ros2 = get_typestore(Stores.EMPTY)
-            self.ros2.register({**reader.typestore.fielddefs,
-                                "std_msgs/msg/Header": get_typestore(Stores.ROS2_HUMBLE).fielddefs["std_msgs/msg/Header"]})
+        self.convert = Converter(reader)
 
     def note_static(self, conn, raw: bytes) -> None:
         for tr in self.reader.deserialize(raw, conn.msgtype).transforms:
@@ -426,12 +421,9 @@ class Kept:
     def _write(self, w: LogWriter, conn, t: int, raw: bytes) -> None:
         count = self._count(conn)
         if not count["messages"]:
-            latched = bool(getattr(conn.ext, "latching", 0))
-            text = REGISTRY.schema_text(conn.msgtype) if conn.msgtype in REGISTRY else \
-                self.ros2.generate_msgdef(conn.msgtype, ros_version=2)[0]
-            w.channel(conn.topic, conn.msgtype, text, {"offered_qos_profiles": QOS_LATCHED if latched else QOS_DEFAULT})
-        data = bytes(raw if self.reader.is2 else self.ros2.ros1_to_cdr(raw, conn.msgtype))
-        w.write(conn.topic, conn.msgtype, data, max(0, t + self.shift), max(0, t + self.shift))
+            self.convert.channel(w, conn)
+        t = max(0, t + self.shift)
+        w.write(conn.topic, conn.msgtype, self.convert.cdr(conn, raw), t, t)
         count["messages"] += 1
 
 

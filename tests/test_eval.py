@@ -97,6 +97,10 @@ def test_eval_cli_writes_json_and_markdown(oracle_session, tmp_path):
     assert "AP@0.5" in proc.stdout and "ATE" in proc.stdout
     assert json.loads((tmp_path / "e.json").read_text())["detection"]["all"]["recall"] == 1.0
     assert (tmp_path / "e-confusion.png").stat().st_size > 1000 and (tmp_path / "e-trajectory.png").is_file()
+    to_stdout = run_cli("eval", str(oracle_session.root), "oracle", "--json", "-", check=True)
+    assert json.loads(to_stdout.stdout) == json.loads((tmp_path / "e.json").read_text())  # JSON alone, no table
+    diff = run_cli("diff", str(oracle_session.root), "oracle", "oracle", "--json", "-", check=True)
+    assert json.loads(diff.stdout)["material"]["agreement"] == 1.0
     missing = run_cli("eval", str(oracle_session.root), "nosuchrun")
     assert missing.returncode == 2 and "no run 'nosuchrun'" in missing.stderr
 

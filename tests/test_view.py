@@ -254,3 +254,34 @@ def test_view_of_a_foreign_mcap_has_every_entity_rerun_makes(tmp_path):
     run_cli("view", str(tmp_path / "bag"), "-o", str(bag_view), check=True)
     assert ref <= entities(bag_view)
     assert "rosbag2" in run_cli("info", str(tmp_path / "bag"), check=True).stdout
+
+
+def test_view_of_a_session_shows_its_latest_run(session, tmp_path):
+    import json
+    import os as _os
+
+    proc = run_cli("view", str(session.root), "-o", str(tmp_path / "latest.rrd"), check=True)
+    runs = json.loads(run_cli("runs", str(session.root), "--json", "-", check=True).stdout)
+    latest = max((r for r in runs if r["state"] == "complete"), key=lambda r: r["finished"])["run"]
+    assert f"showing run {latest} " in proc.stdout
+    rows, _, _ = _read_rrd(tmp_path / "latest.rrd")
+    assert rows["/matlens/detections"] == FRAMES and "/rover" in rows
+    # the printed command works from any folder: an absolute rerun and an absolute .rrd
+    cmd = proc.stdout.strip().splitlines()[-1].split("open it with: ")[1].split()
+    assert all(_os.path.isabs(p) for p in cmd) and _os.access(cmd[0], _os.X_OK)
+    run_cli("view", str(session.root), "--no-runs", "-o", str(tmp_path / "raw.rrd"), check=True)
+    rows, _, _ = _read_rrd(tmp_path / "raw.rrd")
+    assert "/matlens/detections" not in rows and rows["/camera/camera/color/image_raw"] == FRAMES
+
+
+def test_cli_conventions(session, tmp_path):
+    import json
+
+    infos = json.loads(run_cli("info", str(session.mcap), "--json", "-", check=True).stdout)
+    assert infos[0]["messages"] == sum(c["count"] for c in infos[0]["channels"])
+    version = run_cli("--version", check=True).stdout
+    assert version.startswith("matlens 0.1.0")
+    # a closed pipe: `matlens info ... | head -1` ends quietly, status 0
+    head = subprocess.run(f"{os.sys.executable} -m matlens.flows.cli info {session.root} | head -1", shell=True,
+                          capture_output=True, text=True, cwd=ROOT)
+    assert head.returncode == 0 and head.stderr == "" and len(head.stdout.splitlines()) == 1

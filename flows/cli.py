@@ -34,14 +34,9 @@ def _log_paths(arg: str) -> list[Path]:
 
 
 def _emit_json(data, where: str) -> None:
-    """`--json` (or `--json -`): JSON on standard output; `--json F`: into the file F."""
-    if where == "-":
-        json.dump(data, sys.stdout, indent=2, default=str)
-        print()
-    else:
-        from matlens.flows.log.session import write_atomic
-
-        write_atomic(Path(where), json.dumps(data, indent=2, default=str) + "\n")
+    """`--json` (or `--json -`): JSON on standard output."""
+    json.dump(data, sys.stdout, indent=2, default=str)
+    print()
 
 
 def _size(p: Path) -> int:
@@ -334,6 +329,17 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _json_dash(argv: list[str]) -> list[str]:
+    """`info`/`runs` take `--json -` like eval and diff do: the `-` (standard output) is their only
+    target, so it is dropped before parsing, and `--json` cannot swallow a LOG argument."""
+    command = next((a for a in argv if not a.startswith("-")), None)
+    if command in ("info", "runs"):
+        for i in range(len(argv) - 1, 0, -1):
+            if argv[i] == "-" and argv[i - 1] == "--json":
+                del argv[i]
+    return argv
+
+
 class _Version(argparse.Action):
     """`matlens --version`: the package version and, in a checkout, its commit (looked up only when asked)."""
 
@@ -400,8 +406,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("runs", help="list the runs of a session")
     p.add_argument("session")
-    p.add_argument("--json", nargs="?", const="-", metavar="F", help="JSON instead of the table: - (the default) "
-                   "to standard output, or a file")
+    p.add_argument("--json", action="store_const", const="-", help="JSON on standard output instead of the table "
+                   "(`--json -` says the same)")
     p.set_defaults(func=cmd_runs)
 
     p = sub.add_parser("view", help="a session, its runs or any .mcap as a Rerun recording")
@@ -420,8 +426,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("info", help="channels, types, counts, rates, span and provenance of logs")
     p.add_argument("logs", nargs="+", metavar="LOG", help="an .mcap file, a session folder or a run folder")
-    p.add_argument("--json", nargs="?", const="-", metavar="F", help="JSON: - (the default) to standard output "
-                   "instead of the tables, or into a file beside them")
+    p.add_argument("--json", action="store_const", const="-", help="JSON on standard output instead of the tables "
+                   "(`--json -` says the same)")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("export-map", help="the final labelled map of a run as a PLY point cloud")
@@ -528,6 +534,7 @@ WRITE_ERRORS = {errno.ENOSPC: "the device is full", errno.EFBIG: "the file is to
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = _json_dash(list(sys.argv[1:] if argv is None else argv))
     args, extra = parser.parse_known_args(argv)
     if extra:  # `dataset crops SESSION --run RUN OUT`: argparse stops a list of positionals at an option
         if getattr(args, "sessions", None) is None or any(e.startswith("-") for e in extra):

@@ -15,7 +15,10 @@ from matlens.schemas.cdr import _DTYPES
 from matlens.schemas.msgdef import PRIMITIVES
 
 ROOT = Path(__file__).resolve().parent.parent
-SHARED_DATA = ROOT.parent / "shared" / "data"
+SHARED_DATA = ROOT.parent / "shared" / "data"  # the larger originals, for the few tests that need more
+DATA = ROOT / "tests" / "data"  # small real fixtures shipped with the code (tests/data/README.md)
+TUM_SAMPLE = DATA / "tum_fr1_rpy_10"  # 10 TUM fr1/rpy frames with ground truth
+REAL_BAG = DATA / "realsense" / "single_depth_color_640x480.bag"  # the real one-frame D435 SDK bag
 _INT_RANGES = {"int8": (-128, 127), "uint8": (0, 255), "byte": (0, 255), "char": (0, 255),
                "int16": (-2**15, 2**15 - 1), "uint16": (0, 2**16 - 1), "int32": (-2**31, 2**31 - 1),
                "uint32": (0, 2**32 - 1), "int64": (-2**63, 2**63 - 1), "uint64": (0, 2**64 - 1)}

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tests.conftest import SHARED_DATA
 
-REAL_BAG = SHARED_DATA / "realsense" / "single_depth_color_640x480.bag"
+
+from tests.conftest import REAL_BAG  # the fixture in tests/data
 PERIOD_NS = 333_333_333
 
 

@@ -15,9 +15,9 @@ import torch
 from matlens.schemas.topics import MATERIALS
 from matlens.stages.efficientnet import (EfficientNetLite, encode_rgb, imagenet_classes, imagenet_model,
                                          imagenet_weights_path, shipped_model_file)
-from tests.conftest import SHARED_DATA
+from tests.conftest import TUM_SAMPLE
 
-TUM_RGB = SHARED_DATA / "tum_fr1_rpy_head30" / "rgb"
+TUM_RGB = TUM_SAMPLE / "rgb"
 # Boxes (x1, y1, x2, y2) checked by eye; the classifier's answers were verified on them.
 KEYBOARD = ("1305031229.664657.png", (0, 280, 160, 440), "computer keyboard")  # top-1, p 0.40
 MONITOR = ("1305031230.197772.png", (295, 0, 640, 276), "monitor")  # top-1, p 0.69
@@ -66,7 +66,7 @@ def test_levels_and_classifier_agree(net):
     assert torch.allclose(logits, net._fc(pooled), atol=1e-5)  # (torch.testing costs 3 s to import)
 
 
-@pytest.mark.skipif(not TUM_RGB.is_dir(), reason="needs ../shared/data")
+@pytest.mark.skipif(not TUM_RGB.is_dir(), reason=f"{TUM_RGB} is missing")
 def test_real_crops_top5(net):
     names = imagenet_classes()
     crops = []

@@ -18,7 +18,7 @@ from matlens.flows.log.session import Session
 from matlens.flows.sim.simulate import simulate
 from matlens.stages.base import stage_class
 
-from tests.conftest import ROOT, SHARED_DATA, run_cli
+from tests.conftest import ROOT, TUM_SAMPLE, run_cli
 
 
 MIN_HITS = next(p.default for p in stage_class("map").params if p.name == "min_hits")
@@ -105,11 +105,10 @@ def test_eval_cli_writes_json_and_markdown(oracle_session, tmp_path):
     assert missing.returncode == 2 and "no run 'nosuchrun'" in missing.stderr
 
 
-@pytest.mark.skipif(not (SHARED_DATA / "tum_fr1_rpy_head30").is_dir(), reason="needs ../shared/data")
 def test_metrics_without_ground_truth_are_skipped_not_zero(tmp_path):
     from matlens.flows.sources.ingest import import_tum
 
-    session = Session.open(import_tum(SHARED_DATA / "tum_fr1_rpy_head30", tmp_path / "tum", quiet=True)["path"])
+    session = Session.open(import_tum(TUM_SAMPLE, tmp_path / "tum", quiet=True)["path"])
     flow_file = tmp_path / "poses.toml"
     flow_file.write_text('[stages.slam]\nmode = "passthrough"\npose_topic = "/groundtruth/pose"\n')
     run_flow(session, load_flow(str(flow_file), []), "poses")

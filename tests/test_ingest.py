@@ -1,4 +1,4 @@
-"""matlens import: the real TUM RGB-D sample in ../shared/data becomes a session."""
+"""matlens import: the real TUM RGB-D sample of tests/data becomes a session; bags and MCAP files too."""
 
 from __future__ import annotations
 
@@ -17,17 +17,18 @@ from matlens.flows.log.reader import LogReader
 from matlens.flows.pipeline.runner import run_flow
 from matlens.flows.log.session import Session
 from matlens.stages.geometry import quat_to_matrix
-from tests.conftest import ROOT, SHARED_DATA, run_cli
+from tests.conftest import ROOT, TUM_SAMPLE, run_cli
 
-TUM = SHARED_DATA / "tum_fr1_rpy_head30"
-needs_tum = pytest.mark.skipif(not TUM.is_dir(), reason="../shared/data is not beside the checkout")
+TUM = TUM_SAMPLE  # 10 frames in tests/data
+needs_tum = pytest.mark.skipif(not TUM.is_dir(), reason=f"{TUM} is missing")
+N_TUM = 10
 
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     out = tmp_path_factory.mktemp("tum") / "tum-fr1-rpy"
     proc = run_cli("import", str(TUM), str(out), check=True)
-    assert "30 frame pairs" in proc.stdout
+    assert f"{N_TUM} frame pairs" in proc.stdout
     return Session.open(out)
 
 
@@ -40,10 +41,10 @@ def frames(session):
 
 
 @needs_tum
-def test_thirty_pairs_at_the_colour_timestamps(frames):
+def test_every_pair_at_the_colour_timestamps(frames):
     rgb = read_list(TUM / "rgb.txt")
-    assert len(frames) == 30
-    assert sorted(frames) == [int(round(t * 1e9)) for t, _ in rgb[:30]]
+    assert len(frames) == N_TUM
+    assert sorted(frames) == [int(round(t * 1e9)) for t, _ in rgb[:N_TUM]]
     for f in frames.values():
         assert set(f) >= {"/camera/camera/color/image_raw", "/camera/camera/aligned_depth_to_color/image_raw",
                           "/camera/camera/color/camera_info", "/groundtruth/pose"}
@@ -98,11 +99,11 @@ def test_imported_session_is_valid_for_other_tools_and_runs(session, tmp_path):
     with open(session.mcap, "rb") as f:
         n = sum(1 for schema, channel, msg in make_reader(f).iter_messages()
                 if factory.decoder_for(channel.message_encoding, schema)(msg.data) is not None)
-    assert n == 30 * 5
+    assert n == N_TUM * 5
     flow_file = tmp_path / "detect.toml"  # the detect stage alone: the default flow grows with the project
     flow_file.write_text('[stages.detect]\nbackend = "depth"\n')
     report = run_flow(session, load_flow(str(flow_file)), "detect", quiet=True)
-    assert report["stages"]["detect"]["frames"] == 30
+    assert report["stages"]["detect"]["frames"] == N_TUM
 
 
 @needs_tum
@@ -203,8 +204,8 @@ def test_bag_without_the_topics_names_what_it_has(tmp_path):
 
 # ---- the RealSense SDK's own bag layout -------------------------------------------------
 
-REAL_BAG = SHARED_DATA / "realsense" / "single_depth_color_640x480.bag"
-needs_bag = pytest.mark.skipif(not REAL_BAG.is_file(), reason="../shared/data is not beside the checkout")
+from tests.conftest import REAL_BAG  # the fixture in tests/data
+needs_bag = pytest.mark.skipif(not REAL_BAG.is_file(), reason=f"{REAL_BAG} is missing")
 SDK_DEPTH, SDK_COLOUR = "/device_0/sensor_0/Depth_0", "/device_0/sensor_1/Color_0"
 
 
@@ -347,7 +348,7 @@ def test_tum_trajectory_becomes_a_pose_sidecar_of_the_run(session, tmp_path):
     traj = tmp_path / "CameraTrajectory.txt"
     write_tum(traj, times[keep] / 1e9 + jitter, poses[keep])
     proc = run_cli("import-trajectory", str(session.root), "orb", str(traj), "--format", "tum", check=True)
-    assert "29 poses" in proc.stdout and "1 session frames without a pose" in proc.stdout
+    assert f"{N_TUM - 1} poses" in proc.stdout and "1 session frames without a pose" in proc.stdout
     sidecar = session.run_dir("orb") / "trajectory.mcap"
     log_times, stamps, got, frame_ids = _poses_of(sidecar)
     assert log_times == list(times[keep]) and np.allclose(stamps, times[keep] / 1e9)  # on the frames' timeline
@@ -375,7 +376,7 @@ def test_runner_reads_the_external_sidecar_and_keys_stages_by_it(session, tmp_pa
     write_kitti(traj, poses)
     run_cli("import-trajectory", str(session.root), "kitti", str(traj), "--format", "kitti", check=True)
     first = run_flow(session, flow, "kitti", quiet=True)
-    assert first["stages"]["poses"]["status"] == "run" and first["stages"]["poses"]["frames"] == 30
+    assert first["stages"]["poses"]["status"] == "run" and first["stages"]["poses"]["frames"] == N_TUM
     log_times, _, got, _ = _poses_of(session.run_dir("kitti") / "poses.mcap", "/matlens/relay/pose")
     assert log_times == list(times) and np.allclose(got, poses, atol=1e-6)
     assert run_flow(session, flow, "kitti", quiet=True)["stages"]["poses"]["status"] == "reused"
@@ -404,7 +405,7 @@ def test_slam_passthrough_takes_poses_from_the_external_trajectory(session, tmp_
     flow_file = tmp_path / "slam.toml"
     flow_file.write_text('[stages.slam]\nmode = "passthrough"\npose_topic = "/external/trajectory"\n')
     report = run_flow(session, load_flow(str(flow_file)), "ext-slam", quiet=True)
-    assert report["stages"]["slam"]["frames"] == 30
+    assert report["stages"]["slam"]["frames"] == N_TUM
     _, _, got, _ = _poses_of(session.run_dir("ext-slam") / "slam.mcap", "/matlens/slam/pose")
     assert np.allclose(got, poses, atol=1e-6)
 
@@ -417,7 +418,7 @@ def test_bad_trajectories_are_one_sentence(session, tmp_path):
     short = tmp_path / "short.kitti"
     write_kitti(short, poses[:-1])
     proc = run_cli("import-trajectory", str(session.root), "bad", str(short), "--format", "kitti")
-    assert proc.returncode == 2 and "29 poses" in proc.stderr and "30 frames" in proc.stderr
+    assert proc.returncode == 2 and f"{N_TUM - 1} poses" in proc.stderr and f"{N_TUM} frames" in proc.stderr
     garbage = tmp_path / "garbage.txt"
     garbage.write_text("1.0 2.0 3.0\n")
     proc = run_cli("import-trajectory", str(session.root), "bad", str(garbage), "--format", "tum")

@@ -20,7 +20,7 @@ from tests.conftest import ROOT, run_cli
 from tests.rsbag import PERIOD_NS, REAL_BAG, repeated_bag
 
 rs = pytest.importorskip("pyrealsense2")
-needs_bag = pytest.mark.skipif(not REAL_BAG.is_file(), reason="../shared/data is not beside the checkout")
+needs_bag = pytest.mark.skipif(not REAL_BAG.is_file(), reason=f"{REAL_BAG} is missing")
 RGB, DEPTH, INFO = ("/camera/camera/color/image_raw", "/camera/camera/aligned_depth_to_color/image_raw",
                     "/camera/camera/color/camera_info")
 

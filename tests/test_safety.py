@@ -41,7 +41,7 @@ from matlens.flows.sim.simulate import simulate
 from matlens.schemas import REGISTRY
 from matlens.stages import materialnet
 from matlens.stages.base import ModelError
-from tests.conftest import ROOT, SHARED_DATA, fill
+from tests.conftest import ROOT, TUM_SAMPLE, fill
 from tests.rsbag import REAL_BAG, repeated_bag
 
 T0 = 1_700_000_000_000_000_000
@@ -387,12 +387,9 @@ def test_simulate_and_import_refuse_a_leftover_partial(tmp_path):
     rc, _, err = matlens("simulate", out, "--frames", "2", "--width", "32", "--height", "24")
     one_sentence(rc, err)
     assert "matlens repair" in err
-    tum = SHARED_DATA / "tum_fr1_rpy_head30"
-    src = tum if tum.is_dir() else REAL_BAG
-    if src.exists():
-        rc, _, err = matlens("import", src, out)
-        one_sentence(rc, err)
-        assert "matlens repair" in err
+    rc, _, err = matlens("import", TUM_SAMPLE, out)
+    one_sentence(rc, err)
+    assert "matlens repair" in err
     assert digest(out / "session.mcap.partial") == before and sorted(os.listdir(out)) == ["session.mcap.partial"]
 
 
@@ -441,10 +438,7 @@ def test_bad_input_is_one_sentence_not_a_traceback(s, tmp_path, args):
     with open(bad, "rb") as f:
         ci = make_reader(f).get_summary().chunk_indexes[0]
     _damage(bad, min(ci.message_index_offsets.values()) + 9, struct.pack("<HI", 1, 0xFFFFFF))
-    tum = SHARED_DATA / "tum_fr1_rpy_head30"
-    if "{tum}" in args and not tum.is_dir():
-        pytest.skip("../shared/data is not beside the checkout")
-    rc, out, err = matlens(*(a.format(tmp=tmp_path, s=s, tum=tum) for a in args))
+    rc, out, err = matlens(*(a.format(tmp=tmp_path, s=s, tum=TUM_SAMPLE) for a in args))
     if args[0] == "info":  # a damaged index is a problem info reports, not a crash
         assert rc == 0 and json.loads(out)[0]["complete"] is False and "index" in out, err
     else:
@@ -662,7 +656,7 @@ def test_a_killed_simulate_leaves_a_partial_that_repair_recovers(tmp_path, after
     one_sentence(rc, err)
 
 
-@pytest.mark.skipif(not REAL_BAG.is_file(), reason="../shared/data is not beside the checkout")
+@pytest.mark.skipif(not REAL_BAG.is_file(), reason=f"{REAL_BAG} is missing")
 @pytest.mark.parametrize("after_bytes", [1 << 20, 5 << 20])
 def test_a_killed_record_is_recovered_by_the_command_it_recommends(tmp_path, after_bytes):
     pytest.importorskip("pyrealsense2")

@@ -285,3 +285,22 @@ def test_cli_conventions(session, tmp_path):
     head = subprocess.run(f"{os.sys.executable} -m matlens.flows.cli info {session.root} | head -1", shell=True,
                           capture_output=True, text=True, cwd=ROOT)
     assert head.returncode == 0 and head.stderr == "" and len(head.stdout.splitlines()) == 1
+
+
+def test_info_and_view_of_a_ros1_bag(tmp_path):
+    """The real D435 bag (ROS 1, tests/data) read through rosbags: info's table and view's entities."""
+    from rosbags.highlevel import AnyReader
+
+    from tests.conftest import REAL_BAG
+
+    with AnyReader([REAL_BAG]) as r:
+        counts = {c.topic: c.msgcount for c in r.connections}
+    import json
+
+    (info,) = json.loads(run_cli("info", str(REAL_BAG), "--json", check=True).stdout)
+    assert info["profile"] == "ros1 bag" and info["path"] == str(REAL_BAG)
+    assert {c["topic"]: c["count"] for c in info["channels"]} == counts
+    out = tmp_path / "bag.rrd"
+    run_cli("view", str(REAL_BAG), "-o", str(out), check=True)
+    shown = {str(c.entity_path).replace("\\", "") for c in rc.RrdReader(out).stream()}
+    assert set(counts) <= shown, sorted(set(counts) - shown)

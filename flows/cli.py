@@ -204,6 +204,7 @@ def cmd_view(args) -> int:
 
 def cmd_import(args) -> int:
     from matlens.flows.sources.ingest import import_source
+    from matlens.schemas.topics import TF_STATIC
 
     result = import_source(Path(args.src), Path(args.out), args.intrinsics, colour_topic=args.color_topic,
                            depth_topic=args.depth_topic, info_topic=args.info_topic)
@@ -212,7 +213,7 @@ def cmd_import(args) -> int:
     if result.get("camera"):
         print(f"  camera topics normalised: {', '.join(result['camera'])}")
     for topic, c in sorted(result.get("copied", {}).items()):
-        note = " (merged into one latched message)" if topic == "/tf_static" else ""
+        note = " (merged into one latched message)" if topic == TF_STATIC else ""
         print(f"  copied {topic} [{c['type']}]: {c['messages']} messages{note}")
     for topic in result.get("replaced", []):
         print(f"  replaced {topic} by the normalised camera topic of that name")

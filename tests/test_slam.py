@@ -23,7 +23,7 @@ from matlens.schemas.topics import SLAM_MAP_POINTS as MAP_POINTS
 from matlens.schemas.topics import SLAM_POSE as POSE
 from matlens.schemas.topics import SLAM_STATE as STATE
 from matlens.schemas.topics import SLAM_TRAJECTORY as TRAJECTORY
-from matlens.schemas.topics import TrackingState
+from matlens.schemas.topics import TF, TrackingState
 from matlens.stages.slam import Slam
 from matlens.stages.slam.camera import rgbd
 from matlens.stages.slam.rover import surface
@@ -161,7 +161,7 @@ def test_bad_parameters_are_one_sentence():
     with pytest.raises(StageError, match="slam.motion_model must be one of"):
         Slam(motion_model="car")
     assert REGISTRY  # (the registry knows every output type)
-    assert set(Slam().outputs()) == {POSE, STATE, TRAJECTORY, MAP_POINTS}
+    assert set(Slam().outputs()) == {POSE, STATE, TRAJECTORY, MAP_POINTS, TF}
 
 
 def test_tum_freiburg1_within_two_centimetres(tmp_path):

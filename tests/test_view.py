@@ -262,7 +262,7 @@ def test_view_of_a_session_shows_its_latest_run(session, tmp_path):
 
     proc = run_cli("view", str(session.root), "-o", str(tmp_path / "latest.rrd"), check=True)
     runs = json.loads(run_cli("runs", str(session.root), "--json", "-", check=True).stdout)
-    latest = max((r for r in runs if r["state"] == "complete"), key=lambda r: r["finished"])["run"]
+    latest = max((r for r in runs if r["state"] == "complete"), key=lambda r: (r["finished"], r["run"]))["run"]  # ties: by name
     assert f"showing run {latest} " in proc.stdout
     rows, _, _ = _read_rrd(tmp_path / "latest.rrd")
     assert rows["/matlens/detections"] == FRAMES and "/rover" in rows

@@ -18,7 +18,7 @@ from matlens.flows.log.session import Session
 from matlens.flows.sim.simulate import simulate
 from matlens.stages.base import stage_class
 
-from tests.conftest import ROOT, SHARED_DATA, run_cli
+from tests.conftest import ROOT, TUM_SAMPLE, run_cli
 
 
 MIN_HITS = next(p.default for p in stage_class("map").params if p.name == "min_hits")
@@ -97,15 +97,18 @@ def test_eval_cli_writes_json_and_markdown(oracle_session, tmp_path):
     assert "AP@0.5" in proc.stdout and "ATE" in proc.stdout
     assert json.loads((tmp_path / "e.json").read_text())["detection"]["all"]["recall"] == 1.0
     assert (tmp_path / "e-confusion.png").stat().st_size > 1000 and (tmp_path / "e-trajectory.png").is_file()
+    to_stdout = run_cli("eval", str(oracle_session.root), "oracle", "--json", "-", check=True)
+    assert json.loads(to_stdout.stdout) == json.loads((tmp_path / "e.json").read_text())  # JSON alone, no table
+    diff = run_cli("diff", str(oracle_session.root), "oracle", "oracle", "--json", "-", check=True)
+    assert json.loads(diff.stdout)["material"]["agreement"] == 1.0
     missing = run_cli("eval", str(oracle_session.root), "nosuchrun")
     assert missing.returncode == 2 and "no run 'nosuchrun'" in missing.stderr
 
 
-@pytest.mark.skipif(not (SHARED_DATA / "tum_fr1_rpy_head30").is_dir(), reason="needs ../shared/data")
 def test_metrics_without_ground_truth_are_skipped_not_zero(tmp_path):
     from matlens.flows.sources.ingest import import_tum
 
-    session = Session.open(import_tum(SHARED_DATA / "tum_fr1_rpy_head30", tmp_path / "tum", quiet=True)["path"])
+    session = Session.open(import_tum(TUM_SAMPLE, tmp_path / "tum", quiet=True)["path"])
     flow_file = tmp_path / "poses.toml"
     flow_file.write_text('[stages.slam]\nmode = "passthrough"\npose_topic = "/groundtruth/pose"\n')
     run_flow(session, load_flow(str(flow_file), []), "poses")

@@ -20,16 +20,18 @@ from tests.conftest import ROOT, run_cli
 from tests.rsbag import PERIOD_NS, REAL_BAG, repeated_bag
 
 rs = pytest.importorskip("pyrealsense2")
-needs_bag = pytest.mark.skipif(not REAL_BAG.is_file(), reason="../shared/data is not beside the checkout")
+needs_bag = pytest.mark.skipif(not REAL_BAG.is_file(), reason=f"{REAL_BAG} is missing")
 RGB, DEPTH, INFO = ("/camera/camera/color/image_raw", "/camera/camera/aligned_depth_to_color/image_raw",
                     "/camera/camera/color/camera_info")
 
 
 def frames_of(path: Path) -> dict:
+    """{log time: {topic: message}} of the log times with a colour frame (import also keeps the
+    bag's other channels, at their own times)."""
     by_time = {}
     for m, obj in LogReader([path]).decoded():
         by_time.setdefault(m.log_time, {})[m.topic] = obj
-    return by_time
+    return {t: f for t, f in by_time.items() if RGB in f}
 
 
 def rerun_check(path: Path) -> None:

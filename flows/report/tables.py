@@ -258,6 +258,7 @@ def format_inventory(inv: dict, markdown: bool = False, plan: str | None = None)
         out.append(f"\n{inv['unsure']} objects are `other`: no material was sure enough.")
     if plan:
         out.append(f"\n![top-down plan]({plan})" if markdown else f"\nplan: {plan}")
+    return "\n".join(out) + "\n"
 
 
 def format_batch(r: dict) -> str:

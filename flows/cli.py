@@ -179,16 +179,8 @@ def _latest_run(session: Session) -> list[str]:
     return [max(done, key=lambda r: (r["finished"], r["run"]))["run"]] if done else []
 
 
-def _rerun_command() -> str | None:
-    """The absolute path of the `rerun` beside this Python (the venv's), else the one on PATH."""
-    import shutil
-
-    found = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
-    return os.path.abspath(found) if found else None
-
-
 def cmd_view(args) -> int:
-    from matlens.flows.report.view import view
+    from matlens.flows.report.view import open_hint, view
 
     for name in ("start", "end"):
         value = getattr(args, name)
@@ -231,9 +223,7 @@ def cmd_view(args) -> int:
     for topic, why in sorted(result["skipped"].items()):
         print(f"  not shown: {topic} ({why})")
     if out is not None and not (args.spawn or args.web):
-        rerun = _rerun_command()
-        print(f"wrote {out}; open it with: {rerun} {out.resolve()}" if rerun else
-              f"wrote {out}; open it with Rerun 0.41 (pip install rerun-sdk==0.41.*): rerun {out.resolve()}")
+        print(f"wrote {out}; {open_hint(out)}")
     elif args.web:
         import time
 

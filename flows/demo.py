@@ -13,7 +13,7 @@ from matlens.flows.log.summary import summarize
 from matlens.flows.pipeline.runner import run_flow
 from matlens.flows.log.session import SESSION_FILE, Session
 from matlens.flows.sim.simulate import simulate
-from matlens.flows.report.view import view
+from matlens.flows.report.view import open_hint, view
 
 DEMO_ROOM, DEMO_FRAMES, DEMO_SEED = "conference", 300, 0
 
@@ -33,5 +33,5 @@ def demo(out: Path) -> int:
     print(format_report(evaluate(out, "default")))
     rrd = session.run_dir("default") / "demo.rrd"
     view(str(out), ["default"], rrd)
-    print(f"\nwrote the Rerun recording {rrd}\nopen it with:  .venv/bin/rerun {rrd}")
+    print(f"\nwrote the Rerun recording {rrd}\n{open_hint(rrd)}")
     return 0

@@ -61,6 +61,18 @@ class Source:
 
 
 @functools.lru_cache(maxsize=64)
+def open_hint(rrd: Path) -> str:
+    """How to open a recording, with absolute paths: the `rerun` beside this Python (the
+    venv's), else the one on PATH."""
+    import shutil
+    import sys
+
+    found = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
+    if found:
+        return f"open it with: {Path(found).absolute()} {Path(rrd).resolve()}"
+    return f"open it with Rerun 0.41 (pip install rerun-sdk==0.41.*): rerun {Path(rrd).resolve()}"
+
+
 def _summary(path: Path) -> dict:
     return summarize(path)
 

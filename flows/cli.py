@@ -112,16 +112,12 @@ def cmd_run(args) -> int:
 
 
 def _json_out(report: dict, target: str | None, text: str) -> None:
-    """The table on stdout, and the JSON in a file; with `--json -` the JSON on stdout, the table on stderr."""
+    """The table on stdout and the JSON in a file; with `--json -` the JSON alone on stdout (as eval and diff)."""
     from matlens.flows.report.files import write_reports
 
-    if target == "-":
-        print(text, end="", file=sys.stderr)
-        json.dump(report, sys.stdout, indent=2)
-        print()
-    else:
+    if target != "-":
         print(text, end="")
-        write_reports(report, None, target, None)
+    write_reports(report, None, target, None)
 
 
 def cmd_batch(args) -> int:

@@ -126,21 +126,23 @@ class _PlainStructure:
     took for a face, a slab behind what stood in front of it) from a poster, a door or a mat:
     most (60 %) of its voxels are structure in most of their frames, and their median colour
     does not stand out from the structure voxels of the same kind (floor, up to 15 cm above
-    it, or wall) within `REACH` metres around it that no object took. The map's voxels are read once per call of `confirmed`."""
+    it, or wall) within `REACH` metres around it that no object took. The map's voxels are
+    read once per call of `confirmed`, and only when some object is mostly structure."""
 
     REACH = 1.0
 
     def __init__(self, stage: "Map"):
         self.stage = stage
         self.vm = stage.vmap
-        self.ready = False
+        self.structure = None
+        self.ijk = None
 
     def _prepare(self) -> None:
-        vm, c = self.vm, self.stage.config
+        """The whole map's voxel positions, kinds, colours and free structure (the costly part)."""
+        vm = self.vm
         hit = [o.keys for o in self.stage.objects]
         claimed = np.isin(vm.keys, np.concatenate(hit)) if hit else np.zeros(len(vm.keys), bool)
         # the structure to compare with: what no object ever took (a door's voxels are structure too)
-        self.structure = (vm.structure * 2 >= vm.obs) & (vm.obs >= c["min_voxel_obs"])
         self.free = self.structure & ~claimed
         self.ijk = unpack(vm.keys)
         floor = self.stage.floor_height() if self.stage.up is not None else None
@@ -148,7 +150,6 @@ class _PlainStructure:
         # within 15 cm of the floor: floor (its noise reaches a few voxels up), else wall
         self.floorish = height < floor + 0.15 if floor is not None else np.zeros(len(vm.keys), bool)
         self.colours = vm.colours().astype(np.float64)
-        self.ready = True
 
     def __call__(self, keys: np.ndarray) -> bool:
         vm = self.vm
@@ -158,11 +159,13 @@ class _PlainStructure:
         rows = rows[vm.keys[rows] == keys]  # an object's voxel may have left the bounded map
         if len(rows) < 10:
             return False
-        if not self.ready:
-            self._prepare()
+        if self.structure is None:
+            self.structure = (vm.structure * 2 >= vm.obs) & (vm.obs >= self.stage.config["min_voxel_obs"])
         struct = rows[self.structure[rows]]
         if len(struct) < 0.6 * len(rows):
             return False
+        if self.ijk is None:
+            self._prepare()
         reach = int(np.ceil(self.REACH / vm.voxel_size))
         lo, hi = self.ijk[rows].min(0) - reach, self.ijk[rows].max(0) + reach
         near = np.all((self.ijk >= lo) & (self.ijk <= hi), 1) & self.free

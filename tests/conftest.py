@@ -5,6 +5,7 @@ from __future__ import annotations
 import string
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -64,3 +65,11 @@ def run_cli(*args: str, check: bool = False) -> subprocess.CompletedProcess:
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+def wait_for_bytes(path: Path, proc: subprocess.Popen, nbytes: int) -> None:
+    """Until a recorder's output holds at least `nbytes` (it must still be running, within 60 s)."""
+    deadline = time.monotonic() + 60
+    while not (path.exists() and path.stat().st_size >= nbytes):
+        assert proc.poll() is None and time.monotonic() < deadline, "the recorder ended before writing"
+        time.sleep(0.01)

@@ -6,7 +6,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ from matlens.flows.log.reader import LogReader
 from matlens.flows.log.summary import summarize
 from matlens.flows.sources.realsense import depth_to_colour, register_depth
 from matlens.stages.images import image_array
-from tests.conftest import ROOT, run_cli
+from tests.conftest import ROOT, run_cli, wait_for_bytes
 from tests.rsbag import PERIOD_NS, REAL_BAG, repeated_bag
 
 rs = pytest.importorskip("pyrealsense2")
@@ -113,19 +112,12 @@ def _start(tmp_path, bag) -> subprocess.Popen:
                              "--real-time"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _wait_for_bytes(path: Path, proc: subprocess.Popen, nbytes: int) -> None:
-    deadline = time.monotonic() + 60
-    while not (path.exists() and path.stat().st_size > nbytes):
-        assert proc.poll() is None and time.monotonic() < deadline, "the recorder ended before writing"
-        time.sleep(0.05)
-
-
 @needs_bag
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_finishes_the_file_cleanly(tmp_path, sig):
     bag = repeated_bag(tmp_path / "long.bag", 40)  # 13 s at its recorded pace
     proc = _start(tmp_path, bag)
-    _wait_for_bytes(tmp_path / "rec" / "session.mcap.partial", proc, 3 << 20)
+    wait_for_bytes(tmp_path / "rec" / "session.mcap.partial", proc, 3 << 20)
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
@@ -142,7 +134,7 @@ def test_a_killed_recorder_leaves_a_file_repair_recovers(tmp_path):
     bag = repeated_bag(tmp_path / "long.bag", 40)
     proc = _start(tmp_path, bag)
     partial = tmp_path / "rec" / "session.mcap.partial"
-    _wait_for_bytes(partial, proc, 6 << 20)
+    wait_for_bytes(partial, proc, 6 << 20)
     proc.kill()
     proc.wait(timeout=30)
     assert not (tmp_path / "rec" / "session.mcap").exists()

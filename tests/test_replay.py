@@ -20,7 +20,7 @@ from matlens.flows.log.summary import summarize
 from matlens.flows.sources.realsense import d435_depth_camera, register_depth, unregister_depth
 from matlens.flows.sources.replay import SERIAL
 from matlens.stages.images import image_array
-from tests.conftest import ROOT, run_cli
+from tests.conftest import ROOT, run_cli, wait_for_bytes
 from tests.test_record import rerun_check
 
 rs = pytest.importorskip("pyrealsense2")
@@ -106,13 +106,6 @@ def _start(root: Path, out: str, *extra: str) -> subprocess.Popen:
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _wait_for(path: Path, proc: subprocess.Popen, nbytes: int) -> None:
-    deadline = time.monotonic() + 60
-    while not (path.exists() and path.stat().st_size >= nbytes):
-        assert proc.poll() is None and time.monotonic() < deadline, "the recorder ended before writing"
-        time.sleep(0.01)
-
-
 @pytest.mark.parametrize("moment,sig", [("start", signal.SIGINT), ("file", signal.SIGTERM),
                                         ("first chunk", signal.SIGINT), ("later", signal.SIGTERM)])
 def test_a_signal_at_any_moment_leaves_a_finished_file(session, moment, sig):
@@ -123,9 +116,9 @@ def test_a_signal_at_any_moment_leaves_a_finished_file(session, moment, sig):
     if moment == "start":
         time.sleep(1.0)  # still importing, opening the session or starting the pipeline
     elif moment == "file":
-        _wait_for(partial, proc, 0)
+        wait_for_bytes(partial, proc, 0)
     else:
-        _wait_for(partial, proc, (1 << 20) if moment == "first chunk" else (20 << 20))
+        wait_for_bytes(partial, proc, (1 << 20) if moment == "first chunk" else (20 << 20))
     proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=60)
     assert not partial.exists()
@@ -148,7 +141,7 @@ def test_a_killed_recorder_leaves_a_partial_that_repair_recovers(session):
     root, _, src, _ = session
     proc = _start(root, "killed")
     partial = root / "killed" / "session.mcap.partial"
-    _wait_for(partial, proc, 20 << 20)
+    wait_for_bytes(partial, proc, 20 << 20)
     proc.kill()
     proc.wait(timeout=30)
     assert not (root / "killed" / "session.mcap").exists()

@@ -103,7 +103,8 @@ def cmd_run(args) -> int:
 
     session = Session.open(args.session)
     flow = load_flow(args.flow, args.set)
-    report = run_flow(session, flow, args.run or flow.name, force=args.force, workers=args.workers)
+    report = run_flow(session, flow, args.run or flow.name, force=args.force, workers=args.workers,
+                      one_pass=not args.stage_by_stage)
     for name, st in report["stages"].items():
         extra = f"{st['frames']} frames in {st['seconds']:.1f} s" if st["status"] == "run" else f"from {st['from']}"
         print(f"  {name:<12} {st['status']:<7} {extra}" + (f"  warnings: {'; '.join(st['warnings'])}" if st["warnings"] else ""))
@@ -475,6 +476,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE", help="override a parameter")
     p.add_argument("--force", action="store_true", help="rerun every stage, reusing nothing")
     p.add_argument("--workers", type=int, default=1, help="worker processes for stateless stages (1 to 64)")
+    p.add_argument("--stage-by-stage", action="store_true",
+                   help="each stage reads the log itself, one after another (default: stages that can, in one pass)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("batch", help="many sessions x flows, each pair what `matlens run` does; locally or on Ray")

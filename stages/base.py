@@ -137,6 +137,12 @@ class Stage:
     def finish(self) -> list[Output]:
         return []
 
+    def final_topics(self) -> set[str]:
+        """Topics whose messages may come from `finish` (after the last frame): a stage that reads
+        one runs after this one has finished, not beside it in one pass over the log. The
+        default, every output, is always right; a stage that writes only per frame says so."""
+        return set(self.outputs())
+
     def warn(self, message: str) -> None:
         if message not in self.warnings:
             self.warnings.append(message)

@@ -73,6 +73,9 @@ class Detect(Stage):
     def outputs(self) -> dict[str, str]:
         return {DETECTIONS: "vision_msgs/msg/Detection2DArray"}
 
+    def final_topics(self) -> set[str]:
+        return set()  # every message is a frame's answer
+
     def setup(self) -> None:
         c = self.config
         self.frame_index = 0

@@ -50,6 +50,9 @@ class Material(Stage):
         return {BOX_MATERIALS: "matlens_msgs/msg/MaterialArray",
                 DETECTION_ANNOTATIONS: "foxglove_msgs/msg/ImageAnnotations"}
 
+    def final_topics(self) -> set[str]:
+        return set()  # every message is a frame's answer
+
     def setup(self) -> None:
         if not self.config["model"]:
             raise StageError("material.model must name a model file (the shipped one is models/material.npz)")

@@ -36,6 +36,9 @@ class Oracle(Stage):
         return {DETECTIONS: "vision_msgs/msg/Detection2DArray", BOX_MATERIALS: "matlens_msgs/msg/MaterialArray",
                 DETECTION_ANNOTATIONS: "foxglove_msgs/msg/ImageAnnotations"}
 
+    def final_topics(self) -> set[str]:
+        return set()  # every message is a frame's answer
+
     def process(self, frame: Frame) -> list[Output]:
         c = self.config
         gt = frame.messages[c["boxes_topic"]]

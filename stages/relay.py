@@ -26,5 +26,8 @@ class Relay(Stage):
     def outputs(self) -> dict[str, str]:
         return {self.config["target"]: self.config["type"]}
 
+    def final_topics(self) -> set[str]:
+        return set()  # every message is a frame's answer
+
     def process(self, frame: Frame) -> list[Output]:
         return [Output(self.config["target"], frame.messages[self.config["source"]])]

@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from matlens.schemas import REGISTRY
-from matlens.stages.base import Frame, Input, Output, Param, Stage
+from matlens.stages.base import Frame, Input, Output, Param, Stage, StageError
 
 RGB = "/camera/camera/color/image_raw"
 DEPTH = "/camera/camera/aligned_depth_to_color/image_raw"
@@ -37,6 +37,9 @@ class ImageStats(Stage):
     def outputs(self):
         return {"/test/stats": "vision_msgs/msg/Detection2DArray"}
 
+    def final_topics(self):
+        return set()  # one answer per frame: its readers run beside it in one pass
+
     def process(self, frame: Frame):
         if self.config["sleep"]:
             time.sleep(self.config["sleep"])
@@ -47,6 +50,22 @@ class ImageStats(Stage):
         if valid < 0.2:
             self.warn("little valid depth")
         return [Output("/test/stats", _detections(rgb.header, [mean, valid], ["mean", "valid"]))]
+
+
+class FailingStats(ImageStats):
+    """ImageStats that fails on frame `fail_at`, as a stage with a bug or bad input does."""
+
+    name = "failingstats"
+    params = ImageStats.params + (Param("fail_at", int, 5, "the frame to fail on, from 0"),)
+
+    def setup(self):
+        self.n = 0
+
+    def process(self, frame: Frame):
+        if self.n == self.config["fail_at"]:
+            raise StageError(f"failingstats: failing on frame {self.n} as asked")
+        self.n += 1
+        return super().process(frame)
 
 
 class Accumulate(Stage):
@@ -75,6 +94,15 @@ class Accumulate(Stage):
     def finish(self):
         t = self.header.stamp.sec * 10**9 + self.header.stamp.nanosec
         return [Output("/test/total", _detections(self.header, [self.total / max(self.count, 1)], ["mean"]), log_time=t + 1)]
+
+
+class LateTotal(Accumulate):
+    """Says it answers only per frame, yet writes its summary in finish(): a wrong declaration."""
+
+    name = "latetotal"
+
+    def final_topics(self):
+        return set()
 
 
 class NeedsPoses(Stage):

@@ -17,7 +17,9 @@ from matlens.flows.pipeline.flowdef import load_flow
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.summary import summarize
 from matlens.flows.log.summary import read_provenance
-from matlens.flows.pipeline.runner import run_flow
+from matlens.flows.errors import FlowError
+from matlens.flows.log.summary import channel_counts
+from matlens.flows.pipeline.runner import passes, plan, run_flow
 from matlens.schemas.topics import timing_topic
 from matlens.flows.log.session import Session
 from matlens.flows.sim.simulate import simulate
@@ -124,6 +126,50 @@ def test_parallel_and_serial_runs_give_identical_sidecars(session, flow_file):
         assert _content(session.run_dir("parallel") / f"{name}.mcap") == _content(session.run_dir("serial") / f"{name}.mcap")
     assert report["stages"]["stats"]["warnings"] == json.loads(
         (session.run_dir("serial") / "report.json").read_text())["stages"]["stats"]["warnings"]
+
+
+def test_one_pass_gives_the_sidecars_of_a_stage_by_stage_run(session, flow_file):
+    flow = load_flow(str(flow_file))
+    nodes = plan(flow, set(channel_counts(session.mcap)))
+    assert [[n.spec.name for n in p] for p in passes(nodes)] == [["stats", "total"]]  # total reads stats in memory
+    run_flow(session, flow, "apart", quiet=True, one_pass=False)
+    for workers in (1, 2):
+        report = run_flow(session, load_flow(str(flow_file)), f"together{workers}", force=True, workers=workers,
+                          quiet=True)
+        assert _statuses(report) == {"stats": "run", "total": "run"}
+        for name in ("stats", "total"):
+            assert _content(session.run_dir(f"together{workers}") / f"{name}.mcap") == \
+                _content(session.run_dir("apart") / f"{name}.mcap")
+
+
+def test_a_reader_of_what_a_stage_writes_at_its_end_runs_in_the_next_pass(session):
+    default = plan(load_flow("default"), set(channel_counts(session.mcap)))
+    assert [[n.spec.name for n in p] for p in passes(default)] == [["detect", "material", "slam"], ["map"]]
+    assert [[n.spec.name for n in p] for p in passes(default, together=False)] == [[n.spec.name] for n in default]
+
+
+def test_a_failing_stage_stops_its_pass_and_nothing_looks_finished(session, tmp_path):
+    flow = tmp_path / "fail.toml"
+    flow.write_text(FLOW.replace("ImageStats", "FailingStats"))
+    with pytest.raises(FlowError, match="failing on frame 5"):
+        run_flow(session, load_flow(str(flow)), "f", quiet=True)
+    run_dir = session.run_dir("f")
+    assert not (run_dir / "stats.mcap").exists() and not (run_dir / "total.mcap").exists()
+    assert (run_dir / "stats.mcap.partial").exists() and not (run_dir / "report.json").exists()
+
+
+def test_a_stage_that_writes_a_streamed_topic_at_its_end_is_named(session, tmp_path):
+    flow = tmp_path / "late.toml"
+    flow.write_text(FLOW.replace("Accumulate", "LateTotal") + """
+[stages.copy]
+uses = "relay"
+source = "/test/total"
+target = "/test/copy"
+type = "vision_msgs/msg/Detection2DArray"
+""")
+    with pytest.raises(FlowError, match="total wrote /test/total in finish.*final_topics"):
+        run_flow(session, load_flow(str(flow)), "late", quiet=True)
+    assert not (session.run_dir("late") / "copy.mcap").exists()
 
 
 def test_a_killed_run_leaves_no_complete_sidecar_and_the_rerun_matches(session, flow_file, tmp_path):

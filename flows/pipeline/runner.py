@@ -20,7 +20,9 @@ import hashlib
 import json
 import os
 import shutil
+import threading
 import time
+from collections import defaultdict
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -36,6 +38,7 @@ from matlens.flows.pipeline.flowdef import Flow, StageSpec
 from matlens.flows.log.reader import LogReader, chunk_problem
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.log.summary import channel_counts, read_provenance
+from matlens.flows.pipeline import onepass
 from matlens.flows.pipeline.parallel import ordered_map
 from matlens.flows.progress import Progress, note
 from matlens.flows.log.session import (REPORT, Session, code_version, content_digest, file_digest, locked,
@@ -184,9 +187,12 @@ def _find_cached(session: Session, name: str, key: str, prefer: Path) -> Path | 
 # ---- running ----------------------------------------------------------------------------
 
 def run_flow(session: Session, flow: Flow, run: str, force: bool = False, workers: int = 1,
-             quiet: bool = False, split: Split | None = None) -> dict:
+             quiet: bool = False, split: Split | None = None, one_pass: bool = True) -> dict:
     """Run `flow` over `session` into runs/<run>/; `split` (from `matlens batch`) runs each
-    stateless stage over frame ranges on other workers instead of in this process."""
+    stateless stage over frame ranges on other workers instead of in this process.
+
+    `one_pass` runs the stages that can go together in one pass over the log (`passes`);
+    without it each stage reads the log itself, one after another (same sidecars)."""
     if not run or "/" in run or run.startswith("."):
         raise FlowError(f"run name {run!r} must be a plain folder name.")
     if not 1 <= workers <= 64:
@@ -204,11 +210,11 @@ def run_flow(session: Session, flow: Flow, run: str, force: bool = False, worker
         (run_dir / REPORT).unlink(missing_ok=True)
         for stale in run_dir.glob("*.mcap.partial"):
             stale.unlink()  # a killed run's half sidecar: derived data, recomputed
-        return _run_locked(session, flow, run, run_dir, topic_counts, force, workers, quiet, split)
+        return _run_locked(session, flow, run, run_dir, topic_counts, force, workers, quiet, split, one_pass)
 
 
 def _run_locked(session: Session, flow: Flow, run: str, run_dir: Path, topic_counts: dict, force: bool,
-                workers: int, quiet: bool, split: Split | None = None) -> dict:
+                workers: int, quiet: bool, split: Split | None = None, one_pass: bool = True) -> dict:
     external = external_sidecars(run_dir)
     nodes = plan(flow, set(topic_counts), {t: name for name, x in external.items() for t in x["topics"]})
     keys = {"session": session_key(session), **{name: x["key"] for name, x in external.items()}}
@@ -221,25 +227,29 @@ def _run_locked(session: Session, flow: Flow, run: str, run_dir: Path, topic_cou
     write_atomic(run_dir / "flow.toml", flow.to_toml({"code_version": code_version(), "session": session.name}))
     started = time.time()
     frames_of: dict[str, int] = {name: max(x["topics"].values(), default=0) for name, x in external.items()}
+    to_run = []
     for node in nodes:
         name = node.spec.name
         target = run_dir / f"{name}.mcap"
         cached = None if force else _find_cached(session, name, node.key, target)
-        if cached is not None:
-            if cached != target:
-                _link(cached, target)
-            node.status = "reused"
-            prov = read_provenance(target) or {}
-            node.report = {"status": "reused", "from": str(cached.relative_to(session.root)),
-                           "frames": prov.get("frames", 0), "seconds": 0.0, "original_seconds": prov.get("seconds"),
-                           "warnings": prov.get("warnings", [])}
-            if not quiet:
-                note(f"{name}: reused {cached.relative_to(session.root)}")
-        else:
-            inputs = [session.mcap] + sorted({run_dir / f"{p}.mcap" for p in node.providers.values() if p != "session"})
+        if cached is None:
             node.status = "run"
-            node.report = _run_stage(node, inputs, target, keys, topic_counts, frames_of, workers, quiet, split)
+            to_run.append(node)
+            continue
+        if cached != target:
+            _link(cached, target)
+        node.status = "reused"
+        prov = read_provenance(target) or {}
+        node.report = {"status": "reused", "from": str(cached.relative_to(session.root)),
+                       "frames": prov.get("frames", 0), "seconds": 0.0, "original_seconds": prov.get("seconds"),
+                       "warnings": prov.get("warnings", [])}
         frames_of[name] = int(node.report.get("frames") or 0)
+        if not quiet:
+            note(f"{name}: reused {cached.relative_to(session.root)}")
+    for group in passes(to_run, together=one_pass and split is None):
+        _run_pass(group, session, run_dir, keys, topic_counts, frames_of, workers, quiet, split)
+        for node in group:
+            frames_of[node.spec.name] = int(node.report.get("frames") or 0)
     report = {"session": session.name, "run": run, "flow": flow.name, "code_version": code_version(),
               "started": _iso(started), "finished": _iso(time.time()), "seconds": round(time.time() - started, 3),
               "stages": {n.spec.name: {"key": n.key, **n.report} for n in nodes},
@@ -247,20 +257,103 @@ def _run_locked(session: Session, flow: Flow, run: str, run_dir: Path, topic_cou
     return seal_run(session, run, report)  # last: the run is finished
 
 
-def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topic_counts: dict, frames_of: dict,
-               workers: int, quiet: bool, split: Split | None = None) -> dict:
+def passes(nodes: list[Planned], together: bool = True) -> list[list[Planned]]:
+    """The stages to run, grouped into passes over the log, in order.
+
+    A stage joins the pass of the stages it reads, unless it reads a topic one of them writes
+    only when finished (`Stage.final_topics`, e.g. SLAM's optimised trajectory): it then runs
+    in the next pass, reading that stage's finished sidecar from disk."""
+    if not together:
+        return [[n] for n in nodes]
+    by_name = {n.spec.name: n for n in nodes}
+    level: dict[str, int] = {}
+    for node in nodes:
+        lv = 0
+        for topic, provider in node.providers.items():
+            if provider in level:
+                final = topic in by_name[provider].spec.stage.final_topics()
+                lv = max(lv, level[provider] + int(final))
+        level[node.spec.name] = lv
+    return [[n for n in nodes if level[n.spec.name] == k] for k in range(max(level.values(), default=-1) + 1)]
+
+
+def _run_pass(group: list[Planned], session: Session, run_dir: Path, keys: dict, topic_counts: dict,
+              frames_of: dict, workers: int, quiet: bool, split: Split | None) -> None:
+    """Run the stages of one pass: alone as before, or together on threads (`onepass`)."""
+    names = {n.spec.name for n in group}
+    totals = dict(frames_of)
+    for node in group:
+        totals[node.spec.name] = _total(node, topic_counts, totals)
+
+    def on_disk(node):
+        return sorted({run_dir / f"{p}.mcap" for p in node.providers.values() if p != "session" and p not in names})
+
+    if len(group) == 1:
+        node = group[0]
+        node.report = _run_stage(node, [session.mcap] + on_disk(node), run_dir / f"{node.spec.name}.mcap", keys,
+                                 totals[node.spec.name], workers, quiet, split)
+        return
+    abort = threading.Event()
+    window = 16 + sum(_lag(n.spec.stage, workers) for n in group)
+    disk_readers: dict[str, list[onepass.Feed]] = defaultdict(list)
+    stage_readers: dict[str, dict[str, list[onepass.Feed]]] = {name: defaultdict(list) for name in names}
+    feeds = {}
+    for node in group:
+        name = node.spec.name
+        declared = [i.topic for i in node.spec.stage.inputs() if i.topic in node.providers]
+        upstream = {node.providers[t] for t in declared if node.providers[t] in names}
+        disk = [t for t in declared if node.providers[t] not in names]
+        feeds[name] = feed = onepass.Feed(name, {onepass.DISK} | upstream, abort, window * (len(disk) + 1))
+        for t in declared:
+            (stage_readers[node.providers[t]][t] if node.providers[t] in names else disk_readers[t]).append(feed)
+    files = [session.mcap] + sorted({p for n in group for p in on_disk(n)})
+    jobs = {"log reader": lambda: onepass.hub(LogReader(files).messages(list(disk_readers)), disk_readers,
+                                              list(feeds.values()), abort)}
+    for node in group:
+        name = node.spec.name
+        outlet = onepass.Outlet(name, stage_readers[name], feeds[name])
+        jobs[name] = (lambda node=node, outlet=outlet: _run_stage(
+            node, [], run_dir / f"{node.spec.name}.mcap", keys, totals[node.spec.name], workers, quiet,
+            feed=feeds[node.spec.name], outlet=outlet))
+    reports = onepass.run_threads(jobs, abort, list(feeds.values()))
+    for node in group:
+        node.report = reports[node.spec.name]
+
+
+def _total(node: Planned, topic_counts: dict, totals: dict) -> int | None:
+    """Frames the stage will see, for its progress line: its trigger's messages (or upstream frames)."""
+    declared = node.spec.stage.inputs()
+    trigger = next((i for i in declared if i.trigger), next(i for i in declared if not i.latched))
+    provider = node.providers.get(trigger.topic)
+    return topic_counts.get(trigger.topic) if provider == "session" else totals.get(provider or "")
+
+
+def _lag(stage: Stage, workers: int) -> int:
+    """Frames a stage may hold before answering: its batch, or its worker processes' queue."""
+    batch = max(1, int(stage.config.get("batch", 1)))
+    if stage.stateless and workers > 1:
+        return (3 * workers + 1) * max(BATCH, batch) + 1
+    return batch + 1
+
+
+def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, total: int | None,
+               workers: int, quiet: bool, split: Split | None = None, feed: onepass.Feed | None = None,
+               outlet: onepass.Outlet | None = None) -> dict:
+    """One stage over its frames: read from `inputs`, or, in a pass, from `feed`, answering
+    the stages of the pass that read it through `outlet`."""
     spec, stage = node.spec, node.spec.stage
     declared = stage.inputs()
     trigger = next((i for i in declared if i.trigger), next(i for i in declared if not i.latched))
-    total = topic_counts.get(trigger.topic) if node.providers.get(trigger.topic) == "session" \
-        else frames_of.get(node.providers.get(trigger.topic, ""))
     progress = None if quiet else Progress(spec.name, total)
     outputs = stage.outputs()
     started = time.time()
     latencies: list[float] = []
     writer = LogWriter(target)
     try:
-        frames = _frames(LogReader(inputs), declared, trigger, stage)
+        source = feed.messages() if feed is not None else LogReader(inputs).messages([i.topic for i in declared])
+        frames = _frames(source, declared, trigger, stage)
+        if outlet is not None:
+            frames = outlet.track(frames)
         batch = max(1, int(stage.config.get("batch", 1)))
         ranged = stage.stateless and split is not None and (total or 0) > split.frames
         if ranged:
@@ -278,7 +371,11 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topi
         for log_time, encoded, seconds, warnings in results:
             for topic, data, t in encoded:
                 _write(writer, outputs, spec.name, topic, data, t if t is not None else log_time)
+                if outlet is not None:
+                    outlet.send(topic, outputs[topic], data, t if t is not None else log_time)
             writer.write(timing_topic(spec.name), TIMING_TYPE, _timing(spec.name, log_time, seconds), log_time)
+            if outlet is not None:
+                outlet.answered(log_time)
             latencies.append(seconds)
             for w in warnings:
                 stage.warn(w)
@@ -288,11 +385,15 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topi
         if (ranged or stage.stateless and workers > 1) and type(stage).finish is not Stage.finish:
             _setup(stage)  # the workers did the frames; finish() runs here
         for out in stage.finish():
+            if outlet is not None:
+                outlet.final(out.topic)
             t = out.log_time if out.log_time is not None else last_time
             _write(writer, outputs, spec.name, out.topic, REGISTRY.encode(outputs[out.topic], out.msg), t or 0)
     except BaseException:
         writer.abort()  # kept as <stage>.mcap.partial: never mistaken for a finished sidecar
         raise
+    if outlet is not None:
+        outlet.close()  # only a whole stage closes: its readers never finish on part of it
     seconds = time.time() - started
     lat = np.array(latencies) * 1000 if latencies else np.zeros(1)
     report = {"status": "run", "frames": len(latencies), "seconds": round(seconds, 3),
@@ -310,9 +411,9 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topi
     return report
 
 
-def _frames(reader: LogReader, declared: list[Input], trigger: Input, stage: Stage, start: int | None = None,
-            end: int | None = None, latest: dict | None = None):
-    """Yield (log_time, {topic: LogMessage}) per trigger message: all inputs with its log time,
+def _frames(messages, declared: list[Input], trigger: Input, stage: Stage, latest: dict | None = None):
+    """Yield (log_time, {topic: LogMessage}) per trigger message of `messages` (the stage's
+    inputs merged in log-time order): all inputs with its log time,
     and the latest message of latched inputs (`latest` seeds them when reading from `start`).
     Frames missing a required input are skipped."""
     latched = {i.topic for i in declared if i.latched}
@@ -333,7 +434,7 @@ def _frames(reader: LogReader, declared: list[Input], trigger: Input, stage: Sta
         msgs.update(group)
         return group_time, msgs
 
-    for m in reader.messages(topics=[i.topic for i in declared], start=start, end=end):
+    for m in messages:
         if m.log_time != group_time:
             frame = flush()
             if frame:
@@ -424,7 +525,7 @@ def process_range(item: tuple) -> list[tuple]:
     declared = stage.inputs()
     trigger = next((i for i in declared if i.trigger), next(i for i in declared if not i.latched))
     size = max(1, int(stage.config.get("batch", 1)))
-    frames = _frames(reader, declared, trigger, stage, start, end, latest)
+    frames = _frames(reader.messages([i.topic for i in declared], start, end), declared, trigger, stage, latest)
     return [r for b in _batched(frames, size) for r in _process_frames(stage, b)]
 
 

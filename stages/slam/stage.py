@@ -128,6 +128,10 @@ class Slam(Stage):
             out[SLAM_MAP_POINTS] = "sensor_msgs/msg/PointCloud2"
         return out
 
+    def final_topics(self) -> set[str]:
+        """The optimised trajectory, its /tf and the last sparse map come from finish()."""
+        return {SLAM_TRAJECTORY, TF, SLAM_MAP_POINTS} & set(self.outputs())
+
     def setup(self) -> None:
         c = self.config
         self.passthrough = Passthrough(c)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import sys
+import threading
 import time
 from typing import Callable, Iterator
 
@@ -33,6 +34,30 @@ def reporting(reporter: Reporter | None) -> Iterator[None]:
         yield
     finally:
         _REPORTER.reset(token)
+
+
+@contextlib.contextmanager
+def side_by_side() -> Iterator[None]:
+    """Concurrent jobs (the stages of one pass) share one progress line, each job's latest
+    count joined, instead of overwriting each other's; final lines stay as they are."""
+    parent = _REPORTER.get()
+    if parent is None:
+        yield
+        return
+    latest: dict[str, str] = {}
+    lock = threading.Lock()
+
+    def joined(text: str, final: bool) -> None:
+        with lock:
+            if final:
+                latest.pop(text.split(":", 1)[0], None)
+                parent(text, True)
+            else:
+                latest[text.split(":", 1)[0]] = text
+                parent("  |  ".join(latest.values()), False)
+
+    with reporting(joined):
+        yield
 
 
 def note(text: str) -> None:

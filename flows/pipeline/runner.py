@@ -40,7 +40,7 @@ from matlens.flows.log.writer import LogWriter
 from matlens.flows.log.summary import channel_counts, read_provenance
 from matlens.flows.pipeline import onepass
 from matlens.flows.pipeline.parallel import ordered_map
-from matlens.flows.progress import Progress, note
+from matlens.flows.progress import Progress, note, side_by_side
 from matlens.flows.log.session import (REPORT, Session, code_version, content_digest, file_digest, locked,
                                       run_problem, seal_run, shipped_file, write_atomic)
 
@@ -315,7 +315,8 @@ def _run_pass(group: list[Planned], session: Session, run_dir: Path, keys: dict,
         jobs[name] = (lambda node=node, outlet=outlet: _run_stage(
             node, [], run_dir / f"{node.spec.name}.mcap", keys, totals[node.spec.name], workers, quiet,
             feed=feeds[node.spec.name], outlet=outlet))
-    reports = onepass.run_threads(jobs, abort, list(feeds.values()))
+    with side_by_side():
+        reports = onepass.run_threads(jobs, abort, list(feeds.values()))
     for node in group:
         node.report = reports[node.spec.name]
 

@@ -14,6 +14,7 @@ from matlens.flows.log.output import SESSION_FILE, check_output
 from matlens.flows.log.session import locked
 from matlens.flows.log.summary import summarize
 from matlens.flows.log.writer import LogWriter
+from matlens.flows.progress import Progress
 
 
 def repair(src: str | Path, dst: str | Path, force: bool = False) -> dict:
@@ -42,6 +43,7 @@ def _repair(src: Path, dst: Path) -> dict:
                        f"({scan.stop or 'it is empty'}); nothing was written.")
     writer = LogWriter(dst, profile=scan.header.profile if scan.header else "ros2", unique=True)
     count = orphans = 0
+    progress = Progress(f"repair {src.name}", None, unit="messages")  # a damaged file has no trustworthy count
     try:
         for msg in _chain(first, messages):
             ch = scan.channels.get(msg.channel_id)
@@ -50,6 +52,8 @@ def _repair(src: Path, dst: Path) -> dict:
                 continue
             writer.copy(log_message(scan.schemas.get(ch.schema_id), ch, msg, src))
             count += 1
+            progress.update()
+        progress.close()
         for meta in scan.metadata:
             writer.add_metadata(meta.name, dict(meta.metadata))
         writer.close()
@@ -78,14 +82,19 @@ def bundle(paths: list[Path], dst: Path, force: bool = False) -> int:
     """Merge several logs into one self-contained ros2 MCAP, keeping each file's metadata."""
     check_output(dst, paths, force=force)
     reader = LogReader(paths)
+    summaries = [summarize(p) for p in paths]
+    progress = Progress(f"bundle {dst.name}", sum(c["count"] for s in summaries for c in s["channels"]),
+                        unit="messages")
     writer = LogWriter(dst, unique=True)
     n = 0
     try:
         for msg in reader.messages():
             writer.copy(msg)
             n += 1
-        for p in paths:
-            for meta in summarize(p)["metadata"]:
+            progress.update()
+        progress.close()
+        for p, summary in zip(paths, summaries):
+            for meta in summary["metadata"]:
                 writer.add_metadata(meta["name"], {**meta["data"], "source": p.name} if meta["name"] == PROVENANCE
                                     else meta["data"])
         writer.close()

@@ -1,18 +1,27 @@
-"""`matlens view`: a log as a Rerun recording, on the log-time timeline of its frames.
+"""`matlens view`: a log as a compact Rerun recording, on a log-time and a frame timeline.
 
-Every channel matlens does not draw itself goes through Rerun's own MCAP importer
-(`rerun.chunk.McapReader`), untouched by Python: images, camera info, transforms, point
-clouds, and whatever else that importer understands (IMU, /rosout text logs, JointState,
-NavSatFix, ...); a channel it makes nothing of is listed once as not shown. matlens
-draws its own channels: detections and materials as boxes over the colour image ("class ·
-material probability", coloured by material), ground-truth boxes, 3D objects, voxel maps as
-coloured points, trajectories, the camera placed by its pose, and time series of stage
-latency, detections per frame and tracking state. A blueprint lays it out; a second run
-(`--run A --run B`) gets its own entity tree and its own views beside the first.
+matlens draws the camera itself, compactly: colour as JPEG (`EncodedImage`; the JPEG of a
+compressed topic is passed through as it is), aligned depth as 16-bit PNG (`EncodedDepthImage`)
+at every second pixel on a depth image plane of its own, other single-channel images (the
+ground-truth instances) as lossless PNG on the colour plane, one pinhole per camera frame (the
+first camera-info channel of that frame: aligned depth's info names the colour frame and adds
+none), and /tf_static as static transforms. It also draws its own channels: boxes over the
+colour image ("class · material p", coloured by material), 3D objects labelled "class · material",
+voxel maps as points coloured by material, trajectories, the rover and its camera placed by each
+pose, and time series of stage latency, detections per frame and tracking state. Every other
+channel goes through Rerun's own MCAP importer (`rerun.chunk.McapReader`), untouched by Python
+(IMU, /rosout, JointState, point clouds, ...); a channel it makes nothing of is listed once as
+not shown. Ground truth stays under `/groundtruth`, drawn in its own colour and hidden by the
+blueprint until a user shows it. A second run (`--run A --run B`) gets its own entity tree and
+its own views beside the first.
 
-Frames: Rerun 0.41 places the importer's images in `<frame_id>_image_plane` and chains
-`/tf_static`; matlens links the root to `world` and `world` to the rover's `base_link` (or to
-the camera frame when there is no mounting transform) with each frame's pose.
+Frames (Rerun 0.41's named frames): the root is the frame the rover is placed in (slam's `map`,
+or `world` for a raw session); ground truth in `world` is placed in `map` by the first frame both
+poses have (slam's map is the rover at its first frame), so the two maps lie on each other.
+Every child frame is defined by one entity only (`tests/test_view.py` reads that back).
+
+Timelines: `message_log_time` (the log time of each message, as Rerun's importer names it) and
+`frame`, the index of the colour frame at or before it.
 """
 
 from __future__ import annotations
@@ -22,32 +31,47 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from matlens.schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
+from matlens.schemas.topics import (BASE_LINK, DETECTION_ANNOTATIONS, GT_POSE, MAP_FRAME, MAP_MARKERS,
+                                    MATERIAL_COLORS, MATERIALS, OPTICAL, OTHER, SLAM_POSE, SLAM_TRAJECTORY, TF,
+                                    TF_STATIC, WORLD_FRAME)
+from matlens.stages.base import StageError
 from matlens.stages.geometry import box_corners, matrix_to_quat, pose_matrix
 from matlens.stages.images import image_array
 
-from matlens.flows.errors import ReportError
+from matlens.flows.errors import LogError, ReportError
 from matlens.flows.log.output import atomic_path, check_output
-from matlens.flows.errors import LogError
 from matlens.flows.log.reader import LogReader, chunk_problem, read_summary
 from matlens.flows.log.summary import summarize
-from matlens.schemas.topics import (DETECTION_ANNOTATIONS, GT_POSE, MAP_MARKERS, SLAM_POSE, SLAM_TRAJECTORY, TF,
-                                    TF_STATIC)
-from matlens.flows.progress import note
+from matlens.flows.progress import Progress, note
 
 TIMELINE = "message_log_time"
-STANDARD = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo",
-            "sensor_msgs/msg/PointCloud2", "tf2_msgs/msg/TFMessage")
+FRAME_TIMELINE = "frame"
+IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED = "sensor_msgs/msg/CompressedImage"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+STANDARD = (IMAGE, COMPRESSED, CAMERA_INFO, "sensor_msgs/msg/PointCloud2", "tf2_msgs/msg/TFMessage")
 SEMANTIC = ("vision_msgs/msg/Detection2DArray", "matlens_msgs/msg/MaterialArray", "matlens_msgs/msg/LabeledBox2DArray",
             "matlens_msgs/msg/ObjectArray", "matlens_msgs/msg/VoxelLabels", "matlens_msgs/msg/TrackingState",
             "matlens_msgs/msg/StageTiming", "geometry_msgs/msg/PoseStamped")
+DRAWN = SEMANTIC + (IMAGE, COMPRESSED, CAMERA_INFO)  # by matlens; /tf_static too
 LABELS = list(MATERIALS) + [OTHER]
 POSE_PREFERENCE = (SLAM_TRAJECTORY, SLAM_POSE, GT_POSE)
 # matlens' drawings for other tools: view draws the same from the channels they are made of
 # (and /tf of a log with poses, which view places the rover by)
 DRAWN_BY_MATLENS = (MAP_MARKERS, DETECTION_ANNOTATIONS)
+GT_ROOT = "/groundtruth"
+GT_COLOR = (255, 200, 0)     # ground truth's boxes and path: one colour of its own
+RUN_COLOR = (0, 200, 255)    # the run's path
+GENERIC_CLASSES = ("", "?", "object")  # a class that says nothing is left out of labels
+JPEG_QUALITY = 80            # README: the .rrd figures; 23 kB a 640x480 frame at 75, 38 kB at 85
+DEPTH_STEP = 2               # depth drawn at every second pixel: a quarter of the PNG bytes
+# depth noise leaves LZ matching nothing to find: Huffman alone is 2 % smaller and 30 % faster
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+PLANE_DISTANCE = 0.3         # metres from the camera to its drawn image plane (the frustum's depth)
+ROVER_BODY = ((0.0, 0.0, 0.12), (0.22, 0.16, 0.1))  # centre and half size in base_link, metres
 
 
 @dataclass
@@ -77,12 +101,34 @@ def _summary(path: Path) -> dict:
     return summarize(path)
 
 
-def _types_of(path: Path) -> dict[str, str]:
-    return {c["topic"]: c["type"] for c in _summary(path)["channels"]}
-
-
 def _material_color(label: str) -> tuple[int, int, int]:
     return MATERIAL_COLORS.get(label, (230, 230, 230))
+
+
+def _label(class_id: str, material: str | None = None, p: float | None = None) -> str:
+    """A short box label: "chair · wood 0.93"; a class that says nothing ("object") is left out."""
+    parts = [class_id] if class_id not in GENERIC_CLASSES else []
+    if material:
+        parts.append(material)
+    text = " · ".join(parts) or class_id
+    return f"{text} {p:.2f}" if p is not None else text
+
+
+@dataclass
+class _Pass:
+    """What one source's pass keeps between messages."""
+
+    source: Source
+    pose_topic: str | None
+    T_base_cam: np.ndarray
+    base_frame: str
+    frame_topic: str | None
+    pending: dict = field(default_factory=dict)        # log time -> [detections, materials]
+    trajectories: dict = field(default_factory=dict)   # entity -> (frame, [positions])
+    series: dict = field(default_factory=dict)         # entity -> ([times], [values])
+    poses: dict = field(default_factory=dict)          # frame (of the rover's poses) or topic:frame -> {t: pose}
+    pose_frame: str | None = None                      # the frame the rover is placed in
+    failed: set = field(default_factory=set)           # image topics matlens cannot decode
 
 
 class Viewer:
@@ -98,10 +144,23 @@ class Viewer:
         self.frames_logged: dict[str, int] = {}
         self.image_entity: dict[str, str] = {}  # source name -> entity of its colour image
         self.depth_entity: dict[str, str] = {}
+        self.depth_entities: list[str] = []     # every depth-like image and its plane: not in the 3D view
         self.extra_series: list[str] = []
+        self.frame_times: list[int] = []        # log times of the colour frames: the frame timeline
+        self.pinholes: dict[str, list] = {}     # camera frame -> [entity that owns it, last intrinsics]
+        self.info_values: dict[str, tuple] = {}  # camera info entity without a pinhole -> last intrinsics
+        self.depth_planes: dict[str, list] = {}  # depth topic -> [pinhole entity, plane frame, last intrinsics]
+        self.frames_3d: set[str] = set()        # frames that 3D data was logged in
+        self.root: str | None = None            # the frame of the rover's poses (first source)
+        self.poses: dict = {}                   # frame -> {log time: camera pose}, first source
+        self.rover_start: tuple[np.ndarray, np.ndarray] | None = None  # base position, heading in root
+        self.bounds: dict[str, np.ndarray] = {}  # frame -> 2 x 3 box of the latest voxel map (not truth)
+        self.path: list[np.ndarray] = []
+        self.summaries = {f: _summary(f) for s in sources for f in s.files}
         for s in sources:
             for f in s.files:
-                s.topics.update(_types_of(f))
+                s.topics.update({c["topic"]: c["type"] for c in self.summaries[f]["channels"]})
+        self.has_cameras = any(ty == CAMERA_INFO for s in sources for ty in s.topics.values())
 
     def _wanted(self, topic: str) -> bool:
         return self.topic_re is None or bool(self.topic_re.search(topic))
@@ -109,23 +168,43 @@ class Viewer:
     # ---- the recording --------------------------------------------------------------
     def write(self, rec) -> dict:
         rr = self.rr
+        rec.set_log_time_enabled(False)  # the wall clock of `matlens view` is no timeline of the log
         rr.log("/", rr.AnnotationContext([(i, name, _material_color(name)) for i, name in enumerate(LABELS)]),
                static=True, recording=rec)
-        rr.log("/", rr.Transform3D(parent_frame="tf#/", child_frame="world"), static=True, recording=rec)
         rr.log("/legend", rr.TextDocument(_legend(), media_type="text/markdown"), static=True, recording=rec)
         for source in self.sources:
+            self._log_source(source, rec)
             self._import_standard(source, rec)
-            self._log_semantic(source, rec)
+        self._link_frames(rec)
         return {"frames": self.frames_logged, "skipped": self.skipped}
 
+    def _frame(self, source: Source, name: str) -> str:
+        """A frame of this source's rover and camera; `map` and `world` are shared by all runs."""
+        if not source.prefix or name in (MAP_FRAME, WORLD_FRAME):
+            return name
+        return f"{source.name}/{name}"
+
+    def _plane(self, frame: str) -> str | None:
+        """The frame Rerun draws a camera's images in, when some camera info gives it a pinhole."""
+        return f"{frame}_image_plane" if self.has_cameras else None
+
+    def _set_time(self, t: int, rec) -> None:
+        self.rr.set_time(TIMELINE, timestamp=np.datetime64(t, "ns"), recording=rec)
+        if self.frame_times:
+            self.rr.set_time(FRAME_TIMELINE, sequence=int(self._frame_index(np.array([t]))[0]), recording=rec)
+
+    def _frame_index(self, times: np.ndarray) -> np.ndarray:
+        """The colour frame at or before each log time (the first frame for earlier times)."""
+        return np.maximum(np.searchsorted(np.asarray(self.frame_times), times, side="right") - 1, 0)
+
     def _import_standard(self, source: Source, rec) -> None:
-        """Standard channels through Rerun's MCAP importer, under the source's prefix."""
+        """What matlens does not draw, through Rerun's MCAP importer, under the source's prefix."""
         from rerun.chunk import McapReader
 
         own_poses = any(t in source.topics for t in POSE_PREFERENCE)
         for path in source.files:
-            types = _types_of(path)
-            topics = [t for t, ty in types.items() if ty not in SEMANTIC and self._wanted(t) and not _is_depth(t, ty)
+            types = {c["topic"]: c["type"] for c in self.summaries[path]["channels"]}
+            topics = [t for t, ty in types.items() if ty not in DRAWN and t != TF_STATIC and self._wanted(t)
                       and t not in DRAWN_BY_MATLENS and not (own_poses and t == TF)]
             if not topics:
                 continue
@@ -139,133 +218,304 @@ class Viewer:
                 shown.add(entity.replace("\\", ""))  # Rerun escapes spaces in entity paths
                 if source.prefix:
                     chunk = chunk.with_entity_path(source.prefix + entity)
-                self.rr.send_chunks(chunk, recording=rec)
+                self.rr.send_chunks(self._on_frames(chunk), recording=rec)
             for t in topics:  # what Rerun's importer made nothing of, listed once
                 if types[t] not in STANDARD and not any(e in (t, t + "/") or e.startswith(t + "/") for e in shown):
                     self.skipped[t] = f"{types[t] or 'no schema'}: neither Rerun's MCAP importer nor matlens shows this type"
-            for t in topics:
-                if types[t] == "sensor_msgs/msg/Image" and "color" in t and source.name not in self.image_entity:
-                    self.image_entity[source.name] = source.prefix + t
 
-    def _log_semantic(self, source: Source, rec) -> None:
-        rr = self.rr
-        topics = [t for t, ty in source.topics.items() if (ty in SEMANTIC or _is_depth(t, ty)) and self._wanted(t)]
-        info_topic = next((t for t, ty in source.topics.items() if ty == "sensor_msgs/msg/CameraInfo" and "depth" in t), None) \
-            or next((t for t, ty in source.topics.items() if ty == "sensor_msgs/msg/CameraInfo"), None)
-        if info_topic and any(_is_depth(t, source.topics[t]) for t in topics):
-            topics.append(info_topic)
+    def _on_frames(self, chunk):
+        """An imported chunk with the frame timeline added beside its log time."""
+        import pyarrow as pa
+        from rerun.chunk import Chunk
+
+        if not self.frame_times or chunk.is_static or TIMELINE not in chunk.timeline_names:
+            return chunk
+        batch = chunk.to_record_batch()
+        times = batch.column(TIMELINE).cast(pa.int64()).to_numpy()
+        batch = batch.append_column(FRAME_TIMELINE, pa.array(self._frame_index(times), pa.int64()))
+        (out,) = Chunk.from_record_batch(batch, index=chunk.timeline_names + [FRAME_TIMELINE],
+                                         entity_path=str(chunk.entity_path))
+        return out
+
+    def _log_source(self, source: Source, rec) -> None:
+        """One pass over the channels matlens draws, grouped by log time."""
+        topics = [t for t, ty in source.topics.items() if (ty in DRAWN or t == TF_STATIC) and self._wanted(t)]
         if not topics:
             return
-        pose_topic = next((t for t in POSE_PREFERENCE if t in source.topics), None)
         T_base_cam, cam_frame = _mounting(source)
-        pending: dict[str, list] = {}
-        trajectories: dict[str, list] = {}
-        series: dict[str, tuple[list, list]] = {}
-        image_frame = _image_frame(source)
-        depth_pinhole = False
-        for msg, obj in LogReader(source.files).decoded(topics=topics, start=self.start, end=self.end):
-            entity = source.prefix + msg.topic
-            for t in [t for t in pending if t < msg.log_time]:  # frames whose materials never came
-                self._flush(pending, t, image_frame, rec, final=True)
-            rr.set_time(TIMELINE, timestamp=np.datetime64(msg.log_time, "ns"), recording=rec)
-            ty = msg.type
-            if ty == "sensor_msgs/msg/CameraInfo":
-                if not depth_pinhole:  # the depth gets an image plane of its own, off the colour's
-                    depth_pinhole = True
-                    rr.log(source.prefix + "/depth_camera", rr.Pinhole(
-                        image_from_camera=np.asarray(obj.k).reshape(3, 3), resolution=[obj.width, obj.height],
-                        parent_frame=_prefixed(source, obj.header.frame_id or "camera_color_optical_frame"),
-                        child_frame=_prefixed(source, "depth_image_plane"), image_plane_distance=0.3),
-                        static=True, recording=rec)
-            elif _is_depth(msg.topic, ty):
-                depth = image_array(obj)
-                rr.log(entity, rr.DepthImage(depth, meter=1000.0, colormap="turbo"),
-                       rr.CoordinateFrame(_prefixed(source, "depth_image_plane")), recording=rec)
-                self._count(entity)
+        state = _Pass(source, next((t for t in POSE_PREFERENCE if t in source.topics), None), T_base_cam,
+                      self._frame(source, BASE_LINK if T_base_cam is not _EYE else cam_frame),
+                      None if self.frame_times else _frame_topic(source, topics))
+        total = None if self.start is not None or self.end is not None else sum(
+            c["count"] for f in source.files for c in self.summaries[f]["channels"] if c["topic"] in topics)
+        progress = Progress(f"view {source.name}", total, unit="messages")
+        reader = LogReader(source.files)
+        group: list = []
+        for msg in reader.messages(topics=topics, start=self.start, end=self.end):
+            if group and msg.log_time != group[0].log_time:
+                self._log_group(state, group, reader.registry, rec)
+                progress.update(len(group))
+                group = []
+            group.append(msg)
+        if group:
+            self._log_group(state, group, reader.registry, rec)
+            progress.update(len(group))
+        progress.close()
+        for t in list(state.pending):
+            self._flush(state, t, rec, final=True)
+        self._log_paths(state, rec)
+        if self.root is None and state.pose_frame:
+            self.root, self.poses = state.pose_frame, state.poses
+
+    def _log_group(self, state: _Pass, group: list, registry, rec) -> None:
+        """The messages of one log time: camera info first (the images' planes), then images."""
+        group.sort(key=lambda m: {CAMERA_INFO: 0, IMAGE: 1, COMPRESSED: 1}.get(m.type, 2))
+        t = group[0].log_time
+        for old in [p for p in state.pending if p < t]:  # frames whose materials never came
+            self._flush(state, old, rec, final=True)
+        if state.frame_topic and any(m.topic == state.frame_topic for m in group):
+            self.frame_times.append(t)
+        self._set_time(t, rec)
+        for msg in group:
+            self._log_message(state, msg, msg.decode(registry), rec)
+
+    def _log_message(self, state: _Pass, msg, obj, rec) -> None:
+        rr, source = self.rr, state.source
+        entity, ty = source.prefix + msg.topic, msg.type
+        if ty == CAMERA_INFO:
+            self._pinhole(source, entity, obj, rec)
+        elif ty in (IMAGE, COMPRESSED):
+            if msg.topic not in state.failed:
+                self._image(state, msg.topic, entity, obj, rec)
+        elif msg.topic == TF_STATIC:
+            for tr in obj.transforms:
+                q = tr.transform.rotation
+                rr.log(f"{entity}/{tr.child_frame_id}", rr.Transform3D(
+                    translation=[tr.transform.translation.x, tr.transform.translation.y, tr.transform.translation.z],
+                    quaternion=[q.x, q.y, q.z, q.w], parent_frame=self._frame(source, tr.header.frame_id),
+                    child_frame=self._frame(source, tr.child_frame_id)), static=True, recording=rec)
+        elif ty == "vision_msgs/msg/Detection2DArray":
+            state.pending.setdefault(msg.log_time, [None, None])[0] = (entity, obj)
+            self._flush(state, msg.log_time, rec)
+            _append(state.series, source.prefix + "/stats/detections", msg.log_time, len(obj.detections))
+        elif ty == "matlens_msgs/msg/MaterialArray":
+            state.pending.setdefault(msg.log_time, [None, None])[1] = obj
+            self._flush(state, msg.log_time, rec)
+        elif ty == "matlens_msgs/msg/LabeledBox2DArray":
+            boxes, truth = obj.boxes, msg.topic.startswith(GT_ROOT)
+            rr.log(entity, rr.Boxes2D(array=np.array([box_corners(b.bbox) for b in boxes]).reshape(-1, 4),
+                                      array_format=rr.Box2DFormat.XYXY,
+                                      labels=[_label(b.class_id, b.material) for b in boxes],
+                                      colors=[GT_COLOR if truth else _material_color(b.material) for b in boxes]),
+                   *self._in_plane(obj.header.frame_id), recording=rec)
+            self._count(entity)
+        elif ty == "matlens_msgs/msg/ObjectArray":
+            self._objects(source, entity, msg.topic.startswith(GT_ROOT), obj, rec)
+        elif ty == "matlens_msgs/msg/VoxelLabels":
+            self._voxels(source, msg.topic, entity, obj, rec)
+        elif ty == "matlens_msgs/msg/TrackingState":
+            _append(state.series, entity, msg.log_time, obj.state)
+        elif ty == "matlens_msgs/msg/StageTiming":
+            _append(state.series, source.prefix + f"/timing/{obj.stage}", msg.log_time, obj.seconds * 1000)
+        elif ty == "geometry_msgs/msg/PoseStamped":
+            self._pose(state, msg, entity, obj, rec)
+
+    def _in_plane(self, frame_id: str) -> list:
+        plane = self._plane(frame_id or OPTICAL)
+        return [self.rr.CoordinateFrame(plane)] if plane else []
+
+    def _pinhole(self, source: Source, entity: str, info, rec) -> None:
+        """One pinhole per camera frame, logged again only when the intrinsics change."""
+        frame = self._frame(source, info.header.frame_id or OPTICAL)
+        owner = self.pinholes.setdefault(frame, [entity, None])
+        K = np.array(info.k, np.float64).reshape(3, 3)  # a copy: a message view may be unaligned for Arrow
+        key = (K.tobytes(), int(info.width), int(info.height))
+        if owner[0] != entity:  # another channel gives this frame's pinhole: these intrinsics as plain values
+            if self.info_values.get(entity) != key:
+                self.info_values[entity] = key
+                self.rr.log(entity, self.rr.AnyValues(k=K.ravel(), width=int(info.width), height=int(info.height),
+                                                      frame_id=frame, pinhole_on=owner[0]), recording=rec)
+            return
+        if owner[1] == key:
+            return
+        owner[1] = key
+        self.rr.log(entity, self.rr.Pinhole(image_from_camera=K, resolution=[info.width, info.height],
+                                            parent_frame=frame, child_frame=self._plane(frame),
+                                            image_plane_distance=PLANE_DISTANCE), recording=rec)
+        self._count(entity)
+
+    def _image(self, state: _Pass, topic: str, entity: str, img, rec) -> None:
+        """Colour as JPEG, depth as 16-bit PNG at every DEPTH_STEP-th pixel, other channels lossless."""
+        rr, source = self.rr, state.source
+        frame = self._frame(source, img.header.frame_id or OPTICAL)
+        fmt = getattr(img, "format", "").lower()
+        try:
+            if fmt and "compresseddepth" not in fmt and ("jpeg" in fmt or "jpg" in fmt or "png" in fmt):
+                pixels = None  # a compressed colour image: its own bytes
+            else:
+                pixels = image_array(img)
+        except StageError as exc:
+            state.failed.add(topic)
+            self.skipped[topic] = str(exc)
+            return
+        if pixels is None or pixels.ndim == 3:
+            if pixels is None:
+                blob, media = bytes(img.data), "image/png" if "png" in fmt else "image/jpeg"
+            else:
+                blob, media = _encode(".jpg", np.ascontiguousarray(pixels[..., ::-1]),
+                                      [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]), "image/jpeg"
+            rr.log(entity, rr.EncodedImage(contents=blob, media_type=media), *self._in_plane(frame), recording=rec)
+            if source.name not in self.image_entity and ("color" in topic or topic == state.frame_topic):
+                self.image_entity[source.name] = entity
+        else:
+            depth = "depth" in topic
+            if depth:
                 self.depth_entity.setdefault(source.name, entity)
-            elif ty == "vision_msgs/msg/Detection2DArray":
-                pending.setdefault(msg.log_time, [None, None])[0] = (entity, obj)
-                self._flush(pending, msg.log_time, image_frame, rec)
-                _append(series, source.prefix + "/stats/detections", msg.log_time, len(obj.detections))
-            elif ty == "matlens_msgs/msg/MaterialArray":
-                pending.setdefault(msg.log_time, [None, None])[1] = obj
-                self._flush(pending, msg.log_time, image_frame, rec)
-            elif ty == "matlens_msgs/msg/LabeledBox2DArray":
-                boxes = obj.boxes
-                rr.log(entity, rr.Boxes2D(array=np.array([box_corners(b.bbox) for b in boxes]).reshape(-1, 4),
-                                          array_format=rr.Box2DFormat.XYXY,
-                                          labels=[f"{b.class_id} / {b.material}" for b in boxes],
-                                          colors=[_material_color(b.material) for b in boxes]),
-                       rr.CoordinateFrame(image_frame), recording=rec)
-                self._count(entity)
-            elif ty == "matlens_msgs/msg/ObjectArray":
-                objs = obj.objects
-                rr.log(entity, rr.Boxes3D(
-                    centers=[[o.bbox.center.position.x, o.bbox.center.position.y, o.bbox.center.position.z] for o in objs],
-                    half_sizes=[[o.bbox.size.x / 2, o.bbox.size.y / 2, o.bbox.size.z / 2] for o in objs],
-                    quaternions=[[o.bbox.center.orientation.x, o.bbox.center.orientation.y, o.bbox.center.orientation.z,
-                                  o.bbox.center.orientation.w] for o in objs],
-                    labels=[f"{o.class_id} · {o.material}" for o in objs],
-                    colors=[_material_color(o.material) for o in objs]), rr.CoordinateFrame("world"), recording=rec)
-                self._count(entity)
-            elif ty == "matlens_msgs/msg/VoxelLabels":
-                ijk = np.asarray(obj.ijk, dtype=np.float32).reshape(-1, 3)
-                labels = np.asarray(obj.labels)
-                if msg.topic.startswith("/groundtruth/"):  # the truth's walls would hide the objects
-                    keep = labels != 255
-                    ijk, labels = ijk[keep], labels[keep]
-                    obj.rgb = np.asarray(obj.rgb).reshape(-1, 3)[keep]
-                names = list(obj.classes)
-                class_ids = np.array([LABELS.index(names[v]) if v < len(names) and names[v] in LABELS else 255
-                                      for v in range(256)], np.uint16)[labels]
-                colors = np.where((labels == 255)[:, None], np.asarray(obj.rgb).reshape(-1, 3),
-                                  np.array([_material_color(LABELS[c]) if c < len(LABELS) else (200, 200, 200)
-                                            for c in range(256)], np.uint8)[class_ids])
-                rr.log(entity, rr.Points3D((ijk + 0.5) * obj.voxel_size, colors=colors, class_ids=class_ids,
-                                           radii=obj.voxel_size / 2), rr.CoordinateFrame("world"), recording=rec)
-                self._count(entity)
-            elif ty == "matlens_msgs/msg/TrackingState":
-                _append(series, entity, msg.log_time, obj.state)
-            elif ty == "matlens_msgs/msg/StageTiming":
-                _append(series, source.prefix + f"/timing/{obj.stage}", msg.log_time, obj.seconds * 1000)
-            elif ty == "geometry_msgs/msg/PoseStamped":
-                T = pose_matrix(obj.pose.position, obj.pose.orientation)
-                trajectories.setdefault(entity, []).append(T[:3, 3])
-                if msg.topic == pose_topic:
-                    base = T @ np.linalg.inv(T_base_cam)
-                    q = matrix_to_quat(base[:3, :3]).tolist()
-                    rr.log(source.prefix + "/rover", rr.Transform3D(
-                        translation=base[:3, 3], quaternion=q, parent_frame="world",
-                        child_frame=_prefixed(source, "base_link" if T_base_cam is not _EYE else cam_frame)),
+            if entity not in self.depth_entities:
+                self.depth_entities.append(entity)
+            if pixels.dtype == np.float32:  # metres: no PNG for floats
+                rr.log(entity, rr.DepthImage(np.array(pixels), meter=1.0, colormap="turbo"), *self._in_plane(frame),
+                       recording=rec)
+            else:
+                step = DEPTH_STEP if depth else 1
+                plane = self._depth_plane(source, entity, frame, step, rec) if depth else self._in_plane(frame)
+                png = _encode(".png", np.ascontiguousarray(pixels[::step, ::step]), PNG_PARAMS)
+                rr.log(entity, rr.EncodedDepthImage(blob=png, media_type="image/png",
+                                                    colormap="turbo" if depth else None), *plane, recording=rec)
+        self._count(entity)
+
+    def _depth_plane(self, source: Source, entity: str, frame: str, step: int, rec) -> list:
+        """Decimated depth gets an image plane of its own, a pinhole with the colour's intrinsics / step."""
+        owner = self.pinholes.get(frame)
+        if owner is None or owner[1] is None:
+            return []
+        if entity not in self.depth_planes:
+            n = str(len(self.depth_planes) or "")  # a second depth channel (rare) gets a second plane
+            self.depth_planes[entity] = [f"{source.prefix}/depth_camera{n}", f"{frame}_depth_plane{n}", None]
+        plane = self.depth_planes[entity]
+        if plane[2] != owner[1]:
+            plane[2] = owner[1]
+            K = np.frombuffer(owner[1][0], np.float64).reshape(3, 3).copy()
+            K[:2] /= step
+            w, h = -(-owner[1][1] // step), -(-owner[1][2] // step)
+            self.rr.log(plane[0], self.rr.Pinhole(image_from_camera=K, resolution=[w, h], parent_frame=frame,
+                                                  child_frame=plane[1], image_plane_distance=PLANE_DISTANCE),
                         recording=rec)
-                    self._count(source.prefix + "/rover")
-        for t in list(pending):
-            self._flush(pending, t, image_frame, rec, final=True)
-        for entity, points in trajectories.items():
-            rr.log(entity, rr.LineStrips3D([np.array(points)], colors=[(255, 200, 0) if "groundtruth" in entity
-                                                                        else (0, 200, 255)], radii=0.01),
-                   rr.CoordinateFrame("world"), static=True, recording=rec)
-        for entity, (times, values) in series.items():
+            if plane[0] not in self.depth_entities:
+                self.depth_entities.append(plane[0])
+        return [self.rr.CoordinateFrame(plane[1])]
+
+    def _objects(self, source: Source, entity: str, truth: bool, arr, rec) -> None:
+        """Boxes of 3D objects: the map's labelled "class · material", the truth's unlabelled in its colour."""
+        rr, objs = self.rr, arr.objects
+        frame = self._frame(source, arr.header.frame_id or MAP_FRAME)
+        self.frames_3d.add(frame)
+        c = [o.bbox.center for o in objs]
+        rr.log(entity, rr.Boxes3D(
+            centers=[[p.position.x, p.position.y, p.position.z] for p in c],
+            half_sizes=[[o.bbox.size.x / 2, o.bbox.size.y / 2, o.bbox.size.z / 2] for o in objs],
+            quaternions=[[p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w] for p in c],
+            labels=None if truth else [_label(o.class_id, o.material) for o in objs],
+            colors=[GT_COLOR if truth else _material_color(o.material) for o in objs]),
+            rr.CoordinateFrame(frame), recording=rec)
+        self._count(entity)
+
+    def _voxels(self, source: Source, topic: str, entity: str, vox, rec) -> None:
+        """A voxel snapshot as points: labelled voxels in their material's colour, the rest in their own."""
+        ijk = np.asarray(vox.ijk, dtype=np.float32).reshape(-1, 3)
+        labels = np.asarray(vox.labels)
+        rgb = np.asarray(vox.rgb).reshape(-1, 3)
+        truth = topic.startswith(GT_ROOT)
+        if truth:  # the truth's walls would hide the objects
+            keep = labels != 255
+            ijk, labels, rgb = ijk[keep], labels[keep], rgb[keep]
+        names = list(vox.classes)
+        class_ids = np.array([LABELS.index(names[v]) if v < len(names) and names[v] in LABELS else 255
+                              for v in range(256)], np.uint16)[labels]
+        colors = np.where((labels == 255)[:, None], rgb,
+                          np.array([_material_color(LABELS[c]) if c < len(LABELS) else (200, 200, 200)
+                                    for c in range(256)], np.uint8)[class_ids])
+        frame = self._frame(source, vox.header.frame_id or MAP_FRAME)
+        self.frames_3d.add(frame)
+        points = (ijk + 0.5) * vox.voxel_size
+        if not truth and len(points) and (not source.prefix or frame not in self.bounds):
+            self.bounds[frame] = np.array([points.min(0), points.max(0)])
+        self.rr.log(entity, self.rr.Points3D(points, colors=colors, class_ids=class_ids, radii=vox.voxel_size / 2),
+                    self.rr.CoordinateFrame(frame), recording=rec)
+        self._count(entity)
+
+    def _pose(self, state: _Pass, msg, entity: str, obj, rec) -> None:
+        """Every pose channel becomes a path; the chosen one also places the rover (and its camera)."""
+        rr, source = self.rr, state.source
+        frame = self._frame(source, obj.header.frame_id or WORLD_FRAME)
+        self.frames_3d.add(frame)
+        T = pose_matrix(obj.pose.position, obj.pose.orientation)
+        state.trajectories.setdefault(entity, (frame, []))[1].append(T[:3, 3])
+        state.poses.setdefault(frame if msg.topic == state.pose_topic else f"{msg.topic}:{frame}", {})[msg.log_time] = T
+        if msg.topic != state.pose_topic:
+            return
+        state.pose_frame = frame
+        base = T @ np.linalg.inv(state.T_base_cam)
+        rover = source.prefix + "/rover"
+        rr.log(rover, rr.Transform3D(translation=base[:3, 3], quaternion=matrix_to_quat(base[:3, :3]).tolist(),
+                                     parent_frame=frame, child_frame=state.base_frame), recording=rec)
+        if self.frames_logged.get(rover) is None:
+            if state.T_base_cam is not _EYE:
+                rr.log(rover + "/body", rr.Boxes3D(centers=[ROVER_BODY[0]], half_sizes=[ROVER_BODY[1]],
+                                                   colors=[(200, 200, 200)]),
+                       rr.CoordinateFrame(state.base_frame), static=True, recording=rec)
+            if not source.prefix:
+                heading = np.array([base[0, 0], base[1, 0], 0.0])
+                norm = np.linalg.norm(heading)
+                self.rover_start = (base[:3, 3].copy(), heading / norm if norm > 1e-6 else np.array([1.0, 0, 0]))
+        if not source.prefix:
+            self.path.append(base[:3, 3].copy())
+        self._count(rover)
+
+    def _log_paths(self, state: _Pass, rec) -> None:
+        rr = self.rr
+        for entity, (frame, points) in state.trajectories.items():
+            rr.log(entity, rr.LineStrips3D([np.array(points)], colors=[GT_COLOR if GT_ROOT in entity else RUN_COLOR],
+                                           radii=0.01), rr.CoordinateFrame(frame), static=True, recording=rec)
+        for entity, (times, values) in state.series.items():
             self.log_series(entity, times, values, rec)
+
+    def _link_frames(self, rec) -> None:
+        """The root frame under Rerun's own root; `world` (ground truth) and `map` (slam) placed on
+        each other by the first log time whose camera pose both have (identity without one)."""
+        rr = self.rr
+        root = self.root or (WORLD_FRAME if WORLD_FRAME in self.frames_3d or not self.frames_3d else MAP_FRAME)
+        rr.log("/", rr.Transform3D(parent_frame="tf#/", child_frame=root), static=True, recording=rec)
+        mine = self.poses.get(root, {})
+        for other in sorted({MAP_FRAME, WORLD_FRAME} & self.frames_3d - {root}):
+            theirs = next((p for k, p in self.poses.items() if k.endswith(f":{other}")), {})
+            common = sorted(set(mine) & set(theirs))
+            T = mine[common[0]] @ np.linalg.inv(theirs[common[0]]) if common else np.eye(4)
+            rr.log(f"/frames/{other}", rr.Transform3D(translation=T[:3, 3], quaternion=matrix_to_quat(T[:3, :3]).tolist(),
+                                                      parent_frame=root, child_frame=other), static=True, recording=rec)
 
     def log_series(self, entity: str, times: list[int], values: list[float], rec) -> None:
         rr = self.rr
-        rr.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE, timestamp=np.array(times, dtype="datetime64[ns]"))],
-                        columns=rr.Scalars.columns(scalars=np.array(values, dtype=np.float64)), recording=rec)
+        t = np.array(times, dtype=np.int64)
+        indexes = [rr.TimeColumn(TIMELINE, timestamp=t.astype("datetime64[ns]"))]
+        if self.frame_times:
+            indexes.append(rr.TimeColumn(FRAME_TIMELINE, sequence=self._frame_index(t)))
+        rr.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=np.array(values, dtype=np.float64)),
+                        recording=rec)
         self.frames_logged[entity] = len(times)
 
-    def _flush(self, pending: dict, log_time: int, image_frame: str, rec, final: bool = False) -> None:
+    def _flush(self, state: _Pass, log_time: int, rec, final: bool = False) -> None:
         """Detections of a frame, labelled with their materials: logged once, when both are in
         (or the log has no materials, or the frame is over without them)."""
         rr = self.rr
-        dets, materials = pending[log_time]
+        dets, materials = state.pending[log_time]
         has_materials = any(t.endswith("/materials") for t in self._all_topics())
         if dets is None or (materials is None and has_materials and not final):
             if final:
-                pending.pop(log_time)
+                state.pending.pop(log_time)
             return
-        pending.pop(log_time)
-        rr.set_time(TIMELINE, timestamp=np.datetime64(log_time, "ns"), recording=rec)
+        state.pending.pop(log_time)
+        self._set_time(log_time, rec)
         entity, arr = dets
         by_id = {m.detection_id: m for m in materials.materials} if materials is not None else {}
         labels, colors = [], []
@@ -273,14 +523,14 @@ class Viewer:
             name = d.results[0].hypothesis.class_id if d.results else "?"
             m = by_id.get(d.id)
             if m is not None:
-                labels.append(f"{name} · {m.label} {m.confidence:.2f}")
+                labels.append(_label(name, m.label, m.confidence))
                 colors.append(_material_color(m.label))
             else:
-                labels.append(f"{name} {d.results[0].hypothesis.score:.2f}" if d.results else name)
+                labels.append(_label(name, None, d.results[0].hypothesis.score if d.results else None))
                 colors.append((255, 255, 255))
         rr.log(entity, rr.Boxes2D(array=np.array([box_corners(d.bbox) for d in arr.detections]).reshape(-1, 4),
                                   array_format=rr.Box2DFormat.XYXY, labels=labels, colors=colors),
-               rr.CoordinateFrame(image_frame), recording=rec)
+               *self._in_plane(arr.header.frame_id), recording=rec)
         self._count(entity)
 
     def _all_topics(self):
@@ -290,9 +540,28 @@ class Viewer:
         self.frames_logged[entity] = self.frames_logged.get(entity, 0) + 1
 
     # ---- layout ---------------------------------------------------------------------
+    def _eye(self):
+        """The 3D view's eye behind and above the rover's start, looking at the middle of the map."""
+        import rerun.blueprint as rrb
+
+        if self.rover_start is None:
+            return None
+        p0, heading = self.rover_start
+        box = self.bounds.get(self.root) if self.root else None
+        if box is None:
+            box = np.array([np.min(self.path, 0), np.max(self.path, 0)])
+        lo, hi = np.minimum(box[0], p0), np.maximum(box[1], p0)
+        size = float(np.linalg.norm((hi - lo)[:2]))
+        back, up = max(1.0, 0.3 * size), max(1.2, 0.3 * size)
+        if hi[2] - p0[2] > 1.8:  # a mapped ceiling (or tall walls): stay below it
+            up = min(up, hi[2] - p0[2] - 0.15)
+        eye = p0 - back * heading + np.array([0.0, 0.0, up])
+        return rrb.EyeControls3D(position=eye.tolist(), look_target=((lo + hi) / 2).tolist(), eye_up=[0.0, 0.0, 1.0])
+
     def blueprint(self):
         import rerun.blueprint as rrb
 
+        hide_truth = {GT_ROOT: rrb.EntityBehavior(visible=False)}  # one click in the blueprint panel shows it
         columns = []
         first_image = next(iter(self.image_entity.values()), None)
         for s in self.sources:
@@ -301,14 +570,19 @@ class Viewer:
             two_d += [s.prefix + t for t, ty in s.topics.items()
                       if ty in ("vision_msgs/msg/Detection2DArray", "matlens_msgs/msg/LabeledBox2DArray")]
             depth = self.depth_entity.get(s.name)
-            views = []
+            flat = []
             if image:
-                views.append(rrb.Spatial2DView(name=f"{s.name}: colour", origin=image, contents=two_d))
+                flat.append(rrb.Spatial2DView(name=f"{s.name}: colour", origin=image, contents=two_d,
+                                              overrides=hide_truth))
             if depth:
-                views.append(rrb.Spatial2DView(name=f"{s.name}: depth", origin=depth, contents=[depth]))
-            views.append(rrb.Spatial3DView(name=f"{s.name}: 3D", origin="/",
-                                           contents=[f"{s.prefix or ''}/**", "- /legend"]))
-            columns.append(rrb.Vertical(*views))
+                flat.append(rrb.Spatial2DView(name=f"{s.name}: depth", origin=depth, contents=[depth]))
+            others = [f"- {p}/**" for p in {o.prefix for o in self.sources} if p and p != s.prefix]
+            views = [rrb.Horizontal(*flat)] if flat else []
+            views.append(rrb.Spatial3DView(
+                name=f"{s.name}: 3D", origin="/", overrides=hide_truth, eye_controls=self._eye(),
+                contents=[f"{s.prefix or ''}/**", "- /legend", *others,
+                          *(f"- {e}" for e in self.depth_entities), *(f"- {e}/**" for e in self.depth_entities)]))
+            columns.append(rrb.Vertical(*views, row_shares=[1, 2][-len(views):]))  # the 3D view the largest
         prefixes = [s.prefix for s in self.sources]
         series = rrb.Vertical(
             rrb.TimeSeriesView(name="latency ms", origin="/", contents=[f"{p}/timing/**" for p in prefixes]),
@@ -316,24 +590,36 @@ class Viewer:
                                contents=[f"{p}/stats/**" for p in prefixes] + [f"{p}/matlens/slam/state" for p in prefixes]),
             *([rrb.TimeSeriesView(name="disagreement", origin="/", contents=self.extra_series)] if self.extra_series else []),
             rrb.TextDocumentView(name="materials", origin="/legend"))
-        return rrb.Blueprint(rrb.Horizontal(*columns, series), collapse_panels=False)
+        # the time cursor starts at the end: the whole map, then scrub back
+        return rrb.Blueprint(rrb.Horizontal(*columns, series, column_shares=[3] * len(columns) + [1]),
+                             rrb.TimePanel(play_state="following"),
+                             collapse_panels=False)
 
 
 _EYE = np.eye(4)
 
 
-def _prefixed(source: Source, frame: str) -> str:
-    return f"{source.name}/{frame}" if source.prefix else frame
+def _encode(ext: str, pixels: np.ndarray, params: list[int]) -> bytes:
+    ok, buf = cv2.imencode(ext, pixels, params)
+    if not ok:
+        raise ReportError(f"OpenCV could not encode a {pixels.shape} {pixels.dtype} image as {ext[1:]}.")
+    return buf.tobytes()
+
+
+def _frame_topic(source: Source, topics: list[str]) -> str | None:
+    """The colour channel whose frames number the frame timeline."""
+    images = [t for t in topics if source.topics[t] in (IMAGE, COMPRESSED) and "depth" not in t]
+    return next((t for t in images if "color" in t or "rgb" in t), images[0] if images else None)
 
 
 def _mounting(source: Source) -> tuple[np.ndarray, str]:
     """base_link -> camera optical frame from /tf_static, or identity (the pose is the camera's)."""
     if TF_STATIC not in source.topics:
-        return _EYE, "camera_color_optical_frame"
+        return _EYE, OPTICAL
     msgs = LogReader(source.files).decoded(topics=[TF_STATIC])
     first = next(msgs, None)
     if first is None:
-        return _EYE, "camera_color_optical_frame"
+        return _EYE, OPTICAL
     edges = {t.child_frame_id: (t.header.frame_id, pose_matrix(t.transform.translation, t.transform.rotation))
              for t in first[1].transforms}
     leaf = next((c for c in edges if c not in {p for p, _ in edges.values()}), None)
@@ -342,20 +628,7 @@ def _mounting(source: Source) -> tuple[np.ndarray, str]:
         parent, M = edges[frame]
         T = M @ T
         frame = parent
-    return (T, leaf) if frame == "base_link" else (_EYE, leaf or "camera_color_optical_frame")
-
-
-def _is_depth(topic: str, type_name: str) -> bool:
-    """Depth images are drawn by matlens (on their own image plane), not by the MCAP importer."""
-    return type_name == "sensor_msgs/msg/Image" and "depth" in topic
-
-
-def _image_frame(source: Source) -> str:
-    """The frame Rerun's importer gives the colour image: its header's frame_id + `_image_plane`."""
-    topic = next((t for t, ty in source.topics.items() if ty == "sensor_msgs/msg/Image" and "color" in t), None)
-    first = next(LogReader(source.files).decoded(topics=[topic]), None) if topic else None
-    frame = first[1].header.frame_id if first and first[1].header.frame_id else "camera_color_optical_frame"
-    return f"{frame}_image_plane"
+    return (T, leaf) if frame == BASE_LINK else (_EYE, leaf or OPTICAL)
 
 
 def _append(series: dict, entity: str, t: int, value: float) -> None:
@@ -367,7 +640,8 @@ def _append(series: dict, entity: str, t: int, value: float) -> None:
 def _legend() -> str:
     rows = "\n".join(f"| {name} | `#{r:02x}{g:02x}{b:02x}` |" for name, (r, g, b) in
                      ((n, _material_color(n)) for n in LABELS))
-    return "# Materials\n\n| material | colour |\n|---|---|\n" + rows + "\n"
+    return ("# Materials\n\n| material | colour |\n|---|---|\n" + rows + "\n\nGround truth (`/groundtruth`, "
+            "hidden: show it in the blueprint panel) is drawn in gold; the run's path in cyan.\n")
 
 
 def sources_for(target: str, runs: list[str]) -> list[Source]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -18,6 +19,7 @@ from matlens.flows.pipeline.runner import run_flow
 from matlens.flows.log.session import Session
 from matlens.flows.sim.simulate import simulate
 from matlens.flows.report.view import view
+from matlens.schemas.topics import MATERIALS
 from tests.conftest import ROOT, run_cli
 
 FRAMES = 12
@@ -131,19 +133,22 @@ def test_bad_targets_exit_2(tmp_path):
     assert proc.returncode == 2 and "does not exist" in proc.stderr
 
 
-def test_web_viewer_renders_the_recording_in_headless_chromium(session, tmp_path):
-    """Serve an .rrd with Rerun's web viewer and screenshot it: the layout must have drawn
-    (not the dark loading screen). Software rendering is slow to start, so it gets eight tries."""
+# Rerun's own log lines ("ERROR re_tf::...: Two entities define the same child frame"), less those
+# that only say this machine renders in software or is offline
+RERUN_LOG = re.compile(r"^\s*(WARN|ERROR) re_")
+NOT_OURS = re.compile(r"Software rasterizer|welcome_screen|Failed to fetch")
+
+
+def _serve_and_look(rrd, chromium, tmp_path, name):
+    """Rerun's web viewer serving `rrd`, opened in headless Chromium until the layout has drawn:
+    the viewer's own warnings and errors, the screenshot (kept in tmp_path) and its colours."""
     import socket
     import time
 
     import cv2
 
-    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
-    if not chromium:
-        pytest.skip("chromium is not installed (`make setup` installs it with apt-get when run as root)")
-    out = tmp_path / "web.rrd"
-    view(str(session.root), ["a"], out)
+    from tests.browser import Browser
+
     ports = []
     for _ in range(2):
         with socket.socket() as s:
@@ -152,32 +157,184 @@ def test_web_viewer_renders_the_recording_in_headless_chromium(session, tmp_path
     rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
     # its own process group: the `rerun` script starts the viewer binary as a child, and both must go
     server = subprocess.Popen([rerun, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(ports[0]),
-                               "--port", str(ports[1]), str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               "--port", str(ports[1]), str(rrd)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               start_new_session=True)
+    shot, colours, logs = tmp_path / f"{name}.png", 0, []
     try:
-        time.sleep(4)
-        url = f"http://127.0.0.1:{ports[0]}/?url=rerun%2Bhttp://127.0.0.1:{ports[1]}/proxy"
-        shot = tmp_path / "shot.png"
-        for attempt in range(8):
-            subprocess.run([chromium, "--headless=new", "--no-sandbox", "--disable-quic", "--no-first-run",
-                            "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                            f"--user-data-dir={tmp_path / f'profile{attempt}'}", "--use-gl=angle",
-                            "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist",
-                            "--window-size=1600,900", "--virtual-time-budget=120000", f"--screenshot={shot}", url],
-                           capture_output=True, timeout=180)
-            img = cv2.imread(str(shot)) if shot.exists() else None
-            if img is not None and len(np.unique(img.reshape(-1, 3), axis=0)) > 500:
-                break
-        assert img is not None, "chromium wrote no screenshot"
-        colours = len(np.unique(img.reshape(-1, 3), axis=0))
-        if colours <= 500 and img.mean() < 40:
-            # Rerun's dark "Loading application bundle" page: the wasm did not start within
-            # chromium's time budget on this machine, eight times over; not a fault of the recording
-            pytest.skip("the web viewer was still loading in headless chromium")
-        assert colours > 500, f"the viewer drew only {colours} colours"
+        time.sleep(3)
+        with Browser(chromium, str(tmp_path / f"profile-{name}")) as browser:
+            browser.open(f"http://127.0.0.1:{ports[0]}/?url=rerun%2Bhttp://127.0.0.1:{ports[1]}/proxy")
+            drawn_at = None
+            deadline = time.monotonic() + 240  # software rendering of the wasm viewer is slow to start
+            while time.monotonic() < deadline:
+                time.sleep(3)
+                browser.screenshot(shot)
+                img = cv2.imread(str(shot))
+                colours = len(np.unique(img.reshape(-1, 3), axis=0)) if img is not None else 0
+                if colours > 500 and drawn_at is None:
+                    drawn_at = time.monotonic()
+                if drawn_at is not None and time.monotonic() - drawn_at > 10:  # every entity in, every view drawn
+                    break
+            logs = browser.console()
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
+    problems = [text for _, text in logs if RERUN_LOG.search(text) and not NOT_OURS.search(text)]
+    return problems, shot, colours
+
+
+def test_web_viewer_shows_the_recording_without_errors_in_headless_chromium(session, tmp_path):
+    """Served by Rerun's web viewer and opened in headless Chromium (DevTools over a pipe), the
+    recording draws its layout and the viewer logs no warning or error (a view with a broken
+    transform tree shows Rerun's red error mark and logs why). `rerun mcap convert` of the same
+    session, whose two camera-info channels both give the colour frame a pinhole, is the control:
+    the same look must find its error. Screenshots stay in tmp_path for a person to open."""
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if not chromium:
+        pytest.skip("chromium is not installed (`make setup` installs it with apt-get when run as root)")
+    out = tmp_path / "web.rrd"
+    view(str(session.root), ["a"], out)
+    problems, shot, colours = _serve_and_look(out, chromium, tmp_path, "matlens")
+    print(f"screenshot of the viewer: {shot}")
+    assert colours > 500, f"the viewer drew only {colours} colours (still loading?); see {shot}"
+    assert not problems, problems
+    theirs = tmp_path / "convert.rrd"
+    rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
+    subprocess.run([rerun, "mcap", "convert", str(session.mcap), "-o", str(theirs)], check=True, capture_output=True,
+                   timeout=300)
+    problems, shot, _ = _serve_and_look(theirs, chromium, tmp_path, "convert")
+    assert any("same child frame" in p for p in problems), (problems, shot)
+
+
+def _transform_tree(path):
+    """From a recording: child frame -> entities that define it, child -> parent, and every frame
+    that data is placed in (CoordinateFrame)."""
+    defined, parent, placed = collections.defaultdict(set), {}, set()
+    for chunk in rc.RrdReader(path).stream():
+        batch = chunk.to_record_batch()
+        entity = str(chunk.entity_path)
+        for arch in ("Transform3D", "Pinhole"):
+            if f"{arch}:child_frame" in batch.schema.names:
+                children = batch.column(f"{arch}:child_frame").to_pylist()
+                parents = batch.column(f"{arch}:parent_frame").to_pylist()
+                for child, par in zip(children, parents):
+                    for c, q in zip(child or [], par or []):
+                        defined[c].add(entity)
+                        parent[c] = q
+        if "CoordinateFrame:frame" in batch.schema.names:
+            placed.update(f for row in batch.column("CoordinateFrame:frame").to_pylist() for f in row or [])
+    return defined, parent, placed
+
+
+def _check_tree(path):
+    """Each child frame defined by one entity, and every frame that data is placed in reaching the root."""
+    defined, parent, placed = _transform_tree(path)
+    twice = {c: sorted(e) for c, e in defined.items() if len(e) > 1}
+    assert not twice, f"two entities define the same child frame: {twice}"
+    for frame in placed:
+        seen = [frame]
+        while seen[-1] in parent and len(seen) < 50:
+            seen.append(parent[seen[-1]])
+        assert seen[-1] == "tf#/", f"frame {frame} does not reach the root: {' -> '.join(seen)}"
+    return defined, parent, placed
+
+
+def test_one_pinhole_per_camera_frame_and_a_connected_tree(session, tmp_path):
+    """matlens' recordings pass the tree check; Rerun's own conversion of the session (both
+    camera-info channels carry the colour frame) fails it, so the check can fail."""
+    for runs in (["a"], ["a", "b"], []):
+        out = tmp_path / f"{'-'.join(runs) or 'raw'}.rrd"
+        view(str(session.root), runs, out) if runs else run_cli("view", str(session.root), "--no-runs", "-o", str(out),
+                                                                check=True)
+        defined, parent, placed = _check_tree(out)
+        assert parent["camera_color_optical_frame_image_plane"] == "camera_color_optical_frame"
+        assert {"camera_color_optical_frame_image_plane", "camera_color_optical_frame_depth_plane"} <= placed
+        # with a run, ground truth is placed in its map (by the first frame both trajectories have)
+        assert (parent["world"], parent["map"]) == ("map", "tf#/") if runs else parent["world"] == "tf#/"
+    theirs = tmp_path / "convert.rrd"
+    rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
+    subprocess.run([rerun, "mcap", "convert", str(session.mcap), "-o", str(theirs)], check=True, capture_output=True,
+                   timeout=300)
+    with pytest.raises(AssertionError, match="same child frame"):
+        _check_tree(theirs)
+
+
+def _column(path, entity, name):
+    """Every row of one component of one entity, with its frame index."""
+    rows = []
+    for chunk in rc.RrdReader(path).stream():
+        if str(chunk.entity_path) == entity:
+            batch = chunk.to_record_batch()
+            if name in batch.schema.names:
+                frames = batch.column("frame").to_pylist() if "frame" in batch.schema.names else [None] * batch.num_rows
+                rows += list(zip(frames, batch.column(name).to_pylist()))
+    return sorted(rows, key=lambda r: (r[0] is None, r[0]))
+
+
+def test_images_are_encoded_and_decode_to_the_session(session, tmp_path):
+    """Colour is JPEG within 30 dB PSNR of the recorded pixels; depth is PNG holding exactly the
+    recorded millimetres at every second pixel; the ground-truth instances are lossless PNG; each
+    row lies on the frame timeline at its frame's index."""
+    import cv2
+
+    from matlens.flows.log.reader import LogReader
+    from matlens.stages.images import image_array
+    from matlens.schemas.topics import COLOR, DEPTH, GT_INSTANCES
+
+    out = tmp_path / "a.rrd"
+    view(str(session.root), ["a"], out)
+    recorded = {t: [image_array(o) for _, o in LogReader([session.mcap]).decoded(topics=[t])]
+                for t in (COLOR, DEPTH, GT_INSTANCES)}
+    colour = _column(out, COLOR, "EncodedImage:blob")
+    assert [f for f, _ in colour] == list(range(FRAMES))
+    for (_, blob), rgb in zip(colour, recorded[COLOR]):
+        back = cv2.imdecode(np.frombuffer(bytes(blob[0]), np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+        rmse = np.sqrt(np.mean((back.astype(float) - rgb) ** 2))
+        assert back.shape == rgb.shape and 20 * np.log10(255 / rmse) > 30  # PSNR in dB
+    for topic, step in ((DEPTH, 2), (GT_INSTANCES, 1)):
+        rows = _column(out, topic, "EncodedDepthImage:blob")
+        assert [f for f, _ in rows] == list(range(FRAMES)), topic
+        for (_, blob), pixels in zip(rows, recorded[topic]):
+            back = cv2.imdecode(np.frombuffer(bytes(blob[0]), np.uint8), cv2.IMREAD_UNCHANGED)
+            assert back.dtype == np.uint16 and np.array_equal(back, pixels[::step, ::step]), topic
+    # the depth's own plane: the colour camera's intrinsics at half the pixels
+    (_, K), = _column(out, "/depth_camera", "Pinhole:image_from_camera")
+    (_, Kc), = _column(out, "/camera/camera/color/camera_info", "Pinhole:image_from_camera")
+    assert np.allclose(np.array(K[0]).reshape(3, 3)[:2], np.array(Kc[0]).reshape(3, 3)[:2] / 2)
+    # boxes, time series and imported channels are on the frame timeline too
+    assert [f for f, _ in _column(out, "/matlens/detections", "Boxes2D:half_sizes")] == list(range(FRAMES))
+    assert [f for f, _ in _column(out, "/timing/detect", "Scalars:scalars")] == list(range(FRAMES))
+    assert {f for f, _ in _column(out, "/matlens/slam/map_points", "Points3D:positions")} <= set(range(FRAMES))
+
+
+def test_labels_only_on_the_map_and_truth_hidden(session, tmp_path):
+    """Map objects carry short "class · material" labels (a class that says nothing left out),
+    the ground truth's none; the blueprint hides /groundtruth and frames the map."""
+    out = tmp_path / "a.rrd"
+    view(str(session.root), ["a"], out)
+    (_, labels), *_ = _column(out, "/matlens/objects", "Boxes3D:labels")[::-1]
+    assert labels and all(lab in MATERIALS + ("other",) or " · " in lab for lab in labels)
+    assert not _column(out, "/groundtruth/objects", "Boxes3D:labels")
+    detections = [lab for _, row in _column(out, "/matlens/detections", "Boxes2D:labels") for lab in row]
+    assert detections and not any(lab.startswith("object") for lab in detections)
+    reader = rc.RrdReader(out)
+    bp = {}
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        for name, value in chunk.to_record_batch().to_pylist()[-1].items():
+            bp[f"{str(chunk.entity_path).split('/', 3)[-1]}:{name}"] = value
+    hidden = [k for k, v in bp.items() if k.endswith("overrides/groundtruth/visualizers:EntityBehavior:visible")]
+    assert hidden and all(bp[k] == [False] for k in hidden)  # in the colour and the 3D view
+    # the eye behind and above the rover's start (the first pose of the run), looking into the map
+    eye, target = (np.array(next(v for k, v in bp.items() if k.endswith(f"EyeControls3D:{n}"))[0])
+                   for n in ("position", "look_target"))
+    (_, start), *_ = _column(out, "/rover", "Transform3D:translation")
+    (_, quat), *_ = _column(out, "/rover", "Transform3D:quaternion")
+    from matlens.stages.geometry import quat_to_matrix
+
+    heading = quat_to_matrix(*quat[0])[:, 0]
+    start = np.array(start[0])
+    assert np.dot(eye - start, heading) < -0.5 and eye[2] > start[2] + 1.0
+    assert np.dot(target - start, heading) > 0.5
 
 
 FOREIGN_TYPES = {"/imu": "sensor_msgs/msg/Imu", "/joint_states": "sensor_msgs/msg/JointState",

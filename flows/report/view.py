@@ -592,7 +592,7 @@ class Viewer:
             rrb.TextDocumentView(name="materials", origin="/legend"))
         # the time cursor starts at the end: the whole map, then scrub back
         return rrb.Blueprint(rrb.Horizontal(*columns, series, column_shares=[3] * len(columns) + [1]),
-                             rrb.TimePanel(play_state="following"),
+                             rrb.TimePanel(state="expanded", play_state="following"),
                              collapse_panels=False)
 
 

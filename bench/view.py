@@ -1,5 +1,6 @@
-"""Viewer speed: seconds to write the .rrd of a 300-frame 640x480 session with its run, against
-`rerun mcap convert` of the same session.mcap (target ratio >= 0.5: matlens logs more)."""
+"""Viewer speed and size: seconds to write the .rrd of a 300-frame 640x480 session with its run,
+against `rerun mcap convert` of the same session.mcap (target ratio >= 0.5: matlens logs more), and
+the .rrd's bytes against the raw session.mcap's (target <= 0.15: colour JPEG, depth PNG)."""
 
 from __future__ import annotations
 
@@ -37,9 +38,11 @@ def main() -> None:
         view(str(root), ["default"], Path(tmp) / "view.rrd")
         ours = time.perf_counter() - t0
         sizes = [(Path(tmp) / n).stat().st_size / 1e6 for n in ("convert.rrd", "view.rrd")]
-    print(f"view: {FRAMES} frames 640x480 with a detect run")
-    print(f"rerun mcap convert  {convert:6.2f} s  ({sizes[0]:.0f} MB)")
-    print(f"matlens view        {ours:6.2f} s  ({sizes[1]:.0f} MB)   ratio {convert / ours:.2f} (target >= 0.5)")
+        raw = session.mcap.stat().st_size / 1e6
+    print(f"view: {FRAMES} frames 640x480 with a default run; session.mcap {raw:.1f} MB")
+    print(f"rerun mcap convert  {convert:6.2f} s  ({sizes[0]:.1f} MB)")
+    print(f"matlens view        {ours:6.2f} s  ({sizes[1]:.1f} MB)   ratio {convert / ours:.2f} (target >= 0.5)")
+    print(f".rrd / session.mcap {sizes[1] / raw:.3f} (target <= 0.15), {sizes[1] / (FRAMES / 30):.2f} MB per second of log")
 
 
 if __name__ == "__main__":

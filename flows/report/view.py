@@ -66,10 +66,12 @@ GT_ROOT = "/groundtruth"
 GT_COLOR = (255, 200, 0)     # ground truth's boxes and path: one colour of its own
 RUN_COLOR = (0, 200, 255)    # the run's path
 GENERIC_CLASSES = ("", "?", "object")  # a class that says nothing is left out of labels
-JPEG_QUALITY = 80            # README: the .rrd figures; 23 kB a 640x480 frame at 75, 38 kB at 85
+JPEG_QUALITY = 75            # 23 kB a 640x480 demo frame (80: 29 kB, 85: 38 kB): README, the .rrd figures
 DEPTH_STEP = 2               # depth drawn at every second pixel: a quarter of the PNG bytes
-# depth noise leaves LZ matching nothing to find: Huffman alone is 2 % smaller and 30 % faster
-PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+# depth noise leaves LZ matching nothing to find: Huffman alone is 2 % smaller and 30 % faster there;
+# flat images (instance ids) need the matching (20x smaller)
+DEPTH_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+FLAT_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]
 PLANE_DISTANCE = 0.3         # metres from the camera to its drawn image plane (the frustum's depth)
 ROVER_BODY = ((0.0, 0.0, 0.12), (0.22, 0.16, 0.1))  # centre and half size in base_link, metres
 
@@ -379,7 +381,7 @@ class Viewer:
             else:
                 step = DEPTH_STEP if depth else 1
                 plane = self._depth_plane(source, entity, frame, step, rec) if depth else self._in_plane(frame)
-                png = _encode(".png", np.ascontiguousarray(pixels[::step, ::step]), PNG_PARAMS)
+                png = _encode(".png", np.ascontiguousarray(pixels[::step, ::step]), DEPTH_PNG if depth else FLAT_PNG)
                 rr.log(entity, rr.EncodedDepthImage(blob=png, media_type="image/png",
                                                     colormap="turbo" if depth else None), *plane, recording=rec)
         self._count(entity)

@@ -156,7 +156,7 @@ class Viewer:
         self.root: str | None = None            # the frame of the rover's poses (first source)
         self.poses: dict = {}                   # frame -> {log time: camera pose}, first source
         self.rover_start: tuple[np.ndarray, np.ndarray] | None = None  # base position, heading in root
-        self.bounds: dict[str, np.ndarray] = {}  # frame -> 2 x 3 box of the latest voxel map (not truth)
+        self.bounds: dict[str, np.ndarray] = {}  # frame (truth:frame) -> 2 x 3 box of the latest voxel map
         self.path: list[np.ndarray] = []
         self.summaries = {f: _summary(f) for s in sources for f in s.files}
         for s in sources:
@@ -440,8 +440,9 @@ class Viewer:
         frame = self._frame(source, vox.header.frame_id or MAP_FRAME)
         self.frames_3d.add(frame)
         points = (ijk + 0.5) * vox.voxel_size
-        if not truth and len(points) and (not source.prefix or frame not in self.bounds):
-            self.bounds[frame] = np.array([points.min(0), points.max(0)])
+        key = f"truth:{frame}" if truth else frame  # the truth frames the view only without a map
+        if len(points) and (not source.prefix or key not in self.bounds):
+            self.bounds[key] = np.array([points.min(0), points.max(0)])
         self.rr.log(entity, self.rr.Points3D(points, colors=colors, class_ids=class_ids, radii=vox.voxel_size / 2),
                     self.rr.CoordinateFrame(frame), recording=rec)
         self._count(entity)
@@ -549,7 +550,7 @@ class Viewer:
         if self.rover_start is None:
             return None
         p0, heading = self.rover_start
-        box = self.bounds.get(self.root) if self.root else None
+        box = self.bounds.get(self.root, self.bounds.get(f"truth:{self.root}"))
         if box is None:
             box = np.array([np.min(self.path, 0), np.max(self.path, 0)])
         lo, hi = np.minimum(box[0], p0), np.maximum(box[1], p0)

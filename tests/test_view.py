@@ -90,7 +90,8 @@ def test_default_output_goes_next_to_the_run(session):
 
 
 def test_a_foreign_ros2_mcap(tmp_path):
-    """Written by mcap_ros2's own writer: an image, a pose and a type matlens has no view for."""
+    """Written by mcap_ros2's own writer: an image, a JPEG, and a type matlens has no view for."""
+    import cv2
     from mcap_ros2.writer import Writer
 
     path = tmp_path / "foreign.mcap"
@@ -103,8 +104,14 @@ def test_a_foreign_ros2_mcap(tmp_path):
         w = Writer(f)
         img_schema = w.register_msgdef("sensor_msgs/msg/Image", image_def)
         str_schema = w.register_msgdef("std_msgs/msg/String", "string data\n")
+        jpeg_schema = w.register_msgdef("sensor_msgs/msg/CompressedImage", "std_msgs/Header header\nstring format\n"
+                                        "uint8[] data\n" + image_def.split("uint8[] data\n", 1)[1])
+        jpegs = [cv2.imencode(".jpg", np.full((8, 8, 3), 40 * i, np.uint8))[1].tobytes() for i in range(5)]
         for i in range(5):
             t = 1_000_000_000 + i * 100_000_000
+            w.write_message("/cam/color/image_raw/compressed", jpeg_schema, {
+                "header": {"stamp": {"sec": 1, "nanosec": i * 100_000_000}, "frame_id": "cam"},
+                "format": "rgb8; jpeg compressed bgr8", "data": jpegs[i]}, log_time=t, publish_time=t)
             w.write_message("/cam/color/image_raw", img_schema, {
                 "header": {"stamp": {"sec": 1, "nanosec": i * 100_000_000}, "frame_id": "cam"},
                 "height": 4, "width": 6, "encoding": "rgb8", "is_bigendian": 0, "step": 18,
@@ -118,6 +125,9 @@ def test_a_foreign_ros2_mcap(tmp_path):
     rows, _, static = _read_rrd(out)
     assert rows["/cam/color/image_raw"] == 5
     assert rows["/chatter"] == 5
+    # a compressed colour image's JPEG goes into the recording as it is, not decoded and encoded again
+    blobs = _column(out, "/cam/color/image_raw/compressed", "EncodedImage:blob")
+    assert [bytes(b[0]) for _, b in blobs] == jpegs
 
 
 def test_time_range_and_topic_filter(session, tmp_path):

@@ -242,11 +242,12 @@ def _transform_tree(path):
 
 
 def _check_tree(path):
-    """Each child frame defined by one entity, and every frame that data is placed in reaching the root."""
+    """Each child frame defined by one entity, and every frame (data placed in it, or a transform's)
+    reaching the root."""
     defined, parent, placed = _transform_tree(path)
     twice = {c: sorted(e) for c, e in defined.items() if len(e) > 1}
     assert not twice, f"two entities define the same child frame: {twice}"
-    for frame in placed:
+    for frame in placed | set(parent):
         seen = [frame]
         while seen[-1] in parent and len(seen) < 50:
             seen.append(parent[seen[-1]])
@@ -476,3 +477,4 @@ def test_info_and_view_of_a_ros1_bag(tmp_path):
     run_cli("view", str(REAL_BAG), "-o", str(out), check=True)
     shown = {str(c.entity_path).replace("\\", "") for c in rc.RrdReader(out).stream()}
     assert set(counts) <= shown, sorted(set(counts) - shown)
+    _check_tree(out)  # no poses: the camera's tree is placed at the root

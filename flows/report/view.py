@@ -152,6 +152,7 @@ class Viewer:
         self.pinholes: dict[str, list] = {}     # camera frame -> [entity that owns it, last intrinsics]
         self.info_values: dict[str, tuple] = {}  # camera info entity without a pinhole -> last intrinsics
         self.depth_planes: dict[str, list] = {}  # depth topic -> [pinhole entity, plane frame, last intrinsics]
+        self.parents: dict[str, str] = {}       # child frame -> parent, of the transforms matlens logs
         self.frames_3d: set[str] = set()        # frames that 3D data was logged in
         self.root: str | None = None            # the frame of the rover's poses (first source)
         self.poses: dict = {}                   # frame -> {log time: camera pose}, first source
@@ -162,7 +163,6 @@ class Viewer:
         for s in sources:
             for f in s.files:
                 s.topics.update({c["topic"]: c["type"] for c in self.summaries[f]["channels"]})
-        self.has_cameras = any(ty == CAMERA_INFO for s in sources for ty in s.topics.values())
 
     def _wanted(self, topic: str) -> bool:
         return self.topic_re is None or bool(self.topic_re.search(topic))
@@ -187,8 +187,9 @@ class Viewer:
         return f"{source.name}/{name}"
 
     def _plane(self, frame: str) -> str | None:
-        """The frame Rerun draws a camera's images in, when some camera info gives it a pinhole."""
-        return f"{frame}_image_plane" if self.has_cameras else None
+        """The frame Rerun draws a camera's images in, when a camera info gives that frame a pinhole
+        (camera info comes first among the messages of one log time)."""
+        return f"{frame}_image_plane" if frame in self.pinholes else None
 
     def _set_time(self, t: int, rec) -> None:
         self.rr.set_time(TIMELINE, timestamp=np.datetime64(t, "ns"), recording=rec)
@@ -292,6 +293,7 @@ class Viewer:
         elif msg.topic == TF_STATIC:
             for tr in obj.transforms:
                 q = tr.transform.rotation
+                self.parents[self._frame(source, tr.child_frame_id)] = self._frame(source, tr.header.frame_id)
                 rr.log(f"{entity}/{tr.child_frame_id}", rr.Transform3D(
                     translation=[tr.transform.translation.x, tr.transform.translation.y, tr.transform.translation.z],
                     quaternion=[q.x, q.y, q.z, q.w], parent_frame=self._frame(source, tr.header.frame_id),
@@ -341,6 +343,7 @@ class Viewer:
         if owner[1] == key:
             return
         owner[1] = key
+        self.parents[f"{frame}_image_plane"] = frame
         self.rr.log(entity, self.rr.Pinhole(image_from_camera=K, resolution=[info.width, info.height],
                                             parent_frame=frame, child_frame=self._plane(frame),
                                             image_plane_distance=PLANE_DISTANCE), recording=rec)
@@ -397,6 +400,7 @@ class Viewer:
         plane = self.depth_planes[entity]
         if plane[2] != owner[1]:
             plane[2] = owner[1]
+            self.parents[plane[1]] = frame
             K = np.frombuffer(owner[1][0], np.float64).reshape(3, 3).copy()
             K[:2] /= step
             w, h = -(-owner[1][1] // step), -(-owner[1][2] // step)
@@ -458,6 +462,7 @@ class Viewer:
         if msg.topic != state.pose_topic:
             return
         state.pose_frame = frame
+        self.parents[state.base_frame] = frame
         base = T @ np.linalg.inv(state.T_base_cam)
         rover = source.prefix + "/rover"
         rr.log(rover, rr.Transform3D(translation=base[:3, 3], quaternion=matrix_to_quat(base[:3, :3]).tolist(),
@@ -489,6 +494,9 @@ class Viewer:
         rr = self.rr
         root = self.root or (WORLD_FRAME if WORLD_FRAME in self.frames_3d or not self.frames_3d else MAP_FRAME)
         rr.log("/", rr.Transform3D(parent_frame="tf#/", child_frame=root), static=True, recording=rec)
+        # a camera tree that nothing places (a bag without poses): its top at the root
+        for top in sorted({p for p in self.parents.values() if p not in self.parents} - {root, MAP_FRAME, WORLD_FRAME}):
+            rr.log(f"/frames/{top}", rr.Transform3D(parent_frame=root, child_frame=top), static=True, recording=rec)
         mine = self.poses.get(root, {})
         for other in sorted({MAP_FRAME, WORLD_FRAME} & self.frames_3d - {root}):
             theirs = next((p for k, p in self.poses.items() if k.endswith(f":{other}")), {})

@@ -92,7 +92,7 @@ def cmd_simulate(args) -> int:
     from matlens.flows.sim.simulate import simulate
 
     path = simulate(Path(args.out), args.room, args.frames, args.seed, args.width, args.height, args.fps,
-                    args.voxel_size)
+                    args.voxel_size, motion=args.motion)
     print(f"wrote {path}")
     return 0
 
@@ -432,6 +432,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--voxel-size", type=float, default=0.05, help="ground-truth voxel size, metres")
+    p.add_argument("--motion", default="rover",
+                   help="rover (driven, camera on its mount) or handheld (carried, 6-DoF, motion blur)")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("import", help="a TUM RGB-D folder or a ROS 1/2 bag or MCAP recording as a session")

@@ -228,3 +228,38 @@ def test_never_overwrites_a_session(tmp_path):
     proc = run_cli("simulate", str(tmp_path / "s"), "--frames", "2")
     assert proc.returncode == 2 and "already exists" in proc.stderr
     assert (tmp_path / "s" / "session.mcap").read_bytes() == before
+
+
+def test_handheld_walk_turns_like_a_hand_and_has_no_rover_mount(tmp_path):
+    simulate(tmp_path / "h", "office", frames=150, seed=3, width=48, height=36, motion="handheld", quiet=True)
+    path = tmp_path / "h" / "session.mcap"
+    meta = next(m for m in summarize(path)["metadata"] if m["name"] == "matlens.simulation")
+    assert meta["data"]["motion"] == "handheld"
+    poses = np.array([_pose_matrix(o.pose) for _, o in LogReader([path]).decoded(topics=["/groundtruth/pose"])])
+    rel = np.einsum("nji,njk->nik", poses[:-1, :3, :3], poses[1:, :3, :3])
+    rate = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)) * 30  # rad/s
+    assert 0.6 < np.percentile(rate, 95) and rate.max() < 1.6  # TUM fr1-like turns, not a rover's 0.5 rad/s
+    assert np.all(np.abs(poses[:, 2, 3] - 1.4) < 0.05)  # held at chest height
+    speed = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) * 30
+    assert speed.max() < 0.7
+    down = poses[:, :3, 2][:, 2]  # optical z (viewing direction), its world-z component
+    right = poses[:, :3, 0][:, 2]  # optical x: tilts when the hand rolls
+    assert down.mean() < -0.1 and down.std() > 0.05 and right.std() > 0.03  # pitch and roll vary: 6-DoF
+    static = [o for _, o in LogReader([path]).decoded(topics=["/tf_static"])][0]
+    assert [(t.header.frame_id, t.child_frame_id) for t in static.transforms] == [
+        ("camera_link", "camera_color_optical_frame")]  # no base_link: SLAM sees a free camera
+
+
+def test_motion_blur_smears_a_dot_along_the_shift():
+    from matlens.flows.sim.simulate import motion_blur
+
+    img = np.zeros((40, 60, 3), np.uint8)
+    img[20, 30] = 255
+    out = motion_blur(img, (8.0, 0.0))
+    row = out[20, :, 0].astype(float)
+    lit = np.nonzero(row)[0]
+    assert out[:, :, 0].sum() == pytest.approx(255, abs=10)  # energy kept
+    assert lit.min() == 26 and lit.max() == 34 and np.count_nonzero(out[:, :, 0]) == len(lit)  # 8 px, centred
+    assert motion_blur(img, (0.3, 0.2)) is img  # under a pixel: untouched
+    diag = motion_blur(img, (0.0, -6.0))[:, 30, 0]
+    assert np.nonzero(diag)[0].min() == 17 and np.nonzero(diag)[0].max() == 23

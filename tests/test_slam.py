@@ -309,3 +309,13 @@ def test_one_plane_refuses_a_rug_on_the_floor():
     assert one_plane(flat, depth, column)
     rug = flat + np.where(column < 320, 0.004, 0.0)  # the left half 4 mm higher
     assert not one_plane(rug, depth, column)
+
+
+def test_a_handheld_camera_is_tracked_without_the_rover_model(tmp_path):
+    """6-DoF turns near 1 rad/s with motion blur and no base_link mount (the free motion model)."""
+    simulate(tmp_path / "h", "office", frames=90, seed=5, width=320, height=240, motion="handheld", quiet=True)
+    out = _run(tmp_path, tmp_path / "h", "hand")
+    assert all(s.state in (TRACKING, RELOCALIZED) for _, s in out[STATE])
+    gs, gT = from_pose_messages([o for _, o in _truth(tmp_path / "h")])
+    ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
+    assert len(ps) == len(gs) == 90 and ate(gs, gT, ps, pT)["rmse"] < 0.02

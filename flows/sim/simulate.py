@@ -10,6 +10,12 @@ The rover drives an elliptical corridor left free around the middle of the room,
 along its path, with speed limited by 1.0 m/s and the turn rate by 0.5 rad/s. When the
 session is long enough it drives the whole loop and ends where it started; a shorter
 session drives part of the loop and backs up to the start, so SLAM can close a loop either way.
+
+`--motion handheld` is a person walking the same corridor with the camera in hand instead
+(TUM RGB-D's fr1 sequences are the model): 1.4 m up, looking around and down at the room
+with all six degrees of freedom, rotation rates up to about 1 rad/s, a walking bob, and the
+colour blurred by the motion during its exposure. There is no rover mount: /tf_static holds
+only camera_link -> optical, so SLAM sees a free-moving camera.
 """
 
 from __future__ import annotations
@@ -39,6 +45,10 @@ from matlens.schemas.topics import (COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, GT_BOX
 
 MAX_SPEED, MAX_TURN = 1.0, 0.5           # rover limits (thesis table 4.1)
 DRIVE_SPEED, DRIVE_TURN = 0.9, 0.42       # what the simulated driver stays under
+WALK_SPEED, WALK_TURN = 0.5, 0.5          # a person carrying the camera along the corridor
+HAND_HEIGHT, HAND_PITCH = 1.4, 0.25       # held 1.4 m up, looking 14 degrees down on average
+EXPOSURE_S = 0.012                        # colour exposure of a handheld frame (indoor auto-exposure)
+MOTIONS = ("rover", "handheld")
 CAMERA_HEIGHT, CAMERA_PITCH = 0.38, math.radians(4.0)  # mounting: 0.38 m up, tilted 4 degrees up
 START_TIME_NS = 1_767_225_600 * 10**9     # 2026-01-01 00:00:00 UTC
 
@@ -79,8 +89,9 @@ def mount() -> np.ndarray:
     return T
 
 
-def drive(room: Room, frames: int, fps: float, seed: int) -> Drive:
-    rng = np.random.default_rng([seed, 5])
+def _corridor(room: Room, frames: int, fps: float, rng: np.random.Generator, speed_cap: float, turn_cap: float):
+    """Times, positions, headings, speed and turn rate along the room's corridor: the whole
+    loop when there is time for it at the caps, else out along it and back."""
     a, b = room.corridor
     phi = np.linspace(0, 2 * math.pi, 4001)
     start, sense = rng.uniform(0, 2 * math.pi), (1 if rng.uniform() < 0.5 else -1)
@@ -89,7 +100,7 @@ def drive(room: Room, frames: int, fps: float, seed: int) -> Drive:
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     curvature = a * b / (a**2 * np.sin(phi) ** 2 + b**2 * np.cos(phi) ** 2) ** 1.5
-    v_limit = np.minimum(DRIVE_SPEED, DRIVE_TURN / curvature)
+    v_limit = np.minimum(speed_cap, turn_cap / curvature)
     ds_over_v = np.concatenate([[0.0], seg / v_limit[1:]])
     t_fastest = np.cumsum(ds_over_v)  # time along the loop at the limit profile
     duration = max(frames - 1, 1) / fps
@@ -98,7 +109,7 @@ def drive(room: Room, frames: int, fps: float, seed: int) -> Drive:
     if loop:  # slow the limit profile down uniformly so the loop takes the whole session
         s_t = np.interp(times, t_fastest * duration / t_fastest[-1], s)
     else:  # out along the loop and back: s = s_max (1 - cos(2 pi t / T)) / 2
-        v_peak = min(DRIVE_SPEED, DRIVE_TURN / curvature.max())
+        v_peak = min(speed_cap, turn_cap / curvature.max())
         s_max = v_peak * duration / math.pi
         s_t = s_max * (1 - np.cos(2 * math.pi * times / duration)) / 2
     xy = np.stack([np.interp(s_t, s, pts[:, 0]), np.interp(s_t, s, pts[:, 1])], 1)
@@ -106,6 +117,12 @@ def drive(room: Room, frames: int, fps: float, seed: int) -> Drive:
     heading = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
     speed = np.gradient(s_t, times) if frames > 1 else np.zeros(1)
     turn = np.gradient(heading, times) if frames > 1 else np.zeros(1)
+    return times, xy, heading, speed, turn, bool(loop)
+
+
+def drive(room: Room, frames: int, fps: float, seed: int) -> Drive:
+    rng = np.random.default_rng([seed, 5])
+    times, xy, heading, speed, turn, loop = _corridor(room, frames, fps, rng, DRIVE_SPEED, DRIVE_TURN)
     # small roll/pitch jitter and height bumps from the floor, smooth in time
     freqs = rng.uniform(0.5, 3.0, (3, 4))
     phases = rng.uniform(0, 2 * math.pi, (3, 4))
@@ -116,7 +133,63 @@ def drive(room: Room, frames: int, fps: float, seed: int) -> Drive:
         T[i, :3, :3] = R
         T[i, :3, 3] = (xy[i, 0], xy[i, 1], 0.003 * jitter[2, i])
         T[i, 3, 3] = 1.0
-    return Drive(times, xy, heading, speed, turn, T, mount(), bool(loop))
+    return Drive(times, xy, heading, speed, turn, T, mount(), loop)
+
+
+def walk(room: Room, frames: int, fps: float, seed: int) -> Drive:
+    """A camera carried along the corridor: the "base" is the camera_link itself (no mount).
+
+    The person looks half-way between the path ahead and the middle of the room (where the
+    tables and chairs stand, the far walls behind them); yaw, pitch and roll add sums of slow
+    sines (looking around, down at tables, tilting the hand) whose amplitudes and frequencies
+    put the peak rotation rate near 1 rad/s, like TUM's fr1 sequences."""
+    rng = np.random.default_rng([seed, 6])
+    times, xy, heading, speed, _, loop = _corridor(room, frames, fps, rng, WALK_SPEED, WALK_TURN)
+    to_centre = np.arctan2(-xy[:, 1], -xy[:, 0])
+    inward = 0.5 * np.angle(np.exp(1j * (to_centre - heading)))
+    amp = np.array([[0.30, 0.12], [0.13, 0.05], [0.07, 0.03]])  # yaw, pitch, roll (rad) x two sines each
+    freq = rng.uniform([[0.20, 0.60], [0.15, 0.70], [0.25, 0.90]], [[0.30, 0.80], [0.25, 1.00], [0.35, 1.20]])
+    phase = rng.uniform(0, 2 * math.pi, (3, 2))
+    wave = (amp[:, None, :] * np.sin(2 * math.pi * freq[:, None, :] * times[None, :, None] + phase[:, None, :])).sum(-1)
+    wave[0] += inward
+    bob = 0.02 * np.sin(2 * math.pi * 1.8 * times + phase[0, 0])  # steps
+    T = np.zeros((frames, 4, 4))
+    for i in range(frames):
+        R_link = _rot("z", heading[i] + wave[0, i]) @ _rot("y", HAND_PITCH + wave[1, i]) @ _rot("x", wave[2, i])
+        T[i, :3, :3] = R_link
+        T[i, :3, 3] = (xy[i, 0], xy[i, 1], HAND_HEIGHT + bob[i])
+        T[i, 3, 3] = 1.0
+    optical = np.eye(4)
+    optical[:3, :3] = R_LINK_OPTICAL
+    turn = _rotation_rates(T, times)
+    return Drive(times, xy, heading, speed, turn, T, optical, loop)
+
+
+def _rotation_rates(T: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Angle rotated per second between consecutive poses (rad/s), the first repeated."""
+    if len(T) < 2:
+        return np.zeros(len(T))
+    rel = np.einsum("nji,njk->nik", T[:-1, :3, :3], T[1:, :3, :3])
+    angle = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
+    rate = angle / np.diff(times)
+    return np.concatenate([rate[:1], rate])
+
+
+def motion_blur(rgb: np.ndarray, shift: tuple[float, float]) -> np.ndarray:
+    """The colour image averaged along the pixel shift the camera made during its exposure
+    (one shift for the whole image: the motion of the image centre)."""
+    dx, dy = shift
+    n = int(round(max(abs(dx), abs(dy)))) + 1
+    if n <= 1:
+        return rgb
+    pad = n
+    padded = np.pad(rgb.astype(np.float32), ((pad, pad), (pad, pad), (0, 0)), mode="edge")
+    h, w = rgb.shape[:2]
+    acc = np.zeros((h, w, 3), np.float32)
+    for k in np.linspace(-0.5, 0.5, n):
+        ox, oy = int(round(k * dx)), int(round(k * dy))
+        acc += padded[pad + oy:pad + oy + h, pad + ox:pad + ox + w]
+    return (acc / n + 0.5).astype(np.uint8)
 
 
 # ---- messages ---------------------------------------------------------------------------
@@ -203,11 +276,14 @@ def boxes_of(instances: np.ndarray, room: Room, renderer: Renderer, T_world_cam:
 class FrameMaker:
     """Renders frame i of a session into encoded messages: a pure function of (room, seed, i)."""
 
-    def __init__(self, room_name: str, frames: int, seed: int, width: int, height: int, fps: float):
+    def __init__(self, room_name: str, frames: int, seed: int, width: int, height: int, fps: float,
+                 motion: str = "rover"):
         self.room = build_room(room_name, seed)
         self.camera = Camera.d435(width, height)
         self.renderer = Renderer(self.room, self.camera, seed)
-        self.motion = drive(self.room, frames, fps, seed)
+        self.handheld = motion == "handheld"
+        self.fps = fps
+        self.motion = (walk if self.handheld else drive)(self.room, frames, fps, seed)
         self.poses = self.motion.T_world_optical
         self.times_ns = [START_TIME_NS + int(round(t * 1e9)) for t in self.motion.times]
         self._phase = np.random.default_rng([seed, 11]).uniform(0, 2 * math.pi, 2)
@@ -220,9 +296,10 @@ class FrameMaker:
     def make(self, i: int) -> list[tuple[str, str, bytes]]:
         t, pose = self.times_ns[i], self.poses[i]
         frame = self.renderer.render(pose, i, self.exposure(i))
+        rgb = motion_blur(frame.rgb, self.blur(i, frame.depth_mm)) if self.handheld else frame.rgb
         hdr = messages.header(t, OPTICAL)
         info = messages.camera_info(hdr, self.camera.width, self.camera.height, self.camera.fx, self.camera.fy, self.camera.cx, self.camera.cy)
-        msgs = [(COLOR, "sensor_msgs/msg/Image", messages.image(hdr, frame.rgb, "rgb8")),
+        msgs = [(COLOR, "sensor_msgs/msg/Image", messages.image(hdr, rgb, "rgb8")),
                 (DEPTH, "sensor_msgs/msg/Image", messages.image(hdr, frame.depth_mm, "16UC1")),
                 (COLOR_INFO, "sensor_msgs/msg/CameraInfo", info),
                 (DEPTH_INFO, "sensor_msgs/msg/CameraInfo", info),
@@ -234,6 +311,23 @@ class FrameMaker:
                 (GT_BOXES, "matlens_msgs/msg/LabeledBox2DArray",
                  boxes_of(frame.instances, self.room, self.renderer, pose, hdr))]
         return [(topic, typ, REGISTRY.encode(typ, msg)) for topic, typ, msg in msgs]
+
+    def blur(self, i: int, depth_mm: np.ndarray) -> tuple[float, float]:
+        """Pixels the image centre moved during the exposure, from this pose and its neighbour."""
+        n = len(self.poses)
+        if n < 2:
+            return 0.0, 0.0
+        j = i - 1 if i > 0 else 1
+        valid = depth_mm[depth_mm > 0]
+        z = float(np.median(valid)) / 1000 if valid.size else 2.0
+        cam = self.camera
+        p = np.array([0.0, 0.0, z, 1.0])  # the scene point at the image centre
+        q = np.linalg.inv(self.poses[j]) @ self.poses[i] @ p
+        if q[2] <= 0.05:
+            return 0.0, 0.0
+        du, dv = cam.fx * q[0] / q[2], cam.fy * q[1] / q[2]
+        frac = EXPOSURE_S * self.fps * (1 if j < i else -1)  # the exposure's share of a frame interval
+        return du * frac, dv * frac
 
 
 _WORKER: FrameMaker | None = None
@@ -269,26 +363,28 @@ def check_limits(**values) -> None:
 
 def simulate(out: Path, room_name: str = "conference", frames: int = 300, seed: int = 0, width: int = 640,
              height: int = 480, fps: float = 30.0, voxel_size: float = 0.05, workers: int = 2,
-             quiet: bool = False) -> Path:
+             quiet: bool = False, motion: str = "rover") -> Path:
     """A session of a room, checked first (nothing is created for a bad request), written under
     the session's lock."""
     if room_name not in ROOMS:
         raise SourceError(f"unknown room {room_name!r}; choose one of {', '.join(ROOMS)}.")
+    if motion not in MOTIONS:
+        raise SourceError(f"unknown motion {motion!r}; choose one of {', '.join(MOTIONS)}.")
     check_limits(frames=frames, width=width, height=height, fps=fps, voxel_size=voxel_size, seed=seed)
-    return _simulate(out, room_name, frames, seed, width, height, fps, voxel_size, workers, quiet)
+    return _simulate(out, room_name, frames, seed, width, height, fps, voxel_size, workers, quiet, motion)
 
 
 @writes_session
 def _simulate(out: Path, room_name: str, frames: int, seed: int, width: int, height: int, fps: float,
-              voxel_size: float, workers: int, quiet: bool) -> Path:
+              voxel_size: float, workers: int, quiet: bool, motion: str = "rover") -> Path:
     path = Path(out) / SESSION_FILE
-    args = (room_name, frames, seed, width, height, fps)
+    args = (room_name, frames, seed, width, height, fps, motion)
     maker = FrameMaker(*args)
     room, t_ns = maker.room, maker.times_ns
     progress = None if quiet else Progress(f"simulate {room_name}", frames)
     with LogWriter(path) as w:
         h0 = messages.header(t_ns[0], "world")
-        latched = [(TF_STATIC, "tf2_msgs/msg/TFMessage", _static_tf(t_ns[0])),
+        latched = [(TF_STATIC, "tf2_msgs/msg/TFMessage", _static_tf(t_ns[0], with_base=not maker.handheld)),
                    (GT_OBJECTS, "matlens_msgs/msg/ObjectArray", ground_truth_objects(room, h0)),
                    (GT_VOXELS, "matlens_msgs/msg/VoxelLabels", ground_truth_voxels(room, voxel_size, h0))]
         for topic, msg_type, msg in latched:
@@ -301,21 +397,24 @@ def _simulate(out: Path, room_name: str, frames: int, seed: int, width: int, hei
                 progress.update()
         w.add_metadata("matlens.simulation", {"room": room_name, "seed": str(seed), "frames": str(frames),
                                               "width": str(width), "height": str(height), "fps": str(fps),
-                                              "loop": str(maker.motion.loop).lower(), "objects": str(len(room.objects))})
+                                              "loop": str(maker.motion.loop).lower(), "objects": str(len(room.objects)),
+                                              "motion": motion})
     if progress:
         progress.close()
     return path
 
 
-def _static_tf(t_ns: int):
-    """base_link -> camera_link -> camera_color_optical_frame, as realsense-ros publishes the latter."""
+def _static_tf(t_ns: int, with_base: bool = True):
+    """base_link -> camera_link -> camera_color_optical_frame, as realsense-ros publishes the
+    latter (a handheld camera has no base_link: camera_link -> optical only)."""
     T = mount()
     link = np.eye(4)
     link[:3, :3], link[:3, 3] = T[:3, :3] @ R_LINK_OPTICAL.T, T[:3, 3]
     link_to_optical = np.eye(4)
     link_to_optical[:3, :3] = R_LINK_OPTICAL
     transforms = []
-    for parent, child, M in (("base_link", "camera_link", link), ("camera_link", OPTICAL, link_to_optical)):
+    chain = [("base_link", "camera_link", link)] if with_base else []
+    for parent, child, M in chain + [("camera_link", OPTICAL, link_to_optical)]:
         q = matrix_to_quat(M[:3, :3])
         transforms.append(REGISTRY.new(
             "geometry_msgs/msg/TransformStamped", header=messages.header(t_ns, parent), child_frame_id=child,

@@ -92,7 +92,7 @@ def cmd_simulate(args) -> int:
     from matlens.flows.sim.simulate import simulate
 
     path = simulate(Path(args.out), args.room, args.frames, args.seed, args.width, args.height, args.fps,
-                    args.voxel_size)
+                    args.voxel_size, transport=args.transport, jpeg_quality=args.jpeg_quality)
     print(f"wrote {path}")
     return 0
 
@@ -266,7 +266,8 @@ def cmd_import(args) -> int:
     from matlens.schemas.topics import TF_STATIC
 
     result = import_source(Path(args.src), Path(args.out), args.intrinsics, colour_topic=args.color_topic,
-                           depth_topic=args.depth_topic, info_topic=args.info_topic)
+                           depth_topic=args.depth_topic, info_topic=args.info_topic, transport=args.transport,
+                           jpeg_quality=args.jpeg_quality)
     extra = f", {result['frames_without_pose']} without ground-truth pose" if result["frames_without_pose"] else ""
     print(f"wrote {result['path']}: {result['frames']} frame pairs{extra}")
     if result.get("camera"):
@@ -285,7 +286,7 @@ def cmd_record(args) -> int:
     r = record(Path(args.out), args.serial, args.duration, args.width, args.height, args.fps,
                Path(args.from_file) if args.from_file else None, args.real_time,
                replay=Path(args.replay) if args.replay else None, view=args.view, flow=args.flow,
-               repeat=args.repeat)
+               repeat=args.repeat, transport=args.transport, jpeg_quality=args.jpeg_quality)
     print(f"wrote {r['path']}: {r['frames']} frames over {r['seconds']:.1f} s, {r['bytes'] / 1e6:.1f} MB, "
           f"dropped {r['dropped_queue']} (writer behind) + {r['dropped_camera']} (camera)")
     if "view" in r:
@@ -293,6 +294,17 @@ def cmd_record(args) -> int:
         print(f"live view: {v['shown']} frames shown, {v['skipped']} skipped (the viewer was busy)"
               + (f", wrote {v['path']}" if v.get("path") else ""))
     return 0
+
+
+def _transport_args(p) -> None:
+    from matlens.schemas.topics import DEFAULT_TRANSPORT
+    from matlens.stages.images import JPEG_QUALITY
+
+    p.add_argument("--transport", default=DEFAULT_TRANSPORT, metavar="raw|compressed",
+                   help="image transport of colour and depth: raw Image, or JPEG colour on .../compressed and "
+                        f"lossless compressedDepth (default {DEFAULT_TRANSPORT})")
+    p.add_argument("--jpeg-quality", type=int, default=JPEG_QUALITY,
+                   help=f"JPEG quality of compressed colour, 1 to 100 (default {JPEG_QUALITY})")
 
 
 def cmd_import_trajectory(args) -> int:
@@ -431,6 +443,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--voxel-size", type=float, default=0.05, help="ground-truth voxel size, metres")
+    _transport_args(p)
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("import", help="a TUM RGB-D folder or a ROS 1/2 bag or MCAP recording as a session")
@@ -440,6 +453,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--color-topic", help="colour image topic of a bag (found automatically for realsense-ros)")
     p.add_argument("--depth-topic", help="depth aligned to colour")
     p.add_argument("--info-topic", help="colour camera info")
+    _transport_args(p)
     p.set_defaults(func=cmd_import)
 
     p = sub.add_parser("record", help="a RealSense D435 (or a RealSense .bag/.db3 played as one) as a session")
@@ -458,6 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--view", metavar="spawn|web|FILE.rrd",
                    help="stream colour, depth and the camera to Rerun while recording (preview frames may be skipped)")
     p.add_argument("--flow", help="with --view: run this flow's stateless stages (detect, material) on the newest frame")
+    _transport_args(p)
     p.set_defaults(func=cmd_record)
 
     p = sub.add_parser("import-trajectory", help="an external SLAM trajectory (TUM or KITTI file) as a pose sidecar of a run")

@@ -43,6 +43,12 @@ class Topic:
 CAMERA_NS = "/camera/camera"  # realsense-ros 4.x
 COLOR = f"{CAMERA_NS}/color/image_raw"
 DEPTH = f"{CAMERA_NS}/aligned_depth_to_color/image_raw"
+# The same images in image_transport's compressed transports (`--transport compressed`): a
+# subtopic of the raw one, named after the plugin (JPEG colour, lossless compressedDepth).
+TRANSPORTS = ("raw", "compressed")
+DEFAULT_TRANSPORT = "raw"  # of simulate, record and import
+COLOR_COMPRESSED = f"{COLOR}/compressed"
+DEPTH_COMPRESSED = f"{DEPTH}/compressedDepth"
 COLOR_INFO = f"{CAMERA_NS}/color/camera_info"
 DEPTH_INFO = f"{CAMERA_NS}/aligned_depth_to_color/camera_info"
 TF_STATIC = "/tf_static"
@@ -70,6 +76,22 @@ MAP_MARKERS = "/matlens/map/markers"
 DETECTION_ANNOTATIONS = "/matlens/detections/annotations"
 
 
+def image_transports(topic: str) -> tuple[str, str, str]:
+    """An image topic and its image_transport subtopics: raw, `/compressed`, `/compressedDepth`."""
+    return topic, f"{topic}/compressed", f"{topic}/compressedDepth"
+
+
+def image_topic(topic: str, available) -> str:
+    """The topic an image is read from: `topic` itself (raw) when the log has it, else its
+    image_transport subtopic that the log has, else `topic`."""
+    return next((t for t in image_transports(topic) if t in available), topic)
+
+
+def camera_topics(transport: str) -> tuple[str, str]:
+    """The colour and aligned-depth topics a source writes in an image transport."""
+    return (COLOR_COMPRESSED, DEPTH_COMPRESSED) if transport == "compressed" else (COLOR, DEPTH)
+
+
 def timing_topic(stage_name: str) -> str:
     """The channel on which the runner writes a stage's wall time per frame."""
     return f"/matlens/{stage_name}/timing"
@@ -80,6 +102,12 @@ TOPICS = [
           "detect, material, slam, map, view", "colour, rgb8"),
     Topic(f"{CAMERA_NS}/aligned_depth_to_color/image_raw", "sensor_msgs/msg/Image", "simulate, record, import",
           "detect, material, slam, map, view", "depth aligned to colour, 16UC1 millimetres, 0 = no return"),
+    Topic(f"{CAMERA_NS}/color/image_raw/compressed", "sensor_msgs/msg/CompressedImage",
+          "simulate, record, import (--transport compressed)", "detect, material, slam, map, view",
+          "colour as JPEG, format `rgb8; jpeg compressed bgr8` (compressed_image_transport)"),
+    Topic(f"{CAMERA_NS}/aligned_depth_to_color/image_raw/compressedDepth", "sensor_msgs/msg/CompressedImage",
+          "simulate, record, import (--transport compressed)", "detect, material, slam, map, view",
+          "aligned depth losslessly: 12-byte ConfigHeader + 16-bit PNG, format `16UC1; compressedDepth png`"),
     Topic(f"{CAMERA_NS}/color/camera_info", "sensor_msgs/msg/CameraInfo", "simulate, record, import",
           "slam, map, view", "colour intrinsics (depth shares them once aligned)"),
     Topic(f"{CAMERA_NS}/aligned_depth_to_color/camera_info", "sensor_msgs/msg/CameraInfo", "simulate, record, import",

@@ -16,7 +16,8 @@ from matlens.stages.geometry import box_corners, pose_matrix
 
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.session import Session
-from matlens.schemas.topics import BOX_MATERIALS, COLOR, DETECTIONS, GT_BOXES, GT_OBJECTS, GT_POSE, GT_VOXELS, MAP_VOXELS, OBJECTS, SLAM_POSE, SLAM_STATE, SLAM_TRAJECTORY
+from matlens.schemas.topics import (BOX_MATERIALS, COLOR, DETECTIONS, GT_BOXES, GT_OBJECTS, GT_POSE, GT_VOXELS, MAP_VOXELS,
+                                    OBJECTS, SLAM_POSE, SLAM_STATE, SLAM_TRAJECTORY, image_transports)
 
 POSE_TOPICS = (SLAM_TRAJECTORY, SLAM_POSE)  # the optimised trajectory first
 TIMING_SUFFIX = "/timing"
@@ -92,10 +93,11 @@ def read_run(session: Session, run: str | None, colour_topic: str = COLOR) -> Ru
 def read_files(files: list[Path], colour_topic: str = COLOR) -> RunLog:
     log = RunLog()
     reader = LogReader(files)
+    colour = set(image_transports(colour_topic))  # raw or compressed: one of them is in the log
     # colour frames give the frame list without decoding a pixel
     for m in reader.messages():
         log.topics.add(m.topic)
-        if m.topic == colour_topic:
+        if m.topic in colour:
             log.frames.append(m.log_time)
             continue
         if not _wanted(m.topic):

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from matlens.schemas import REGISTRY, TOPICS, messages
-from matlens.schemas.topics import timing_topic
+from matlens.schemas.topics import image_topic, timing_topic
 from matlens.stages.base import Frame, Input, Stage, StageError, stage_class
 
 from matlens.flows.errors import FlowError
@@ -83,8 +83,8 @@ def plan(flow: Flow, session_topics: set[str], external: dict[str, str] | None =
         for inp in spec.stage.inputs():
             if inp.topic in produced and produced[inp.topic] != spec.name:
                 providers[inp.topic] = produced[inp.topic]
-            elif inp.topic in session_topics:
-                providers[inp.topic] = "session"
+            elif image_topic(inp.topic, session_topics) in session_topics:
+                providers[inp.topic] = "session"  # raw or in a compressed image transport
             elif inp.topic in external:
                 providers[inp.topic] = external[inp.topic]
             elif inp.required:
@@ -252,7 +252,8 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topi
     spec, stage = node.spec, node.spec.stage
     declared = stage.inputs()
     trigger = next((i for i in declared if i.trigger), next(i for i in declared if not i.latched))
-    total = topic_counts.get(trigger.topic) if node.providers.get(trigger.topic) == "session" \
+    read_as = read_topics(declared, node.providers, topic_counts)
+    total = topic_counts.get(read_as.get(trigger.topic, trigger.topic)) if node.providers.get(trigger.topic) == "session" \
         else frames_of.get(node.providers.get(trigger.topic, ""))
     progress = None if quiet else Progress(spec.name, total)
     outputs = stage.outputs()
@@ -260,12 +261,12 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topi
     latencies: list[float] = []
     writer = LogWriter(target)
     try:
-        frames = _frames(LogReader(inputs), declared, trigger, stage)
+        frames = _frames(LogReader(inputs), declared, trigger, stage, read_as=read_as)
         batch = max(1, int(stage.config.get("batch", 1)))
         ranged = stage.stateless and split is not None and (total or 0) > split.frames
         if ranged:
             per = -(-split.frames // batch) * batch  # whole batches: batch boundaries as in one process
-            items = (_range_item(node, inputs, declared, r) for r in _batched(frames, per))
+            items = (_range_item(node, inputs, declared, read_as, r) for r in _batched(frames, per))
             results = (r for done in split.map(process_range, items) for r in done)
         elif stage.stateless and workers > 1:
             batches = (_raw_batch(b) for b in _batched(frames, max(BATCH, batch)))
@@ -310,11 +311,19 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, topi
     return report
 
 
+def read_topics(declared: list[Input], providers: dict[str, str], session_topics) -> dict[str, str]:
+    """{declared topic: topic read} for the session's images in another image transport: a stage
+    asks for `.../image_raw` and gets `.../image_raw/compressed` under the name it asked for."""
+    return {i.topic: image_topic(i.topic, session_topics) for i in declared
+            if providers.get(i.topic) == "session" and image_topic(i.topic, session_topics) != i.topic}
+
+
 def _frames(reader: LogReader, declared: list[Input], trigger: Input, stage: Stage, start: int | None = None,
-            end: int | None = None, latest: dict | None = None):
+            end: int | None = None, latest: dict | None = None, read_as: dict[str, str] | None = None):
     """Yield (log_time, {topic: LogMessage}) per trigger message: all inputs with its log time,
     and the latest message of latched inputs (`latest` seeds them when reading from `start`).
-    Frames missing a required input are skipped."""
+    Frames missing a required input are skipped. `read_as` (from `read_topics`) names the topic
+    a declared input is read from; the frame holds it under the declared name."""
     latched = {i.topic for i in declared if i.latched}
     required = [i.topic for i in declared if i.required and not i.latched]
     latest = dict(latest or {})
@@ -333,15 +342,17 @@ def _frames(reader: LogReader, declared: list[Input], trigger: Input, stage: Sta
         msgs.update(group)
         return group_time, msgs
 
-    for m in reader.messages(topics=[i.topic for i in declared], start=start, end=end):
+    as_declared = {(read_as or {}).get(i.topic, i.topic): i.topic for i in declared}
+    for m in reader.messages(topics=list(as_declared), start=start, end=end):
         if m.log_time != group_time:
             frame = flush()
             if frame:
                 yield frame
             group, group_time = {}, m.log_time
-        if m.topic in latched:
-            latest[m.topic] = m
-        group[m.topic] = m
+        topic = as_declared[m.topic]
+        if topic in latched:
+            latest[topic] = m
+        group[topic] = m
     frame = flush()
     if frame:
         yield frame
@@ -392,13 +403,13 @@ def _batched(frames, size: int):
         yield batch
 
 
-def _range_item(node: Planned, inputs: list[Path], declared: list[Input], frames: list) -> tuple:
+def _range_item(node: Planned, inputs: list[Path], declared: list[Input], read_as: dict, frames: list) -> tuple:
     """What a worker needs to redo this range of frames from the files themselves: the time span
     and, per latched input, the log time of the message the first frame saw."""
     latched = {i.topic for i in declared if i.latched}
     seeds = {t: m.log_time for t, m in frames[0][1].items() if t in latched}
     paths = [str(Path(p).resolve()) for p in inputs]
-    return node.spec.uses, node.spec.params, node.files, paths, frames[0][0], frames[-1][0] + 1, seeds
+    return node.spec.uses, node.spec.params, node.files, paths, frames[0][0], frames[-1][0] + 1, seeds, read_as
 
 
 _RANGE_STAGES: dict = {}  # set-up stages of this worker process, reused by its next ranges
@@ -407,7 +418,7 @@ _RANGE_STAGES: dict = {}  # set-up stages of this worker process, reused by its 
 def process_range(item: tuple) -> list[tuple]:
     """One range of a stateless stage, read from the log files (a shared path on a cluster):
     the same (log_time, encoded, seconds, warnings) per frame as the single process gives."""
-    uses, params, files, paths, start, end, seeds = item
+    uses, params, files, paths, start, end, seeds, read_as = item
     cache_key = json.dumps([uses, params, files], sort_keys=True)
     stage = _RANGE_STAGES.get(cache_key)
     if stage is None:
@@ -419,12 +430,12 @@ def process_range(item: tuple) -> list[tuple]:
     reader = LogReader(paths)
     latest = {}
     for topic, t in seeds.items():
-        for m in reader.messages([topic], t, t + 1):
+        for m in reader.messages([read_as.get(topic, topic)], t, t + 1):
             latest[topic] = m
     declared = stage.inputs()
     trigger = next((i for i in declared if i.trigger), next(i for i in declared if not i.latched))
     size = max(1, int(stage.config.get("batch", 1)))
-    frames = _frames(reader, declared, trigger, stage, start, end, latest)
+    frames = _frames(reader, declared, trigger, stage, start, end, latest, read_as)
     return [r for b in _batched(frames, size) for r in _process_frames(stage, b)]
 
 

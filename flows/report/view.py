@@ -38,6 +38,7 @@ from matlens.schemas.topics import (DETECTION_ANNOTATIONS, GT_POSE, MAP_MARKERS,
 from matlens.flows.progress import note
 
 TIMELINE = "message_log_time"
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")  # raw or compressed transport
 STANDARD = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo",
             "sensor_msgs/msg/PointCloud2", "tf2_msgs/msg/TFMessage")
 SEMANTIC = ("vision_msgs/msg/Detection2DArray", "matlens_msgs/msg/MaterialArray", "matlens_msgs/msg/LabeledBox2DArray",
@@ -144,7 +145,7 @@ class Viewer:
                 if types[t] not in STANDARD and not any(e in (t, t + "/") or e.startswith(t + "/") for e in shown):
                     self.skipped[t] = f"{types[t] or 'no schema'}: neither Rerun's MCAP importer nor matlens shows this type"
             for t in topics:
-                if types[t] == "sensor_msgs/msg/Image" and "color" in t and source.name not in self.image_entity:
+                if types[t] in IMAGE_TYPES and "color" in t and source.name not in self.image_entity:
                     self.image_entity[source.name] = source.prefix + t
 
     def _log_semantic(self, source: Source, rec) -> None:
@@ -347,12 +348,12 @@ def _mounting(source: Source) -> tuple[np.ndarray, str]:
 
 def _is_depth(topic: str, type_name: str) -> bool:
     """Depth images are drawn by matlens (on their own image plane), not by the MCAP importer."""
-    return type_name == "sensor_msgs/msg/Image" and "depth" in topic
+    return type_name in IMAGE_TYPES and "depth" in topic
 
 
 def _image_frame(source: Source) -> str:
     """The frame Rerun's importer gives the colour image: its header's frame_id + `_image_plane`."""
-    topic = next((t for t, ty in source.topics.items() if ty == "sensor_msgs/msg/Image" and "color" in t), None)
+    topic = next((t for t, ty in source.topics.items() if ty in IMAGE_TYPES and "color" in t), None)
     first = next(LogReader(source.files).decoded(topics=[topic]), None) if topic else None
     frame = first[1].header.frame_id if first and first[1].header.frame_id else "camera_color_optical_frame"
     return f"{frame}_image_plane"

@@ -28,13 +28,15 @@ from matlens.schemas.rosviz import tf_message, transform
 from matlens.schemas.topics import MATERIAL_COLORS, MATERIALS, OTHER
 
 from matlens.flows.errors import SourceError
+from matlens.flows.sources import check_transport
+from matlens.stages.images import JPEG_QUALITY, camera_images
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.pipeline.parallel import ordered_map
 from matlens.flows.progress import Progress
 from matlens.flows.log.session import SESSION_FILE, writes_session
 from matlens.flows.sim.render import Camera, Renderer, part_mesh, structure_meshes
 from matlens.flows.sim.room import ROOMS, Room, build_room
-from matlens.schemas.topics import (COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, GT_BOXES, GT_INSTANCES, GT_OBJECTS, GT_POSE,
+from matlens.schemas.topics import (COLOR_INFO, DEPTH_INFO, GT_BOXES, GT_INSTANCES, GT_OBJECTS, GT_POSE,
                                     GT_VOXELS, OPTICAL, QOS_LATCHED, TF, TF_STATIC, BASE_LINK_GT, WORLD_FRAME)
 
 MAX_SPEED, MAX_TURN = 1.0, 0.5           # rover limits (thesis table 4.1)
@@ -203,7 +205,9 @@ def boxes_of(instances: np.ndarray, room: Room, renderer: Renderer, T_world_cam:
 class FrameMaker:
     """Renders frame i of a session into encoded messages: a pure function of (room, seed, i)."""
 
-    def __init__(self, room_name: str, frames: int, seed: int, width: int, height: int, fps: float):
+    def __init__(self, room_name: str, frames: int, seed: int, width: int, height: int, fps: float,
+                 transport: str = "raw", jpeg_quality: int = JPEG_QUALITY):
+        self.transport, self.jpeg_quality = transport, jpeg_quality
         self.room = build_room(room_name, seed)
         self.camera = Camera.d435(width, height)
         self.renderer = Renderer(self.room, self.camera, seed)
@@ -222,8 +226,7 @@ class FrameMaker:
         frame = self.renderer.render(pose, i, self.exposure(i))
         hdr = messages.header(t, OPTICAL)
         info = messages.camera_info(hdr, self.camera.width, self.camera.height, self.camera.fx, self.camera.fy, self.camera.cx, self.camera.cy)
-        msgs = [(COLOR, "sensor_msgs/msg/Image", messages.image(hdr, frame.rgb, "rgb8")),
-                (DEPTH, "sensor_msgs/msg/Image", messages.image(hdr, frame.depth_mm, "16UC1")),
+        msgs = [*camera_images(hdr, frame.rgb, frame.depth_mm, self.transport, self.jpeg_quality),
                 (COLOR_INFO, "sensor_msgs/msg/CameraInfo", info),
                 (DEPTH_INFO, "sensor_msgs/msg/CameraInfo", info),
                 (GT_POSE, "geometry_msgs/msg/PoseStamped",
@@ -269,20 +272,22 @@ def check_limits(**values) -> None:
 
 def simulate(out: Path, room_name: str = "conference", frames: int = 300, seed: int = 0, width: int = 640,
              height: int = 480, fps: float = 30.0, voxel_size: float = 0.05, workers: int = 2,
-             quiet: bool = False) -> Path:
+             quiet: bool = False, transport: str = "raw", jpeg_quality: int = JPEG_QUALITY) -> Path:
     """A session of a room, checked first (nothing is created for a bad request), written under
     the session's lock."""
     if room_name not in ROOMS:
         raise SourceError(f"unknown room {room_name!r}; choose one of {', '.join(ROOMS)}.")
     check_limits(frames=frames, width=width, height=height, fps=fps, voxel_size=voxel_size, seed=seed)
-    return _simulate(out, room_name, frames, seed, width, height, fps, voxel_size, workers, quiet)
+    check_transport(transport, jpeg_quality)
+    return _simulate(out, room_name, frames, seed, width, height, fps, voxel_size, workers, quiet,
+                     transport, jpeg_quality)
 
 
 @writes_session
 def _simulate(out: Path, room_name: str, frames: int, seed: int, width: int, height: int, fps: float,
-              voxel_size: float, workers: int, quiet: bool) -> Path:
+              voxel_size: float, workers: int, quiet: bool, transport: str, jpeg_quality: int) -> Path:
     path = Path(out) / SESSION_FILE
-    args = (room_name, frames, seed, width, height, fps)
+    args = (room_name, frames, seed, width, height, fps, transport, jpeg_quality)
     maker = FrameMaker(*args)
     room, t_ns = maker.room, maker.times_ns
     progress = None if quiet else Progress(f"simulate {room_name}", frames)
@@ -301,6 +306,7 @@ def _simulate(out: Path, room_name: str, frames: int, seed: int, width: int, hei
                 progress.update()
         w.add_metadata("matlens.simulation", {"room": room_name, "seed": str(seed), "frames": str(frames),
                                               "width": str(width), "height": str(height), "fps": str(fps),
+                                              "transport": transport, "jpeg_quality": str(jpeg_quality),
                                               "loop": str(maker.motion.loop).lower(), "objects": str(len(room.objects))})
     if progress:
         progress.close()

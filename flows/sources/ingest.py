@@ -39,7 +39,8 @@ import numpy as np
 from matlens.schemas import REGISTRY, messages
 from matlens.stages.base import StageError
 from matlens.stages.geometry import transform
-from matlens.stages.images import image_array
+from matlens.flows.sources import check_transport
+from matlens.stages.images import JPEG_QUALITY, camera_images, image_array
 
 from matlens.flows.analysis import trajectory
 from matlens.flows.errors import SourceError
@@ -52,7 +53,7 @@ from matlens.flows.sources.realsense import (depth_to_colour, register_depth, sd
 from matlens.flows.log.session import SESSION_FILE, writes_session
 from matlens.schemas import rosviz
 from matlens.schemas.topics import (COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, EXTERNAL_TRAJECTORY, GT_POSE, OPTICAL,
-                                    QOS_LATCHED, TF_STATIC)
+                                    QOS_LATCHED, TF_STATIC, camera_topics, image_topic)
 
 MAX_PAIR_GAP = 0.02  # seconds
 # Kinect intrinsics (fx, fy, cx, cy) and RGB distortion (k1, k2, p1, p2, k3) of the TUM sequences.
@@ -135,7 +136,8 @@ def tum_camera(folder: Path, intrinsics: str | None):
 
 
 @writes_session
-def import_tum(src: Path, out: Path, intrinsics: str | None = None, quiet: bool = False) -> dict:
+def import_tum(src: Path, out: Path, intrinsics: str | None = None, quiet: bool = False,
+               images: tuple = ("raw", JPEG_QUALITY)) -> dict:
     path = out / SESSION_FILE
     (fx, fy, cx, cy), dist = tum_camera(src, intrinsics)
     rgb, depth = read_list(src / "rgb.txt"), read_list(src / "depth.txt")
@@ -159,9 +161,9 @@ def import_tum(src: Path, out: Path, intrinsics: str | None = None, quiet: bool 
             if colour is None or raw is None or raw.dtype != np.uint16:
                 raise SourceError(f"{src}: cannot read {rgb[i][1][0]} as colour and {depth[j][1][0]} as 16-bit depth.")
             hdr = messages.header(t, OPTICAL)
-            w.write(COLOR, "sensor_msgs/msg/Image", messages.image(hdr, cv2.cvtColor(colour, cv2.COLOR_BGR2RGB), "rgb8"), t, t)
             mm = np.round(raw.astype(np.float32) / 5.0).astype(np.uint16)  # depth scale 5000 -> 1 mm
-            w.write(DEPTH, "sensor_msgs/msg/Image", messages.image(hdr, mm, "16UC1"), t, t)
+            for topic, typ, msg in camera_images(hdr, cv2.cvtColor(colour, cv2.COLOR_BGR2RGB), mm, *images):
+                w.write(topic, typ, msg, t, t)
             h_img, w_img = colour.shape[:2]
             info = REGISTRY.new("sensor_msgs/msg/CameraInfo", header=hdr, height=h_img, width=w_img,
                                 distortion_model="plumb_bob", d=np.array(dist), k=[fx, 0, cx, 0, fy, cy, 0, 0, 1],
@@ -204,9 +206,8 @@ def _pick(topics: dict[str, str], wanted: str | None, defaults: list[str], what:
             raise SourceError(f"the source has no topic {wanted}; its image topics: {_image_topics(topics)}.")
         return wanted
     for t in defaults:
-        for candidate in (t, t + "/compressed", t.replace("image_raw", "image_raw/compressedDepth")):
-            if candidate in topics:
-                return candidate
+        if image_topic(t, topics) in topics:  # raw, else an image_transport subtopic
+            return image_topic(t, topics)
     raise SourceError(f"no {what} topic found among the source's image topics ({_image_topics(topics)}); "
                     f"name one with --{what}-topic.")
 
@@ -218,26 +219,17 @@ def _image_topics(topics: dict[str, str]) -> str:
 
 def _image_array(msg, kind: str) -> np.ndarray:
     """Pixels of a rosbags-deserialised Image or CompressedImage: colour as RGB, depth as uint16 mm."""
-    if hasattr(msg, "format"):  # CompressedImage
-        data = np.frombuffer(bytes(msg.data), np.uint8)
-        if "compresseddepth" in msg.format.lower():
-            data = data[12:]  # the compressedDepth header (format, depth quantisation) precedes the PNG
-        arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-        if arr is None:
-            raise SourceError(f"cannot decode a compressed image of format {msg.format!r}.")
-        if kind == "colour":
-            return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB) if arr.ndim == 3 else cv2.cvtColor(arr, cv2.COLOR_GRAY2RGB)
-        return arr.astype(np.uint16)
+    encoding = msg.format.split(";")[0].strip() if hasattr(msg, "format") else msg.encoding
     try:
         arr = image_array(msg)
     except StageError as exc:
         raise SourceError(f"{exc}.") from None
     if kind == "colour":
         if arr.ndim != 3:
-            raise SourceError(f"{msg.encoding!r} is a depth encoding, not colour; name the colour topic with --color-topic.")
+            raise SourceError(f"{encoding!r} is a depth encoding, not colour; name the colour topic with --color-topic.")
         return arr
     if arr.ndim != 2:
-        raise SourceError(f"{msg.encoding!r} is a colour encoding, not depth; name the depth topic with --depth-topic.")
+        raise SourceError(f"{encoding!r} is a colour encoding, not depth; name the depth topic with --depth-topic.")
     if arr.dtype == np.float32:  # metres
         return np.where(np.isfinite(arr), np.round(arr * 1000), 0).clip(0, 65535).astype(np.uint16)
     return arr
@@ -264,7 +256,7 @@ def _k(msg) -> np.ndarray:
 
 @writes_session
 def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topic: str | None = None,
-               info_topic: str | None = None, quiet: bool = False) -> dict:
+               info_topic: str | None = None, quiet: bool = False, images: tuple = ("raw", JPEG_QUALITY)) -> dict:
     """A ROS 1 bag, a ROS 2 bag (folder, .db3 or .mcap) from a realsense-ros camera or the
     RealSense SDK's recorder, as a session.
 
@@ -300,7 +292,7 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
         colours, depths, info, first = [], [], None, {}
         by_topic = {v: k for k, v in sdk_extra.items() if v}
         wanted = [c for c in reader.connections if c.topic in (colour_t, depth_t, info_t) or c.topic in by_topic]
-        kept = Kept(reader, {colour_t, depth_t, info_t})
+        kept = Kept(reader, {colour_t, depth_t, info_t}, images[0])
         colour_bag_t0 = None
         for conn, t, raw in reader.messages(connections=wanted + kept.static_connections):
             if conn.topic in (colour_t, depth_t):  # pass 1 keeps stamps only: a bag may not fit in memory
@@ -351,13 +343,14 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
                     continue
                 if i in held_c and j in held_d:
                     kept.frame(w, colours[i] + offset)
-                    _write_frame(w, colours[i] + offset, held_c.pop(i), held_d.pop(j), info, register, depth_t)
+                    _write_frame(w, colours[i] + offset, held_c.pop(i), held_d.pop(j), info, register, depth_t, images)
                     if progress:
                         progress.update()
             kept.frame(w, colours[0] + offset)  # no pair at all: what was kept still gets written
             w.add_metadata("matlens.import", {"source": str(src.resolve()), "kind": "realsense-sdk" if sdk_extra else "bag",
                                               "frames": str(len(pairs)), "colour_topic": colour_t, "depth_topic": depth_t,
-                                              "info_topic": info_t, "clock_offset_ns": str(offset)})
+                                              "info_topic": info_t, "clock_offset_ns": str(offset),
+                                              "transport": images[0], "jpeg_quality": str(images[1])})
     finally:
         reader.close()
     if progress:
@@ -375,9 +368,9 @@ class Kept:
     publishers. A source topic of the name of a camera topic matlens writes is replaced by it.
     `shift` moves the bag's receive times onto the session's clock (the SDK's host time)."""
 
-    def __init__(self, reader, camera: set[str]):
+    def __init__(self, reader, camera: set[str], transport: str = "raw"):
         self.reader = reader
-        written = {COLOR, DEPTH, COLOR_INFO, DEPTH_INFO}
+        written = {*camera_topics(transport), COLOR_INFO, DEPTH_INFO}
         others = [c for c in reader.connections if c.topic not in camera]
         self.replaced = {c.topic for c in others if c.topic in written}
         self.static_connections = [c for c in others if c.topic == TF_STATIC]
@@ -427,7 +420,7 @@ class Kept:
         count["messages"] += 1
 
 
-def _write_frame(w: LogWriter, t: int, cmsg, dmsg, info, register, depth_t: str) -> None:
+def _write_frame(w: LogWriter, t: int, cmsg, dmsg, info, register, depth_t: str, images: tuple) -> None:
     hdr = messages.header(t, OPTICAL)
     rgb = _image_array(cmsg, "colour")
     depth = _image_array(dmsg, "depth")
@@ -437,8 +430,8 @@ def _write_frame(w: LogWriter, t: int, cmsg, dmsg, info, register, depth_t: str)
         raise SourceError(f"depth on {depth_t} is {depth.shape[1]}x{depth.shape[0]} but colour is "
                         f"{rgb.shape[1]}x{rgb.shape[0]}: it is not aligned to colour; record the aligned "
                         "depth topic (align_depth.enable:=true) or name it with --depth-topic.")
-    w.write(COLOR, "sensor_msgs/msg/Image", messages.image(hdr, rgb, "rgb8"), t, t)
-    w.write(DEPTH, "sensor_msgs/msg/Image", messages.image(hdr, depth, "16UC1"), t, t)
+    for topic, typ, msg in camera_images(hdr, rgb, depth, *images):
+        w.write(topic, typ, msg, t, t)
     cam = _camera_info(info, hdr)
     w.write(COLOR_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
     w.write(DEPTH_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
@@ -484,14 +477,16 @@ def _sdk_clock(first: dict, first_stamp: int) -> int:
 
 
 def import_source(src: Path, out: Path, intrinsics: str | None = None, quiet: bool = False,
-                  colour_topic: str | None = None, depth_topic: str | None = None, info_topic: str | None = None) -> dict:
-    """Detect what `src` is and import it."""
+                  colour_topic: str | None = None, depth_topic: str | None = None, info_topic: str | None = None,
+                  transport: str = "raw", jpeg_quality: int = JPEG_QUALITY) -> dict:
+    """Detect what `src` is and import it, its images in `transport` (stages/images.py)."""
+    check_transport(transport, jpeg_quality)
     if not src.exists():
         raise SourceError(f"{src} does not exist.")
     if is_tum_folder(src):
-        return import_tum(src, out, intrinsics, quiet)
+        return import_tum(src, out, intrinsics, quiet, (transport, jpeg_quality))
     if is_bag(src):
-        return import_bag(src, out, colour_topic, depth_topic, info_topic, quiet)
+        return import_bag(src, out, colour_topic, depth_topic, info_topic, quiet, (transport, jpeg_quality))
     raise SourceError(f"{src} is not a source matlens can import: give a TUM RGB-D folder (rgb.txt, depth.txt), "
                     "a ROS 1 .bag, a ROS 2 bag folder, or a .mcap/.db3 recording.")
 

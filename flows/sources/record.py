@@ -42,7 +42,9 @@ from pathlib import Path
 import numpy as np
 
 from matlens.schemas import REGISTRY, messages
-from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, OPTICAL
+from matlens.schemas.topics import COLOR_INFO, DEPTH_INFO, OPTICAL
+from matlens.flows.sources import check_transport
+from matlens.stages.images import JPEG_QUALITY, camera_images
 
 from matlens.flows.errors import SourceError
 from matlens.flows.log.writer import LogWriter
@@ -58,12 +60,13 @@ CAMERA_QUEUE = 30  # framesets librealsense holds for a busy capture loop (1 s a
 def record(out: Path, serial: str | None = None, duration: float | None = None, width: int | None = None,
            height: int | None = None, fps: int | None = None, from_file: Path | None = None, real_time: bool = False,
            quiet: bool = False, replay: Path | None = None, view: str | None = None, flow: str | None = None,
-           repeat: int = 1) -> dict:
+           repeat: int = 1, transport: str = "raw", jpeg_quality: int = JPEG_QUALITY) -> dict:
     """Checked first (nothing is created for a bad request), then recorded under the session's lock.
 
     width, height and fps default to 640 x 480 at 30 for a camera and to the session's own for
     `replay` (a software D435 playing a session, `repeat` times over); `view` streams a preview to
-    Rerun ("spawn", "web" or an .rrd path), with `flow`'s stateless stages on the newest frame."""
+    Rerun ("spawn", "web" or an .rrd path), with `flow`'s stateless stages on the newest frame;
+    `transport` is the image transport of colour and depth (stages/images.py)."""
     import math
 
     if duration is not None and not (math.isfinite(duration) and 0 < duration <= 86400):
@@ -77,19 +80,21 @@ def record(out: Path, serial: str | None = None, duration: float | None = None, 
     if not all(v is None or lo <= v <= hi for v, lo, hi in ((width, 16, 1920), (height, 16, 1080), (fps, 1, 90))):
         raise SourceError(f"--width must be within [16, 1920], --height [16, 1080] and --fps [1, 90], not "
                           f"{width}x{height} at {fps}.")
+    check_transport(transport, jpeg_quality)
     if flow is not None and view is None:
         raise SourceError("--flow runs stages for the live view only; give --view spawn|web|FILE.rrd too.")
     if view is not None:
         from matlens.flows.report.live import check_view
 
         check_view(view, Path(out))
-    return _record(out, serial, duration, width, height, fps, from_file, real_time, quiet, replay, view, flow, repeat)
+    return _record(out, serial, duration, width, height, fps, from_file, real_time, quiet, replay, view, flow, repeat,
+                   (transport, jpeg_quality))
 
 
 @writes_session
 def _record(out: Path, serial: str | None, duration: float | None, width: int | None, height: int | None,
             fps: int | None, from_file: Path | None, real_time: bool, quiet: bool, replay: Path | None = None,
-            view: str | None = None, flow: str | None = None, repeat: int = 1) -> dict:
+            view: str | None = None, flow: str | None = None, repeat: int = 1, images: tuple = ("raw", JPEG_QUALITY)) -> dict:
     path = Path(out) / SESSION_FILE
     try:
         import pyrealsense2 as rs
@@ -102,14 +107,14 @@ def _record(out: Path, serial: str | None, duration: float | None, width: int | 
     handlers = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
     try:  # from here a signal only sets `stop`: no moment leaves a half-written file behind
         return _open_and_capture(rs, path, stop, serial, duration, width, height, fps, from_file, real_time, quiet,
-                                 replay, view, flow, repeat)
+                                 replay, view, flow, repeat, images)
     finally:
         for s, h in handlers.items():
             signal.signal(s, h)
 
 
 def _open_and_capture(rs, path: Path, stop: threading.Event, serial, duration, width, height, fps, from_file,
-                      real_time, quiet, replay, view, flow, repeat) -> dict:
+                      real_time, quiet, replay, view, flow, repeat, images) -> dict:
     camera = None
     if replay is not None:
         from matlens.flows.sources.replay import SoftwareD435
@@ -170,12 +175,12 @@ def _open_and_capture(rs, path: Path, stop: threading.Event, serial, duration, w
                 raise SourceError(f"the live view cannot start ({exc}); record without --view.") from None
             raise
     source = str(from_file.resolve()) if from_file else camera.source if camera else "camera"
-    about = {"source": source, "depth_scale": repr(depth_scale)}
+    about = {"source": source, "depth_scale": repr(depth_scale), "transport": images[0], "jpeg_quality": str(images[1])}
     for key in ("name", "serial_number", "firmware_version"):
         if device.supports(getattr(rs.camera_info, key)):
             about[key] = device.get_info(getattr(rs.camera_info, key))
 
-    sink = _Writer(path, info, depth_scale, about)
+    sink = _Writer(path, info, depth_scale, about, images)
     progress = None if quiet else Progress("record", None)
     counts = {"frames": 0, "dropped_queue": 0, "dropped_camera": 0}
     if playback is not None:
@@ -287,8 +292,9 @@ def _camera_info(rs, intr):
 class _Writer:
     """The writer thread: queued (log time, colour, raw depth) become session messages."""
 
-    def __init__(self, path: Path, info, depth_scale: float, about: dict):
+    def __init__(self, path: Path, info, depth_scale: float, about: dict, images: tuple = ("raw", JPEG_QUALITY)):
         self.log = LogWriter(path, compression=COMPRESSION)
+        self.transport, self.jpeg_quality = images
         self.info, self.about = info, about
         self.mm = depth_scale * 1000.0
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
@@ -325,8 +331,8 @@ class _Writer:
         hdr = messages.header(t, OPTICAL)
         self.info.header = hdr
         w = self.log
-        w.write(COLOR, "sensor_msgs/msg/Image", messages.image(hdr, rgb, "rgb8"), t, t)
-        w.write(DEPTH, "sensor_msgs/msg/Image", messages.image(hdr, depth, "16UC1"), t, t)
+        for topic, typ, msg in camera_images(hdr, rgb, depth, self.transport, self.jpeg_quality):
+            w.write(topic, typ, msg, t, t)
         w.write(COLOR_INFO, "sensor_msgs/msg/CameraInfo", self.info, t, t)
         w.write(DEPTH_INFO, "sensor_msgs/msg/CameraInfo", self.info, t, t)
         self.first = t if self.first is None else self.first

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH
+from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, image_topic
 from matlens.stages.images import image_array
 
 from matlens.flows.errors import SourceError
@@ -59,12 +59,13 @@ class SoftwareD435:
         except Exception as exc:
             raise SourceError(f"--replay {session}: {exc}") from None
         counts = {c["topic"]: c["count"] for c in s["channels"]}
-        if not all(counts.get(t) for t in (COLOR, DEPTH, COLOR_INFO)):
+        self.colour_t, self.depth_t = image_topic(COLOR, counts), image_topic(DEPTH, counts)  # raw or compressed
+        if not all(counts.get(t) for t in (self.colour_t, self.depth_t, COLOR_INFO)):
             raise SourceError(f"--replay {session}: the session lacks {COLOR}, {DEPTH} or {COLOR_INFO}, "
                               "so there is nothing to play as a camera.")
-        self.frames = counts[COLOR] * repeat
+        self.frames = counts[self.colour_t] * repeat
         info = next(obj for _, obj in LogReader([self.path]).decoded([COLOR_INFO]))
-        times = [m.log_time for m in LogReader([self.path]).messages([COLOR])]
+        times = [m.log_time for m in LogReader([self.path]).messages([self.colour_t])]
         period = float(np.median(np.diff(times))) if len(times) > 1 else 1e9 / 30
         self.width, self.height, self.fps = int(info.width), int(info.height), max(1, int(round(1e9 / period)))
         self.span = times[-1] - times[0] + int(round(period))  # one pass, for repeats
@@ -134,13 +135,13 @@ class SoftwareD435:
         unalign = depth_unaligner(self.k_colour, (self.height, self.width), self.k_depth, self.T_colour_depth,
                                   (self.height, self.width))
         pending = {}
-        for m, obj in reader.decoded([COLOR, DEPTH]):
+        for m, obj in reader.decoded([self.colour_t, self.depth_t]):
             f = pending.setdefault(m.log_time, {})
             f[m.topic] = image_array(obj)
             if len(f) == 2:
                 del pending[m.log_time]
-                raw = unalign(f[DEPTH])
-                yield m.log_time, np.ascontiguousarray(f[COLOR]), raw
+                raw = unalign(f[self.depth_t])
+                yield m.log_time, np.ascontiguousarray(f[self.colour_t]), raw
 
     def _passes(self):
         if self.repeat == 1:

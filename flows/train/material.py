@@ -53,7 +53,9 @@ from matlens.flows.analysis.realset import LABELS_FILE, read_labelled_set
 from matlens.flows.errors import TrainError
 from matlens.flows.progress import Progress, note
 from matlens.flows.log.session import Session, file_digest, shipped_file, write_atomic
-from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, GT_BOXES
+from matlens.schemas.topics import COLOR, COLOR_COMPRESSED, COLOR_INFO, DEPTH, DEPTH_COMPRESSED, GT_BOXES
+
+CAMERA_IMAGES = {COLOR: COLOR, DEPTH: DEPTH, COLOR_COMPRESSED: COLOR, DEPTH_COMPRESSED: DEPTH}  # read as: raw topic
 
 MANIFEST = "manifest.jsonl"
 WASHINGTON_MAP = shipped_file("models/washington_materials.toml")
@@ -86,7 +88,7 @@ def export_crops(sessions: list[str | Path], out: Path, every: int = 3, margin: 
         for session in opened:
             progress = None if quiet else Progress(f"crops {session.name}", None)
             (out / session.name).mkdir(exist_ok=True)
-            msgs = LogReader([session.mcap]).messages(topics=[COLOR, DEPTH, COLOR_INFO, GT_BOXES])
+            msgs = LogReader([session.mcap]).messages(topics=[*CAMERA_IMAGES, COLOR_INFO, GT_BOXES])
             seen_boxes = False
             for frame, (log_time, group) in enumerate(_grouped(msgs, GT_BOXES)):
                 seen_boxes = True
@@ -106,7 +108,8 @@ def export_crops(sessions: list[str | Path], out: Path, every: int = 3, margin: 
 
 def _grouped(msgs, trigger: str):
     """(log time, {topic: message}) for each log time that holds a `trigger` message; the
-    camera info is latched (it is written once, not with every frame)."""
+    camera info is latched (it is written once, not with every frame); compressed images are
+    held under their raw topic."""
     group, group_time = {}, None
     for m in itertools.chain(msgs, [None]):
         if m is None or m.log_time != group_time:
@@ -116,7 +119,7 @@ def _grouped(msgs, trigger: str):
                 return
             keep_info = group.get(COLOR_INFO)
             group, group_time = ({COLOR_INFO: keep_info} if keep_info is not None else {}), m.log_time
-        group[m.topic] = m
+        group[CAMERA_IMAGES.get(m.topic, m.topic)] = m
 
 
 def _crop_frame(session, frame, log_time, group, out, manifest, margin, min_visible, min_side, image_array) -> int:
@@ -171,7 +174,7 @@ def export_run_crops(session: str | Path, run: str, out: Path, every: int = 3, m
     (out / UNSORTED).mkdir(parents=True, exist_ok=True)
     progress = None if quiet else Progress(f"crops {s.name} {run}", None)
     n, seen = 0, False
-    msgs = reader.messages(topics=[COLOR, DEPTH, COLOR_INFO, DETECTIONS, BOX_MATERIALS])
+    msgs = reader.messages(topics=[*CAMERA_IMAGES, COLOR_INFO, DETECTIONS, BOX_MATERIALS])
     with open(out / f"{MANIFEST}.partial", "w") as manifest:
         for frame, (log_time, group) in enumerate(_grouped(msgs, DETECTIONS)):
             seen = True

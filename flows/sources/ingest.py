@@ -137,7 +137,7 @@ def tum_camera(folder: Path, intrinsics: str | None):
 
 @writes_session
 def import_tum(src: Path, out: Path, intrinsics: str | None = None, quiet: bool = False,
-               images: tuple = ("raw", JPEG_QUALITY)) -> dict:
+               transport: tuple = ("raw", JPEG_QUALITY)) -> dict:
     path = out / SESSION_FILE
     (fx, fy, cx, cy), dist = tum_camera(src, intrinsics)
     rgb, depth = read_list(src / "rgb.txt"), read_list(src / "depth.txt")
@@ -162,7 +162,7 @@ def import_tum(src: Path, out: Path, intrinsics: str | None = None, quiet: bool 
                 raise SourceError(f"{src}: cannot read {rgb[i][1][0]} as colour and {depth[j][1][0]} as 16-bit depth.")
             hdr = messages.header(t, OPTICAL)
             mm = np.round(raw.astype(np.float32) / 5.0).astype(np.uint16)  # depth scale 5000 -> 1 mm
-            for topic, typ, msg in camera_images(hdr, cv2.cvtColor(colour, cv2.COLOR_BGR2RGB), mm, *images):
+            for topic, typ, msg in camera_images(hdr, cv2.cvtColor(colour, cv2.COLOR_BGR2RGB), mm, *transport):
                 w.write(topic, typ, msg, t, t)
             h_img, w_img = colour.shape[:2]
             info = REGISTRY.new("sensor_msgs/msg/CameraInfo", header=hdr, height=h_img, width=w_img,
@@ -256,7 +256,7 @@ def _k(msg) -> np.ndarray:
 
 @writes_session
 def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topic: str | None = None,
-               info_topic: str | None = None, quiet: bool = False, images: tuple = ("raw", JPEG_QUALITY)) -> dict:
+               info_topic: str | None = None, quiet: bool = False, transport: tuple = ("raw", JPEG_QUALITY)) -> dict:
     """A ROS 1 bag, a ROS 2 bag (folder, .db3 or .mcap) from a realsense-ros camera or the
     RealSense SDK's recorder, as a session.
 
@@ -292,7 +292,7 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
         colours, depths, info, first = [], [], None, {}
         by_topic = {v: k for k, v in sdk_extra.items() if v}
         wanted = [c for c in reader.connections if c.topic in (colour_t, depth_t, info_t) or c.topic in by_topic]
-        kept = Kept(reader, {colour_t, depth_t, info_t}, images[0])
+        kept = Kept(reader, {colour_t, depth_t, info_t}, transport[0])
         colour_bag_t0 = None
         for conn, t, raw in reader.messages(connections=wanted + kept.static_connections):
             if conn.topic in (colour_t, depth_t):  # pass 1 keeps stamps only: a bag may not fit in memory
@@ -343,14 +343,14 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
                     continue
                 if i in held_c and j in held_d:
                     kept.frame(w, colours[i] + offset)
-                    _write_frame(w, colours[i] + offset, held_c.pop(i), held_d.pop(j), info, register, depth_t, images)
+                    _write_frame(w, colours[i] + offset, held_c.pop(i), held_d.pop(j), info, register, depth_t, transport)
                     if progress:
                         progress.update()
             kept.frame(w, colours[0] + offset)  # no pair at all: what was kept still gets written
             w.add_metadata("matlens.import", {"source": str(src.resolve()), "kind": "realsense-sdk" if sdk_extra else "bag",
                                               "frames": str(len(pairs)), "colour_topic": colour_t, "depth_topic": depth_t,
                                               "info_topic": info_t, "clock_offset_ns": str(offset),
-                                              "transport": images[0], "jpeg_quality": str(images[1])})
+                                              "transport": transport[0], "jpeg_quality": str(transport[1])})
     finally:
         reader.close()
     if progress:
@@ -420,7 +420,7 @@ class Kept:
         count["messages"] += 1
 
 
-def _write_frame(w: LogWriter, t: int, cmsg, dmsg, info, register, depth_t: str, images: tuple) -> None:
+def _write_frame(w: LogWriter, t: int, cmsg, dmsg, info, register, depth_t: str, transport: tuple) -> None:
     hdr = messages.header(t, OPTICAL)
     rgb = _image_array(cmsg, "colour")
     depth = _image_array(dmsg, "depth")
@@ -430,7 +430,7 @@ def _write_frame(w: LogWriter, t: int, cmsg, dmsg, info, register, depth_t: str,
         raise SourceError(f"depth on {depth_t} is {depth.shape[1]}x{depth.shape[0]} but colour is "
                         f"{rgb.shape[1]}x{rgb.shape[0]}: it is not aligned to colour; record the aligned "
                         "depth topic (align_depth.enable:=true) or name it with --depth-topic.")
-    for topic, typ, msg in camera_images(hdr, rgb, depth, *images):
+    for topic, typ, msg in camera_images(hdr, rgb, depth, *transport):
         w.write(topic, typ, msg, t, t)
     cam = _camera_info(info, hdr)
     w.write(COLOR_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)

@@ -1,0 +1,127 @@
+"""Image transports: `--transport compressed` writes JPEG colour and lossless compressedDepth as
+image_transport lays them out (checked with rosbags and Pillow, not matlens' own decoder), every
+reader takes either, and a compressed session gives the raw one's detections, materials and poses."""
+
+from __future__ import annotations
+
+import io
+import struct
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from matlens.flows.analysis.eval import evaluate
+from matlens.flows.log.reader import LogReader
+from matlens.flows.log.session import Session
+from matlens.flows.log.summary import channel_counts
+from matlens.flows.pipeline.flowdef import load_flow
+from matlens.flows.pipeline.runner import run_flow
+from matlens.flows.sim.simulate import simulate
+from matlens.schemas.topics import COLOR, COLOR_COMPRESSED, DEPTH, DEPTH_COMPRESSED
+from matlens.stages.images import image_array
+from tests.conftest import TUM_SAMPLE, run_cli
+
+FRAMES, W, H = 15, 320, 240
+
+
+def _images(path, topics):
+    """{(topic, log time): decoded message} of a session's camera images."""
+    return {(m.topic, m.log_time): obj for m, obj in LogReader([path]).decoded(topics)}
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    """The same drive simulated twice, raw and compressed, each run through the default flow."""
+    root = tmp_path_factory.mktemp("transport")
+    out = {}
+    for transport in ("raw", "compressed"):
+        simulate(root / transport, "conference", FRAMES, 0, W, H, quiet=True, transport=transport)
+        session = Session.open(root / transport)
+        run_flow(session, load_flow("default"), "default", quiet=True)
+        out[transport] = session
+    return out
+
+
+def test_compressed_session_holds_the_image_transport_topics(pair):
+    raw, comp = (channel_counts(pair[t].mcap) for t in ("raw", "compressed"))
+    assert raw[COLOR] == raw[DEPTH] == FRAMES and COLOR_COMPRESSED not in raw
+    assert comp[COLOR_COMPRESSED] == comp[DEPTH_COMPRESSED] == FRAMES and COLOR not in comp and DEPTH not in comp
+    assert set(raw) - {COLOR, DEPTH} == set(comp) - {COLOR_COMPRESSED, DEPTH_COMPRESSED}
+
+
+def test_depth_is_bit_exact_and_laid_out_as_compressed_depth_image_transport(pair):
+    """The 12-byte ConfigHeader (INV_DEPTH = 0, quantisation 0, 0 for 16UC1), then a PNG that
+    Pillow decodes to exactly the raw depth; read through rosbags as another ROS tool would."""
+    from rosbags.highlevel import AnyReader
+
+    raw = {t: image_array(m) for (_, t), m in _images(pair["raw"].mcap, [DEPTH]).items()}
+    with AnyReader([pair["compressed"].mcap]) as reader:
+        conns = [c for c in reader.connections if c.topic == DEPTH_COMPRESSED]
+        assert [c.msgtype for c in conns] == ["sensor_msgs/msg/CompressedImage"]
+        n = 0
+        for conn, t, data in reader.messages(connections=conns):
+            msg = reader.deserialize(data, conn.msgtype)
+            assert msg.format == "16UC1; compressedDepth png"
+            blob = bytes(msg.data)
+            assert struct.unpack("<iff", blob[:12]) == (0, 0.0, 0.0) and blob[12:20] == b"\x89PNG\r\n\x1a\n"
+            png = np.asarray(Image.open(io.BytesIO(blob[12:])), dtype=np.int64)
+            assert png.shape == (H, W) and np.array_equal(png, raw[t].astype(np.int64))
+            assert np.array_equal(image_array(msg), raw[t])  # matlens' decoder on rosbags' message
+            n += 1
+    assert n == FRAMES and any(d.max() > 255 for d in raw.values())  # 16-bit values, not 8
+
+
+def test_colour_is_a_jpeg_of_the_raw_image(pair):
+    raw = {t: image_array(m) for (_, t), m in _images(pair["raw"].mcap, [COLOR]).items()}
+    got = _images(pair["compressed"].mcap, [COLOR_COMPRESSED])
+    assert len(got) == FRAMES
+    for (_, t), msg in got.items():
+        assert msg.format == "rgb8; jpeg compressed bgr8"
+        data = bytes(np.asarray(msg.data))
+        pil = Image.open(io.BytesIO(data))
+        assert pil.format == "JPEG" and pil.mode == "RGB" and pil.size == (W, H)
+        mine = image_array(msg)
+        assert mine.shape == (H, W, 3) and mine.dtype == np.uint8
+        assert np.abs(mine.astype(int) - np.asarray(pil, int)).max() <= 2  # two JPEG decoders agree
+        psnr = 10 * np.log10(255 ** 2 / np.mean((mine.astype(float) - raw[t]) ** 2))
+        assert 30 < psnr < 60  # quality 90 of a noisy sensor image: close, and not the raw pixels
+
+
+def test_compressed_session_runs_like_the_raw_one(pair):
+    a, b = (evaluate(pair[t].root, "default") for t in ("raw", "compressed"))
+    assert a["frames"] == b["frames"] == FRAMES
+    da, db = a["detection"]["all"], b["detection"]["all"]
+    assert db["tp"] >= da["tp"] - 1 and abs(db["precision"] - da["precision"]) <= 0.05
+    objs = lambda r: {o["id"]: o["predicted"] for o in r["material"]["objects"]}  # noqa: E731
+    assert objs(a) == objs(b) and objs(a)
+    assert abs(a["poses"]["ate_m"]["rmse"] - b["poses"]["ate_m"]["rmse"]) <= 0.002
+    assert abs(a["map"]["voxels"]["accuracy"] - b["map"]["voxels"]["accuracy"]) <= 0.05
+
+
+@pytest.mark.skipif(not TUM_SAMPLE.is_dir(), reason=f"{TUM_SAMPLE} is missing")
+def test_tum_import_compressed_keeps_depth_exact(tmp_path):
+    for transport in ("raw", "compressed"):
+        run_cli("import", str(TUM_SAMPLE), str(tmp_path / transport), "--transport", transport,
+                "--jpeg-quality", "80", check=True)
+    raw = _images(tmp_path / "raw" / "session.mcap", [COLOR, DEPTH])
+    comp = _images(tmp_path / "compressed" / "session.mcap", [COLOR_COMPRESSED, DEPTH_COMPRESSED])
+    assert len(raw) == len(comp) == 20
+    for (topic, t), msg in raw.items():
+        other = comp[(COLOR_COMPRESSED if topic == COLOR else DEPTH_COMPRESSED, t)]
+        if topic == DEPTH:
+            assert np.array_equal(image_array(other), image_array(msg))
+        else:
+            err = image_array(other).astype(float) - image_array(msg)
+            assert 28 < 10 * np.log10(255 ** 2 / np.mean(err ** 2)) < 60  # quality 80
+    # the stages read the compressed import: every real frame is detected and tracked
+    report = run_flow(Session.open(tmp_path / "compressed"), load_flow("default"), "default", quiet=True)
+    assert all(report["stages"][s]["frames"] == 10 for s in ("detect", "material", "slam", "map"))
+
+
+@pytest.mark.parametrize("args, words", [(["--transport", "jpeg"], "--transport must be one of raw, compressed"),
+                                         (["--jpeg-quality", "0"], "--jpeg-quality must be a whole number within")])
+def test_a_bad_transport_is_one_sentence(tmp_path, args, words):
+    proc = run_cli("simulate", str(tmp_path / "s"), "--frames", "2", *args)
+    assert proc.returncode == 2 and words in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "s").exists()

@@ -26,7 +26,10 @@ _CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1
 DEPTH_HEADER = struct.Struct("<iff")  # compressed_depth_image_transport's ConfigHeader: format, depthParam[2]
 INV_DEPTH = 0                         # its compressionFormat enum (UNDEFINED = -1)
 JPEG_QUALITY = 90                     # the default of --jpeg-quality (bench/transport.py: why)
-PNG_LEVEL = 1                         # zlib level of compressedDepth's PNG: level 9 is 6x slower for 4 % less
+# zlib level and strategy of compressedDepth's PNG: level 1 with Z_RLE is 14 % smaller than level 1's
+# default strategy on real TUM depth, as small on simulated depth, and faster to write; level 9 is
+# 6x slower for 4 % less.
+PNG_LEVEL, PNG_STRATEGY = 1, cv2.IMWRITE_PNG_STRATEGY_RLE
 
 
 def image_array(img) -> np.ndarray:
@@ -95,7 +98,8 @@ def compressed_colour(hdr, rgb: np.ndarray, quality: int = JPEG_QUALITY):
 
 def compressed_depth(hdr, depth: np.ndarray, level: int = PNG_LEVEL):
     """sensor_msgs/CompressedImage of H x W uint16 depth, as compressed_depth_image_transport writes it."""
-    ok, png = cv2.imencode(".png", np.ascontiguousarray(depth, dtype=np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, level])
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(depth, dtype=np.uint16),
+                           [cv2.IMWRITE_PNG_COMPRESSION, level, cv2.IMWRITE_PNG_STRATEGY, PNG_STRATEGY])
     if not ok:
         raise StageError("PNG encoding of a depth image failed")
     data = np.concatenate([np.frombuffer(DEPTH_HEADER.pack(INV_DEPTH, 0.0, 0.0), np.uint8), png.reshape(-1)])

@@ -296,13 +296,12 @@ def cmd_record(args) -> int:
     return 0
 
 
-def _transport_args(p) -> None:
-    from matlens.schemas.topics import DEFAULT_TRANSPORT
+def _transport_args(p, default: str) -> None:
     from matlens.stages.images import JPEG_QUALITY
 
-    p.add_argument("--transport", default=DEFAULT_TRANSPORT, metavar="raw|compressed",
+    p.add_argument("--transport", default=default, metavar="raw|compressed",
                    help="image transport of colour and depth: raw Image, or JPEG colour on .../compressed and "
-                        f"lossless compressedDepth (default {DEFAULT_TRANSPORT})")
+                        f"lossless compressedDepth (default {default})")
     p.add_argument("--jpeg-quality", type=int, default=JPEG_QUALITY,
                    help=f"JPEG quality of compressed colour, 1 to 100 (default {JPEG_QUALITY})")
 
@@ -443,7 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--voxel-size", type=float, default=0.05, help="ground-truth voxel size, metres")
-    _transport_args(p)
+    _transport_args(p, "raw")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("import", help="a TUM RGB-D folder or a ROS 1/2 bag or MCAP recording as a session")
@@ -453,7 +452,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--color-topic", help="colour image topic of a bag (found automatically for realsense-ros)")
     p.add_argument("--depth-topic", help="depth aligned to colour")
     p.add_argument("--info-topic", help="colour camera info")
-    _transport_args(p)
+    _transport_args(p, "raw")
     p.set_defaults(func=cmd_import)
 
     p = sub.add_parser("record", help="a RealSense D435 (or a RealSense .bag/.db3 played as one) as a session")
@@ -472,7 +471,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--view", metavar="spawn|web|FILE.rrd",
                    help="stream colour, depth and the camera to Rerun while recording (preview frames may be skipped)")
     p.add_argument("--flow", help="with --view: run this flow's stateless stages (detect, material) on the newest frame")
-    _transport_args(p)
+    from matlens.flows.sources import RECORD_TRANSPORT
+
+    _transport_args(p, RECORD_TRANSPORT)
     p.set_defaults(func=cmd_record)
 
     p = sub.add_parser("import-trajectory", help="an external SLAM trajectory (TUM or KITTI file) as a pose sidecar of a run")

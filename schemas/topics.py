@@ -46,7 +46,6 @@ DEPTH = f"{CAMERA_NS}/aligned_depth_to_color/image_raw"
 # The same images in image_transport's compressed transports (`--transport compressed`): a
 # subtopic of the raw one, named after the plugin (JPEG colour, lossless compressedDepth).
 TRANSPORTS = ("raw", "compressed")
-DEFAULT_TRANSPORT = "raw"  # of simulate, record and import
 COLOR_COMPRESSED = f"{COLOR}/compressed"
 DEPTH_COMPRESSED = f"{DEPTH}/compressedDepth"
 COLOR_INFO = f"{CAMERA_NS}/color/camera_info"

@@ -53,7 +53,7 @@ def bag_streams():
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("rec")
-    rec = run_cli("record", str(root / "rec"), "--from-file", str(REAL_BAG), check=True)
+    rec = run_cli("record", str(root / "rec"), "--transport", "raw", "--from-file", str(REAL_BAG), check=True)
     run_cli("import", str(REAL_BAG), str(root / "imp"), check=True)
     return rec, frames_of(root / "rec" / "session.mcap"), frames_of(root / "imp" / "session.mcap"), root
 
@@ -95,7 +95,7 @@ def test_from_file_depth_agrees_with_the_importers_registration(recorded):
 @needs_bag
 def test_a_longer_recording_keeps_every_frame_on_one_clock(tmp_path):
     bag = repeated_bag(tmp_path / "long.bag", 12)
-    rec = run_cli("record", str(tmp_path / "rec"), "--from-file", str(bag), check=True)
+    rec = run_cli("record", str(tmp_path / "rec"), "--transport", "raw", "--from-file", str(bag), check=True)
     assert "12 frames" in rec.stdout and "dropped 0 (writer behind) + 0 (camera)" in rec.stdout
     times = sorted(frames_of(tmp_path / "rec" / "session.mcap"))
     assert len(times) == 12 and np.allclose(np.diff(times), PERIOD_NS, atol=1000)
@@ -103,13 +103,14 @@ def test_a_longer_recording_keeps_every_frame_on_one_clock(tmp_path):
     assert sorted(frames_of(tmp_path / "imp" / "session.mcap")) == times
     meta = {m["name"]: m["data"] for m in summarize(tmp_path / "rec" / "session.mcap")["metadata"]}["matlens.record"]
     assert meta["serial_number"] == "728612070259" and meta["frames"] == "12" and float(meta["depth_scale"]) == pytest.approx(0.001)
-    short = run_cli("record", str(tmp_path / "short"), "--from-file", str(bag), "--duration", "0.9", check=True)
+    short = run_cli("record", str(tmp_path / "short"), "--transport", "raw", "--from-file", str(bag), "--duration", "0.9", check=True)
     assert "3 frames" in short.stdout  # 0, 1/3 and 2/3 s: --duration counts on the recording's own clock
 
 
 def _start(tmp_path, bag) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "matlens.flows.cli", "record", str(tmp_path / "rec"), "--from-file", str(bag),
-                             "--real-time"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen([sys.executable, "-m", "matlens.flows.cli", "record", str(tmp_path / "rec"), "--transport", "raw",
+                             "--from-file", str(bag), "--real-time"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 @needs_bag

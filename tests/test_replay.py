@@ -55,7 +55,7 @@ def pair(source: dict, recorded: dict) -> dict:
 def session(tmp_path_factory):
     root = tmp_path_factory.mktemp("replay")
     run_cli("simulate", str(root / "sim"), "--frames", str(FRAMES), "--seed", "7", check=True)
-    rec = run_cli("record", str(root / "rec"), "--replay", str(root / "sim"), check=True)
+    rec = run_cli("record", str(root / "rec"), "--transport", "raw", "--replay", str(root / "sim"), check=True)
     return root, rec, frames_of(root / "sim" / "session.mcap"), frames_of(root / "rec" / "session.mcap")
 
 
@@ -101,7 +101,7 @@ def test_aligned_depth_is_rs_align_of_what_the_camera_sent(session):
 
 
 def _start(root: Path, out: str, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "matlens.flows.cli", "record", str(root / out), "--replay",
+    return subprocess.Popen([sys.executable, "-m", "matlens.flows.cli", "record", str(root / out), "--transport", "raw", "--replay",
                              str(root / "sim"), "--real-time", "--repeat", "40", *extra],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -157,7 +157,7 @@ def test_a_killed_recorder_leaves_a_partial_that_repair_recovers(session):
 def test_live_view_rrd_and_the_recording_is_the_same_with_it(session, tmp_path):
     root = session[0]
     rrd = tmp_path / "live.rrd"
-    proc = run_cli("record", str(tmp_path / "rec"), "--replay", str(root / "sim"), "--view", str(rrd),
+    proc = run_cli("record", str(tmp_path / "rec"), "--transport", "raw", "--replay", str(root / "sim"), "--view", str(rrd),
                    "--flow", "default", check=True)
     assert f"{FRAMES} frames" in proc.stdout and "dropped 0 (writer behind)" in proc.stdout
     assert raw_messages(tmp_path / "rec" / "session.mcap") == raw_messages(root / "rec" / "session.mcap")

@@ -662,7 +662,7 @@ def test_a_killed_record_is_recovered_by_the_command_it_recommends(tmp_path, aft
     pytest.importorskip("pyrealsense2")
     bag = repeated_bag(tmp_path / "long.bag", 30)
     out = tmp_path / "rec"
-    proc = spawn("record", out, "--from-file", bag, "--real-time")
+    proc = spawn("record", out, "--transport", "raw", "--from-file", bag, "--real-time")
     partial = out / "session.mcap.partial"
     wait_for(lambda: partial.exists() and partial.stat().st_size > after_bytes, proc, timeout=120)
     kill(proc)

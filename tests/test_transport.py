@@ -125,3 +125,23 @@ def test_a_bad_transport_is_one_sentence(tmp_path, args, words):
     proc = run_cli("simulate", str(tmp_path / "s"), "--frames", "2", *args)
     assert proc.returncode == 2 and words in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "s").exists()
+
+
+def test_record_writes_compressed_by_default_and_its_depth_exactly(tmp_path):
+    """The real D435 bag played as the camera: the default session holds the compressed topics
+    only, its depth equal to a `--transport raw` recording's, its colour a close JPEG of it."""
+    pytest.importorskip("pyrealsense2")
+    from tests.conftest import REAL_BAG
+
+    if not REAL_BAG.is_file():
+        pytest.skip(f"{REAL_BAG} is missing")
+    run_cli("record", str(tmp_path / "c"), "--from-file", str(REAL_BAG), check=True)
+    run_cli("record", str(tmp_path / "r"), "--transport", "raw", "--from-file", str(REAL_BAG), check=True)
+    counts = channel_counts(tmp_path / "c" / "session.mcap")
+    assert counts[COLOR_COMPRESSED] == counts[DEPTH_COMPRESSED] == 1 and COLOR not in counts and DEPTH not in counts
+    raw = {topic: image_array(m) for (topic, _), m in _images(tmp_path / "r" / "session.mcap", [COLOR, DEPTH]).items()}
+    comp = {topic: image_array(m) for (topic, _), m in
+            _images(tmp_path / "c" / "session.mcap", [COLOR_COMPRESSED, DEPTH_COMPRESSED]).items()}
+    assert np.array_equal(comp[DEPTH_COMPRESSED], raw[DEPTH]) and (raw[DEPTH] > 0).mean() > 0.5
+    err = comp[COLOR_COMPRESSED].astype(float) - raw[COLOR]
+    assert 30 < 10 * np.log10(255 ** 2 / np.mean(err ** 2)) < 60

@@ -3,6 +3,11 @@
 from matlens.flows.errors import SourceError
 from matlens.schemas.topics import TRANSPORTS
 
+# `record` writes compressed images by default (simulate and import: raw). On the demo drive and
+# real TUM frames the eval figures do not move at JPEG quality 90 while the session shrinks to
+# 0.2-0.4 of raw; the recorder keeps 30 fps with it. README "Image transport" has the figures.
+RECORD_TRANSPORT = "compressed"
+
 
 def check_transport(transport: str, jpeg_quality: int) -> None:
     """`--transport` and `--jpeg-quality` of simulate, record and import, checked before any work."""

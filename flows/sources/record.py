@@ -43,7 +43,7 @@ import numpy as np
 
 from matlens.schemas import REGISTRY, messages
 from matlens.schemas.topics import COLOR_INFO, DEPTH_INFO, OPTICAL
-from matlens.flows.sources import check_transport
+from matlens.flows.sources import RECORD_TRANSPORT, check_transport
 from matlens.stages.images import JPEG_QUALITY, camera_images
 
 from matlens.flows.errors import SourceError
@@ -60,7 +60,7 @@ CAMERA_QUEUE = 30  # framesets librealsense holds for a busy capture loop (1 s a
 def record(out: Path, serial: str | None = None, duration: float | None = None, width: int | None = None,
            height: int | None = None, fps: int | None = None, from_file: Path | None = None, real_time: bool = False,
            quiet: bool = False, replay: Path | None = None, view: str | None = None, flow: str | None = None,
-           repeat: int = 1, transport: str = "raw", jpeg_quality: int = JPEG_QUALITY) -> dict:
+           repeat: int = 1, transport: str = RECORD_TRANSPORT, jpeg_quality: int = JPEG_QUALITY) -> dict:
     """Checked first (nothing is created for a bad request), then recorded under the session's lock.
 
     width, height and fps default to 640 x 480 at 30 for a camera and to the session's own for

@@ -26,6 +26,9 @@ Decisions:
   real-time budget, and on a 640x480 RGB-D stream lz4 costs about half of zstd level 1's CPU
   for files about a third larger (bench/record.py; every MCAP reader, Rerun's included, takes
   both). `matlens bundle` or any matlens writer recompresses with zstd.
+- Images go out in `--transport compressed` by default (JPEG colour, lossless compressedDepth;
+  stages/images.py), encoded on the writer thread: about 0.2 core more than raw for a fifth of
+  the bytes (README "Image transport").
 - Lens distortion: the SDK's Brown-Conrady variants become "plumb_bob" with the SDK's five
   coefficients (zero on the D435's colour stream).
 """

@@ -18,7 +18,7 @@ test: setup
 	$(BIN)/python -m pytest
 
 bench: setup
-	for b in log_io simulate runner detect material view ingest map slam record; do $(BIN)/python bench/$$b.py || exit 1; done
+	for b in log_io simulate runner detect material view ingest map slam record transport; do $(BIN)/python bench/$$b.py || exit 1; done
 
 clean:
 	rm -rf $(VENV) build *.egg-info

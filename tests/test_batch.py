@@ -212,5 +212,5 @@ def test_process_range_reads_only_its_frames(made):
     info = [m.log_time for m in LogReader([s.mcap]).messages(["/camera/camera/color/camera_info"])]
     seed = max(t for t in info if t <= times[5])
     out = process_range(("tests.stagekit:ImageStats", {"gain": 1.0, "sleep": 0.0}, {}, [str(s.mcap)],
-                         times[5], times[9] + 1, {"/camera/camera/color/camera_info": seed}))
+                         times[5], times[9] + 1, {"/camera/camera/color/camera_info": seed}, {}))
     assert [r[0] for r in out] == times[5:10]

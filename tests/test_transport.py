@@ -16,9 +16,9 @@ from matlens.flows.log.reader import LogReader
 from matlens.flows.log.session import Session
 from matlens.flows.log.summary import channel_counts
 from matlens.flows.pipeline.flowdef import load_flow
-from matlens.flows.pipeline.runner import run_flow
+from matlens.flows.pipeline.runner import process_range, read_topics, run_flow
 from matlens.flows.sim.simulate import simulate
-from matlens.schemas.topics import COLOR, COLOR_COMPRESSED, DEPTH, DEPTH_COMPRESSED
+from matlens.schemas.topics import COLOR, COLOR_COMPRESSED, COLOR_INFO, DEPTH, DEPTH_COMPRESSED
 from matlens.stages.images import image_array
 from tests.conftest import TUM_SAMPLE, run_cli
 
@@ -97,6 +97,27 @@ def test_compressed_session_runs_like_the_raw_one(pair):
     assert objs(a) == objs(b) and objs(a)
     assert abs(a["poses"]["ate_m"]["rmse"] - b["poses"]["ate_m"]["rmse"]) <= 0.002
     assert abs(a["map"]["voxels"]["accuracy"] - b["map"]["voxels"]["accuracy"]) <= 0.05
+
+
+def test_worker_processes_and_ranges_read_the_compressed_session(pair):
+    """detect over two worker processes, and one range as `matlens batch` hands it to Ray, give
+    the single-process run's detections on the compressed session."""
+    session = pair["compressed"]
+    run_flow(session, load_flow("default"), "w2", workers=2, force=True, quiet=True)
+    one, two = ({m.log_time: bytes(m.data) for m in LogReader([session.run_dir(r) / "detect.mcap"]).messages(
+        ["/matlens/detections"])} for r in ("default", "w2"))
+    assert len(one) == FRAMES and one == two
+    spec = next(s for s in load_flow("default").stages if s.name == "detect")
+    counts = channel_counts(session.mcap)
+    declared = spec.stage.inputs()
+    read_as = read_topics(declared, {i.topic: "session" for i in declared}, counts)
+    assert read_as == {COLOR: COLOR_COMPRESSED, DEPTH: DEPTH_COMPRESSED}
+    times = sorted(one)
+    info = max(m.log_time for m in LogReader([session.mcap]).messages([COLOR_INFO]) if m.log_time <= times[5])
+    out = process_range((spec.uses, spec.params, {}, [str(session.mcap)], times[5], times[9] + 1,
+                         {COLOR_INFO: info}, read_as))
+    assert [r[0] for r in out] == times[5:10]
+    assert all(dict((t, d) for t, d, _ in r[1])["/matlens/detections"] == one[r[0]] for r in out)
 
 
 @pytest.mark.skipif(not TUM_SAMPLE.is_dir(), reason=f"{TUM_SAMPLE} is missing")

@@ -99,11 +99,12 @@ def test_compressed_session_runs_like_the_raw_one(pair):
     assert abs(a["map"]["voxels"]["accuracy"] - b["map"]["voxels"]["accuracy"]) <= 0.05
 
 
-def test_worker_processes_and_ranges_read_the_compressed_session(pair):
+def test_worker_processes_and_ranges_read_the_compressed_session(pair, tmp_path):
     """detect over two worker processes, and one range as `matlens batch` hands it to Ray, give
     the single-process run's detections on the compressed session."""
     session = pair["compressed"]
-    run_flow(session, load_flow("default"), "w2", workers=2, force=True, quiet=True)
+    (tmp_path / "detect.toml").write_text('[stages.detect]\nbackend = "depth"\n')  # default.toml's detect
+    run_flow(session, load_flow(str(tmp_path / "detect.toml")), "w2", workers=2, force=True, quiet=True)
     one, two = ({m.log_time: bytes(m.data) for m in LogReader([session.run_dir(r) / "detect.mcap"]).messages(
         ["/matlens/detections"])} for r in ("default", "w2"))
     assert len(one) == FRAMES and one == two
@@ -166,3 +167,20 @@ def test_record_writes_compressed_by_default_and_its_depth_exactly(tmp_path):
     assert np.array_equal(comp[DEPTH_COMPRESSED], raw[DEPTH]) and (raw[DEPTH] > 0).mean() > 0.5
     err = comp[COLOR_COMPRESSED].astype(float) - raw[COLOR]
     assert 30 < 10 * np.log10(255 ** 2 / np.mean(err ** 2)) < 60
+
+
+def test_view_draws_the_compressed_images(pair, tmp_path):
+    """Colour through Rerun's MCAP importer (an EncodedImage), depth decoded by matlens, boxes on it."""
+    from matlens.flows.report.view import view
+    from tests.test_view import _read_rrd
+
+    out = tmp_path / "c.rrd"
+    view(str(pair["compressed"].root), ["default"], out)
+    rows, times, _ = _read_rrd(out)
+    assert rows[COLOR_COMPRESSED] == rows[DEPTH_COMPRESSED] == rows["/matlens/detections"] == FRAMES
+    assert times[COLOR_COMPRESSED] == times["/matlens/detections"]
+    import rerun.chunk as rc
+
+    kinds = {str(c.entity_path): set(c.to_record_batch().schema.names) for c in rc.RrdReader(out).stream()
+             if str(c.entity_path) in (COLOR_COMPRESSED, DEPTH_COMPRESSED)}
+    assert "EncodedImage:blob" in kinds[COLOR_COMPRESSED] and "DepthImage:buffer" in kinds[DEPTH_COMPRESSED]

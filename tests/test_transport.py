@@ -184,3 +184,18 @@ def test_view_draws_the_compressed_images(pair, tmp_path):
     kinds = {str(c.entity_path): set(c.to_record_batch().schema.names) for c in rc.RrdReader(out).stream()
              if str(c.entity_path) in (COLOR_COMPRESSED, DEPTH_COMPRESSED)}
     assert "EncodedImage:blob" in kinds[COLOR_COMPRESSED] and "DepthImage:buffer" in kinds[DEPTH_COMPRESSED]
+
+
+def test_training_crops_from_a_compressed_session(pair, tmp_path):
+    """`dataset crops` cuts the same boxes from either transport; the depth crops are identical."""
+    import cv2
+
+    from matlens.flows.train.material import export_crops
+
+    n = {t: export_crops([pair[t].root], tmp_path / t, every=5, min_side=16, quiet=True) for t in pair}
+    assert n["raw"] == n["compressed"] > 0
+    raw_depth = sorted((tmp_path / "raw").rglob("*_depth.png"))
+    assert len(raw_depth) == n["raw"]
+    for path in raw_depth:
+        other = tmp_path / "compressed" / "compressed" / path.name
+        assert np.array_equal(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), cv2.imread(str(other), cv2.IMREAD_UNCHANGED))

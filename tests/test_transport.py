@@ -199,3 +199,21 @@ def test_training_crops_from_a_compressed_session(pair, tmp_path):
     for path in raw_depth:
         other = tmp_path / "compressed" / "compressed" / path.name
         assert np.array_equal(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), cv2.imread(str(other), cv2.IMREAD_UNCHANGED))
+
+
+def test_import_of_a_compressed_recording_keeps_its_jpeg_and_depth_bytes(pair, tmp_path):
+    """A ROS 2 MCAP already in the compressed transport, imported compressed: the images are the
+    source's bytes (no second JPEG pass); imported raw: the same pixels, decoded once."""
+    src = pair["compressed"].mcap
+    run_cli("import", str(src), str(tmp_path / "c"), "--transport", "compressed", check=True)
+    run_cli("import", str(src), str(tmp_path / "r"), check=True)
+    want = {k: bytes(np.asarray(m.data)) for k, m in _images(src, [COLOR_COMPRESSED, DEPTH_COMPRESSED]).items()}
+    got = {k: bytes(np.asarray(m.data)) for k, m in
+           _images(tmp_path / "c" / "session.mcap", [COLOR_COMPRESSED, DEPTH_COMPRESSED]).items()}
+    assert len(want) == 2 * FRAMES and got == want
+    sent = _images(src, [COLOR_COMPRESSED, DEPTH_COMPRESSED])
+    raw = _images(tmp_path / "r" / "session.mcap", [COLOR, DEPTH])
+    assert len(raw) == 2 * FRAMES
+    for (topic, t), msg in raw.items():
+        source = sent[(COLOR_COMPRESSED if topic == COLOR else DEPTH_COMPRESSED, t)]
+        assert np.array_equal(image_array(msg), image_array(source))

@@ -430,11 +430,26 @@ def _write_frame(w: LogWriter, t: int, cmsg, dmsg, info, register, depth_t: str,
         raise SourceError(f"depth on {depth_t} is {depth.shape[1]}x{depth.shape[0]} but colour is "
                         f"{rgb.shape[1]}x{rgb.shape[0]}: it is not aligned to colour; record the aligned "
                         "depth topic (align_depth.enable:=true) or name it with --depth-topic.")
-    for topic, typ, msg in camera_images(hdr, rgb, depth, *transport):
-        w.write(topic, typ, msg, t, t)
+    sources = (cmsg, dmsg if register is None else None)  # registered depth is new pixels
+    for (topic, typ, msg), src in zip(camera_images(hdr, rgb, depth, *transport), sources):
+        w.write(topic, typ, _kept(src, msg, hdr), t, t)
     cam = _camera_info(info, hdr)
     w.write(COLOR_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
     w.write(DEPTH_INFO, "sensor_msgs/msg/CameraInfo", cam, t, t)
+
+
+def _kept(src, encoded, hdr):
+    """A source image already in the compressed form `encoded` has (JPEG colour, 16UC1
+    compressedDepth PNG) is written as it came, under the session's header: no second JPEG pass."""
+    if src is None or not hasattr(src, "format") or not hasattr(encoded, "format"):
+        return encoded
+    fmt, mine = src.format.lower(), encoded.format.lower()
+    same = ("jpeg" in fmt and "compresseddepth" not in fmt) if "jpeg" in mine else \
+        (fmt.startswith("16uc1") and "compresseddepth" in fmt and "rvl" not in fmt)
+    if not same:
+        return encoded
+    return REGISTRY.new("sensor_msgs/msg/CompressedImage", header=hdr, format=src.format,
+                        data=np.asarray(src.data, dtype=np.uint8).reshape(-1))
 
 
 def _raw_stamp(raw: bytes, cdr: bool) -> int:

@@ -312,9 +312,10 @@ def test_one_plane_refuses_a_rug_on_the_floor():
 
 
 def test_a_handheld_camera_is_tracked_without_the_rover_model(tmp_path):
-    """6-DoF turns near 1 rad/s with motion blur and no base_link mount (the free motion model)."""
+    """6-DoF turns near 1 rad/s with motion blur and no base_link mount (the free motion model);
+    odometry on every pixel of 320 x 240, the resolution it uses on a 640 x 480 session."""
     simulate(tmp_path / "h", "office", frames=90, seed=5, width=320, height=240, motion="handheld", quiet=True)
-    out = _run(tmp_path, tmp_path / "h", "hand")
+    out = _run(tmp_path, tmp_path / "h", "hand", scale=1)
     assert all(s.state in (TRACKING, RELOCALIZED) for _, s in out[STATE])
     gs, gT = from_pose_messages([o for _, o in _truth(tmp_path / "h")])
     ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])

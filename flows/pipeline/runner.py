@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from matlens.schemas import REGISTRY, TOPICS, messages
-from matlens.schemas.topics import timing_topic
+from matlens.schemas.topics import image_topic, timing_topic
 from matlens.stages.base import Frame, Input, Stage, StageError, stage_class
 
 from matlens.flows.errors import FlowError
@@ -86,8 +86,8 @@ def plan(flow: Flow, session_topics: set[str], external: dict[str, str] | None =
         for inp in spec.stage.inputs():
             if inp.topic in produced and produced[inp.topic] != spec.name:
                 providers[inp.topic] = produced[inp.topic]
-            elif inp.topic in session_topics:
-                providers[inp.topic] = "session"
+            elif image_topic(inp.topic, session_topics) in session_topics:
+                providers[inp.topic] = "session"  # raw or in a compressed image transport
             elif inp.topic in external:
                 providers[inp.topic] = external[inp.topic]
             elif inp.required:
@@ -282,8 +282,9 @@ def _run_pass(group: list[Planned], session: Session, run_dir: Path, keys: dict,
     """Run the stages of one pass: alone as before, or together on threads (`onepass`)."""
     names = {n.spec.name for n in group}
     totals = dict(frames_of)
+    read_as = {n.spec.name: read_topics(n.spec.stage.inputs(), n.providers, topic_counts) for n in group}
     for node in group:
-        totals[node.spec.name] = _total(node, topic_counts, totals)
+        totals[node.spec.name] = _total(node, topic_counts, totals, read_as[node.spec.name])
 
     def on_disk(node):
         return sorted({run_dir / f"{p}.mcap" for p in node.providers.values() if p != "session" and p not in names})
@@ -291,7 +292,7 @@ def _run_pass(group: list[Planned], session: Session, run_dir: Path, keys: dict,
     if len(group) == 1:
         node = group[0]
         node.report = _run_stage(node, [session.mcap] + on_disk(node), run_dir / f"{node.spec.name}.mcap", keys,
-                                 totals[node.spec.name], workers, quiet, split)
+                                 totals[node.spec.name], workers, quiet, split, read_as[node.spec.name])
         return
     abort = threading.Event()
     window = 16 + sum(_lag(n.spec.stage, workers) for n in group)
@@ -305,7 +306,10 @@ def _run_pass(group: list[Planned], session: Session, run_dir: Path, keys: dict,
         disk = [t for t in declared if node.providers[t] not in names]
         feeds[name] = feed = onepass.Feed(name, {onepass.DISK} | upstream, abort, window * (len(disk) + 1))
         for t in declared:
-            (stage_readers[node.providers[t]][t] if node.providers[t] in names else disk_readers[t]).append(feed)
+            if node.providers[t] in names:
+                stage_readers[node.providers[t]][t].append(feed)
+            else:
+                disk_readers[read_as[name].get(t, t)].append(feed)
     files = [session.mcap] + sorted({p for n in group for p in on_disk(n)})
     jobs = {"log reader": lambda: onepass.hub(LogReader(files).messages(list(disk_readers)), disk_readers,
                                               list(feeds.values()), abort)}
@@ -314,19 +318,20 @@ def _run_pass(group: list[Planned], session: Session, run_dir: Path, keys: dict,
         outlet = onepass.Outlet(name, stage_readers[name], feeds[name])
         jobs[name] = (lambda node=node, outlet=outlet: _run_stage(
             node, [], run_dir / f"{node.spec.name}.mcap", keys, totals[node.spec.name], workers, quiet,
-            feed=feeds[node.spec.name], outlet=outlet))
+            read_as=read_as[node.spec.name], feed=feeds[node.spec.name], outlet=outlet))
     with side_by_side():
         reports = onepass.run_threads(jobs, abort, list(feeds.values()))
     for node in group:
         node.report = reports[node.spec.name]
 
 
-def _total(node: Planned, topic_counts: dict, totals: dict) -> int | None:
+def _total(node: Planned, topic_counts: dict, totals: dict, read_as: dict[str, str]) -> int | None:
     """Frames the stage will see, for its progress line: its trigger's messages (or upstream frames)."""
     declared = node.spec.stage.inputs()
     trigger = next((i for i in declared if i.trigger), next(i for i in declared if not i.latched))
     provider = node.providers.get(trigger.topic)
-    return topic_counts.get(trigger.topic) if provider == "session" else totals.get(provider or "")
+    return topic_counts.get(read_as.get(trigger.topic, trigger.topic)) if provider == "session" \
+        else totals.get(provider or "")
 
 
 def _lag(stage: Stage, workers: int) -> int:
@@ -338,8 +343,8 @@ def _lag(stage: Stage, workers: int) -> int:
 
 
 def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, total: int | None,
-               workers: int, quiet: bool, split: Split | None = None, feed: onepass.Feed | None = None,
-               outlet: onepass.Outlet | None = None) -> dict:
+               workers: int, quiet: bool, split: Split | None = None, read_as: dict[str, str] | None = None,
+               feed: onepass.Feed | None = None, outlet: onepass.Outlet | None = None) -> dict:
     """One stage over its frames: read from `inputs`, or, in a pass, from `feed`, answering
     the stages of the pass that read it through `outlet`."""
     spec, stage = node.spec, node.spec.stage
@@ -351,15 +356,15 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, tota
     latencies: list[float] = []
     writer = LogWriter(target)
     try:
-        source = feed.messages() if feed is not None else LogReader(inputs).messages([i.topic for i in declared])
-        frames = _frames(source, declared, trigger, stage)
+        source = feed.messages() if feed is not None else LogReader(inputs).messages(list(_as_declared(declared, read_as)))
+        frames = _frames(source, declared, trigger, stage, read_as=read_as)
         if outlet is not None:
             frames = outlet.track(frames)
         batch = max(1, int(stage.config.get("batch", 1)))
         ranged = stage.stateless and split is not None and (total or 0) > split.frames
         if ranged:
             per = -(-split.frames // batch) * batch  # whole batches: batch boundaries as in one process
-            items = (_range_item(node, inputs, declared, r) for r in _batched(frames, per))
+            items = (_range_item(node, inputs, declared, read_as, r) for r in _batched(frames, per))
             results = (r for done in split.map(process_range, items) for r in done)
         elif stage.stateless and workers > 1:
             batches = (_raw_batch(b) for b in _batched(frames, max(BATCH, batch)))
@@ -412,11 +417,25 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, tota
     return report
 
 
-def _frames(messages, declared: list[Input], trigger: Input, stage: Stage, latest: dict | None = None):
+def read_topics(declared: list[Input], providers: dict[str, str], session_topics) -> dict[str, str]:
+    """{declared topic: topic read} for the session's images in another image transport: a stage
+    asks for `.../image_raw` and gets `.../image_raw/compressed` under the name it asked for."""
+    return {i.topic: image_topic(i.topic, session_topics) for i in declared
+            if providers.get(i.topic) == "session" and image_topic(i.topic, session_topics) != i.topic}
+
+
+def _as_declared(declared: list[Input], read_as: dict[str, str] | None) -> dict[str, str]:
+    """{topic read: topic declared} of a stage's inputs."""
+    return {(read_as or {}).get(i.topic, i.topic): i.topic for i in declared}
+
+
+def _frames(messages, declared: list[Input], trigger: Input, stage: Stage, latest: dict | None = None,
+            read_as: dict[str, str] | None = None):
     """Yield (log_time, {topic: LogMessage}) per trigger message of `messages` (the stage's
     inputs merged in log-time order): all inputs with its log time,
     and the latest message of latched inputs (`latest` seeds them when reading from `start`).
-    Frames missing a required input are skipped."""
+    Frames missing a required input are skipped. `read_as` (from `read_topics`) names the topic
+    a declared input is read from; the frame holds it under the declared name."""
     latched = {i.topic for i in declared if i.latched}
     required = [i.topic for i in declared if i.required and not i.latched]
     latest = dict(latest or {})
@@ -435,15 +454,17 @@ def _frames(messages, declared: list[Input], trigger: Input, stage: Stage, lates
         msgs.update(group)
         return group_time, msgs
 
+    as_declared = _as_declared(declared, read_as)
     for m in messages:
         if m.log_time != group_time:
             frame = flush()
             if frame:
                 yield frame
             group, group_time = {}, m.log_time
-        if m.topic in latched:
-            latest[m.topic] = m
-        group[m.topic] = m
+        topic = as_declared[m.topic]
+        if topic in latched:
+            latest[topic] = m
+        group[topic] = m
     frame = flush()
     if frame:
         yield frame
@@ -494,13 +515,13 @@ def _batched(frames, size: int):
         yield batch
 
 
-def _range_item(node: Planned, inputs: list[Path], declared: list[Input], frames: list) -> tuple:
+def _range_item(node: Planned, inputs: list[Path], declared: list[Input], read_as: dict, frames: list) -> tuple:
     """What a worker needs to redo this range of frames from the files themselves: the time span
     and, per latched input, the log time of the message the first frame saw."""
     latched = {i.topic for i in declared if i.latched}
     seeds = {t: m.log_time for t, m in frames[0][1].items() if t in latched}
     paths = [str(Path(p).resolve()) for p in inputs]
-    return node.spec.uses, node.spec.params, node.files, paths, frames[0][0], frames[-1][0] + 1, seeds
+    return node.spec.uses, node.spec.params, node.files, paths, frames[0][0], frames[-1][0] + 1, seeds, read_as
 
 
 _RANGE_STAGES: dict = {}  # set-up stages of this worker process, reused by its next ranges
@@ -509,7 +530,7 @@ _RANGE_STAGES: dict = {}  # set-up stages of this worker process, reused by its 
 def process_range(item: tuple) -> list[tuple]:
     """One range of a stateless stage, read from the log files (a shared path on a cluster):
     the same (log_time, encoded, seconds, warnings) per frame as the single process gives."""
-    uses, params, files, paths, start, end, seeds = item
+    uses, params, files, paths, start, end, seeds, read_as = item
     cache_key = json.dumps([uses, params, files], sort_keys=True)
     stage = _RANGE_STAGES.get(cache_key)
     if stage is None:
@@ -521,12 +542,13 @@ def process_range(item: tuple) -> list[tuple]:
     reader = LogReader(paths)
     latest = {}
     for topic, t in seeds.items():
-        for m in reader.messages([topic], t, t + 1):
+        for m in reader.messages([read_as.get(topic, topic)], t, t + 1):
             latest[topic] = m
     declared = stage.inputs()
     trigger = next((i for i in declared if i.trigger), next(i for i in declared if not i.latched))
     size = max(1, int(stage.config.get("batch", 1)))
-    frames = _frames(reader.messages([i.topic for i in declared], start, end), declared, trigger, stage, latest)
+    frames = _frames(reader.messages(list(_as_declared(declared, read_as)), start, end), declared, trigger, stage,
+                     latest, read_as)
     return [r for b in _batched(frames, size) for r in _process_frames(stage, b)]
 
 

@@ -363,6 +363,10 @@ def cmd_diff(args) -> int:
 
 
 def cmd_train(args) -> int:
+    if args.what == "classes":
+        from matlens.flows.train.classes import train_classes_main
+
+        return train_classes_main(args)
     from matlens.flows.train.material import train_material_main
 
     return train_material_main(args)
@@ -579,7 +583,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fail-on", metavar="EXPR", help="exit 1 when e.g. 'material.agreement < 0.95' holds (or is not measured)")
     p.set_defaults(func=cmd_diff)
 
-    p = sub.add_parser("train", help="train a network: train material DATA... --out MODEL")
+    p = sub.add_parser("train", help="train a network: train material DATA... --out MODEL, train classes DATA... --model M --out MODEL")
     what = p.add_subparsers(dest="what", required=True, metavar="WHAT")
     p = what.add_parser("material", help="a material classifier from crop folders or Washington RGB-D Object data")
     p.add_argument("data", nargs="+", help="crop folders (`matlens dataset crops`) or Washington RGB-D Object folders")
@@ -608,6 +612,18 @@ def build_parser() -> argparse.ArgumentParser:
                    "and the temperature, instead of --val-fraction")
     p.add_argument("--classifier-lr", type=float, default=0.1,
                    help="EfficientNet: the ImageNet classifier layer's learning rate, times --lr (0 freezes it)")
+    p.set_defaults(func=cmd_train)
+    p = what.add_parser("classes", help="an object-class head on a material model's frozen backbone")
+    p.add_argument("data", nargs="+", help="crop folders from `matlens dataset crops` (sessions with ground truth)")
+    p.add_argument("--model", required=True, help="the material model whose backbone the head reads (.npz)")
+    p.add_argument("--out", required=True, help="model file to write: the material model plus the class head")
+    p.add_argument("--val", nargs="+", metavar="DATA", help="held-out crop folders (other seeds) for early stopping "
+                   "and the temperature")
+    p.add_argument("--epochs", type=int, default=60)
+    p.add_argument("--hidden", type=_positive_int, default=128, help="units of the head's hidden layer")
+    p.add_argument("--jitter", type=int, default=1, help="extra copies of each crop with its box moved by up to 10 %%")
+    p.add_argument("--threshold", type=float, default=0.5, help="below this top class probability the class is unknown")
+    p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("dataset", help="export training data: dataset crops SESSION... OUT")

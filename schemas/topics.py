@@ -11,6 +11,7 @@ from dataclasses import dataclass
 # "no class is likely enough". Each has one colour used everywhere (RGB, 0-255).
 MATERIALS = ("cloth", "cardboard", "ceramic", "glass", "metal", "paper", "plastic", "rubber", "sponge", "wood")
 OTHER = "other"
+UNKNOWN = "unknown"  # the object class of a box or map object whose top class is too unsure
 MATERIAL_COLORS = {
     "cloth": (214, 39, 40), "cardboard": (196, 156, 98), "ceramic": (227, 119, 194), "glass": (23, 190, 207),
     "metal": (127, 127, 127), "paper": (255, 237, 160), "plastic": (31, 119, 180), "rubber": (50, 50, 50),
@@ -59,6 +60,7 @@ GT_OBJECTS = "/groundtruth/objects"
 GT_VOXELS = "/groundtruth/voxels"
 EXTERNAL_TRAJECTORY = "/external/trajectory"
 DETECTIONS = "/matlens/detections"
+CLASSIFIED = "/matlens/detections/classified"
 BOX_MATERIALS = "/matlens/materials"
 SLAM_POSE = "/matlens/slam/pose"
 SLAM_STATE = "/matlens/slam/state"
@@ -102,6 +104,8 @@ TOPICS = [
           "material label of every occupied voxel of the room"),
     Topic("/matlens/detections", "vision_msgs/msg/Detection2DArray", "detect", "material, map, eval, diff, view",
           "2D boxes with class, score and a per-frame detection id"),
+    Topic("/matlens/detections/classified", "vision_msgs/msg/Detection2DArray", "material, oracle", "map, eval, report, view",
+          "the detections with their object class: results best first, `unknown` first when unsure"),
     Topic("/matlens/materials", "matlens_msgs/msg/MaterialArray", "material", "map, eval, diff, view",
           "logits, probabilities and label per detection"),
     Topic("/matlens/slam/pose", "geometry_msgs/msg/PoseStamped", "slam", "map, eval, diff, view",

@@ -61,11 +61,12 @@ from matlens.schemas.topics import MATERIALS, OTHER
 from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import box_corners, pose_matrix
 from .images import image_array
+from matlens.schemas.topics import UNKNOWN
 from .voxels import NEIGHBOUR_STEPS as _NEIGHBOUR_STEPS
 from .voxels import VoxelMap, mscc, unpack
 from matlens.schemas.rosviz import map_markers
 from matlens.schemas.topics import MAP_MARKERS
-from matlens.schemas.topics import (BOX_MATERIALS, COLOR, COLOR_INFO, DEPTH, DETECTIONS, MAP_VOXELS, OBJECTS, SLAM_STATE,
+from matlens.schemas.topics import (BOX_MATERIALS, CLASSIFIED, COLOR, COLOR_INFO, DEPTH, DETECTIONS, MAP_VOXELS, OBJECTS, SLAM_STATE,
                                     SLAM_TRAJECTORY, TrackingState)
 
 CLASSES = list(MATERIALS) + [OTHER]
@@ -183,6 +184,8 @@ class MapObject:
         self.seen = np.zeros(0, np.uint32)
         self.logp = np.zeros(len(MATERIALS))
         self.materials = 0
+        self.class_votes: dict[str, float] = {}  # object class -> summed probability x detection score
+        self.class_weight = 0.0                  # summed detection scores of the classified observations
         self.observations = 0
         self.centroid = np.zeros(3)
 
@@ -212,11 +215,41 @@ class MapObject:
         self.logp += np.log(p)
         self.materials += 1
 
+    def vote(self, probabilities: dict[str, float], weight: float) -> None:
+        for name, p in probabilities.items():
+            self.class_votes[name] = self.class_votes.get(name, 0.0) + weight * p
+        self.class_weight += weight
+
+    def object_class(self, threshold: float) -> tuple[str, float]:
+        """(fused class, its probability): the detection-score-weighted mean of the observations'
+        class probabilities; `unknown` below `threshold`; the detector's class without votes."""
+        if not self.class_votes or self.class_weight <= 0:
+            return self.cls, 0.0
+        name = min(self.class_votes, key=lambda k: (-self.class_votes[k], k))
+        p = self.class_votes[name] / self.class_weight
+        return (name if p >= threshold else UNKNOWN), float(p)
+
     def distribution(self) -> np.ndarray:
         if not self.materials:
             return np.full(len(MATERIALS), 1.0 / len(MATERIALS))
         e = np.exp(self.logp - self.logp.max())
         return e / e.sum()
+
+
+def _by_id(array) -> dict:
+    return {d.id: d for d in array.detections} if array is not None else {}
+
+
+def class_votes(classified, det):
+    """(class -> probability, weight) of one detection from its classified copy: a hypothesis
+    is scored detection score x class probability (the material stage's), so the probability
+    is its score over the detection's own (/matlens/detections), and the detection score is
+    the observation's weight; `unknown` is left out. None without class hypotheses."""
+    hyps = [r.hypothesis for r in classified.results if r.hypothesis.class_id != UNKNOWN]
+    score = float(det.results[0].hypothesis.score) if det.results else 1.0
+    if not hyps or score <= 0:
+        return None
+    return {h.class_id: min(1.0, float(h.score) / score) for h in hyps}, score
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int, smooth: int, sigma: float,
@@ -242,11 +275,15 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "3"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers
+    version = "4"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    # 4: each object's class (class_id) fused from /matlens/detections/classified
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
         Param("materials_topic", str, BOX_MATERIALS),
+        Param("classes_topic", str, CLASSIFIED, "the detections with object classes (optional; the material stage's)"),
+        Param("class_threshold", float, 0.5, "fused class probability below which an object is `unknown`",
+              min=0.0, max=1.0),
         Param("pose_topic", str, SLAM_TRAJECTORY, "camera poses (PoseStamped of the optical frame)"),
         Param("state_topic", str, SLAM_STATE, "tracking states with keyframe flags (optional)"),
         Param("keyframes_only", bool, False, "map SLAM keyframes only (else every n-th frame)"),
@@ -279,7 +316,7 @@ class Map(Stage):
         return [Input(c["depth_topic"], trigger=True), Input(c["pose_topic"]),
                 Input(c["info_topic"], latched=True), Input(c["rgb_topic"], required=False),
                 Input(c["detections_topic"], required=False), Input(c["materials_topic"], required=False),
-                Input(c["state_topic"], required=False)]
+                Input(c["classes_topic"], required=False), Input(c["state_topic"], required=False)]
 
     def outputs(self) -> dict[str, str]:
         return {OBJECTS: "matlens_msgs/msg/ObjectArray", MAP_VOXELS: "matlens_msgs/msg/VoxelLabels",
@@ -330,7 +367,8 @@ class Map(Stage):
         dets = frame.get(c["detections_topic"])
         mats = frame.get(c["materials_topic"])
         if dets is not None and len(pts):
-            self._objects_from(dets, mats, pts, z, pu, pv, rgb, structure, on_floor, frame_keys, inverse)
+            self._objects_from(dets, mats, pts, z, pu, pv, rgb, structure, on_floor, frame_keys, inverse,
+                               frame.get(c["classes_topic"]))
         self.processed += 1
         kept = self.confirmed()
         out = [Output(OBJECTS, self._object_array(self.last_header, kept))]
@@ -477,8 +515,11 @@ class Map(Stage):
         near = np.unique((pkeys[idx][:, None] + _NEIGHBOUR_STEPS[None]).reshape(-1))
         return np.concatenate([idx, contact[np.isin(pkeys[contact], near)]])
 
-    def _objects_from(self, dets, mats, pts, z, pu, pv, rgb, structure, on_floor, frame_keys, inverse) -> None:
+    def _objects_from(self, dets, mats, pts, z, pu, pv, rgb, structure, on_floor, frame_keys, inverse,
+                      classified=None) -> None:
         c = self.config
+        by_id = _by_id(classified)
+        votes = {d.id: class_votes(by_id[d.id], d) for d in dets.detections if d.id in by_id}
         probs = {}
         if mats is not None:
             where = [list(mats.classes).index(m) if m in mats.classes else -1 for m in MATERIALS]
@@ -525,6 +566,8 @@ class Map(Stage):
             obj.add(keys, frame_keys, centre)
             if det_id in probs:
                 obj.fuse(probs[det_id])
+            if votes.get(det_id):
+                obj.vote(*votes[det_id])
 
     # ---- the map ----------------------------------------------------------------------
     def _label_of(self, obj: MapObject) -> tuple[str, np.ndarray]:
@@ -615,11 +658,12 @@ class Map(Stage):
             lo, hi = centres.min(0) - vs / 2, centres.max(0) + vs / 2
             mid, size, cen = (lo + hi) / 2, hi - lo, centres.mean(0)
             label, p = self._label_of(obj)
+            cls, _ = obj.object_class(self.config["class_threshold"])
             bbox = REGISTRY.new("vision_msgs/msg/BoundingBox3D", center=REGISTRY.new(
                 "geometry_msgs/msg/Pose", position=REGISTRY.new("geometry_msgs/msg/Point", x=mid[0], y=mid[1], z=mid[2]),
                 orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)),
                 size=REGISTRY.new("geometry_msgs/msg/Vector3", x=size[0], y=size[1], z=size[2]))
-            objs.append(REGISTRY.new("matlens_msgs/msg/Object3D", id=obj.id, class_id=obj.cls, bbox=bbox,
+            objs.append(REGISTRY.new("matlens_msgs/msg/Object3D", id=obj.id, class_id=cls, bbox=bbox,
                                      centroid=REGISTRY.new("geometry_msgs/msg/Point", x=cen[0], y=cen[1], z=cen[2]),
                                      probabilities=p.astype(np.float32), material=label,
                                      observations=obj.observations))

@@ -4,7 +4,16 @@ One frame happens at each /matlens/detections message (the colour and depth with
 time are required, the colour camera info is latched). Every detection gets one Material
 (even a degenerate box, so the map can join by detection id): logits and softmax
 probabilities over the model's classes, the top class as label, or `other` when the top
-probability is below `threshold`, and that probability as confidence. The networks, the
+probability is below `threshold`, and that probability as confidence.
+
+Object classes: /matlens/detections/classified is the detections again (same ids and boxes)
+with `results` (vision_msgs ObjectHypothesisWithPose) from the model's class head, best
+first, each scored detection score x class probability (as a YOLO score is objectness x
+class): the top CLASS_HYPOTHESES classes, and before them `unknown` (scored as the top class)
+when the top probability is below the head's threshold. A detection that already has a class
+of its own (a YOLO model's; anything but `object`) keeps its results as they are, and so does
+every detection when the model has no class head. The material stays on /matlens/materials.
+The networks, the
 crop and depth encoding and the model file are in stages/materialnet.py; the crops of all
 frames of a runner batch go through the network together, on one torch thread by default
 (at batch 1 two threads on a shared two-core machine ran ten times slower than one).
@@ -21,16 +30,20 @@ from matlens.schemas.topics import OTHER
 from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import box_corners
 from .images import image_array
-from .materialnet import ModelError, load
+from .materialnet import ModelError, box_geometry, load
+from matlens.schemas.topics import UNKNOWN
 from matlens.schemas.rosviz import image_annotations
-from matlens.schemas.topics import BOX_MATERIALS, COLOR, COLOR_INFO, DEPTH, DETECTION_ANNOTATIONS, DETECTIONS
+from matlens.schemas.topics import BOX_MATERIALS, CLASSIFIED, COLOR, COLOR_INFO, DEPTH, DETECTION_ANNOTATIONS, DETECTIONS
 
 DEFAULT_MODEL = "models/material.npz"  # relative paths are looked up in the cwd, then among the shipped files
+CLASS_HYPOTHESES = 3    # object classes each classified detection carries
+AGNOSTIC = ("", "object")  # detector classes that say nothing (the depth backend's)
 
 
 class Material(Stage):
     name = "material"
-    version = "3"  # 2: the model's crop shape and calibrated temperature; 3: /matlens/detections/annotations
+    version = "4"  # 2: the model's crop shape and calibrated temperature; 3: /matlens/detections/annotations;
+    # 4: /matlens/detections/classified (object classes) and the class in the annotations
     stateless = True
     params = (
         Param("model", str, DEFAULT_MODEL, "material model (.npz from `matlens train material`)", file=True),
@@ -47,7 +60,7 @@ class Material(Stage):
                 Input(c["info_topic"], latched=True)]
 
     def outputs(self) -> dict[str, str]:
-        return {BOX_MATERIALS: "matlens_msgs/msg/MaterialArray",
+        return {BOX_MATERIALS: "matlens_msgs/msg/MaterialArray", CLASSIFIED: "vision_msgs/msg/Detection2DArray",
                 DETECTION_ANNOTATIONS: "foxglove_msgs/msg/ImageAnnotations"}
 
     def setup(self) -> None:
@@ -65,7 +78,7 @@ class Material(Stage):
 
     def process_batch(self, frames: list[Frame]) -> list[list[Output]]:
         c, m = self.config, self.model
-        rgbs, depths, counts = [], [], []
+        rgbs, depths, geoms, counts = [], [], [], []
         for f in frames:
             dets = f.messages[c["detections_topic"]].detections
             rgb = image_array(f.messages[c["rgb_topic"]])
@@ -79,19 +92,27 @@ class Material(Stage):
             k = np.asarray(info.k, dtype=np.float64)
             K = (k[0], k[4], k[2], k[5])
             for d in dets:
-                r, dd = m.encode(rgb, depth, K, box_corners(d.bbox))
+                box = box_corners(d.bbox)
+                r, dd = m.encode(rgb, depth, K, box)
                 rgbs.append(r)
                 depths.append(dd)
+                geoms.append(box_geometry(box, K, rgb.shape, dd))
             counts.append(len(dets))
-        logits = m.logits(np.stack(rgbs) if rgbs else np.zeros((0,)), np.stack(depths) if depths else np.zeros((0,)))
+        logits, class_logits = m.predict(np.stack(rgbs) if rgbs else np.zeros((0,)),
+                                         np.stack(depths) if depths else np.zeros((0,)), np.array(geoms))
         out, start = [], 0
         for f, n in zip(frames, counts):
             dets = f.messages[c["detections_topic"]]
             mats = [material_msg(d.id, logits[start + i], c["threshold"], m.classes) for i, d in enumerate(dets.detections)]
+            classified = [d if class_logits is None else
+                          classified_detection(d, class_logits[start + i], m.class_threshold, m.object_classes)
+                          for i, d in enumerate(dets.detections)]
             start += n
             msg = REGISTRY.new("matlens_msgs/msg/MaterialArray", header=dets.header, classes=list(m.classes),
                                materials=mats)
-            out.append([Output(BOX_MATERIALS, msg), Output(DETECTION_ANNOTATIONS, image_annotations(dets, msg))])
+            cls_msg = REGISTRY.new("vision_msgs/msg/Detection2DArray", header=dets.header, detections=classified)
+            out.append([Output(BOX_MATERIALS, msg), Output(CLASSIFIED, cls_msg),
+                        Output(DETECTION_ANNOTATIONS, image_annotations(cls_msg, msg))])
         return out
 
 
@@ -103,3 +124,19 @@ def material_msg(detection_id: str, logits: np.ndarray, threshold: float, classe
     label = classes[top] if p[top] >= threshold else OTHER
     return REGISTRY.new("matlens_msgs/msg/Material", detection_id=detection_id, logits=logits.astype(np.float32),
                         probabilities=p.astype(np.float32), label=label, confidence=float(p[top]))
+
+
+def classified_detection(det, logits: np.ndarray, threshold: float, classes: list[str]):
+    """A detection with the class head's hypotheses as its results (see the module docstring)."""
+    if det.results and det.results[0].hypothesis.class_id not in AGNOSTIC:
+        return det  # a detector with classes of its own (YOLO): its classes stay
+    score = float(det.results[0].hypothesis.score) if det.results else 1.0
+    z = logits.astype(np.float64)
+    p = np.exp(z - z.max())
+    p /= p.sum()
+    order = np.argsort(-p, kind="stable")[:CLASS_HYPOTHESES]
+    names = ([UNKNOWN] if p[order[0]] < threshold else []) + [classes[k] for k in order]
+    probs = ([p[order[0]]] if p[order[0]] < threshold else []) + [p[k] for k in order]
+    results = [REGISTRY.new("vision_msgs/msg/ObjectHypothesisWithPose", hypothesis=REGISTRY.new(
+        "vision_msgs/msg/ObjectHypothesis", class_id=name, score=score * float(q))) for name, q in zip(names, probs)]
+    return REGISTRY.new("vision_msgs/msg/Detection2D", header=det.header, results=results, bbox=det.bbox, id=det.id)

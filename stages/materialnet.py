@@ -63,6 +63,7 @@ import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
+from matlens.schemas.topics import UNKNOWN  # the class of a box whose top class probability is below the threshold
 from .base import ModelError
 from .efficientnet import MEAN as EFF_MEAN, STD as EFF_STD, EfficientNetLite
 
@@ -201,12 +202,14 @@ class SingleNet(nn.Module):
             self.prior = ImageNetPrior(classes)
             self.head = _zero_linear(self.rgb.channels[-1], classes)
 
-    def forward(self, rgb, depth):
+    def levels(self, rgb, depth) -> dict:
+        return {self.modality: getattr(self, self.modality).levels(rgb if self.modality == "rgb" else depth)}
+
+    def forward(self, rgb, depth, lv: dict | None = None):
         stream = getattr(self, self.modality)
-        x = rgb if self.modality == "rgb" else depth
+        f = (lv or self.levels(rgb, depth))[self.modality][-1]
         if not hasattr(self, "head"):
-            return [stream(x)]
-        f = stream.levels(x)[-1]
+            return [stream.fc(_pool(f))]
         y = self.head(_pool(f))
         if self.prior is not None:
             y = y + self.prior(stream._fc(_pool(f)))
@@ -234,9 +237,13 @@ class LateNet(nn.Module):
             nn.init.zeros_(self.head[-1].weight)
             nn.init.zeros_(self.head[-1].bias)
 
-    def forward(self, rgb, depth):
-        fr = self.rgb.levels(rgb)[-1]
-        f = torch.cat([_pool(fr), _pool(self.depth.levels(depth)[-1])], 1)
+    def levels(self, rgb, depth) -> dict:
+        return {"rgb": self.rgb.levels(rgb), "depth": self.depth.levels(depth)}
+
+    def forward(self, rgb, depth, lv: dict | None = None):
+        lv = lv or self.levels(rgb, depth)
+        fr = lv["rgb"][-1]
+        f = torch.cat([_pool(fr), _pool(lv["depth"][-1])], 1)
         y = self.head(f)
         if self.prior is not None:
             y = y + self.prior(self.rgb._fc(_pool(fr)))
@@ -278,12 +285,18 @@ class CANet(nn.Module):
                     nn.init.zeros_(layer.weight)
                     nn.init.zeros_(layer.bias)
 
-    def forward(self, rgb, depth):
+    def levels(self, rgb, depth) -> dict:
+        return {"rgb": self.rgb.levels(rgb), "depth": self.depth.levels(depth)}
+
+    def forward(self, rgb, depth, lv: dict | None = None):
         """[final (shallowest cascaded) prediction, deeper cascaded predictions..., side logits...]
 
         With an EfficientNet RGB stream the ImageNet prior is the deepest term of the cascade
-        (and the base of the RGB side classifiers): the levels learn what it lacks."""
-        fr, fd = self.rgb.levels(rgb), self.depth.levels(depth)
+        (and the base of the RGB side classifiers): the levels learn what it lacks. `lv`: the
+        streams' levels when the caller has them already (`levels`), so the class head's
+        features and the materials come from one pass."""
+        lv = lv or self.levels(rgb, depth)
+        fr, fd = lv["rgb"], lv["depth"]
         outs = [m(a, b) for m, a, b in zip(self.fusion, fr, fd)]
         if self.prior is not None:
             p = self.prior(self.rgb._fc(_pool(fr[-1])))
@@ -342,6 +355,48 @@ def load_imagenet(net: nn.Module, state: dict) -> list[str]:
         stream.load_state_dict(new, strict=False)
         filled.append(name)
     return filled
+
+
+# ---- the object-class head ------------------------------------------------------------------
+
+GEOMETRY = ("log_width_m", "log_height_m", "log_aspect", "top_m", "bottom_m", "depth_m", "valid_depth",
+            "cut_left", "cut_top", "cut_right", "cut_bottom")
+
+
+def box_geometry(box, K, shape, depth_enc: np.ndarray) -> np.ndarray:
+    """What a squeezed 64 px crop has lost and an object's class needs (a poster and a door,
+    a desk and a keyboard look alike at 64 x 64): the box's size in metres at the crop's
+    median depth, its aspect, its top and bottom edge in metres below the optical axis (a
+    level rover camera: how high the object stands), the median depth, the share of pixels
+    with depth, and whether the image border cuts it. `box` and K = (fx, fy, cx, cy) in the
+    frame's pixels, `shape` the frame's (height, width), `depth_enc` the box's encoded depth."""
+    x1, y1, x2, y2 = (float(v) for v in box)
+    fx, fy, cx, cy = (float(v) for v in K)
+    h, w = shape[:2]
+    z = float(depth_enc[1].max()) * 5.0  # channel 1 is the median depth / 5 m where valid
+    bw, bh = max(x2 - x1, 1.0), max(y2 - y1, 1.0)
+    return np.array([np.log(bw * z / fx + 0.02), np.log(bh * z / fy + 0.02), np.log(bw / bh),
+                     (y1 - cy) / fy * z, (y2 - cy) / fy * z, z, float(depth_enc[DEPTH_CHANNELS - 1].mean()),
+                     x1 <= 1, y1 <= 1, x2 >= w - 1, y2 >= h - 1], np.float32)
+
+
+def pooled_levels(lv: dict) -> torch.Tensor:
+    """The backbone's features of a batch: every level of every stream, average-pooled, concatenated."""
+    return torch.cat([_pool(f) for name in ("rgb", "depth") for f in lv.get(name, [])], 1)
+
+
+class ClassHead(nn.Module):
+    """Object class from the material network's pooled features and the box geometry: the
+    inputs standardised (`mean`, `std`, fitted on the training crops), one hidden layer."""
+
+    def __init__(self, inputs: int, hidden: int, classes: int):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(inputs))
+        self.register_buffer("std", torch.ones(inputs))
+        self.mlp = nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(), nn.Dropout(0.3), nn.Linear(hidden, classes))
+
+    def forward(self, x):
+        return self.mlp((x - self.mean) / self.std)
 
 
 # ---- inputs -------------------------------------------------------------------------------
@@ -446,9 +501,15 @@ def encode(rgb: np.ndarray, depth_mm: np.ndarray, K, box, size: int, margin: flo
 
 # ---- checkpoints --------------------------------------------------------------------------
 
-def to_bytes(net: nn.Module, meta: dict) -> bytes:
-    """A checkpoint: the weights and the metadata blob in one .npz (the caller writes it)."""
+CLASS_PREFIX = "class_head."  # the class head's arrays in the file, beside the material network's
+
+
+def to_bytes(net: nn.Module, meta: dict, class_head: nn.Module | None = None) -> bytes:
+    """A checkpoint: the weights (and the class head's, under CLASS_PREFIX) and the metadata
+    blob in one .npz (the caller writes it)."""
     arrays = {k: v.detach().cpu().numpy() for k, v in net.state_dict().items()}
+    if class_head is not None:
+        arrays.update({CLASS_PREFIX + k: v.detach().cpu().numpy() for k, v in class_head.state_dict().items()})
     blob = json.dumps({"format": FORMAT, **meta}, sort_keys=True).encode()
     arrays["__meta__"] = np.frombuffer(blob, np.uint8)
     buf = io.BytesIO()
@@ -459,13 +520,17 @@ def to_bytes(net: nn.Module, meta: dict) -> bytes:
 class Model:
     """A loaded material model: metadata plus the network in eval mode."""
 
-    def __init__(self, meta: dict, net: nn.Module):
-        self.meta, self.net = meta, net
+    def __init__(self, meta: dict, net: nn.Module, class_head: nn.Module | None = None):
+        self.meta, self.net, self.class_head = meta, net, class_head
         self.classes = list(meta["classes"])
         self.size, self.margin = int(meta["size"]), float(meta["margin"])
         self.square = meta.get("crop", "box") == "square"
         self.norm = meta.get("rgb_norm", "imagenet")
         self.temperature = float(meta.get("temperature", 1.0))
+        head = meta.get("class_head") if class_head is not None else None
+        self.object_classes = list(head["classes"]) if head else []
+        self.class_threshold = float(head["threshold"]) if head else 1.0
+        self.class_temperature = float(head["temperature"]) if head else 1.0
 
     def encode(self, rgb: np.ndarray, depth_mm: np.ndarray, K, box):
         """Both inputs of one box, cut as this model was trained (see `encode`)."""
@@ -478,6 +543,20 @@ class Model:
         if len(rgb) == 0:
             return np.zeros((0, len(self.classes)), np.float32)
         return self.net(torch.from_numpy(rgb), torch.from_numpy(depth))[0].numpy() / np.float32(self.temperature)
+
+    @torch.no_grad()
+    def predict(self, rgb: np.ndarray, depth: np.ndarray, geometry: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(material logits, object-class logits or None without a class head) of N encoded
+        crops and their `box_geometry` rows, each divided by its calibrated temperature; one
+        pass through the backbone feeds both heads."""
+        if self.class_head is None or len(rgb) == 0:
+            z = self.logits(rgb, depth)
+            return z, (None if self.class_head is None else np.zeros((0, len(self.object_classes)), np.float32))
+        r, d = torch.from_numpy(rgb), torch.from_numpy(depth)
+        lv = self.net.levels(r, d)
+        z = self.net(r, d, lv)[0].numpy() / np.float32(self.temperature)
+        x = torch.cat([pooled_levels(lv), torch.from_numpy(np.asarray(geometry, np.float32))], 1)
+        return z, self.class_head(x).numpy() / np.float32(self.class_temperature)
 
 
 MAX_MODEL_BYTES = 1 << 30   # all arrays together, uncompressed
@@ -552,8 +631,10 @@ def load(data: bytes) -> Model:
             raise ModelError(f"uses depth encoding {meta.get('depth_encoding')!r}; this matlens reads {DEPTH_ENCODING}")
         if not all(isinstance(v, np.ndarray) and v.dtype.kind in "fiub" for v in arrays.values()):
             raise ModelError("holds arrays that are not numeric weights; the file is corrupt or from another tool")
+        head_arrays = {k[len(CLASS_PREFIX):]: arrays.pop(k) for k in list(arrays) if k.startswith(CLASS_PREFIX)}
         net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in arrays.items()}, strict=True)
-        model = Model(meta, net.eval())
+        head = _load_class_head(meta.get("class_head"), head_arrays)
+        model = Model(meta, net.eval(), head)
     except KeyError as exc:
         raise ModelError(f"lacks metadata field {exc}; the file is corrupt or from another tool") from None
     except (TypeError, ValueError, AttributeError) as exc:
@@ -562,3 +643,22 @@ def load(data: bytes) -> Model:
         first = str(exc).strip().splitlines()
         raise ModelError(f"does not fit its declared network ({first[1].strip() if len(first) > 1 else first[0]})") from None
     return model
+
+
+def _load_class_head(meta, arrays: dict) -> nn.Module | None:
+    """The class head of a model file (None when it has none), its metadata checked first."""
+    if meta is None and not arrays:
+        return None
+    if not isinstance(meta, dict) or not arrays:
+        raise ModelError("has class-head weights without their metadata, or the reverse; the file is corrupt")
+    classes, (lo, hi) = meta.get("classes"), LIMITS["classes"]
+    if not isinstance(classes, list) or not lo <= len(classes) <= hi or not all(isinstance(c, str) for c in classes):
+        raise ModelError(f"has class-head classes that are not {lo} to {hi} names; the file is corrupt")
+    for name, (lo, hi) in (("threshold", (0.0, 1.0)), ("temperature", (1e-3, 1e3)), ("inputs", (1, 1 << 16)),
+                           ("hidden", (1, 1 << 14))):
+        v = meta.get(name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+            raise ModelError(f"has class-head {name} = {v!r}, outside [{lo:g}, {hi:g}]; the file is corrupt")
+    head = ClassHead(int(meta["inputs"]), int(meta["hidden"]), len(classes))
+    head.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in arrays.items()}, strict=True)
+    return head.eval()

@@ -1,7 +1,7 @@
 """oracle: ground-truth boxes as if a perfect detector and material classifier had seen them.
 
-/groundtruth/boxes becomes /matlens/detections (id = the ground-truth object id, class = the
-true class, score 1.0) and /matlens/materials (logits `confidence_logit` for the true material,
+/groundtruth/boxes becomes /matlens/detections and /matlens/detections/classified (the same:
+id = the ground-truth object id, class = the true class, score 1.0) and /matlens/materials (logits `confidence_logit` for the true material,
 0 elsewhere; an object whose material is `other` gets uniform logits and label `other`). A flow
 of oracle + slam pass-through + map thus measures the map stage alone. Boxes less visible than
 `min_visible` or with a side under `min_size` pixels are left out, as a detector would miss them.
@@ -16,11 +16,11 @@ from matlens.schemas.topics import MATERIALS, OTHER
 
 from .base import Frame, Input, Output, Param, Stage
 from matlens.schemas.rosviz import image_annotations
-from matlens.schemas.topics import BOX_MATERIALS, DETECTION_ANNOTATIONS, DETECTIONS, GT_BOXES
+from matlens.schemas.topics import BOX_MATERIALS, CLASSIFIED, DETECTION_ANNOTATIONS, DETECTIONS, GT_BOXES
 
 class Oracle(Stage):
     name = "oracle"
-    version = "2"  # 2: /matlens/detections/annotations
+    version = "3"  # 2: /matlens/detections/annotations; 3: /matlens/detections/classified
     stateless = True
     params = (
         Param("boxes_topic", str, GT_BOXES, "ground-truth boxes"),
@@ -33,7 +33,8 @@ class Oracle(Stage):
         return [Input(self.config["boxes_topic"], trigger=True)]
 
     def outputs(self) -> dict[str, str]:
-        return {DETECTIONS: "vision_msgs/msg/Detection2DArray", BOX_MATERIALS: "matlens_msgs/msg/MaterialArray",
+        return {DETECTIONS: "vision_msgs/msg/Detection2DArray", CLASSIFIED: "vision_msgs/msg/Detection2DArray",
+                BOX_MATERIALS: "matlens_msgs/msg/MaterialArray",
                 DETECTION_ANNOTATIONS: "foxglove_msgs/msg/ImageAnnotations"}
 
     def process(self, frame: Frame) -> list[Output]:
@@ -51,7 +52,7 @@ class Oracle(Stage):
             mats.append(material_of(box.id, box.material, c["confidence_logit"]))
         det_msg = REGISTRY.new("vision_msgs/msg/Detection2DArray", header=gt.header, detections=dets)
         mat_msg = REGISTRY.new("matlens_msgs/msg/MaterialArray", header=gt.header, classes=list(MATERIALS), materials=mats)
-        return [Output(DETECTIONS, det_msg), Output(BOX_MATERIALS, mat_msg),
+        return [Output(DETECTIONS, det_msg), Output(CLASSIFIED, det_msg), Output(BOX_MATERIALS, mat_msg),
                 Output(DETECTION_ANNOTATIONS, image_annotations(det_msg, mat_msg))]
 
 

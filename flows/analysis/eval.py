@@ -60,9 +60,11 @@ def average_precision(scores: list[float], tp: list[bool], n_gt: int) -> float:
     return float(np.sum(np.diff(recall) * precision[1:]))
 
 
-def eval_detection(log: RunLog) -> tuple[dict, dict]:
-    """Detection table and the TP matches (frame -> [(det index, gt index, iou)]) for materials."""
-    det_classes = {c for b in log.detections.values() for c in b.classes}
+def eval_detection(log: RunLog, detections: dict | None = None) -> tuple[dict, dict]:
+    """Detection table and the TP matches (frame -> [(det index, gt index, iou)]) of `detections`
+    (default the run's /matlens/detections)."""
+    detections = log.detections if detections is None else detections
+    det_classes = {c for b in detections.values() for c in b.classes}
     gt_classes = {c for b in log.gt_boxes.values() for c in b.classes}
     agnostic = not (det_classes & gt_classes)
     rows: dict[str, dict] = {}
@@ -73,7 +75,7 @@ def eval_detection(log: RunLog) -> tuple[dict, dict]:
         return rows.setdefault(cls, {"gt": 0, "detections": 0, "tp": 0, "fp": 0, "ious": []})
 
     for t, gt in log.gt_boxes.items():
-        det = log.detections.get(t)
+        det = detections.get(t)
         if det is None:  # a frame the detector skipped (detect.every, keyframes only) is not scored
             continue
         ok = counts(gt)
@@ -127,19 +129,84 @@ def eval_detection(log: RunLog) -> tuple[dict, dict]:
     if not agnostic:
         aps = [v["ap50"] for v in table.values() if v.get("ap50") is not None]
         total["map50"] = float(np.mean(aps)) if aps else None
-    result = {"class_agnostic": agnostic, "iou_threshold": IOU, "frames": len(log.detections),
+    result = {"class_agnostic": agnostic, "iou_threshold": IOU, "frames": len(detections),
               "classes": table, "all": total}
     return result, matches
 
 
-def eval_material(log: RunLog, matches: dict) -> dict:
+def agnostic_matches(log: RunLog, detections: dict) -> dict:
+    """frame -> [(det index, gt index, iou)]: each detection, by score, to its best free countable
+    ground-truth box at IoU >= 0.5, whatever either's class (what materials and classes are scored on)."""
+    out = {}
+    for t, gt in log.gt_boxes.items():
+        det = detections.get(t)
+        if det is None:
+            continue
+        iou = iou_matrix(det.xyxy, gt.xyxy)
+        pairs = greedy_match(iou, IOU, np.argsort(-det.scores, kind="stable"), np.broadcast_to(counts(gt), iou.shape))
+        out[t] = [(i, j, float(iou[i, j])) for i, j in pairs]
+    return out
+
+
+def eval_classes(log: RunLog, detections: dict, matches: dict) -> dict:
+    """The object class of every detection matched to a ground-truth box (`agnostic_matches`):
+    the top class right, the `unknown` share, per ground-truth class, and the confusions."""
+    rows: dict[str, dict] = {}
+    confusions: dict[str, int] = {}
+    right = unsure = total = 0
+    for t, pairs in matches.items():
+        det, gt = detections[t], log.gt_boxes[t]
+        for i, j, _ in pairs:
+            truth, got = gt.classes[j], det.classes[i]
+            r = rows.setdefault(truth, {"boxes": 0, "right": 0, "unknown": 0})
+            r["boxes"] += 1
+            r["right"] += got == truth
+            is_unsure = det.unsure is not None and bool(det.unsure[i])
+            r["unknown"] += is_unsure
+            total += 1
+            right += got == truth
+            unsure += is_unsure
+            if got != truth:
+                key = f"{truth} -> {got}"
+                confusions[key] = confusions.get(key, 0) + 1
+    if not total:
+        return {"skipped": "no detection matched a ground-truth box"}
+    per_class = {c: {**r, "accuracy": r["right"] / r["boxes"]} for c, r in sorted(rows.items())}
+    return {"boxes": total, "top_class_accuracy": right / total, "unknown_share": unsure / total,
+            "per_class": per_class, "confusions": dict(sorted(confusions.items(), key=lambda kv: -kv[1])[:15])}
+
+
+def thesis_table(detection: dict, material: dict) -> dict:
+    """Table 4.8's columns per object class (detections, material prediction, IoU, AP@0.5, TP,
+    FP) and the room's mean IoU and mAP over the classes (table 4.17's columns)."""
+    if "skipped" in detection or detection["class_agnostic"]:
+        return {"skipped": "the detections carry no object classes (a class-agnostic detector without a class head)"}
+    predicted = material.get("per_object_class", {}) if "skipped" not in material else {}
+    rows = {}
+    for cls, v in detection["classes"].items():
+        if not v["gt"]:
+            continue  # a class only the detector names (a false class) has no row of its own
+        rows[cls] = {"detections": v["detections"], "material": predicted.get(cls, {}).get("predicted"),
+                     "iou": v["mean_iou"], "ap50": v["ap50"], "tp": v["tp"], "fp": v["fp"]}
+    ious = [r["iou"] for r in rows.values() if r["iou"] is not None]
+    aps = [r["ap50"] for r in rows.values() if r["ap50"] is not None]
+    return {"rows": rows, "mean_iou": float(np.mean(ious)) if ious else None, "map50": float(np.mean(aps)) if aps else None}
+
+
+# Table 4.17 of the thesis: its rooms (YOLOv5 + ORB-SLAM2), IoU and mAP ("accuracy") per room.
+THESIS_ROOMS = {"conference": (0.806, 0.64), "kitchen": (0.804, 0.651), "office": (0.783, 0.643),
+                "experiments": (0.809, 0.631), "swarm": (0.801, 0.645)}
+
+
+def eval_material(log: RunLog, matches: dict, detections: dict | None = None) -> dict:
+    detections = log.detections if detections is None else detections
     per_object: dict[str, dict] = {}
     right = total = 0
     for t, pairs in matches.items():
         mats = log.materials.get(t)
         if mats is None:
             continue
-        det, gt = log.detections[t], log.gt_boxes[t]
+        det, gt = detections[t], log.gt_boxes[t]
         for i, j, _ in pairs:
             got = mats.get(det.ids[i])
             if got is None:
@@ -167,9 +234,16 @@ def eval_material(log: RunLog, matches: dict) -> dict:
         mine = [o for o in objects if o["material"] == m]
         if mine:
             per_class[m] = {"objects": len(mine), "accuracy": sum(o["correct"] for o in mine) / len(mine)}
+    per_object_class: dict[str, dict] = {}  # the thesis's "material prediction" of an object class
+    for o in per_object.values():
+        votes = per_object_class.setdefault(o["class"], {"votes": {}})["votes"]
+        for label, n in o["votes"].items():
+            votes[label] = votes.get(label, 0) + n
+    for v in per_object_class.values():
+        v["predicted"] = max(sorted(v["votes"]), key=lambda k: v["votes"][k])
     return {"detections": total, "detection_accuracy": right / total,
             "object_accuracy": sum(o["correct"] for o in objects) / len(objects),
-            "per_class": per_class, "objects": objects,
+            "per_class": per_class, "per_object_class": dict(sorted(per_object_class.items())), "objects": objects,
             "confusion": {"labels": LABELS, "matrix": confusion.tolist()}}
 
 
@@ -249,9 +323,17 @@ def evaluate(session_path: str | Path, run: str, plots: dict | None = None) -> d
         report["detection"] = {"skipped": "the run has no /matlens/detections (run the detect stage)"}
         report["material"] = {"skipped": "the run has no /matlens/detections"}
     else:
-        report["detection"], matches = eval_detection(log)
-        report["material"] = eval_material(log, matches) if log.materials else \
+        boxes = log.classified or log.detections  # the classified copy carries the object classes
+        report["detection"], _ = eval_detection(log, boxes)
+        if log.classified:  # the boxes alone, whatever their class, as before classes existed
+            report["detection"]["boxes"] = eval_detection(log, log.detections)[0]["all"]
+        matches = agnostic_matches(log, log.detections)  # by detection score: the classified copy has the same order
+        report["material"] = eval_material(log, matches, boxes) if log.materials else \
             {"skipped": "the run has no /matlens/materials (run the material stage)"}
+        report["classes"] = eval_classes(log, boxes, matches)
+        report["rooms"] = thesis_table(report["detection"], report["material"])
+    for key in ("classes", "rooms"):
+        report.setdefault(key, {"skipped": report["detection"].get("skipped", "no detections")})
     report["poses"], alignment = eval_poses(log)
     if plots is not None and alignment is not None:
         est, gt = log.poses[log.pose_topic()], log.poses[GT_POSE]

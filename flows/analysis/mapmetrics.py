@@ -135,11 +135,13 @@ def object_scores(pred, pred_objects, gt, gt_objects, T_world_map=None, min_obse
         observed = len(gt_seen[g]) >= min_observed
         entry = {"id": g, "class": gobj.class_id, "material": gobj.material, "observed": observed,
                  "matched": p, "iou": float(iou[a, pred_ids.index(p)]) if p else 0.0, "box_iou": 0.0,
-                 "predicted_material": None, "material_correct": False}
+                 "predicted_material": None, "material_correct": False, "predicted_class": None, "class_correct": False}
         if p:
             pmat = _voxel_material(pred, pids == p)
             if p in by_id:
                 pmat = by_id[p].material
+                entry["predicted_class"] = by_id[p].class_id
+                entry["class_correct"] = by_id[p].class_id == gobj.class_id
             entry["predicted_material"] = pmat
             entry["material_correct"] = pmat == gobj.material
             entry["box_iou"] = box_iou(pred_cells[p], gs, gobj)
@@ -148,8 +150,11 @@ def object_scores(pred, pred_objects, gt, gt_objects, T_world_map=None, min_obse
 
     def mean(k: str) -> float:
         return float(np.mean([e[k] for e in scored])) if scored else 0.0
+    matched = [e for e in scored if e["predicted_class"] is not None]
     return {"objects": per, "observed_objects": len(scored), "mean_iou": mean("iou"), "mean_box_iou": mean("box_iou"),
             "material_accuracy": mean("material_correct"),
+            "class_accuracy": float(np.mean([e["class_correct"] for e in matched])) if matched else None,
+            "class_objects": len(matched),
             "unmatched_predictions": len(pred_ids) - len(partner)}
 
 

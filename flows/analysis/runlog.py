@@ -16,7 +16,8 @@ from matlens.stages.geometry import box_corners, pose_matrix
 
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.session import Session
-from matlens.schemas.topics import BOX_MATERIALS, COLOR, DETECTIONS, GT_BOXES, GT_OBJECTS, GT_POSE, GT_VOXELS, MAP_VOXELS, OBJECTS, SLAM_POSE, SLAM_STATE, SLAM_TRAJECTORY
+from matlens.schemas.topics import UNKNOWN
+from matlens.schemas.topics import BOX_MATERIALS, CLASSIFIED, COLOR, DETECTIONS, GT_BOXES, GT_OBJECTS, GT_POSE, GT_VOXELS, MAP_VOXELS, OBJECTS, SLAM_POSE, SLAM_STATE, SLAM_TRAJECTORY
 
 POSE_TOPICS = (SLAM_TRAJECTORY, SLAM_POSE)  # the optimised trajectory first
 TIMING_SUFFIX = "/timing"
@@ -32,12 +33,14 @@ class Boxes:
     scores: np.ndarray
     materials: list[str] = field(default_factory=list)   # ground truth only
     visible: np.ndarray | None = None                     # ground truth only
+    unsure: np.ndarray | None = None                      # detections: the first hypothesis is `unknown`
 
 
 @dataclass
 class RunLog:
     gt_boxes: dict[int, Boxes] = field(default_factory=dict)
     detections: dict[int, Boxes] = field(default_factory=dict)
+    classified: dict[int, Boxes] = field(default_factory=dict)  # /matlens/detections/classified, the same boxes
     materials: dict[int, dict[str, tuple[str, np.ndarray]]] = field(default_factory=dict)  # t -> id -> (label, probs)
     material_classes: list[str] = field(default_factory=list)
     poses: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)  # topic -> t -> 4x4
@@ -57,14 +60,19 @@ class RunLog:
 
 
 def _detection_boxes(msg) -> Boxes:
-    ids, xyxy, classes, scores = [], [], [], []
+    """Each box with its best class (an `unknown` hypothesis gives way to the class it was unsure
+    of: scoring ranks by score, the cut is the reader's) and that class's score."""
+    ids, xyxy, classes, scores, unsure = [], [], [], [], []
     for d in msg.detections:
         ids.append(d.id)
+        unsure.append(bool(d.results) and d.results[0].hypothesis.class_id == UNKNOWN)
         xyxy.append(box_corners(d.bbox))
-        best = max(d.results, key=lambda r: r.hypothesis.score) if d.results else None
+        known = [r for r in d.results if r.hypothesis.class_id != UNKNOWN] or list(d.results)
+        best = max(known, key=lambda r: r.hypothesis.score) if known else None
         classes.append(best.hypothesis.class_id if best else "")
         scores.append(best.hypothesis.score if best else 0.0)
-    return Boxes(ids, np.array(xyxy, float).reshape(-1, 4), classes, np.array(scores, float))
+    return Boxes(ids, np.array(xyxy, float).reshape(-1, 4), classes, np.array(scores, float),
+                 unsure=np.array(unsure, bool))
 
 
 def _gt_boxes(msg) -> Boxes:
@@ -106,6 +114,8 @@ def read_files(files: list[Path], colour_topic: str = COLOR) -> RunLog:
             log.gt_boxes[t] = _gt_boxes(msg)
         elif m.topic == DETECTIONS:
             log.detections[t] = _detection_boxes(msg)
+        elif m.topic == CLASSIFIED:
+            log.classified[t] = _detection_boxes(msg)
         elif m.topic == BOX_MATERIALS:
             log.material_classes = list(msg.classes)
             log.materials[t] = {x.detection_id: (x.label, np.asarray(x.probabilities, float)) for x in msg.materials}
@@ -130,7 +140,7 @@ def read_files(files: list[Path], colour_topic: str = COLOR) -> RunLog:
 
 
 def _wanted(topic: str) -> bool:
-    return topic in (GT_BOXES, DETECTIONS, BOX_MATERIALS, GT_POSE, SLAM_STATE, OBJECTS, MAP_VOXELS, GT_OBJECTS, GT_VOXELS) \
+    return topic in (GT_BOXES, DETECTIONS, CLASSIFIED, BOX_MATERIALS, GT_POSE, SLAM_STATE, OBJECTS, MAP_VOXELS, GT_OBJECTS, GT_VOXELS) \
         or topic in POSE_TOPICS or (topic.startswith("/matlens/") and topic.endswith(TIMING_SUFFIX))
 
 

@@ -55,6 +55,16 @@ def format_report(r: dict, markdown: bool = False) -> str:
             out.append(table(["class", "gt", "det", "TP", "FP", "precision", "recall", "AP@0.5", "mean IoU"],
                              rows, markdown))
             out.append(f"\nmAP@0.5 {_cell(a.get('map50'))}")
+            if "boxes" in d:
+                b = d["boxes"]
+                out.append(f"boxes whatever their class: {b['detections']} detections, TP {b['tp']}, FP {b['fp']}, "
+                           f"AP@0.5 {_cell(b['ap50'])}, mean IoU {_cell(b['mean_iou'])}")
+    if "classes" in r:
+        out.append(h("Object classes (detections matched at IoU >= 0.5, whatever their class)"))
+        out.append(classes_text(r["classes"], markdown))
+    if "rooms" in r:
+        out.append(h("Per class, as the thesis's tables 4.8-4.16"))
+        out.append(thesis_text(r["rooms"], r["session"], markdown))
     m = r["material"]
     out.append(h("Material"))
     if "skipped" in m:
@@ -82,6 +92,28 @@ def format_report(r: dict, markdown: bool = False) -> str:
     else:
         out.append("no timing channels")
     return "\n".join(out) + "\n"
+
+
+def classes_text(c: dict, markdown: bool) -> str:
+    """Top-class accuracy of matched detections, per ground-truth class, and the commonest confusions."""
+    if "skipped" in c:
+        return f"skipped: {c['skipped']}"
+    rows = [[k, v["boxes"], v["right"], v["accuracy"], v["unknown"]] for k, v in c["per_class"].items()]
+    rows.append(["all", c["boxes"], round(c["top_class_accuracy"] * c["boxes"]), c["top_class_accuracy"],
+                 round(c["unknown_share"] * c["boxes"])])
+    text = table(["class", "boxes", "right", "accuracy", "unknown"], rows, markdown)
+    if c["confusions"]:
+        text += "\n\ncommonest confusions: " + ", ".join(f"{k} {v}" for k, v in c["confusions"].items())
+    return text
+
+
+def thesis_text(t: dict, session: str, markdown: bool) -> str:
+    """Table 4.8's columns per class, then the room's line as table 4.17 gives it."""
+    if "skipped" in t:
+        return f"skipped: {t['skipped']}"
+    rows = [[k, v["detections"], v["material"], v["iou"], v["ap50"], v["tp"], v["fp"]] for k, v in t["rows"].items()]
+    text = table(["object", "detections", "material prediction", "IoU", "AP@0.5", "TP", "FP"], rows, markdown)
+    return text + "\n\n" + table(["session", "IoU", "mAP@0.5"], [[session, t["mean_iou"], t["map50"]]], markdown)
 
 
 def pose_text(p: dict, markdown: bool) -> str:

@@ -2,12 +2,14 @@
 
 Data sets:
 - Crops exported from sessions with ground truth (`export_crops`): every `every`-th frame,
-  each /groundtruth/boxes box with visible_fraction >= 0.5, both sides >= 32 px and a material
-  among the ten classes (objects labelled `other`, such as fibre chairs, are left out: no
-  class to learn) is cut out with a 25 % context margin at full resolution: colour PNG,
-  depth PNG (16-bit millimetres) and a line of manifest.jsonl holding the material, the object
-  instance (`session/object id`), session, frame, log time, class, the box inside the crop
-  and the intrinsics in crop pixels. Training re-crops with its own margin (<= the export's).
+  each /groundtruth/boxes box with visible_fraction >= 0.5 and both sides >= 32 px is cut out
+  with a 25 % context margin at full resolution: colour PNG, depth PNG (16-bit millimetres)
+  and a line of manifest.jsonl holding the material, the object instance (`session/object
+  id`), session, frame, log time, object class, the box inside the crop, the intrinsics in
+  crop pixels, the crop's offset in the frame and the frame's size (`frame_size`). Material training skips
+  objects labelled `other` (fibre chairs: no material to learn); the class head
+  (flows/train/classes.py) learns their class. Training re-crops with its own margin (<= the
+  export's).
 - The Washington RGB-D Object layout (`category/instance/*_crop.png` + `*_depthcrop.png`,
   `*_loc.txt` for the crop's place in the 640 x 480 frame), grouped into materials by a TOML
   map of category -> material (models/washington_materials.toml by default; unmapped
@@ -127,8 +129,8 @@ def _crop_frame(session, frame, log_time, group, out, manifest, margin, min_visi
     n = 0
     for b in boxes.boxes:
         sx, sy = b.bbox.size_x, b.bbox.size_y
-        if b.material not in MATERIALS or b.visible_fraction < min_visible or min(sx, sy) < min_side:
-            continue
+        if b.visible_fraction < min_visible or min(sx, sy) < min_side:
+            continue  # an `other` object (a fibre chair) is kept for the class head; material training skips it
         rec = {"material": b.material, "instance": f"{session}/{b.id}", "session": session, "frame": frame,
                "log_time": log_time, "class_id": b.class_id}
         _write_crop(out, f"{session}/{frame:05d}_{b.id}", rgb, depth, k, box_corners(b.bbox), margin, rec, manifest)
@@ -142,7 +144,8 @@ def _write_crop(out: Path, stem: str, rgb, depth, k, box, margin: float, rec: di
     cv2.imwrite(str(out / f"{stem}_rgb.png"), np.ascontiguousarray(rgb[t:d, a:c, ::-1]))
     cv2.imwrite(str(out / f"{stem}_depth.png"), np.ascontiguousarray(depth[t:d, a:c]))
     rec = {"rgb": f"{stem}_rgb.png", "depth": f"{stem}_depth.png", **rec,
-           "box": [box[0] - a, box[1] - t, box[2] - a, box[3] - t], "K": [k[0], k[4], k[2] - a, k[5] - t]}
+           "box": [box[0] - a, box[1] - t, box[2] - a, box[3] - t], "K": [k[0], k[4], k[2] - a, k[5] - t],
+           "offset": [a, t], "frame_size": [int(rgb.shape[1]), int(rgb.shape[0])]}
     manifest.write(json.dumps(rec) + "\n")
 
 

@@ -1,0 +1,223 @@
+"""The object-class head of a material model (`matlens train classes`).
+
+The material network stays as it was trained (its weights and its material predictions do not
+change): the class head learns on top of its frozen backbone. Each ground-truth crop of
+`matlens dataset crops` (those of `other` objects too: a fibre chair has a class) is cut with
+the model's own `encode`, plus `jitter` copies with the box's sides moved by up to 10 % (a
+detector's boxes are not the ground truth's); every level of both streams is average-pooled
+and concatenated with the box geometry (stages/materialnet.py `box_geometry`), once, and the
+head (one hidden layer) is trained on those vectors: AdamW, class-weighted cross-entropy
+(inverse square root of the class frequency), the epoch with the best mean per-class accuracy
+on the `--val` crops (held-out seeds) kept, then a temperature fitted on them (NLL), so the
+probabilities the stage writes are calibrated and the `unknown` threshold means what it says.
+The output file is the input model's arrays and metadata plus the head's (`class_head.*`) and
+its metadata (`class_head`: classes, threshold, temperature, inputs, what was frozen, data,
+history, validation scores).
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from matlens.stages.materialnet import GEOMETRY, UNKNOWN, ClassHead, box_geometry, pooled_levels, to_bytes
+
+from matlens.flows.errors import TrainError
+from matlens.flows.log.session import write_atomic
+from matlens.flows.progress import Progress, note
+from matlens.flows.train.material import MANIFEST, fit_temperature, read_model
+
+
+@dataclass
+class ClassSamples:
+    features: np.ndarray  # N x inputs (pooled backbone levels, then the geometry)
+    label: np.ndarray     # N class names
+    instance: np.ndarray  # N object instances
+
+
+def crop_records(folders: list[str | Path]) -> list[dict]:
+    """Ground-truth crops (manifest lines with an object class) of `dataset crops` folders."""
+    out = []
+    for root in map(Path, folders):
+        if not (root / MANIFEST).is_file():
+            raise TrainError(f"{root} holds no {MANIFEST}; give folders from `matlens dataset crops SESSION... OUT`.")
+        for line in (root / MANIFEST).read_text().splitlines():
+            r = json.loads(line)
+            if r.get("run") or not r.get("class_id"):
+                continue  # a run's detections (`--run`) carry the detector's class, not the truth
+            r["root"] = root
+            out.append(r)
+    if not out:
+        raise TrainError(f"no ground-truth crops with an object class in {', '.join(map(str, folders))}.")
+    return out
+
+
+def class_features(model, records: list[dict], jitter: int = 0, seed: int = 0, batch: int = 64,
+                   quiet: bool = False) -> ClassSamples:
+    """The class head's input of every crop (and `jitter` moved-box copies), through the
+    model's frozen backbone."""
+    import torch
+
+    rng = np.random.default_rng(seed)
+    copies = 1 + jitter
+    feats, labels, insts, pending = [], [], [], []
+
+    def flush():
+        if not pending:
+            return
+        r = torch.from_numpy(np.stack([p[0] for p in pending]))
+        d = torch.from_numpy(np.stack([p[1] for p in pending]))
+        with torch.no_grad():
+            pooled = pooled_levels(model.net.levels(r, d)).numpy()
+        feats.append(np.concatenate([pooled, np.stack([p[2] for p in pending])], 1))
+        pending.clear()
+
+    progress = None if quiet else Progress("class features", len(records), unit="crops")
+    for rec in records:
+        root = rec["root"]
+        im = cv2.imread(str(root / rec["rgb"]), cv2.IMREAD_COLOR)
+        dm = cv2.imread(str(root / rec["depth"]), cv2.IMREAD_UNCHANGED)
+        if im is None or dm is None or dm.dtype != np.uint16 or dm.shape != im.shape[:2]:
+            raise TrainError(f"{root / rec['rgb']} or its depth is missing or not a colour PNG with a 16-bit depth PNG.")
+        im = im[..., ::-1]
+        a, t = rec.get("offset", (0, 0))
+        w, h = rec.get("frame_size", (im.shape[1] + a, im.shape[0] + t))
+        fx, fy, cx, cy = rec["K"]
+        b0 = np.asarray(rec["box"], np.float64)
+        for k in range(copies):
+            b = b0 + (rng.uniform(-0.1, 0.1, 4) * np.tile(b0[2:] - b0[:2], 2) if k else 0.0)
+            b = np.clip(b, [-a, -t, -a, -t], [w - a, h - t, w - a, h - t])  # a moved box stays in its frame
+            rgb, depth = model.encode(im, dm, (fx, fy, cx, cy), b)
+            geom = box_geometry(b + [a, t, a, t], (fx, fy, cx + a, cy + t), (h, w), depth)
+            pending.append((rgb, depth, geom))
+            labels.append(rec["class_id"])
+            insts.append(rec.get("instance", ""))
+            if len(pending) >= batch:
+                flush()
+        if progress:
+            progress.update()
+    flush()
+    if progress:
+        progress.close()
+    return ClassSamples(np.concatenate(feats).astype(np.float32), np.array(labels), np.array(insts))
+
+
+def fit_head(train: ClassSamples, classes: list[str], val: ClassSamples | None, epochs: int = 60, hidden: int = 128,
+             lr: float = 3e-3, seed: int = 0, quiet: bool = False):
+    """(head, history): the class head trained on pre-computed features."""
+    import torch
+    from torch.nn import functional as F
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    x = torch.from_numpy(train.features)
+    y = torch.from_numpy(np.array([classes.index(c) for c in train.label], np.int64))
+    head = ClassHead(x.shape[1], hidden, len(classes))
+    head.mean.copy_(x.mean(0))
+    head.std.copy_(x.std(0).clamp_min(1e-4))
+    counts = np.bincount(y.numpy(), minlength=len(classes)).astype(np.float64)
+    weight = torch.tensor(np.where(counts > 0, 1 / np.sqrt(np.maximum(counts, 1)), 0.0), dtype=torch.float32)
+    weight *= len(classes) / weight.sum()
+    opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-3)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
+    vy = None if val is None else np.array([classes.index(c) if c in classes else -1 for c in val.label])
+    history, best, best_state = [], -1.0, None
+    for epoch in range(epochs):
+        head.train()
+        order = torch.from_numpy(rng.permutation(len(y)))
+        losses = []
+        for s in range(0, len(y), 128):
+            idx = order[s:s + 128]
+            value = F.cross_entropy(head(x[idx]), y[idx], weight=weight)
+            opt.zero_grad()
+            value.backward()
+            opt.step()
+            losses.append(value.item())
+        sched.step()
+        entry = {"epoch": epoch + 1, "loss": round(float(np.mean(losses)), 5)}
+        if val is not None:
+            scores = class_scores(vy, head_logits(head, val).argmax(1), len(classes))
+            entry.update(val_accuracy=scores["accuracy"], val_mean_class=scores["mean_class"])
+            if scores["mean_class"] > best:
+                best, best_state = scores["mean_class"], {k: v.clone() for k, v in head.state_dict().items()}
+        history.append(entry)
+    if best_state is not None:
+        head.load_state_dict(best_state)
+    if not quiet:
+        note(f"class head: {len(classes)} classes, {len(y)} crops, best validation mean class "
+             f"{best * 100:.1f} %" if best >= 0 else f"class head: {len(classes)} classes, {len(y)} crops")
+    return head.eval(), history
+
+
+def head_logits(head, samples: ClassSamples):
+    import torch
+
+    with torch.no_grad():
+        return head(torch.from_numpy(samples.features)).numpy()
+
+
+def class_scores(truth: np.ndarray, pred: np.ndarray, k: int) -> dict:
+    """Accuracy and mean per-class recall over the crops whose class the head knows (truth >= 0)."""
+    known = truth >= 0
+    t, p = truth[known], pred[known]
+    recalls = [float((p[t == c] == c).mean()) for c in range(k) if (t == c).any()]
+    return {"accuracy": float((t == p).mean()) if len(t) else 0.0, "mean_class": float(np.mean(recalls)) if recalls else 0.0,
+            "n": int(len(t)), "unseen_class": int((~known).sum())}
+
+
+def train_classes_main(args) -> int:
+    if Path(args.out).resolve() == Path(args.model).resolve():
+        raise TrainError(f"--out {args.out} is the input model; write the new model to another file.")
+    if not 1 <= args.epochs <= 10_000 or not 0 <= args.jitter <= 100 or not 0 <= args.threshold <= 1:
+        raise TrainError("--epochs must be within [1, 10000], --jitter [0, 100] and --threshold [0, 1].")
+    import torch
+
+    torch.set_num_threads(1)  # deterministic, and polite on a shared machine
+    model = read_model(args.model)
+    started = time.time()
+    train = class_features(model, crop_records(args.data), args.jitter, args.seed)
+    # the held-out crops with moved boxes too: the temperature is for the detector's boxes, not only the truth's
+    val = class_features(model, crop_records(args.val), args.jitter, args.seed + 1) if args.val else None
+    classes = sorted(set(train.label.tolist()))
+    if UNKNOWN in classes:
+        raise TrainError(f"the crops have an object class named {UNKNOWN!r}, which the head keeps for unsure boxes.")
+    head, history = fit_head(train, classes, val, args.epochs, args.hidden, seed=args.seed)
+    temperature, scores = 1.0, None
+    if val is not None:
+        known = np.isin(val.label, classes)
+        z = head_logits(head, val)
+        vy = np.array([classes.index(c) if c in classes else -1 for c in val.label])
+        if known.any():
+            temperature = fit_temperature(z[known], vy[known])
+        scores = class_scores(vy, z.argmax(1), len(classes))
+        p = np.exp((z - z.max(1, keepdims=True)) / temperature)
+        p /= p.sum(1, keepdims=True)
+        sure = p.max(1) >= args.threshold
+        scores["unknown_share"] = float(1 - sure.mean())
+        scores["accuracy_sure"] = float((z.argmax(1) == vy)[sure].mean()) if sure.any() else None
+    meta = dict(model.meta)
+    meta["class_head"] = {
+        "classes": classes, "threshold": args.threshold, "temperature": temperature,
+        "inputs": int(train.features.shape[1]), "hidden": args.hidden, "geometry": list(GEOMETRY),
+        "features": "every level of both streams average-pooled, then the box geometry",
+        "backbone": "frozen: the material network's own weights, unchanged; only the class head was trained",
+        "command": "matlens " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
+        "data": [str(d) for d in args.data], "val": [str(d) for d in args.val or []],
+        "samples": len(train.label), "instances": len(set(train.instance.tolist())), "jitter": args.jitter,
+        "seed": args.seed, "seconds": round(time.time() - started, 1), "history": history, "validation": scores}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(out, to_bytes(model.net, meta, head))
+    extra = "" if scores is None else (f", validation {scores['accuracy'] * 100:.1f} % of {scores['n']} crops "
+                                       f"(mean class {scores['mean_class'] * 100:.1f} %), unknown "
+                                       f"{scores['unknown_share'] * 100:.1f} %")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, class head of {len(classes)} classes, "
+          f"temperature {temperature:.2f}{extra})")
+    return 0

@@ -614,8 +614,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="EfficientNet: the ImageNet classifier layer's learning rate, times --lr (0 freezes it)")
     p.set_defaults(func=cmd_train)
     p = what.add_parser("classes", help="an object-class head on a material model's frozen backbone")
-    p.add_argument("data", nargs="+", help="crop folders from `matlens dataset crops` (sessions with ground truth)")
+    p.add_argument("data", nargs="*", help="crop folders from `matlens dataset crops` (sessions with ground truth)")
     p.add_argument("--model", required=True, help="the material model whose backbone the head reads (.npz)")
+    p.add_argument("--detections", nargs="+", metavar="SESSION", help="simulated sessions whose run --run has "
+                   "detections: each matched to a ground-truth box takes its class, one matching none is background")
+    p.add_argument("--val-detections", nargs="+", metavar="SESSION", help="held-out sessions, the same way, for "
+                   "early stopping and the temperature")
+    p.add_argument("--run", default="default", help="the run holding the detections (default: default)")
     p.add_argument("--out", required=True, help="model file to write: the material model plus the class head")
     p.add_argument("--val", nargs="+", metavar="DATA", help="held-out crop folders (other seeds) for early stopping "
                    "and the temperature")

@@ -10,7 +10,8 @@ Object classes: /matlens/detections/classified is the detections again (same ids
 with `results` (vision_msgs ObjectHypothesisWithPose) from the model's class head, best
 first, each scored detection score x class probability (as a YOLO score is objectness x
 class): the top CLASS_HYPOTHESES classes, and before them `unknown` (scored as the top class)
-when the top probability is below the head's threshold. A detection that already has a class
+when the top probability is below the head's threshold. A head trained with a `background`
+class (detections of no object) never names it: its probability only lowers the others'. A detection that already has a class
 of its own (a YOLO model's; anything but `object`) keeps its results as they are, and so does
 every detection when the model has no class head. The material stays on /matlens/materials.
 The networks, the
@@ -30,7 +31,7 @@ from matlens.schemas.topics import OTHER
 from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import box_corners
 from .images import image_array
-from .materialnet import ModelError, box_geometry, load
+from .materialnet import BACKGROUND, ModelError, box_geometry, load
 from matlens.schemas.topics import UNKNOWN
 from matlens.schemas.rosviz import image_annotations
 from matlens.schemas.topics import BOX_MATERIALS, CLASSIFIED, COLOR, COLOR_INFO, DEPTH, DETECTION_ANNOTATIONS, DETECTIONS
@@ -134,7 +135,7 @@ def classified_detection(det, logits: np.ndarray, threshold: float, classes: lis
     z = logits.astype(np.float64)
     p = np.exp(z - z.max())
     p /= p.sum()
-    order = np.argsort(-p, kind="stable")[:CLASS_HYPOTHESES]
+    order = [k for k in np.argsort(-p, kind="stable") if classes[k] != BACKGROUND][:CLASS_HYPOTHESES]
     names = ([UNKNOWN] if p[order[0]] < threshold else []) + [classes[k] for k in order]
     probs = ([p[order[0]]] if p[order[0]] < threshold else []) + [p[k] for k in order]
     results = [REGISTRY.new("vision_msgs/msg/ObjectHypothesisWithPose", hypothesis=REGISTRY.new(

@@ -359,6 +359,7 @@ def load_imagenet(net: nn.Module, state: dict) -> list[str]:
 
 # ---- the object-class head ------------------------------------------------------------------
 
+BACKGROUND = "background"  # a head class for detections of no object (a piece of wall): never a box's class
 GEOMETRY = ("log_width_m", "log_height_m", "log_aspect", "top_m", "bottom_m", "depth_m", "valid_depth",
             "cut_left", "cut_top", "cut_right", "cut_bottom")
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from matlens.stages.materialnet import GEOMETRY, UNKNOWN, ClassHead, box_geometry, pooled_levels, to_bytes
+from matlens.stages.materialnet import BACKGROUND, GEOMETRY, UNKNOWN, ClassHead, box_geometry, pooled_levels, to_bytes
 
 from matlens.flows.errors import TrainError
 from matlens.flows.log.session import write_atomic
@@ -59,26 +59,44 @@ def crop_records(folders: list[str | Path]) -> list[dict]:
     return out
 
 
+class _Features:
+    """Encoded crops in, the head's input vectors out, through the model's frozen backbone in batches."""
+
+    def __init__(self, model, batch: int = 64):
+        self.model, self.batch = model, batch
+        self.pending, self.feats, self.labels, self.insts = [], [], [], []
+
+    def add(self, rgb, depth, geom, label: str, instance: str) -> None:
+        self.pending.append((rgb, depth, geom))
+        self.labels.append(label)
+        self.insts.append(instance)
+        if len(self.pending) >= self.batch:
+            self.flush()
+
+    def flush(self) -> None:
+        import torch
+
+        if not self.pending:
+            return
+        r = torch.from_numpy(np.stack([p[0] for p in self.pending]))
+        d = torch.from_numpy(np.stack([p[1] for p in self.pending]))
+        with torch.no_grad():
+            pooled = pooled_levels(self.model.net.levels(r, d)).numpy()
+        self.feats.append(np.concatenate([pooled, np.stack([p[2] for p in self.pending])], 1))
+        self.pending.clear()
+
+    def samples(self) -> ClassSamples:
+        self.flush()
+        feats = np.concatenate(self.feats) if self.feats else np.zeros((0, len(GEOMETRY)), np.float32)
+        return ClassSamples(feats.astype(np.float32), np.array(self.labels), np.array(self.insts))
+
+
 def class_features(model, records: list[dict], jitter: int = 0, seed: int = 0, batch: int = 64,
                    quiet: bool = False) -> ClassSamples:
     """The class head's input of every crop (and `jitter` moved-box copies), through the
     model's frozen backbone."""
-    import torch
-
     rng = np.random.default_rng(seed)
-    copies = 1 + jitter
-    feats, labels, insts, pending = [], [], [], []
-
-    def flush():
-        if not pending:
-            return
-        r = torch.from_numpy(np.stack([p[0] for p in pending]))
-        d = torch.from_numpy(np.stack([p[1] for p in pending]))
-        with torch.no_grad():
-            pooled = pooled_levels(model.net.levels(r, d)).numpy()
-        feats.append(np.concatenate([pooled, np.stack([p[2] for p in pending])], 1))
-        pending.clear()
-
+    out = _Features(model, batch)
     progress = None if quiet else Progress("class features", len(records), unit="crops")
     for rec in records:
         root = rec["root"]
@@ -91,22 +109,83 @@ def class_features(model, records: list[dict], jitter: int = 0, seed: int = 0, b
         w, h = rec.get("frame_size", (im.shape[1] + a, im.shape[0] + t))
         fx, fy, cx, cy = rec["K"]
         b0 = np.asarray(rec["box"], np.float64)
-        for k in range(copies):
+        for k in range(1 + jitter):
             b = b0 + (rng.uniform(-0.1, 0.1, 4) * np.tile(b0[2:] - b0[:2], 2) if k else 0.0)
             b = np.clip(b, [-a, -t, -a, -t], [w - a, h - t, w - a, h - t])  # a moved box stays in its frame
             rgb, depth = model.encode(im, dm, (fx, fy, cx, cy), b)
             geom = box_geometry(b + [a, t, a, t], (fx, fy, cx + a, cy + t), (h, w), depth)
-            pending.append((rgb, depth, geom))
-            labels.append(rec["class_id"])
-            insts.append(rec.get("instance", ""))
-            if len(pending) >= batch:
-                flush()
+            out.add(rgb, depth, geom, rec["class_id"], rec.get("instance", ""))
         if progress:
             progress.update()
-    flush()
     if progress:
         progress.close()
-    return ClassSamples(np.concatenate(feats).astype(np.float32), np.array(labels), np.array(insts))
+    return out.samples()
+
+
+MATCH, MISS = 0.5, 0.2     # a detection with IoU >= MATCH takes the object's class, one below MISS with all is background
+
+
+def detection_features(model, sessions: list[str | Path], run: str, background: float = 0.3, seed: int = 0,
+                       quiet: bool = False) -> ClassSamples:
+    """The class head's input of a run's detections on sessions with ground truth, cut as the
+    material stage cuts them: a detection matched to a ground-truth box (IoU >= MATCH) has that
+    object's class, one that overlaps none (IoU < MISS) is BACKGROUND (each kept with
+    probability `background`: they outnumber the objects), the rest are left out."""
+    from matlens.flows.analysis.runlog import iou_matrix
+    from matlens.flows.log.reader import LogReader
+    from matlens.flows.log.session import Session
+    from matlens.flows.train.material import frame_groups
+    from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DETECTIONS, GT_BOXES
+    from matlens.stages.geometry import box_corners
+    from matlens.stages.images import image_array
+
+    rng = np.random.default_rng(seed)
+    out = _Features(model)
+    for path in sessions:
+        s = Session.open(path)
+        if run not in s.runs():
+            raise TrainError(f"session {s.name} has no run {run!r}; run a flow with the detect stage first.")
+        reader = LogReader(s.log(run))
+        msgs = reader.messages(topics=[COLOR, DEPTH, COLOR_INFO, DETECTIONS, GT_BOXES])
+        progress = None if quiet else Progress(f"detections {s.name}", None)
+        for log_time, group in frame_groups(msgs, DETECTIONS):
+            if not all(k in group for k in (COLOR, DEPTH, COLOR_INFO, GT_BOXES)):
+                continue
+            dets = group[DETECTIONS].decode(reader.registry).detections
+            gt = group[GT_BOXES].decode(reader.registry).boxes
+            if not dets:
+                continue
+            rgb = image_array(group[COLOR].decode(reader.registry))
+            depth = image_array(group[DEPTH].decode(reader.registry))
+            k = np.asarray(group[COLOR_INFO].decode(reader.registry).k, dtype=np.float64)
+            K = (k[0], k[4], k[2], k[5])
+            boxes = np.array([box_corners(d.bbox) for d in dets], np.float64)
+            truth = np.array([box_corners(b.bbox) for b in gt], np.float64).reshape(-1, 4)
+            iou = iou_matrix(boxes, truth)
+            for i, box in enumerate(boxes):
+                best = int(iou[i].argmax()) if len(gt) else -1
+                top = float(iou[i, best]) if best >= 0 else 0.0
+                if MISS <= top < MATCH or (top < MISS and rng.random() >= background):
+                    continue
+                r, d = model.encode(rgb, depth, K, box)
+                g = box_geometry(box, K, rgb.shape, d)
+                if top >= MATCH:
+                    out.add(r, d, g, gt[best].class_id, f"{s.name}/{gt[best].id}")
+                else:
+                    out.add(r, d, g, BACKGROUND, f"{s.name}/background")
+            if progress:
+                progress.update()
+        if progress:
+            progress.close()
+    return out.samples()
+
+
+def _merge(*parts: ClassSamples | None) -> ClassSamples | None:
+    parts = [p for p in parts if p is not None and len(p.label)]
+    if not parts:
+        return None
+    return ClassSamples(np.concatenate([p.features for p in parts]), np.concatenate([p.label for p in parts]),
+                        np.concatenate([p.instance for p in parts]))
 
 
 def fit_head(train: ClassSamples, classes: list[str], val: ClassSamples | None, epochs: int = 60, hidden: int = 128,
@@ -182,9 +261,14 @@ def train_classes_main(args) -> int:
     torch.set_num_threads(1)  # deterministic, and polite on a shared machine
     model = read_model(args.model)
     started = time.time()
-    train = class_features(model, crop_records(args.data), args.jitter, args.seed)
+    train = _merge(class_features(model, crop_records(args.data), args.jitter, args.seed) if args.data else None,
+                   detection_features(model, args.detections, args.run, seed=args.seed) if args.detections else None)
     # the held-out crops with moved boxes too: the temperature is for the detector's boxes, not only the truth's
-    val = class_features(model, crop_records(args.val), args.jitter, args.seed + 1) if args.val else None
+    val = _merge(class_features(model, crop_records(args.val), args.jitter, args.seed + 1) if args.val else None,
+                 detection_features(model, args.val_detections, args.run, seed=args.seed + 1)
+                 if args.val_detections else None)
+    if train is None:
+        raise TrainError("no training samples: give crop folders and/or --detections sessions with ground truth.")
     classes = sorted(set(train.label.tolist()))
     if UNKNOWN in classes:
         raise TrainError(f"the crops have an object class named {UNKNOWN!r}, which the head keeps for unsure boxes.")
@@ -210,6 +294,9 @@ def train_classes_main(args) -> int:
         "backbone": "frozen: the material network's own weights, unchanged; only the class head was trained",
         "command": "matlens " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
         "data": [str(d) for d in args.data], "val": [str(d) for d in args.val or []],
+        "detections": [str(d) for d in args.detections or []],
+        "val_detections": [str(d) for d in args.val_detections or []], "run": args.run,
+        "background": BACKGROUND if BACKGROUND in classes else None,
         "samples": len(train.label), "instances": len(set(train.instance.tolist())), "jitter": args.jitter,
         "seed": args.seed, "seconds": round(time.time() - started, 1), "history": history, "validation": scores}
     out = Path(args.out)

@@ -90,7 +90,7 @@ def export_crops(sessions: list[str | Path], out: Path, every: int = 3, margin: 
             (out / session.name).mkdir(exist_ok=True)
             msgs = LogReader([session.mcap]).messages(topics=[COLOR, DEPTH, COLOR_INFO, GT_BOXES])
             seen_boxes = False
-            for frame, (log_time, group) in enumerate(_grouped(msgs, GT_BOXES)):
+            for frame, (log_time, group) in enumerate(frame_groups(msgs, GT_BOXES)):
                 seen_boxes = True
                 if frame % every == 0 and COLOR in group and DEPTH in group and COLOR_INFO in group:
                     n += _crop_frame(session.name, frame, log_time, group, out, manifest, margin,
@@ -106,7 +106,7 @@ def export_crops(sessions: list[str | Path], out: Path, every: int = 3, margin: 
     return n
 
 
-def _grouped(msgs, trigger: str):
+def frame_groups(msgs, trigger: str):
     """(log time, {topic: message}) for each log time that holds a `trigger` message; the
     camera info is latched (it is written once, not with every frame)."""
     group, group_time = {}, None
@@ -176,7 +176,7 @@ def export_run_crops(session: str | Path, run: str, out: Path, every: int = 3, m
     n, seen = 0, False
     msgs = reader.messages(topics=[COLOR, DEPTH, COLOR_INFO, DETECTIONS, BOX_MATERIALS])
     with open(out / f"{MANIFEST}.partial", "w") as manifest:
-        for frame, (log_time, group) in enumerate(_grouped(msgs, DETECTIONS)):
+        for frame, (log_time, group) in enumerate(frame_groups(msgs, DETECTIONS)):
             seen = True
             if frame % every or not (COLOR in group and DEPTH in group and COLOR_INFO in group):
                 continue

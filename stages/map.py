@@ -30,6 +30,12 @@ simulated rover, too few views for carving and material fusion.
   log((1 - a) p + a / K), a = 0.1 (an observation is right at most 90 % of the time, so one
   confident wrong frame cannot outvote many right ones); the label is the fused argmax, or
   `other` below `other_threshold`. Objects without any material message stay `other`.
+- Classes: each detection's classified copy (/matlens/detections/classified, the material
+  stage's class head) votes for its object: the hypotheses' probabilities (renormalised over
+  the ones it carries), weighted by the detection's score; the object's class is the top of
+  the weighted mean, `unknown` below `class_threshold`, the detector's class without votes.
+  Association still goes by the detector's class (`object` for the depth backend), so a
+  class that flickers between frames never splits an object.
 - Segmentation (MSCC, stages/voxels.py) over the voxels seen in `min_voxel_obs` frames at
   `scales` x voxel_size, coarse to fine. The floor and the walls join everything standing on
   or against them, so structure voxels (structure in at least half their frames) are left out
@@ -241,15 +247,17 @@ def _by_id(array) -> dict:
 
 
 def class_votes(classified, det):
-    """(class -> probability, weight) of one detection from its classified copy: a hypothesis
-    is scored detection score x class probability (the material stage's), so the probability
-    is its score over the detection's own (/matlens/detections), and the detection score is
-    the observation's weight; `unknown` is left out. None without class hypotheses."""
+    """(class -> probability, weight) of one detection from its classified copy, `unknown` left
+    out: the hypotheses' scores (detection score x class probability, the material stage's)
+    renormalised over themselves, so a class head's `background` share (a detection that may
+    be a piece of something) does not count against the object the map already holds; the
+    detection's own score (/matlens/detections) weighs the observation. None without classes."""
     hyps = [r.hypothesis for r in classified.results if r.hypothesis.class_id != UNKNOWN]
     score = float(det.results[0].hypothesis.score) if det.results else 1.0
-    if not hyps or score <= 0:
+    total = sum(float(h.score) for h in hyps)
+    if not hyps or score <= 0 or total <= 0:
         return None
-    return {h.class_id: min(1.0, float(h.score) / score) for h in hyps}, score
+    return {h.class_id: float(h.score) / total for h in hyps}, score
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int, smooth: int, sigma: float,

@@ -11,7 +11,9 @@ with `results` (vision_msgs ObjectHypothesisWithPose) from the model's class hea
 first, each scored detection score x class probability (as a YOLO score is objectness x
 class): the top CLASS_HYPOTHESES classes, and before them `unknown` (scored as the top class)
 when the top probability is below the head's threshold. A head trained with a `background`
-class (detections of no object) never names it: its probability only lowers the others'. A detection that already has a class
+class (detections that are no whole object) never names it: its probability lowers the
+scores (what AP ranks by), and `unknown` means unsure among the objects (the top class
+below the threshold times 1 - p(background)). A detection that already has a class
 of its own (a YOLO model's; anything but `object`) keeps its results as they are, and so does
 every detection when the model has no class head. The material stays on /matlens/materials.
 The networks, the
@@ -136,8 +138,10 @@ def classified_detection(det, logits: np.ndarray, threshold: float, classes: lis
     p = np.exp(z - z.max())
     p /= p.sum()
     order = [k for k in np.argsort(-p, kind="stable") if classes[k] != BACKGROUND][:CLASS_HYPOTHESES]
-    names = ([UNKNOWN] if p[order[0]] < threshold else []) + [classes[k] for k in order]
-    probs = ([p[order[0]]] if p[order[0]] < threshold else []) + [p[k] for k in order]
+    objectness = 1.0 - sum(float(p[k]) for k, c in enumerate(classes) if c == BACKGROUND)
+    unsure = p[order[0]] < threshold * objectness  # unsure among the objects, whatever the background share
+    names = ([UNKNOWN] if unsure else []) + [classes[k] for k in order]
+    probs = ([p[order[0]]] if unsure else []) + [p[k] for k in order]
     results = [REGISTRY.new("vision_msgs/msg/ObjectHypothesisWithPose", hypothesis=REGISTRY.new(
         "vision_msgs/msg/ObjectHypothesis", class_id=name, score=score * float(q))) for name, q in zip(names, probs)]
     return REGISTRY.new("vision_msgs/msg/Detection2D", header=det.header, results=results, bbox=det.bbox, id=det.id)

@@ -44,6 +44,15 @@ frame surface normal (3 channels, from the back-projected points with the intrin
 central differences on the resized grid), and a validity channel (1 where the depth sensor
 returned something). Invalid pixels (0, glass) are 0 in every other channel.
 
+Object classes (optional, `matlens train classes`, flows/train/classes.py): a `ClassHead` on
+the same backbone, one pass feeding both heads (`Model.predict`). Its input is every level of
+both streams average-pooled (`pooled_levels`) and the box geometry (`box_geometry`: metric
+size, aspect, height in the camera frame, median depth, cut by the border), standardised, one
+hidden layer; its classes are the simulator's object classes plus `background` (detections
+that are no whole object), with a calibrated temperature and an `unknown` threshold. It was
+trained with the material network frozen, so a model file's material predictions are the same
+with or without it. Its arrays are stored under `class_head.`, its metadata under `class_head`.
+
 Checkpoint: an .npz read with allow_pickle=False: every state-dict tensor as an array under its
 name, plus `__meta__`, the UTF-8 bytes of a JSON object (format, arch, backbone, width, classes,
 size, margin, crop, depth encoding, normalisation, temperature, training command, initial

@@ -93,6 +93,11 @@ def test_classified_detection_hypotheses():
     assert unsure.results[0].hypothesis.class_id == UNKNOWN
     assert unsure.results[1].hypothesis.class_id == "desk"
     assert unsure.results[0].hypothesis.score == pytest.approx(0.5 * 0.35)
+    # a head with a background class: never named; it lowers the scores, and `unknown` is among the objects
+    bg = classified_detection(_det(4, "object", 1.0), np.log(np.array([0.05, 0.3, 0.05, 0.6])), 0.5,
+                              ["chair", "desk", "door", "background"])
+    assert [r.hypothesis.class_id for r in bg.results] == ["desk", "chair", "door"]
+    assert bg.results[0].hypothesis.score == pytest.approx(0.3)
     yolo = _det(3, "chair", 0.9)
     assert classified_detection(yolo, np.zeros(4), 0.5, classes) is yolo  # a detector's own classes stay
 
@@ -106,7 +111,8 @@ def test_map_fuses_classes_weighted_by_detection_score():
         votes = class_votes(classified_detection(det, np.log(np.array(p)), 0.5, classes), det)
         obj.vote(*votes)
     name, conf = obj.object_class(0.5)
-    assert name == "desk" and conf == pytest.approx((0.9 * 0.8 * 2 + 0.3 * 0.05) / 2.1, abs=1e-6)
+    top3 = (0.8 + 0.1 + 0.05, 0.9 + 0.05 + 0.03)  # each observation's three hypotheses, renormalised
+    assert name == "desk" and conf == pytest.approx((0.9 * 0.8 / top3[0] * 2 + 0.3 * 0.05 / top3[1]) / 2.1, abs=1e-6)
     assert obj.object_class(0.9) == (UNKNOWN, pytest.approx(conf))
 
 

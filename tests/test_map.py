@@ -56,7 +56,8 @@ def test_oracle_keeps_visible_boxes_with_sure_materials(session):
     kept = seen = 0
     for m in LogReader([session.mcap]).messages(topics=["/groundtruth/boxes"]):
         gt = m.decode()
-        dets, mats, _notes = (o.msg for o in oracle.process(Frame(m.log_time, {"/groundtruth/boxes": gt})))
+        dets, classified, mats, _notes = (o.msg for o in oracle.process(Frame(m.log_time, {"/groundtruth/boxes": gt})))
+        assert classified is dets  # the oracle's classes are the ground truth's
         want = [b for b in gt.boxes if b.visible_fraction >= 0.5 and min(b.bbox.size_x, b.bbox.size_y) >= 32]
         assert [d.id for d in dets.detections] == [b.id for b in want]
         for b, d, mat in zip(want, dets.detections, mats.materials):
@@ -100,7 +101,7 @@ def _frames(session, perturb=None):
     for m in list(LogReader([session.mcap]).messages(topics=topics)) + [None]:
         if m is None or m.log_time != t:
             if "/groundtruth/boxes" in group:
-                dets, mats, _notes = (o.msg for o in oracle.process(Frame(t, group)))
+                dets, _, mats, _notes = (o.msg for o in oracle.process(Frame(t, group)))
                 if perturb:
                     perturb(mats)
                 yield Frame(t, {**group, "/matlens/detections": dets, "/matlens/materials": mats})

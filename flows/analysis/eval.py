@@ -84,7 +84,8 @@ def eval_detection(log: RunLog, detections: dict | None = None) -> tuple[dict, d
                 row(cls)["gt"] += 1
         iou = iou_matrix(det.xyxy, gt.xyxy)
         order = np.argsort(-det.scores, kind="stable")
-        same = None if agnostic else np.array([[d == g for g in gt.classes] for d in det.classes]).reshape(iou.shape)
+        same = None if agnostic else np.array([[d == g for g in gt.classes] for d in det.classes],
+                                              bool).reshape(iou.shape)
         good_only = np.broadcast_to(ok, iou.shape)
         pairs = greedy_match(iou, IOU, order, good_only if same is None else (same & good_only))
         hit = {i: j for i, j in pairs}

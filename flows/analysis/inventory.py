@@ -4,7 +4,9 @@ when it was seen, and the counts per class and material (the shape of the thesis
 It needs no ground truth, only the run's /matlens/objects (the map stage), so it serves real
 sessions as well as simulated ones. Sizes are the object's axis-aligned box in the map frame,
 positions its voxel centroid; times are seconds from the session's first frame. The class is
-the detector's (`object` from the class-agnostic depth backend, a YOLO model's own names).
+the map's fused one (Object3D.class_id): the material model's class head over the object's
+detections, `unknown` where no class was sure enough, a YOLO model's own names, or `object`
+from a model without a class head.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import numpy as np
 from matlens.flows.analysis.runlog import RunLog, read_run
 from matlens.flows.errors import ReportError
 from matlens.flows.log.session import Session
-from matlens.schemas.topics import OTHER
+from matlens.schemas.topics import OTHER, UNKNOWN
 
 
 def load(session_path: str | Path, run: str) -> tuple[str, RunLog]:
@@ -56,7 +58,8 @@ def inventory(name: str, run: str, log: RunLog) -> dict:
         materials[o["material"]] = materials.get(o["material"], 0) + 1
     return {"session": name, "run": run, "frame_id": log.objects.header.frame_id,
             "objects": objects, "counts": counts, "materials": dict(sorted(materials.items())),
-            "unsure": sum(o["material"] == OTHER for o in objects)}
+            "unsure": sum(o["material"] == OTHER for o in objects),
+            "unknown_class": sum(o["class"] == UNKNOWN for o in objects)}
 
 
 def plan_points(log: RunLog):

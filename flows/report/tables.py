@@ -288,6 +288,8 @@ def format_inventory(inv: dict, markdown: bool = False, plan: str | None = None)
                                                         + [len(inv["objects"])]], markdown))
     if inv["unsure"]:
         out.append(f"\n{inv['unsure']} objects are `other`: no material was sure enough.")
+    if inv.get("unknown_class"):
+        out.append(f"\n{inv['unknown_class']} objects are `unknown`: no object class was sure enough.")
     if plan:
         out.append(f"\n![top-down plan]({plan})" if markdown else f"\nplan: {plan}")
     return "\n".join(out) + "\n"

@@ -122,15 +122,17 @@ def class_features(model, records: list[dict], jitter: int = 0, seed: int = 0, b
     return out.samples()
 
 
-MATCH, MISS = 0.5, 0.2     # a detection with IoU >= MATCH takes the object's class, one below MISS with all is background
+MATCH = 0.5  # a detection with IoU >= MATCH takes the object's class; one below it with every object is background
 
 
 def detection_features(model, sessions: list[str | Path], run: str, background: float = 0.3, seed: int = 0,
                        quiet: bool = False) -> ClassSamples:
     """The class head's input of a run's detections on sessions with ground truth, cut as the
     material stage cuts them: a detection matched to a ground-truth box (IoU >= MATCH) has that
-    object's class, one that overlaps none (IoU < MISS) is BACKGROUND (each kept with
-    probability `background`: they outnumber the objects), the rest are left out."""
+    object's class, any other is BACKGROUND (a piece of an object or of a wall, two objects in
+    one box: not a box the detector should score high; each kept with probability
+    `background`, as they outnumber the objects). Its probability then lowers the score of
+    such boxes, which is what AP ranks by."""
     from matlens.flows.analysis.runlog import iou_matrix
     from matlens.flows.log.reader import LogReader
     from matlens.flows.log.session import Session
@@ -165,7 +167,7 @@ def detection_features(model, sessions: list[str | Path], run: str, background: 
             for i, box in enumerate(boxes):
                 best = int(iou[i].argmax()) if len(gt) else -1
                 top = float(iou[i, best]) if best >= 0 else 0.0
-                if MISS <= top < MATCH or (top < MISS and rng.random() >= background):
+                if top < MATCH and rng.random() >= background:
                     continue
                 r, d = model.encode(rgb, depth, K, box)
                 g = box_geometry(box, K, rgb.shape, d)
@@ -189,7 +191,7 @@ def _merge(*parts: ClassSamples | None) -> ClassSamples | None:
 
 
 def fit_head(train: ClassSamples, classes: list[str], val: ClassSamples | None, epochs: int = 60, hidden: int = 128,
-             lr: float = 3e-3, seed: int = 0, quiet: bool = False):
+             lr: float = 3e-3, seed: int = 0, quiet: bool = False, balance: float = 0.5):
     """(head, history): the class head trained on pre-computed features."""
     import torch
     from torch.nn import functional as F
@@ -202,7 +204,7 @@ def fit_head(train: ClassSamples, classes: list[str], val: ClassSamples | None, 
     head.mean.copy_(x.mean(0))
     head.std.copy_(x.std(0).clamp_min(1e-4))
     counts = np.bincount(y.numpy(), minlength=len(classes)).astype(np.float64)
-    weight = torch.tensor(np.where(counts > 0, 1 / np.sqrt(np.maximum(counts, 1)), 0.0), dtype=torch.float32)
+    weight = torch.tensor(np.where(counts > 0, np.maximum(counts, 1) ** -balance, 0.0), dtype=torch.float32)
     weight *= len(classes) / weight.sum()
     opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-3)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)

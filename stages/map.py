@@ -32,8 +32,9 @@ simulated rover, too few views for carving and material fusion.
   `other` below `other_threshold`. Objects without any material message stay `other`.
 - Classes: each detection's classified copy (/matlens/detections/classified, the material
   stage's class head) votes for its object: the hypotheses' probabilities (renormalised over
-  the ones it carries), weighted by the detection's score; the object's class is the top of
-  the weighted mean, `unknown` below `class_threshold`, the detector's class without votes.
+  the ones it carries), weighted by the detection's score (an `unknown`-only detection adds
+  weight and no class); the object's class is the top of the weighted mean, `unknown` below
+  `class_threshold`, the detector's class without votes.
   Association still goes by the detector's class (`object` for the depth backend), so a
   class that flickers between frames never splits an object.
 - Segmentation (MSCC, stages/voxels.py) over the voxels seen in `min_voxel_obs` frames at
@@ -229,8 +230,10 @@ class MapObject:
     def object_class(self, threshold: float) -> tuple[str, float]:
         """(fused class, its probability): the detection-score-weighted mean of the observations'
         class probabilities; `unknown` below `threshold`; the detector's class without votes."""
-        if not self.class_votes or self.class_weight <= 0:
+        if self.class_weight <= 0:
             return self.cls, 0.0
+        if not self.class_votes:  # classified, but never like anything the class head knows
+            return UNKNOWN, 0.0
         name = min(self.class_votes, key=lambda k: (-self.class_votes[k], k))
         p = self.class_votes[name] / self.class_weight
         return (name if p >= threshold else UNKNOWN), float(p)
@@ -251,12 +254,15 @@ def class_votes(classified, det):
     out: the hypotheses' scores (detection score x class probability, the material stage's)
     renormalised over themselves, so a class head's `background` share (a detection that may
     be a piece of something) does not count against the object the map already holds; the
-    detection's own score (/matlens/detections) weighs the observation. None without classes."""
+    detection's own score (/matlens/detections) weighs the observation; `unknown` alone is
+    weight without a class. None without results."""
     hyps = [r.hypothesis for r in classified.results if r.hypothesis.class_id != UNKNOWN]
     score = float(det.results[0].hypothesis.score) if det.results else 1.0
     total = sum(float(h.score) for h in hyps)
-    if not hyps or score <= 0 or total <= 0:
+    if not classified.results or score <= 0:
         return None
+    if not hyps or total <= 0:  # `unknown` alone (a box unlike the training crops): weight, no class
+        return {}, score
     return {h.class_id: float(h.score) / total for h in hyps}, score
 
 

@@ -13,7 +13,9 @@ class): the top CLASS_HYPOTHESES classes, and before them `unknown` (scored as t
 when the top probability is below the head's threshold. A head trained with a `background`
 class (detections that are no whole object) never names it: its probability lowers the
 scores (what AP ranks by), and `unknown` means unsure among the objects (the top class
-below the threshold times 1 - p(background)). A detection that already has a class
+below the threshold times 1 - p(background)). A box whose backbone features and geometry lie
+farther from the training crops than the head's `max_distance` (mean squared standardised
+input; real frames against renders) is `unknown` alone: its class would be a guess. A detection that already has a class
 of its own (a YOLO model's; anything but `object`) keeps its results as they are, and so does
 every detection when the model has no class head. The material stays on /matlens/materials.
 The networks, the
@@ -101,14 +103,15 @@ class Material(Stage):
                 depths.append(dd)
                 geoms.append(box_geometry(box, K, rgb.shape, dd))
             counts.append(len(dets))
-        logits, class_logits = m.predict(np.stack(rgbs) if rgbs else np.zeros((0,)),
-                                         np.stack(depths) if depths else np.zeros((0,)), np.array(geoms))
+        logits, class_logits, novel = m.predict(np.stack(rgbs) if rgbs else np.zeros((0,)),
+                                                np.stack(depths) if depths else np.zeros((0,)), np.array(geoms))
         out, start = [], 0
         for f, n in zip(frames, counts):
             dets = f.messages[c["detections_topic"]]
             mats = [material_msg(d.id, logits[start + i], c["threshold"], m.classes) for i, d in enumerate(dets.detections)]
             classified = [d if class_logits is None else
-                          classified_detection(d, class_logits[start + i], m.class_threshold, m.object_classes)
+                          classified_detection(d, class_logits[start + i], m.class_threshold, m.object_classes,
+                                               bool(novel[start + i]))
                           for i, d in enumerate(dets.detections)]
             start += n
             msg = REGISTRY.new("matlens_msgs/msg/MaterialArray", header=dets.header, classes=list(m.classes),
@@ -129,11 +132,16 @@ def material_msg(detection_id: str, logits: np.ndarray, threshold: float, classe
                         probabilities=p.astype(np.float32), label=label, confidence=float(p[top]))
 
 
-def classified_detection(det, logits: np.ndarray, threshold: float, classes: list[str]):
-    """A detection with the class head's hypotheses as its results (see the module docstring)."""
+def classified_detection(det, logits: np.ndarray, threshold: float, classes: list[str], novel: bool = False):
+    """A detection with the class head's hypotheses as its results (see the module docstring);
+    a `novel` box (unlike anything the head was trained on) gets `unknown` alone."""
     if det.results and det.results[0].hypothesis.class_id not in AGNOSTIC:
         return det  # a detector with classes of its own (YOLO): its classes stay
     score = float(det.results[0].hypothesis.score) if det.results else 1.0
+    if novel:
+        hyp = REGISTRY.new("vision_msgs/msg/ObjectHypothesisWithPose", hypothesis=REGISTRY.new(
+            "vision_msgs/msg/ObjectHypothesis", class_id=UNKNOWN, score=score))
+        return REGISTRY.new("vision_msgs/msg/Detection2D", header=det.header, results=[hyp], bbox=det.bbox, id=det.id)
     z = logits.astype(np.float64)
     p = np.exp(z - z.max())
     p /= p.sum()

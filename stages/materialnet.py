@@ -408,6 +408,11 @@ class ClassHead(nn.Module):
     def forward(self, x):
         return self.mlp((x - self.mean) / self.std)
 
+    def distance(self, x) -> torch.Tensor:
+        """Mean squared standardised input per row: how far a box lies from the training crops
+        (real frames lie far from renders: the head's class there is a guess)."""
+        return (((x - self.mean) / self.std) ** 2).mean(1)
+
 
 # ---- inputs -------------------------------------------------------------------------------
 
@@ -541,6 +546,7 @@ class Model:
         self.object_classes = list(head["classes"]) if head else []
         self.class_threshold = float(head["threshold"]) if head else 1.0
         self.class_temperature = float(head["temperature"]) if head else 1.0
+        self.max_distance = float(head.get("max_distance", math.inf)) if head else math.inf
 
     def encode(self, rgb: np.ndarray, depth_mm: np.ndarray, K, box):
         """Both inputs of one box, cut as this model was trained (see `encode`)."""
@@ -555,18 +561,22 @@ class Model:
         return self.net(torch.from_numpy(rgb), torch.from_numpy(depth))[0].numpy() / np.float32(self.temperature)
 
     @torch.no_grad()
-    def predict(self, rgb: np.ndarray, depth: np.ndarray, geometry: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """(material logits, object-class logits or None without a class head) of N encoded
-        crops and their `box_geometry` rows, each divided by its calibrated temperature; one
-        pass through the backbone feeds both heads."""
-        if self.class_head is None or len(rgb) == 0:
-            z = self.logits(rgb, depth)
-            return z, (None if self.class_head is None else np.zeros((0, len(self.object_classes)), np.float32))
+    def predict(self, rgb: np.ndarray, depth: np.ndarray, geometry: np.ndarray):
+        """(material logits, object-class logits, novel) of N encoded crops and their
+        `box_geometry` rows, the logits divided by their calibrated temperatures; one pass
+        through the backbone feeds both heads. `novel` marks the boxes farther from the
+        training crops than the head's `max_distance` (their class is `unknown`). Without a
+        class head the last two are None."""
+        if self.class_head is None:
+            return self.logits(rgb, depth), None, None
+        if len(rgb) == 0:
+            return self.logits(rgb, depth), np.zeros((0, len(self.object_classes)), np.float32), np.zeros(0, bool)
         r, d = torch.from_numpy(rgb), torch.from_numpy(depth)
         lv = self.net.levels(r, d)
         z = self.net(r, d, lv)[0].numpy() / np.float32(self.temperature)
         x = torch.cat([pooled_levels(lv), torch.from_numpy(np.asarray(geometry, np.float32))], 1)
-        return z, self.class_head(x).numpy() / np.float32(self.class_temperature)
+        novel = self.class_head.distance(x).numpy() > self.max_distance
+        return z, self.class_head(x).numpy() / np.float32(self.class_temperature), novel
 
 
 MAX_MODEL_BYTES = 1 << 30   # all arrays together, uncompressed
@@ -665,8 +675,8 @@ def _load_class_head(meta, arrays: dict) -> nn.Module | None:
     if not isinstance(classes, list) or not lo <= len(classes) <= hi or not all(isinstance(c, str) for c in classes):
         raise ModelError(f"has class-head classes that are not {lo} to {hi} names; the file is corrupt")
     for name, (lo, hi) in (("threshold", (0.0, 1.0)), ("temperature", (1e-3, 1e3)), ("inputs", (1, 1 << 16)),
-                           ("hidden", (1, 1 << 14))):
-        v = meta.get(name)
+                           ("hidden", (1, 1 << 14)), ("max_distance", (0.0, 1e9))):
+        v = meta.get(name, 1.0 if name == "max_distance" else None)  # an older head has no distance check
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
             raise ModelError(f"has class-head {name} = {v!r}, outside [{lo:g}, {hi:g}]; the file is corrupt")
     head = ClassHead(int(meta["inputs"]), int(meta["hidden"]), len(classes))

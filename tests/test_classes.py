@@ -63,7 +63,8 @@ def test_class_head_learns_reloads_and_keeps_the_materials(crops, tmp_path):
     a, t = r["offset"]
     fx, fy, cx, cy = r["K"]
     geom = box_geometry(np.add(r["box"], [a, t, a, t]), (fx, fy, cx + a, cy + t), r["frame_size"][::-1], depth)
-    z, zc = again.predict(rgb[None], depth[None], geom[None])
+    z, zc, novel = again.predict(rgb[None], depth[None], geom[None])
+    assert not novel[0]  # no max_distance in this head's metadata: nothing is novel
     assert np.allclose(z, model.logits(rgb[None], depth[None]), atol=1e-5)  # the materials are the material net's
     assert np.allclose(zc[0], head_logits(head, samples)[0] / 2.0, atol=1e-4)
     assert again.object_classes == classes and again.class_threshold == 0.5
@@ -77,6 +78,7 @@ def test_cli_writes_a_model_with_both_heads_and_refuses_its_input(crops, tmp_pat
     m = load(out.read_bytes())
     head = m.meta["class_head"]
     assert m.class_head is not None and "frozen" in head["backbone"] and head["temperature"] > 0
+    assert 0 < m.max_distance < 1e9
     assert head["validation"]["n"] > 0 and len(head["history"]) == 3
     assert out.stat().st_size - SHIPPED.stat().st_size < 1e6
     proc = run_cli("train", "classes", str(crops / "crops"), "--model", str(out), "--out", str(out))
@@ -98,6 +100,9 @@ def test_classified_detection_hypotheses():
                               ["chair", "desk", "door", "background"])
     assert [r.hypothesis.class_id for r in bg.results] == ["desk", "chair", "door"]
     assert bg.results[0].hypothesis.score == pytest.approx(0.3)
+    novel = classified_detection(_det(5, "object", 0.7), np.log(np.array([0.9, 0.05, 0.03, 0.02])), 0.5, classes,
+                                 novel=True)
+    assert [(r.hypothesis.class_id, r.hypothesis.score) for r in novel.results] == [(UNKNOWN, pytest.approx(0.7))]
     yolo = _det(3, "chair", 0.9)
     assert classified_detection(yolo, np.zeros(4), 0.5, classes) is yolo  # a detector's own classes stay
 
@@ -114,6 +119,10 @@ def test_map_fuses_classes_weighted_by_detection_score():
     top3 = (0.8 + 0.1 + 0.05, 0.9 + 0.05 + 0.03)  # each observation's three hypotheses, renormalised
     assert name == "desk" and conf == pytest.approx((0.9 * 0.8 / top3[0] * 2 + 0.3 * 0.05 / top3[1]) / 2.1, abs=1e-6)
     assert obj.object_class(0.9) == (UNKNOWN, pytest.approx(conf))
+    stranger = MapObject(2, "object")  # seen only in boxes unlike the training crops
+    det = _det(0, "object", 0.8)
+    stranger.vote(*class_votes(classified_detection(det, np.zeros(4), 0.5, classes, novel=True), det))
+    assert stranger.object_class(0.5) == (UNKNOWN, 0.0)
 
 
 def _independent_table(gt: dict, det: dict, iou_min: float = 0.5) -> dict:

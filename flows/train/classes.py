@@ -9,7 +9,9 @@ and concatenated with the box geometry (stages/materialnet.py `box_geometry`), o
 head (one hidden layer) is trained on those vectors: AdamW, class-weighted cross-entropy
 (inverse square root of the class frequency), the epoch with the best mean per-class accuracy
 on the `--val` crops (held-out seeds) kept, then a temperature fitted on them (NLL), so the
-probabilities the stage writes are calibrated and the `unknown` threshold means what it says.
+probabilities the stage writes are calibrated and the `unknown` threshold means what it says;
+and `max_distance`, the 99.5th percentile of the held-out crops' distance from the training
+crops (ClassHead.distance): a box beyond it (a real frame, unlike any render) is `unknown`.
 The output file is the input model's arrays and metadata plus the head's (`class_head.*`) and
 its metadata (`class_head`: classes, threshold, temperature, inputs, what was frozen, data,
 history, validation scores).
@@ -122,6 +124,7 @@ def class_features(model, records: list[dict], jitter: int = 0, seed: int = 0, b
     return out.samples()
 
 
+NOVEL_QUANTILE = 0.995  # of the held-out crops' distances: beyond it a box is unlike the training data
 MATCH = 0.5  # a detection with IoU >= MATCH takes the object's class; one below it with every object is background
 
 
@@ -288,9 +291,14 @@ def train_classes_main(args) -> int:
         sure = p.max(1) >= args.threshold
         scores["unknown_share"] = float(1 - sure.mean())
         scores["accuracy_sure"] = float((z.argmax(1) == vy)[sure].mean()) if sure.any() else None
+    # a box farther from the training crops than 99.5 % of the held-out ones is novel: `unknown`
+    held = val if val is not None else train
+    with torch.no_grad():
+        max_distance = float(np.quantile(head.distance(torch.from_numpy(held.features)).numpy(), NOVEL_QUANTILE))
     meta = dict(model.meta)
     meta["class_head"] = {
-        "classes": classes, "threshold": args.threshold, "temperature": temperature,
+        "classes": classes, "threshold": args.threshold, "temperature": temperature, "max_distance": max_distance,
+        "max_distance_quantile": NOVEL_QUANTILE,
         "inputs": int(train.features.shape[1]), "hidden": args.hidden, "geometry": list(GEOMETRY),
         "features": "every level of both streams average-pooled, then the box geometry",
         "backbone": "frozen: the material network's own weights, unchanged; only the class head was trained",

@@ -5,6 +5,7 @@ A crop's time is its encoding (crop, resize, depth normals) plus its share of th
 call; the anchor is the network alone on already encoded crops at batch 32, so the ratio
 says how much of the time the encoding and small batches cost. Crops are the ground-truth
 boxes of a simulated office session (640x480). `--model F` (repeatable) times other model files.
+A model with a class head is also timed through `Model.predict` (both heads, one backbone pass).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH
 from matlens.flows.sim.simulate import simulate
 from matlens.stages.geometry import box_corners
 from matlens.stages.images import image_array
-from matlens.stages.materialnet import load
+from matlens.stages.materialnet import box_geometry, load
 
 ROOT = Path(__file__).resolve().parent.parent
 CROPS = 256
@@ -78,6 +79,14 @@ def bench(model, jobs) -> None:
         rate = run(batch)
         print(f"batch {batch:>2}: {rate:7.1f} crops/s   network alone at batch 32 {anchor:7.1f} crops/s   "
               f"ratio {rate / anchor:.2f}")
+    if model.class_head is not None:  # both heads from one backbone pass, the geometry included
+        geom = np.stack([box_geometry(j[3], j[2], j[0].shape, e[1]) for j, e in zip(jobs, enc)])
+        t0 = time.perf_counter()
+        for s in range(0, CROPS, 32):
+            model.predict(rgb[s:s + 32], depth[s:s + 32], geom[s:s + 32])
+        both = CROPS / (time.perf_counter() - t0)
+        print(f"material + class heads at batch 32: {both:7.1f} crops/s   ratio to the material network alone "
+              f"{both / anchor:.2f}")
 
 
 if __name__ == "__main__":

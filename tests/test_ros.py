@@ -13,7 +13,7 @@ from matlens.flows.log.session import Session
 from matlens.flows.pipeline.flowdef import load_flow
 from matlens.flows.pipeline.runner import run_flow
 from matlens.flows.sim.simulate import mount, simulate
-from matlens.schemas.topics import (DETECTION_ANNOTATIONS, DETECTIONS, BOX_MATERIALS, GT_POSE, MAP_MARKERS,
+from matlens.schemas.topics import (CLASSIFIED, DETECTION_ANNOTATIONS, DETECTIONS, BOX_MATERIALS, GT_POSE, MAP_MARKERS,
                                     MAP_VOXELS, MATERIAL_COLORS, OBJECTS, SLAM_TRAJECTORY, TF)
 
 
@@ -124,7 +124,7 @@ def test_markers_draw_each_map_snapshot(run, read):
     for box, text, obj in zip(by_ns["objects"], by_ns["labels"], sorted(objects.objects, key=lambda o: o.id)):
         assert box.id == text.id == obj.id and box.type == 1 and text.type == 9
         assert box.scale.x == pytest.approx(obj.bbox.size.x) and box.pose.position.z == pytest.approx(obj.bbox.center.position.z)
-        assert text.text.split()[:2] == [obj.class_id, obj.material]
+        assert text.text.startswith(f"{obj.class_id} {obj.material} ")  # a class may be two words
         assert text.pose.position.z > obj.bbox.center.position.z + obj.bbox.size.z / 2
 
 
@@ -134,12 +134,14 @@ def test_annotations_draw_every_detection(run, read):
     notes = read(sidecar, DETECTION_ANNOTATIONS)
     dets = dict(ours(run, run.run_dir("default") / "detect.mcap", DETECTIONS))
     mats = dict(ours(run, sidecar, BOX_MATERIALS))
-    assert len(notes) == len(dets) == 24
+    classified = dict(ours(run, sidecar, CLASSIFIED))
+    assert len(notes) == len(dets) == len(classified) == 24
     boxes = 0
     for t, note in notes:
         d, m = dets[t], mats[t]
         assert len(note.points) == len(note.texts) == len(d.detections)
-        for loop, text, det, mat in zip(note.points, note.texts, d.detections, m.materials):
+        assert [c.id for c in classified[t].detections] == [x.id for x in d.detections]
+        for loop, text, det, mat, cls in zip(note.points, note.texts, d.detections, m.materials, classified[t].detections):
             boxes += 1
             assert loop.type == 2  # LINE_LOOP
             assert (loop.timestamp.sec, loop.timestamp.nanosec) == (d.header.stamp.sec, d.header.stamp.nanosec)
@@ -147,7 +149,7 @@ def test_annotations_draw_every_detection(run, read):
             xy = [(p.x, p.y) for p in loop.points]
             assert np.allclose(xy, [(c.x - w / 2, c.y - h / 2), (c.x + w / 2, c.y - h / 2),
                                     (c.x + w / 2, c.y + h / 2), (c.x - w / 2, c.y + h / 2)])
-            assert mat.label in text.text and det.results[0].hypothesis.class_id in text.text
+            assert mat.label in text.text and cls.results[0].hypothesis.class_id in text.text  # the class head's
             colour = np.array(MATERIAL_COLORS[mat.label]) / 255
             assert np.allclose([loop.outline_color.r, loop.outline_color.g, loop.outline_color.b], colour)
     assert boxes > 0

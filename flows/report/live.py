@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from matlens.schemas import messages
-from matlens.schemas.topics import (BOX_MATERIALS, COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, DETECTIONS, MATERIAL_COLORS,
-                                    OPTICAL)
+from matlens.schemas.topics import (BOX_MATERIALS, CLASSIFIED, COLOR, COLOR_INFO, DEPTH, DEPTH_INFO, DETECTIONS,
+                                    MATERIAL_COLORS, OPTICAL)
 from matlens.stages.base import Frame
 from matlens.stages.geometry import box_corners
 
@@ -124,7 +124,7 @@ class LiveView:
                 continue
             for o in stage.process(Frame(t, wanted)):
                 have[o.topic] = o.msg
-        dets = have.get(DETECTIONS)
+        dets = have.get(CLASSIFIED, have.get(DETECTIONS))  # the classified copy: the same boxes, with classes
         if dets is None:
             return
         mats = {m.detection_id: m for m in have[BOX_MATERIALS].materials} if BOX_MATERIALS in have else {}

@@ -10,7 +10,15 @@ the channel, never reported as zero):
   is neither TP nor FP. A detector whose classes are not the ground truth's (the depth
   backend says `object`) is evaluated class-agnostically: the rows then give each ground-truth
   class's recall, and precision and AP are reported for all classes together.
-- material: the label of each true-positive detection against its object's material; per
+  With /matlens/detections/classified (the material stage's class head) the classified copy is
+  scored (its classes, scores = detection score x class probability); `detection.boxes` keeps
+  the boxes' own class-agnostic figures.
+- classes: the top class of every detection matched to a countable ground-truth box (IoU >=
+  0.5, whatever the class), right or not, the `unknown` share, per class and the confusions.
+- rooms: the thesis's table 4.8 per object class (detections, material prediction (the
+  majority material of its matched detections), IoU, AP@0.5, TP, FP) and the room's mean IoU
+  and mAP over the classes (table 4.17's line).
+- material: the label of each detection matched as for classes against its object's material; per
   object the majority label over its frames (the thesis's "material prediction" column);
   per-material accuracy over objects and the confusion matrix (rows truth, columns predicted).
 - poses: ATE and RPE of the run's trajectory against /groundtruth/pose (flows/trajectory.py).
@@ -331,7 +339,9 @@ def evaluate(session_path: str | Path, run: str, plots: dict | None = None) -> d
         matches = agnostic_matches(log, log.detections)  # by detection score: the classified copy has the same order
         report["material"] = eval_material(log, matches, boxes) if log.materials else \
             {"skipped": "the run has no /matlens/materials (run the material stage)"}
-        report["classes"] = eval_classes(log, boxes, matches)
+        report["classes"] = {"skipped": "the detections carry no object classes (a class-agnostic detector without "
+                                        "a class head)"} if report["detection"]["class_agnostic"] \
+            else eval_classes(log, boxes, matches)
         report["rooms"] = thesis_table(report["detection"], report["material"])
     for key in ("classes", "rooms"):
         report.setdefault(key, {"skipped": report["detection"].get("skipped", "no detections")})

@@ -34,9 +34,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from matlens.schemas.topics import (BASE_LINK, DETECTION_ANNOTATIONS, GT_POSE, MAP_FRAME, MAP_MARKERS,
-                                    MATERIAL_COLORS, MATERIALS, OPTICAL, OTHER, SLAM_POSE, SLAM_TRAJECTORY, TF,
-                                    TF_STATIC, WORLD_FRAME)
+from matlens.schemas.topics import (BASE_LINK, CLASSIFIED, DETECTIONS, DETECTION_ANNOTATIONS, GT_POSE, MAP_FRAME,
+                                    MAP_MARKERS, MATERIAL_COLORS, MATERIALS, OPTICAL, OTHER, SLAM_POSE,
+                                    SLAM_TRAJECTORY, TF, TF_STATIC, WORLD_FRAME)
 from matlens.stages.base import StageError
 from matlens.stages.geometry import box_corners, matrix_to_quat, pose_matrix
 from matlens.stages.images import image_array
@@ -299,6 +299,10 @@ class Viewer:
                     quaternion=[q.x, q.y, q.z, q.w], parent_frame=self._frame(source, tr.header.frame_id),
                     child_frame=self._frame(source, tr.child_frame_id)), static=True, recording=rec)
         elif ty == "vision_msgs/msg/Detection2DArray":
+            if msg.topic == DETECTIONS and CLASSIFIED in source.topics and self._wanted(CLASSIFIED):
+                return  # the material stage's copy of these boxes carries their classes: drawn instead
+            if msg.topic == CLASSIFIED:
+                entity = source.prefix + DETECTIONS  # in the boxes' place, one count per frame
             state.pending.setdefault(msg.log_time, [None, None])[0] = (entity, obj)
             self._flush(state, msg.log_time, rec)
             _append(state.series, source.prefix + "/stats/detections", msg.log_time, len(obj.detections))

@@ -27,6 +27,7 @@ from scipy import ndimage
 from matlens.schemas import REGISTRY
 
 from .base import Frame, Input, Output, Param, Stage, StageError
+from .devices import DEVICES
 from .images import image_array
 from .yolo import ModelError, YoloModel, letterbox, nms, parse_names
 from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DETECTIONS, SLAM_STATE
@@ -49,6 +50,8 @@ class Detect(Stage):
         Param("keyframes", bool, False, "detect on SLAM keyframes only (the slam stage then runs first)"),
         Param("state_topic", str, SLAM_STATE, "tracking states that mark keyframes"),
         Param("batch", int, 1, "frames per YOLO inference call", min=1),
+        Param("device", str, "auto", "where a YOLO model runs: auto (a GPU when its runtime sees one), cpu or cuda",
+              choices=DEVICES),
         Param("rgb_topic", str, COLOR), Param("depth_topic", str, DEPTH), Param("info_topic", str, COLOR_INFO),
         # depth backend
         Param("stride", int, 2, "depth backend works on every n-th pixel", min=1, max=8),
@@ -83,7 +86,7 @@ class Detect(Stage):
             if not c["model"]:
                 raise StageError("detect.backend yolo needs detect.model, a .onnx or TorchScript file")
             try:
-                self.model = YoloModel(self.files["model"], c["layout"], c["imgsz"])
+                self.model = YoloModel(self.files["model"], c["layout"], c["imgsz"], c["device"])
             except ModelError as exc:
                 raise StageError(f"detect.model {c['model']}: {exc}") from None
             if c["names"]:

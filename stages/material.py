@@ -34,6 +34,7 @@ from matlens.schemas.topics import OTHER
 
 from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import box_corners
+from .devices import DEVICES, torch_device
 from .images import image_array
 from .materialnet import BACKGROUND, ModelError, box_geometry, load
 from matlens.schemas.topics import UNKNOWN
@@ -55,6 +56,8 @@ class Material(Stage):
         Param("threshold", float, 0.5, "below this top probability the label is `other`", min=0.0, max=1.0),
         Param("batch", int, 8, "frames whose crops go through the network together", min=1),
         Param("threads", int, 1, "torch threads (0: torch's default; more than 1 is slower on a busy CPU)", min=0),
+        Param("device", str, "auto", "where the networks run: auto (a GPU when torch sees one), cpu or cuda",
+              choices=DEVICES),
         Param("rgb_topic", str, COLOR), Param("depth_topic", str, DEPTH), Param("info_topic", str, COLOR_INFO),
         Param("detections_topic", str, DETECTIONS),
     )
@@ -77,7 +80,7 @@ class Material(Stage):
         if self.config["threads"]:
             torch.set_num_threads(self.config["threads"])
         try:
-            self.model = load(self.files["model"])
+            self.model = load(self.files["model"]).to(torch_device(self.config["device"], "material"))
         except ModelError as exc:
             raise StageError(f"material.model {self.config['model']} {exc}") from None
 

@@ -547,6 +547,18 @@ class Model:
         self.class_threshold = float(head["threshold"]) if head else 1.0
         self.class_temperature = float(head["temperature"]) if head else 1.0
         self.max_distance = float(head.get("max_distance", math.inf)) if head else math.inf
+        self.device = "cpu"
+
+    def to(self, device: str) -> "Model":
+        """The networks on `device` ("cpu" or "cuda"); inputs and outputs stay numpy arrays."""
+        self.device = device
+        self.net.to(device)
+        if self.class_head is not None:
+            self.class_head.to(device)
+        return self
+
+    def _tensor(self, a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.asarray(a, np.float32)).to(self.device)
 
     def encode(self, rgb: np.ndarray, depth_mm: np.ndarray, K, box):
         """Both inputs of one box, cut as this model was trained (see `encode`)."""
@@ -558,7 +570,8 @@ class Model:
         model's calibrated temperature (so their softmax is the calibrated probability)."""
         if len(rgb) == 0:
             return np.zeros((0, len(self.classes)), np.float32)
-        return self.net(torch.from_numpy(rgb), torch.from_numpy(depth))[0].numpy() / np.float32(self.temperature)
+        z = self.net(self._tensor(rgb), self._tensor(depth))[0]
+        return z.cpu().numpy() / np.float32(self.temperature)
 
     @torch.no_grad()
     def predict(self, rgb: np.ndarray, depth: np.ndarray, geometry: np.ndarray):
@@ -571,12 +584,12 @@ class Model:
             return self.logits(rgb, depth), None, None
         if len(rgb) == 0:
             return self.logits(rgb, depth), np.zeros((0, len(self.object_classes)), np.float32), np.zeros(0, bool)
-        r, d = torch.from_numpy(rgb), torch.from_numpy(depth)
+        r, d = self._tensor(rgb), self._tensor(depth)
         lv = self.net.levels(r, d)
-        z = self.net(r, d, lv)[0].numpy() / np.float32(self.temperature)
-        x = torch.cat([pooled_levels(lv), torch.from_numpy(np.asarray(geometry, np.float32))], 1)
-        novel = self.class_head.distance(x).numpy() > self.max_distance
-        return z, self.class_head(x).numpy() / np.float32(self.class_temperature), novel
+        z = self.net(r, d, lv)[0].cpu().numpy() / np.float32(self.temperature)
+        x = torch.cat([pooled_levels(lv), self._tensor(geometry)], 1)
+        novel = self.class_head.distance(x).cpu().numpy() > self.max_distance
+        return z, self.class_head(x).cpu().numpy() / np.float32(self.class_temperature), novel
 
 
 MAX_MODEL_BYTES = 1 << 30   # all arrays together, uncompressed

@@ -18,6 +18,7 @@ import json
 import cv2
 import numpy as np
 from .base import ModelError
+from .devices import onnx_providers, torch_device
 
 STRIDE = 32
 
@@ -83,8 +84,8 @@ def parse_names(text: str) -> list[str]:
 class YoloModel:
     """An exported YOLO model: `infer(batch)` gives raw outputs, `decode` the boxes."""
 
-    def __init__(self, data: bytes, layout: str = "auto", imgsz: int = 640):
-        self.layout_hint, self.names = layout, []
+    def __init__(self, data: bytes, layout: str = "auto", imgsz: int = 640, device: str = "cpu"):
+        self.layout_hint, self.names, self.device_name = layout, [], device
         self.fixed_shape: tuple[int, int] | None = None
         self.max_batch: int | None = None
         self.imgsz = imgsz
@@ -99,7 +100,7 @@ class YoloModel:
         opts = ort.SessionOptions()
         opts.log_severity_level = 3
         try:
-            self.session = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(data, opts, providers=onnx_providers(self.device_name, "detect"))
         except Exception as exc:
             raise ModelError(f"not an ONNX model or a TorchScript archive ({type(exc).__name__})") from None
         inp = self.session.get_inputs()[0]
@@ -119,7 +120,8 @@ class YoloModel:
 
         extra = {"config.txt": ""}
         try:
-            self.module = torch.jit.load(io.BytesIO(data), map_location="cpu", _extra_files=extra).eval()
+            self.device = torch_device(self.device_name, "detect")
+            self.module = torch.jit.load(io.BytesIO(data), map_location=self.device, _extra_files=extra).eval()
         except Exception as exc:
             raise ModelError(f"not a TorchScript archive ({type(exc).__name__})") from None
         if extra["config.txt"]:
@@ -147,10 +149,10 @@ class YoloModel:
             import torch
 
             with torch.inference_mode():
-                out = self.module(torch.from_numpy(batch))
+                out = self.module(torch.from_numpy(batch).to(self.device))
             if isinstance(out, (list, tuple)):
                 out = out[0]
-            out = out.numpy()
+            out = out.cpu().numpy()
         return np.asarray(out, dtype=np.float32)
 
     def layout_of(self, out: np.ndarray) -> str:

@@ -23,7 +23,8 @@ from matlens.schemas.topics import MATERIALS, OTHER
 from matlens.stages.base import StageError
 from matlens.flows.train.material import save
 from matlens.stages.material import Material
-from matlens.stages.materialnet import ARCHS, ModelError, build, encode_depth, load, load_imagenet, loss
+from matlens.stages.materialnet import (ARCHS, ModelError, box_geometry, build, encode_depth, load, load_imagenet,
+                                        loss)
 from tests.conftest import ROOT
 
 SHIPPED = ROOT / "flows" / "models" / "material.npz"
@@ -279,3 +280,32 @@ def test_eval_material_on_the_real_set(tmp_path):
     # the crops are the stage's: scoring through the stage code path gives the same labels
     direct = evaluate_real(SHIPPED, REAL)
     assert [b["predicted"] for b in direct["per_box"]] == [b["predicted"] for b in r["per_box"]]
+
+
+def test_device_auto_is_the_cpu_here_and_cuda_without_a_gpu_is_one_sentence():
+    stage = Material(device="cuda")
+    stage.files["model"] = SHIPPED.read_bytes()
+    if torch.cuda.is_available():
+        stage.setup()
+        assert stage.model.device == "cuda"
+    else:
+        with pytest.raises(StageError, match="material.device is cuda, but torch sees no CUDA GPU"):
+            stage.setup()
+    auto = Material(device="auto")
+    auto.files["model"] = SHIPPED.read_bytes()
+    auto.setup()
+    assert auto.model.device == ("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def test_the_networks_give_the_same_outputs_on_a_gpu():
+    """Material and class logits on the GPU against the CPU, within float tolerance."""
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA GPU here: the GPU and CPU outputs cannot be compared on this machine")
+    cpu, gpu = load(SHIPPED.read_bytes()), load(SHIPPED.read_bytes()).to("cuda")
+    rng = np.random.default_rng(0)
+    rgb = rng.normal(size=(16, 3, cpu.size, cpu.size)).astype(np.float32)
+    depth = rng.normal(size=(16, 6, cpu.size, cpu.size)).astype(np.float32)
+    geometry = np.stack([box_geometry((40.0, 60.0, 200.0, 300.0), (615.0, 615.0, 320.0, 240.0), (480, 640), d)
+                         for d in depth])
+    assert np.allclose(cpu.logits(rgb, depth), gpu.logits(rgb, depth), atol=1e-3)
+    assert np.allclose(cpu.predict(rgb, depth, geometry)[1], gpu.predict(rgb, depth, geometry)[1], atol=1e-3)

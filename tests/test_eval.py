@@ -148,3 +148,23 @@ def test_fail_on_needs_a_known_metric():
     skipped = {"material": {"skipped": "a run lacks /matlens/materials"}, "map": {"label_agreement": None}}
     assert failing(skipped, "material.agreement < 0.95")[0].startswith("material.agreement not measured")
     assert failing(skipped, "map.label_agreement < 0.9") == ["map.label_agreement not measured (no value)"]
+
+
+def test_the_top_view_of_false_labels_counts_what_the_map_section_reports(oracle_session, tmp_path):
+    from matlens.flows.analysis.mapmetrics import FATES
+
+    plots: dict = {}
+    report = evaluate(oracle_session.root, "oracle", plots)
+    xyz, fate, size = plots["labels"]
+    labels = report["map"]["labels"]
+    assert len(xyz) == len(fate) == labels["labelled"] > 0
+    false = labels["false"]
+    for name, key in (("floor", "floor"), ("wall", "wall"), ("ceiling", "ceiling"), ("other object", "other_object"),
+                      ("free", "free")):
+        assert int((fate == FATES.index(name)).sum()) == false[key]
+    on = fate <= FATES.index("other object")
+    assert on.mean() == pytest.approx(labels["precision"])
+    assert size == pytest.approx(0.05) and np.all(np.isfinite(xyz))
+    run_cli("eval", str(oracle_session.root), "oracle", "--markdown", str(tmp_path / "e.md"), check=True)
+    assert (tmp_path / "e-false-labels.png").stat().st_size > 1000
+    assert "e-false-labels.png" in (tmp_path / "e.md").read_text()

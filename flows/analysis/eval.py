@@ -297,15 +297,20 @@ def pose_errors(est: dict[int, np.ndarray], ref: dict[int, np.ndarray]) -> tuple
     return out, r.alignment, (common, dev.tolist())
 
 
-def eval_map(log: RunLog, alignment: np.ndarray | None) -> dict:
+def eval_map(log: RunLog, alignment: np.ndarray | None, plots: dict | None = None) -> dict:
     if log.gt_voxels is None or log.gt_objects is None:
         return {"skipped": "the session lacks /groundtruth/voxels or /groundtruth/objects"}
     if log.voxels is None:
         return {"skipped": "the run has no /matlens/map/voxels (run the map stage)"}
     from matlens.flows.analysis import mapmetrics
 
-    return mapmetrics.evaluate(log.voxels, log.objects, log.gt_voxels, log.gt_objects,
-                               np.eye(4) if alignment is None else alignment)
+    T = np.eye(4) if alignment is None else alignment
+    report = mapmetrics.evaluate(log.voxels, log.objects, log.gt_voxels, log.gt_objects, T)
+    if plots is not None:  # the top view of where the labelled voxels landed
+        partner = {o["id"]: o["matched"] for o in report["objects"] if o["matched"]}
+        cells, fate, _ = mapmetrics.label_fates(log.voxels, log.gt_voxels, partner, T)
+        plots["labels"] = ((cells + 0.5) * float(log.gt_voxels.voxel_size), fate, float(log.gt_voxels.voxel_size))
+    return report
 
 
 def eval_timing(log: RunLog) -> dict:
@@ -349,7 +354,7 @@ def evaluate(session_path: str | Path, run: str, plots: dict | None = None) -> d
     if plots is not None and alignment is not None:
         est, gt = log.poses[log.pose_topic()], log.poses[GT_POSE]
         plots["trajectory"] = aligned_paths(gt, est, alignment)
-    report["map"] = eval_map(log, alignment)
+    report["map"] = eval_map(log, alignment, plots)
     report["timing"] = eval_timing(log)
     return report
 

@@ -199,15 +199,21 @@ def _lookup(sorted_keys: np.ndarray, cells: np.ndarray) -> np.ndarray:
     return found
 
 
-def label_scores(pred, gt, partner: dict, T_world_map=None) -> dict:
-    """Precision of the labelled map voxels and where the false ones landed (module docstring)."""
+FATES = ("right", "wrong material", "other object", "floor", "wall", "ceiling", "free")
+
+
+def label_fates(pred, gt, partner: dict, T_world_map=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each labelled map voxel landed: its ground-truth grid cell (N x 3), its fate (an
+    index into FATES: on an object with the right material or a wrong one, on another object
+    than its map object's partner, or off objects on the floor, a wall, the ceiling or in free
+    space) and whether its material is the one under it. Counted by `label_scores`, drawn by
+    eval's top view of the false labels."""
     labels = np.asarray(pred.labels, np.int64)
     labelled = labels < len(pred.classes)
-    n = int(labelled.sum())
-    false = {"floor": 0, "wall": 0, "ceiling": 0, "other_object": 0, "free": 0}
-    if not n:
-        return {"labelled": 0, "precision": None, "accuracy_on_objects": None, "false": false}
     cells = predicted_cells(pred, float(gt.voxel_size), T_world_map)[labelled]
+    fate = np.full(len(cells), FATES.index("free"), np.int64)
+    if not len(cells):
+        return cells, fate, np.zeros(0, bool)
     pids = np.asarray(pred.objects, np.int64)[labelled]
     guess = _names(pred, labels[labelled])
     gt_ijk, gt_obj = _ijk(gt), np.asarray(gt.objects, np.int64)
@@ -219,7 +225,10 @@ def label_scores(pred, gt, partner: dict, T_world_map=None) -> dict:
     under = np.where(on, gt_obj[obj][order][np.maximum(near, 0)], 0)
     truth = _names(gt, np.asarray(gt.labels, np.int64)[obj][order][np.maximum(near, 0)])
     right = on & (truth == guess)
-    false["other_object"] = int(sum(1 for g, p in zip(under[on], pids[on]) if p and partner.get(int(g)) != int(p)))
+    other = on & np.array([bool(p) and partner.get(int(g)) != int(p) for g, p in zip(under, pids)], bool)
+    fate[on] = FATES.index("wrong material")
+    fate[right] = FATES.index("right")
+    fate[other] = FATES.index("other object")
     skeys = pack(gt_ijk[~obj])
     sorder = np.argsort(skeys)
     snear = _lookup(skeys[sorder], cells[~on])
@@ -227,11 +236,24 @@ def label_scores(pred, gt, partner: dict, T_world_map=None) -> dict:
     lo, hi = (int(height.min()), int(height.max())) if len(height) else (0, 0)
     k = np.where(snear >= 0, gt_ijk[~obj][sorder][np.maximum(snear, 0), 2], 0)
     hit = snear >= 0
-    false["floor"] = int((hit & (k <= lo + 1)).sum())
-    false["ceiling"] = int((hit & (k >= hi - 1) & (k > lo + 1)).sum())
-    false["wall"] = int(hit.sum()) - false["floor"] - false["ceiling"]
-    false["free"] = int((~hit).sum())
-    return {"labelled": n, "precision": float(on.mean()),
+    off = np.full(int((~on).sum()), FATES.index("free"), np.int64)
+    off[hit] = FATES.index("wall")
+    off[hit & (k <= lo + 1)] = FATES.index("floor")
+    off[hit & (k >= hi - 1) & (k > lo + 1)] = FATES.index("ceiling")
+    fate[~on] = off
+    return cells, fate, right
+
+
+def label_scores(pred, gt, partner: dict, T_world_map=None) -> dict:
+    """Precision of the labelled map voxels and where the false ones landed (module docstring)."""
+    cells, fate, right = label_fates(pred, gt, partner, T_world_map)
+    count = {f: int((fate == i).sum()) for i, f in enumerate(FATES)}
+    false = {"floor": count["floor"], "wall": count["wall"], "ceiling": count["ceiling"],
+             "other_object": count["other object"], "free": count["free"]}
+    if not len(cells):
+        return {"labelled": 0, "precision": None, "accuracy_on_objects": None, "false": false}
+    on = fate <= FATES.index("other object")
+    return {"labelled": len(cells), "precision": float(on.mean()),
             "accuracy_on_objects": float(right.sum() / on.sum()) if on.any() else None, "false": false}
 
 

@@ -20,7 +20,40 @@ def eval_plots(report: dict, md: Path, plots: dict) -> str:
         png = md.with_name(md.stem + "-trajectory.png")
         trajectory_png(*plots["trajectory"], png, ("ground truth", report["run"]))
         body += f"\n![trajectory]({png.name})\n"
+    if "labels" in plots:
+        png = md.with_name(md.stem + "-false-labels.png")
+        false_labels_png(*plots["labels"], png, f"where the labelled map voxels landed, run {report['run']}")
+        body += f"\n![false labels, top view]({png.name})\n"
     return body
+
+
+FATE_COLORS = {"right": (0.75, 0.85, 0.75), "wrong material": (0.85, 0.1, 0.6), "other object": (0.95, 0.6, 0.0),
+               "floor": (0.1, 0.3, 0.9), "wall": (0.85, 0.1, 0.1), "ceiling": (0.5, 0.1, 0.7), "free": (0.1, 0.1, 0.1)}
+
+
+def false_labels_png(xyz: np.ndarray, fate: np.ndarray, size: float, png: Path, title: str) -> None:
+    """Top view of the labelled map voxels in the ground-truth frame: the right ones pale, the
+    false ones coloured by what they landed on (a wall slab shows as a red line along the wall)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from matlens.flows.analysis.mapmetrics import FATES
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    for i in np.argsort([f != "right" for f in FATES], kind="stable"):  # the false ones drawn on top
+        pick = fate == i
+        if pick.any():
+            ax.scatter(xyz[pick, 0], xyz[pick, 1], s=4, marker="s", color=FATE_COLORS[FATES[i]], linewidths=0,
+                       label=f"{FATES[i]} ({int(pick.sum())})")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, markerscale=3, loc="best")
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
 
 
 def trajectory_png(ref: np.ndarray, est: np.ndarray, png: Path, names: tuple[str, str]) -> None:

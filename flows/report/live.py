@@ -19,6 +19,7 @@ import queue
 import threading
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from matlens.schemas import messages
@@ -29,6 +30,7 @@ from matlens.stages.geometry import box_corners
 
 from matlens.flows.errors import SourceError
 from matlens.flows.log.output import check_output
+from matlens.flows.report.view import DEPTH_PNG, JPEG_QUALITY, encode_image
 
 TIMELINE = "message_log_time"  # as `matlens view`, so a live .rrd and a viewed session line up
 WEB_PORT = 9090
@@ -108,8 +110,10 @@ class LiveView:
     def _show(self, t: int, rgb: np.ndarray, depth: np.ndarray) -> None:
         rr, rec = self.rr, self.rec
         rec.set_time(TIMELINE, timestamp=np.datetime64(t, "ns"))
-        rec.log("camera/color", rr.Image(rgb))
-        rec.log("camera/depth", rr.DepthImage(depth, meter=1000.0, colormap="turbo"))
+        jpeg = encode_image(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        rec.log("camera/color", rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))  # compact, as `view`
+        rec.log("camera/depth", rr.EncodedDepthImage(blob=encode_image(".png", np.ascontiguousarray(depth), DEPTH_PNG),
+                                                     media_type="image/png", colormap="turbo"))
         if self.stages:
             self._detect(t, rgb, depth)
 

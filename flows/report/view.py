@@ -371,7 +371,7 @@ class Viewer:
             if pixels is None:
                 blob, media = bytes(img.data), "image/png" if "png" in fmt else "image/jpeg"
             else:
-                blob, media = _encode(".jpg", np.ascontiguousarray(pixels[..., ::-1]),
+                blob, media = encode_image(".jpg", np.ascontiguousarray(pixels[..., ::-1]),
                                       [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]), "image/jpeg"
             rr.log(entity, rr.EncodedImage(contents=blob, media_type=media), *self._in_plane(frame), recording=rec)
             if source.name not in self.image_entity and ("color" in topic or topic == state.frame_topic):
@@ -388,7 +388,7 @@ class Viewer:
             else:
                 step = DEPTH_STEP if depth else 1
                 plane = self._depth_plane(source, entity, frame, step, rec) if depth else self._in_plane(frame)
-                png = _encode(".png", np.ascontiguousarray(pixels[::step, ::step]), DEPTH_PNG if depth else FLAT_PNG)
+                png = encode_image(".png", np.ascontiguousarray(pixels[::step, ::step]), DEPTH_PNG if depth else FLAT_PNG)
                 rr.log(entity, rr.EncodedDepthImage(blob=png, media_type="image/png",
                                                     colormap="turbo" if depth else None), *plane, recording=rec)
         self._count(entity)
@@ -614,7 +614,8 @@ class Viewer:
 _EYE = np.eye(4)
 
 
-def _encode(ext: str, pixels: np.ndarray, params: list[int]) -> bytes:
+def encode_image(ext: str, pixels: np.ndarray, params: list[int]) -> bytes:
+    """An image as the bytes of `ext` (.jpg, .png), by OpenCV; the recording's compact form."""
     ok, buf = cv2.imencode(ext, pixels, params)
     if not ok:
         raise ReportError(f"OpenCV could not encode a {pixels.shape} {pixels.dtype} image as {ext[1:]}.")

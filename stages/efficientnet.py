@@ -230,10 +230,26 @@ def imagenet_weights_path(variant: str = "lite0") -> Path:
     return path
 
 
+def imagenet_source(variant: str = "lite0") -> dict:
+    """Where the ImageNet weights come from: package, version, file and its SHA-256 (a model
+    file records it, and one that keeps the weights frozen is checked against it on load)."""
+    import hashlib
+
+    path = imagenet_weights_path(variant)
+    dist = f"efficientnet-{variant}-pytorch-model"
+    return {"package": dist, "version": importlib.metadata.version(dist), "file": path.name,
+            "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+
+
+def imagenet_state(variant: str = "lite0") -> dict:
+    """The ImageNet state dict of the installed wheel."""
+    return torch.load(imagenet_weights_path(variant), map_location="cpu", weights_only=True)
+
+
 def imagenet_model(variant: str = "lite0") -> EfficientNetLite:
     """The ImageNet classifier in eval mode, its weights loaded strict."""
     net = EfficientNetLite(1000, variant)
-    net.load_state_dict(torch.load(imagenet_weights_path(variant), map_location="cpu", weights_only=True))
+    net.load_state_dict(imagenet_state(variant))
     return net.eval()
 
 

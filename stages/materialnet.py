@@ -202,14 +202,24 @@ def _stream(backbone: str, width: float, modality: str, classes: int) -> nn.Modu
 
 
 class SingleNet(nn.Module):
+    """One stream. On the ImageNet classifier (EfficientNet) the material is the prior plus a
+    linear head on the standardised pooled features, and a crop whose features lie farther
+    from the training crops than `max_distance` (`novelty`) gets the prior alone: on real
+    frames, unlike every render by an order of magnitude, a head learned from renders is
+    confidently wrong, while the classifier knows real objects (README, "On real frames")."""
+
     def __init__(self, modality: str, backbone: str, width: float, classes: int):
         super().__init__()
         self.modality = modality
         self.prior = None
         setattr(self, modality, _stream(backbone, width, modality, classes))
         if backbone in EFFICIENTNETS and modality == "rgb":
+            c = self.rgb.channels[-1]
             self.prior = ImageNetPrior(classes)
-            self.head = _zero_linear(self.rgb.channels[-1], classes)
+            self.head = _zero_linear(c, classes)
+            self.register_buffer("feature_mean", torch.zeros(c))
+            self.register_buffer("feature_std", torch.ones(c))
+            self.register_buffer("max_distance", torch.tensor(math.inf))
 
     def levels(self, rgb, depth) -> dict:
         return {self.modality: getattr(self, self.modality).levels(rgb if self.modality == "rgb" else depth)}
@@ -217,12 +227,20 @@ class SingleNet(nn.Module):
     def forward(self, rgb, depth, lv: dict | None = None):
         stream = getattr(self, self.modality)
         f = (lv or self.levels(rgb, depth))[self.modality][-1]
-        if not hasattr(self, "head"):
+        if self.prior is None:
             return [stream.fc(_pool(f))]
-        y = self.head(_pool(f))
-        if self.prior is not None:
-            y = y + self.prior(stream._fc(_pool(f)))
-        return [y]
+        return [self.from_pooled(_pool(f), stream._fc(_pool(f)))]
+
+    def from_pooled(self, pooled, imagenet_logits):
+        """The material logits from the classifier's pooled features and its logits (what a
+        frozen backbone's training caches)."""
+        z = (pooled - self.feature_mean) / self.feature_std
+        learned = torch.where(self.novelty(pooled)[:, None] > self.max_distance, 0.0, self.head(z))
+        return learned + self.prior(imagenet_logits)
+
+    def novelty(self, pooled):
+        """Mean squared standardised feature per crop (0-3 for renders like the training ones)."""
+        return (((pooled - self.feature_mean) / self.feature_std) ** 2).mean(1)
 
 
 def _zero_linear(cin: int, cout: int) -> nn.Linear:
@@ -517,12 +535,14 @@ def encode(rgb: np.ndarray, depth_mm: np.ndarray, K, box, size: int, margin: flo
 # ---- checkpoints --------------------------------------------------------------------------
 
 CLASS_PREFIX = "class_head."  # the class head's arrays in the file, beside the material network's
+FROZEN_PREFIX = "rgb."  # a `frozen: "rgb"` model's ImageNet stream: not in the file, read from the wheel it names
 
 
 def to_bytes(net: nn.Module, meta: dict, class_head: nn.Module | None = None) -> bytes:
     """A checkpoint: the weights (and the class head's, under CLASS_PREFIX) and the metadata
     blob in one .npz (the caller writes it)."""
-    arrays = {k: v.detach().cpu().numpy() for k, v in net.state_dict().items()}
+    frozen = FROZEN_PREFIX if meta.get("frozen") == "rgb" else None  # read from the wheel on load
+    arrays = {k: v.detach().cpu().numpy() for k, v in net.state_dict().items() if not (frozen and k.startswith(frozen))}
     if class_head is not None:
         arrays.update({CLASS_PREFIX + k: v.detach().cpu().numpy() for k, v in class_head.state_dict().items()})
     blob = json.dumps({"format": FORMAT, **meta}, sort_keys=True).encode()
@@ -665,6 +685,9 @@ def load(data: bytes) -> Model:
         if not all(isinstance(v, np.ndarray) and v.dtype.kind in "fiub" for v in arrays.values()):
             raise ModelError("holds arrays that are not numeric weights; the file is corrupt or from another tool")
         head_arrays = {k[len(CLASS_PREFIX):]: arrays.pop(k) for k in list(arrays) if k.startswith(CLASS_PREFIX)}
+        if meta.get("frozen") == "rgb":
+            _load_frozen_stream(net, meta)
+            arrays.update({k: v.numpy() for k, v in net.state_dict().items() if k.startswith(FROZEN_PREFIX)})
         net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in arrays.items()}, strict=True)
         head = _load_class_head(meta.get("class_head"), head_arrays)
         model = Model(meta, net.eval(), head)
@@ -676,6 +699,23 @@ def load(data: bytes) -> Model:
         first = str(exc).strip().splitlines()
         raise ModelError(f"does not fit its declared network ({first[1].strip() if len(first) > 1 else first[0]})") from None
     return model
+
+
+def _load_frozen_stream(net: nn.Module, meta: dict) -> None:
+    """The ImageNet stream of a model trained with it frozen, from the installed wheel; a
+    different wheel (other weights than the head was trained on) is refused."""
+    from .efficientnet import imagenet_source, imagenet_state
+
+    want = meta.get("initial_weights") or {}
+    variant = str(meta["backbone"]).split("-")[1]
+    try:
+        have = imagenet_source(variant)
+    except FileNotFoundError as exc:
+        raise ModelError(f"keeps its ImageNet weights in the {want.get('package')} wheel, which is missing: {exc}") from None
+    if have["sha256"] != want.get("sha256"):
+        raise ModelError(f"was trained on {want.get('package')} {want.get('version')} (SHA-256 {str(want.get('sha256'))[:12]}...), "
+                         f"but the installed {have['package']} {have['version']} holds other weights; install that version")
+    net.rgb.load_state_dict(imagenet_state(variant), strict=True)
 
 
 def _load_class_head(meta, arrays: dict) -> nn.Module | None:

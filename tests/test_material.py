@@ -258,6 +258,43 @@ def test_efficientnet_backbone_starts_from_the_imagenet_prior(arch, data, tmp_pa
     assert model.square and model.norm == "tf"
 
 
+def test_frozen_efficientnet_trains_on_cached_features_and_names_its_wheel(data, tmp_path):
+    """A frozen EfficientNet `rgb` model trains its head on cached features, keeps the ImageNet
+    stream byte for byte, stores only the head (the stream is read back from the wheel it names,
+    checked by SHA-256), and gives a crop unlike every training crop the prior alone."""
+    from matlens.flows.analysis.realset import read_labelled_set
+    from matlens.stages.efficientnet import imagenet_source, imagenet_state
+    from matlens.stages.materialnet import encode
+
+    s = load_samples([data[0] / "crops"], size=64, square=True, norm="tf", quiet=True)
+    train_set, val = s.subset(np.arange(0, len(s), 2)), s.subset(np.arange(1, len(s), 2))
+    cfg = TrainConfig(arch="rgb", backbone="efficientnet-lite0", epochs=4, batch=8, lr=1e-2, classifier_lr=0)
+    net, history = train(train_set, cfg, val, quiet=True)
+    assert len(history) == 4 and float(net.head.weight.abs().sum()) > 0
+    wheel = imagenet_state("lite0")
+    assert all(torch.equal(v, wheel[k]) for k, v in net.rgb.state_dict().items())
+    meta = {"arch": "rgb", "backbone": "efficientnet-lite0", "width": 0.25, "classes": list(MATERIALS), "size": 64,
+            "margin": 0.15, "crop": "square", "rgb_norm": "tf", "temperature": 1.0, "frozen": "rgb",
+            "initial_weights": imagenet_source("lite0"), "depth_encoding": "zrel-zabs-normals-valid"}
+    save(tmp_path / "f.npz", net, meta)
+    assert (tmp_path / "f.npz").stat().st_size < 200_000  # the head and the prior table, not 4.7 M weights
+    model = load((tmp_path / "f.npz").read_bytes())
+    rgb, depth = val.rgb[:6].astype(np.float32), val.depth[:6].astype(np.float32)
+    np.testing.assert_allclose(model.logits(rgb, depth), predict(net, val.subset(np.arange(6))), rtol=1e-4, atol=1e-4)
+    with torch.no_grad():  # the limit is the held-out crops' 99.5th percentile
+        pooled = torch.flatten(torch.nn.functional.adaptive_avg_pool2d(net.rgb.levels(torch.from_numpy(val.rgb.astype(np.float32)))[-1], 1), 1)
+        assert int((net.novelty(pooled) > net.max_distance).sum()) <= max(1, len(val) // 200)
+        frame = read_labelled_set(REAL).frames[0]  # a real frame lies far beyond renders: the prior alone
+        x = torch.from_numpy(encode(frame.rgb, frame.depth_mm, frame.intrinsics, frame.boxes[0].box, 64, 0.15, True, "tf")[0])[None]
+        p = torch.flatten(torch.nn.functional.adaptive_avg_pool2d(net.rgb.levels(x)[-1], 1), 1)
+        assert float(net.novelty(p)[0]) > float(net.max_distance)
+        np.testing.assert_allclose(net(x, None)[0].numpy(), net.prior(net.rgb._fc(p)).numpy(), rtol=1e-5)
+    meta["initial_weights"] = {**meta["initial_weights"], "sha256": "0" * 64}
+    save(tmp_path / "g.npz", net, meta)
+    with pytest.raises(ModelError, match="install that version"):
+        load((tmp_path / "g.npz").read_bytes())
+
+
 def test_temperature_fit():
     rng = np.random.default_rng(0)
     label = rng.integers(0, 3, 4000)

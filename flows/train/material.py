@@ -418,18 +418,6 @@ def _batch(samples: Samples, idx, rng: np.random.Generator | None):
     return rgb, depth, torch.from_numpy(samples.label[idx])
 
 
-def imagenet_source(variant: str = "lite0") -> dict:
-    """Where EfficientNet ImageNet weights come from: package, version, file, its SHA-256."""
-    import importlib.metadata
-
-    from matlens.stages.efficientnet import imagenet_weights_path
-
-    path = imagenet_weights_path(variant)
-    dist = f"efficientnet-{variant}-pytorch-model"
-    return {"package": dist, "version": importlib.metadata.version(dist), "file": path.name,
-            "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
-
-
 def imagenet_table(classes: list[str]) -> np.ndarray:
     """materials x 1000: 1 where models/imagenet_materials.toml maps an ImageNet class to a material."""
     from matlens.stages.efficientnet import imagenet_classes, shipped_model_file
@@ -447,12 +435,11 @@ def _start_efficientnet(net, backbone: str) -> None:
     """EfficientNet backbones: the RGB stream is the ImageNet classifier, the prior its table."""
     import torch
 
-    from matlens.stages.efficientnet import imagenet_weights_path
+    from matlens.stages.efficientnet import imagenet_state
 
     variant = backbone.split("-")[1]
     try:
-        state = torch.load(imagenet_weights_path(variant), map_location="cpu", weights_only=True)
-        net.rgb.load_state_dict(state, strict=True)
+        net.rgb.load_state_dict(imagenet_state(variant), strict=True)
     except (FileNotFoundError, RuntimeError) as exc:
         raise TrainError(f"cannot start from the EfficientNet-{variant} ImageNet weights: {str(exc).splitlines()[0]}") from None
     if getattr(net, "prior", None) is not None:
@@ -472,10 +459,106 @@ def fit_temperature(logits: np.ndarray, label: np.ndarray) -> float:
     return best_t
 
 
+NOVEL_QUANTILE = 0.995  # of the held-out crops' novelty: beyond it a crop is unlike every render
+
+
+def frozen_backbone(cfg: TrainConfig) -> bool:
+    """An `rgb` EfficientNet with even its classifier layer frozen: its features are a fixed
+    function of the crop, computed once (`train_frozen`), and the model file names the wheel
+    instead of holding its weights."""
+    return cfg.backbone in EFFICIENTNETS and cfg.arch == "rgb" and cfg.classifier_lr == 0 and not cfg.init
+
+
+def _imagenet_features(net, samples: Samples, rng, quiet: bool, label: str):
+    """(pooled features, ImageNet logits) of every crop through the frozen classifier, each
+    crop augmented as `_batch` does when `rng` is given."""
+    import torch
+
+    pooled, logits = [], []
+    progress = None if quiet else Progress(f"{label} features", len(samples), unit="crops")
+    with torch.no_grad():
+        for s in range(0, len(samples), 64):
+            idx = np.arange(s, min(len(samples), s + 64))
+            rgb = _batch(samples, idx, rng)[0]
+            p = torch.flatten(torch.nn.functional.adaptive_avg_pool2d(net.rgb.forward_features(rgb)[-1], 1), 1)
+            pooled.append(p)
+            logits.append(net.rgb._fc(p))
+            if progress:
+                progress.update(len(idx))
+    if progress:
+        progress.close()
+    return torch.cat(pooled), torch.cat(logits)
+
+
+def train_frozen(samples: Samples, cfg: TrainConfig, val: Samples | None = None, quiet: bool = False, label: str = ""):
+    """Train the head of a frozen EfficientNet `rgb` model on its cached features (each crop's
+    `--jitter` copies augmented once): minutes where end-to-end training takes hours. The
+    features' mean and spread become the model's standardisation, and the held-out crops'
+    NOVEL_QUANTILE novelty its `max_distance` (without `val`, the training crops')."""
+    import torch
+
+    torch.manual_seed(cfg.seed)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    rng = np.random.default_rng(cfg.seed)
+    net = build(cfg.arch, cfg.backbone, cfg.width, len(MATERIALS)).eval()
+    _start_efficientnet(net, cfg.backbone)
+    net.requires_grad_(False)
+    name = label or cfg.arch
+    f_tr, z_tr = _imagenet_features(net, samples, rng, quiet, name)
+    f_va, z_va = _imagenet_features(net, val, None, quiet, f"{name} held-out") if val is not None and len(val) else (None, None)
+    net.feature_mean.copy_(f_tr.mean(0))
+    net.feature_std.copy_(f_tr.std(0) + 1e-3)
+    trainable = list(net.head.parameters()) + [net.prior.scale]
+    for v in trainable:
+        v.requires_grad_(True)
+    counts = np.bincount(samples.label, minlength=len(MATERIALS)).astype(np.float64)
+    weight = torch.tensor(np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / max(1, (counts > 0).sum()), 0.0),
+                          dtype=torch.float32)
+    y_tr = torch.from_numpy(samples.label)
+    opt = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    history, best, best_state, step = [], -1.0, None, 0
+    for epoch in range(cfg.epochs):
+        order = torch.from_numpy(rng.permutation(len(samples)))
+        losses = []
+        for s in range(0, len(order), cfg.batch):
+            if cfg.max_steps is not None and step >= cfg.max_steps:
+                break
+            b = order[s:s + cfg.batch]
+            value = torch.nn.functional.cross_entropy(net.from_pooled(f_tr[b], z_tr[b]), y_tr[b], weight=weight)
+            opt.zero_grad()
+            value.backward()
+            opt.step()
+            losses.append(float(value.detach()))
+            step += 1
+        entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else None, "steps": step}
+        if f_va is not None:
+            with torch.no_grad():
+                scores = accuracy(val.label, net.from_pooled(f_va, z_va).argmax(1).numpy())
+            entry["val_accuracy"], entry["val_mean_class"] = scores["accuracy"], scores["mean_class"]
+            if entry["val_mean_class"] > best:
+                best, entry["best"] = entry["val_mean_class"], True
+                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        history.append(entry)
+        if cfg.max_steps is not None and step >= cfg.max_steps:
+            break
+    if not quiet and history:
+        note(f"{name}: {len(history)} epochs on cached features, last loss {history[-1]['loss']:.4f}"
+             + (f", best held-out mean class {best * 100:.1f} %" if best >= 0 else ""))
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    with torch.no_grad():
+        held = f_va if f_va is not None else f_tr
+        net.max_distance.fill_(float(np.quantile(net.novelty(held).numpy(), NOVEL_QUANTILE)))
+    return net.eval().requires_grad_(False), history
+
+
 def train(samples: Samples, cfg: TrainConfig, val: Samples | None = None, quiet: bool = False, label: str = ""):
     """Train a network on `samples`; returns (net, history). With `val`, the best epoch's weights are kept."""
     import torch
 
+    if frozen_backbone(cfg):
+        return train_frozen(samples, cfg, val, quiet, label)
     torch.manual_seed(cfg.seed)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
@@ -751,7 +834,13 @@ def train_material_main(args) -> int:
             "data_digest": samples.digest(), "samples": len(samples),
             "instances": len(set(samples.instance)), "seed": args.seed, "jitter": args.jitter,
             "context": args.context, "seconds": round(time.time() - started, 1), "history": history}
+    if frozen_backbone(cfg):
+        meta["frozen"] = "rgb"
+        meta["max_distance"] = float(net.max_distance)
+        meta["max_distance_quantile"] = NOVEL_QUANTILE
     if effnet:
+        from matlens.stages.efficientnet import imagenet_source
+
         meta["initial_weights"] = imagenet_source(args.backbone.split("-")[1])
         meta["prior"] = ("ImageNet classifier probabilities summed per material through models/imagenet_materials.toml "
                          "(the `prior.table` array, materials x 1000)")

@@ -478,3 +478,65 @@ def test_info_and_view_of_a_ros1_bag(tmp_path):
     shown = {str(c.entity_path).replace("\\", "") for c in rc.RrdReader(out).stream()}
     assert set(counts) <= shown, sorted(set(counts) - shown)
     _check_tree(out)  # no poses: the camera's tree is placed at the root
+
+
+def _markdown_rows(text: str, section: str) -> list[list[str]]:
+    """The body rows of the first Markdown table after the heading `section`."""
+    lines = text.split(f"## {section}", 1)[1].splitlines()
+    table = [ln for ln in lines[lines.index(next(ln for ln in lines if ln.startswith("|"))):]]
+    table = table[:next((i for i, ln in enumerate(table) if not ln.startswith("|")), len(table))]
+    return [[c.strip() for c in ln.strip("|").split("|")] for ln in table[2:]]
+
+
+def test_inventory_beside_the_3d_view_evolves_with_the_map(session, tmp_path):
+    """`view` logs `report`'s inventory at each map snapshot: its last table has one row per object
+    of the run's final /matlens/objects (read here from the sidecar), with their classes and
+    materials, and the blueprint shows it in a text view."""
+    from matlens.flows.log.reader import LogReader
+    from matlens.schemas.topics import MAP_VOXELS, OBJECTS
+
+    run_flow(session, load_flow("default", ["map.snapshot_every=3"]), "snap", quiet=True)  # only map reruns
+    out = tmp_path / "snap.rrd"
+    view(str(session.root), ["snap"], out)
+    docs = _column(out, "/inventory", "TextDocument:text")
+    maps = _column(out, "/matlens/map/voxels", "Points3D:positions")
+    assert len(docs) == len(maps) >= 2  # one inventory per snapshot
+    assert [f for f, _ in docs] == [f for f, _ in maps]
+    reader = LogReader([session.run_dir("snap") / "map.mcap"])
+    snapshots = {m.log_time for m in reader.messages(topics=[MAP_VOXELS])}
+    at_snapshots = [o.objects for m, o in reader.decoded(topics=[OBJECTS]) if m.log_time in snapshots]
+    assert len(at_snapshots) == len(docs)
+    for (_, text), objects in zip(docs, at_snapshots):
+        assert len(_markdown_rows(text[0], "Objects")) == len(objects)
+    final, text = at_snapshots[-1], docs[-1][1][0]
+    rows = _markdown_rows(text, "Objects")
+    assert len(final) > 0 and len(rows) == len(final)
+    assert sorted((int(r[0]), r[1], r[2]) for r in rows) == sorted((o.id, o.class_id or "unknown", o.material)
+                                                                  for o in final)
+    counts = _markdown_rows(text, "Counts per class and material")
+    assert counts[-1][0] == "total" and int(counts[-1][-1]) == len(final)
+    reader = rc.RrdReader(out)
+    names = [v for chunk in reader.stream(store=reader.blueprints()[0])
+             for k, v in chunk.to_record_batch().to_pylist()[-1].items() if k.endswith("ViewBlueprint:display_name")]
+    assert ["snap: inventory"] in names
+
+
+def test_false_labels_under_the_ground_truth(session, tmp_path):
+    """With ground truth, the final map's false labels are points under /groundtruth, one entity
+    per what they landed on (hidden by the blueprint with the rest of the truth), as many as
+    `eval` counts."""
+    import json
+
+    report = json.loads(run_cli("eval", str(session.root), "a", "--json", "-", check=True).stdout)
+    false = report["map"]["labels"]["false"]
+    out = tmp_path / "a.rrd"
+    view(str(session.root), ["a"], out)
+    for name, count in false.items():
+        (_, points), = _column(out, f"/groundtruth/false_labels/{name}", "Points3D:positions")
+        assert len(points) == count, name
+    assert sum(false.values()) > 0  # the check above is not of empty entities only
+    (_, frame), *_ = _column(out, "/groundtruth/false_labels/wall", "CoordinateFrame:frame")
+    assert frame == ["world"]  # where the ground truth lies
+    alone = tmp_path / "map.rrd"  # the run's map without the session's ground truth: none
+    view(str(session.run_dir("a") / "map.mcap"), [], alone)
+    assert not any(e.startswith("/groundtruth") for e in _read_rrd(alone)[0])

@@ -307,10 +307,26 @@ def eval_map(log: RunLog, alignment: np.ndarray | None, plots: dict | None = Non
     T = np.eye(4) if alignment is None else alignment
     report = mapmetrics.evaluate(log.voxels, log.objects, log.gt_voxels, log.gt_objects, T)
     if plots is not None:  # the top view of where the labelled voxels landed
-        partner = {o["id"]: o["matched"] for o in report["objects"] if o["matched"]}
-        cells, fate, _ = mapmetrics.label_fates(log.voxels, log.gt_voxels, partner, T)
-        plots["labels"] = ((cells + 0.5) * float(log.gt_voxels.voxel_size), fate, float(log.gt_voxels.voxel_size))
+        plots["labels"] = map_fates(log, alignment, report["objects"])
     return report
+
+
+def map_fates(log: RunLog, alignment: np.ndarray | None, objects: list | None = None):
+    """Where each labelled voxel of the final map landed (mapmetrics.label_fates): cell centres in
+    the ground truth's frame (m), fate (index into FATES), cell size; None without ground truth
+    or map. `objects` (eval's per-object rows) saves matching the objects again. Drawn by eval's
+    top view and by `view` under /groundtruth."""
+    if log.gt_voxels is None or log.gt_objects is None or log.voxels is None:
+        return None
+    from matlens.flows.analysis import mapmetrics
+
+    T = np.eye(4) if alignment is None else alignment
+    if objects is None:
+        objects = mapmetrics.object_scores(log.voxels, log.objects, log.gt_voxels, log.gt_objects, T)["objects"]
+    partner = {o["id"]: o["matched"] for o in objects if o["matched"]}
+    cells, fate, _ = mapmetrics.label_fates(log.voxels, log.gt_voxels, partner, T)
+    size = float(log.gt_voxels.voxel_size)
+    return (cells + 0.5) * size, fate, size
 
 
 def eval_timing(log: RunLog) -> dict:

@@ -200,6 +200,7 @@ def _lookup(sorted_keys: np.ndarray, cells: np.ndarray) -> np.ndarray:
 
 
 FATES = ("right", "wrong material", "other object", "floor", "wall", "ceiling", "free")
+FALSE_FATES = ("floor", "wall", "ceiling", "other object", "free")  # the false labels: off their map object
 
 
 def label_fates(pred, gt, partner: dict, T_world_map=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -248,8 +249,7 @@ def label_scores(pred, gt, partner: dict, T_world_map=None) -> dict:
     """Precision of the labelled map voxels and where the false ones landed (module docstring)."""
     cells, fate, right = label_fates(pred, gt, partner, T_world_map)
     count = {f: int((fate == i).sum()) for i, f in enumerate(FATES)}
-    false = {"floor": count["floor"], "wall": count["wall"], "ceiling": count["ceiling"],
-             "other_object": count["other object"], "free": count["free"]}
+    false = {f.replace(" ", "_"): count[f] for f in FALSE_FATES}
     if not len(cells):
         return {"labelled": 0, "precision": None, "accuracy_on_objects": None, "false": false}
     on = fate <= FATES.index("other object")

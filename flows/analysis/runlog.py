@@ -59,6 +59,36 @@ class RunLog:
     def pose_topic(self) -> str | None:
         return next((t for t in POSE_TOPICS if self.poses.get(t)), None)
 
+    def add(self, topic: str, t: int, msg) -> None:
+        """One decoded message of an evaluable channel (`wanted`); others are ignored. `view`
+        feeds its own pass through this too, so it needs no second read of the log."""
+        if topic == GT_BOXES:
+            self.gt_boxes[t] = _gt_boxes(msg)
+        elif topic == DETECTIONS:
+            self.detections[t] = _detection_boxes(msg)
+        elif topic == CLASSIFIED:
+            self.classified[t] = _detection_boxes(msg)
+        elif topic == BOX_MATERIALS:
+            self.material_classes = list(msg.classes)
+            self.materials[t] = {x.detection_id: (x.label, np.asarray(x.probabilities, float)) for x in msg.materials}
+        elif topic in POSE_TOPICS or topic == GT_POSE:
+            self.poses.setdefault(topic, {})[t] = pose_matrix(msg.pose.position, msg.pose.orientation)
+        elif topic == SLAM_STATE:
+            self.states[t] = int(msg.state)
+        elif topic == OBJECTS:
+            _note_seen(self, self.objects, msg, t)
+            self.objects = msg
+        elif topic == MAP_VOXELS:
+            self.voxel_snapshots += 1
+            if msg.final or self.voxels is None or not self.voxels.final:
+                self.voxels = msg
+        elif topic == GT_OBJECTS:
+            self.gt_objects = msg
+        elif topic == GT_VOXELS:
+            self.gt_voxels = msg
+        elif topic.startswith("/matlens/") and topic.endswith(TIMING_SUFFIX):
+            self.timing.setdefault(msg.stage, []).append(float(msg.seconds))
+
 
 def _detection_boxes(msg) -> Boxes:
     """Each box with its best class (an `unknown` hypothesis gives way to the class it was unsure
@@ -108,40 +138,13 @@ def read_files(files: list[Path], colour_topic: str = COLOR) -> RunLog:
         if m.topic in colour:
             log.frames.append(m.log_time)
             continue
-        if not _wanted(m.topic):
+        if not wanted(m.topic):
             continue
-        msg = m.decode(reader.registry)
-        t = m.log_time
-        if m.topic == GT_BOXES:
-            log.gt_boxes[t] = _gt_boxes(msg)
-        elif m.topic == DETECTIONS:
-            log.detections[t] = _detection_boxes(msg)
-        elif m.topic == CLASSIFIED:
-            log.classified[t] = _detection_boxes(msg)
-        elif m.topic == BOX_MATERIALS:
-            log.material_classes = list(msg.classes)
-            log.materials[t] = {x.detection_id: (x.label, np.asarray(x.probabilities, float)) for x in msg.materials}
-        elif m.topic in POSE_TOPICS or m.topic == GT_POSE:
-            log.poses.setdefault(m.topic, {})[t] = pose_matrix(msg.pose.position, msg.pose.orientation)
-        elif m.topic == SLAM_STATE:
-            log.states[t] = int(msg.state)
-        elif m.topic == OBJECTS:
-            _note_seen(log, log.objects, msg, t)
-            log.objects = msg
-        elif m.topic == MAP_VOXELS:
-            log.voxel_snapshots += 1
-            if msg.final or log.voxels is None or not log.voxels.final:
-                log.voxels = msg
-        elif m.topic == GT_OBJECTS:
-            log.gt_objects = msg
-        elif m.topic == GT_VOXELS:
-            log.gt_voxels = msg
-        elif m.topic.endswith(TIMING_SUFFIX):
-            log.timing.setdefault(msg.stage, []).append(float(msg.seconds))
+        log.add(m.topic, m.log_time, m.decode(reader.registry))
     return log
 
 
-def _wanted(topic: str) -> bool:
+def wanted(topic: str) -> bool:
     return topic in (GT_BOXES, DETECTIONS, CLASSIFIED, BOX_MATERIALS, GT_POSE, SLAM_STATE, OBJECTS, MAP_VOXELS, GT_OBJECTS, GT_VOXELS) \
         or topic in POSE_TOPICS or (topic.startswith("/matlens/") and topic.endswith(TIMING_SUFFIX))
 

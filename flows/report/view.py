@@ -34,13 +34,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from matlens.schemas.topics import (BASE_LINK, CLASSIFIED, DETECTIONS, DETECTION_ANNOTATIONS, GT_POSE, MAP_FRAME,
-                                    MAP_MARKERS, MATERIAL_COLORS, MATERIALS, OPTICAL, OTHER, SLAM_POSE,
-                                    SLAM_TRAJECTORY, TF, TF_STATIC, WORLD_FRAME)
+from matlens.schemas.topics import (BASE_LINK, CLASSIFIED, DETECTIONS, DETECTION_ANNOTATIONS, GT_POSE, GT_VOXELS,
+                                    MAP_FRAME, MAP_MARKERS, MAP_VOXELS, MATERIAL_COLORS, MATERIALS, OBJECTS, OPTICAL, OTHER,
+                                    SLAM_POSE, SLAM_TRAJECTORY, TF, TF_STATIC, WORLD_FRAME)
 from matlens.stages.base import StageError
 from matlens.stages.geometry import box_corners, matrix_to_quat, pose_matrix
 from matlens.stages.images import image_array
 
+from matlens.flows.analysis.runlog import RunLog, wanted
 from matlens.flows.errors import LogError, ReportError
 from matlens.flows.log.output import atomic_path, check_output
 from matlens.flows.log.reader import LogReader, chunk_problem, read_summary
@@ -63,6 +64,8 @@ POSE_PREFERENCE = (SLAM_TRAJECTORY, SLAM_POSE, GT_POSE)
 # (and /tf of a log with poses, which view places the rover by)
 DRAWN_BY_MATLENS = (MAP_MARKERS, DETECTION_ANNOTATIONS)
 GT_ROOT = "/groundtruth"
+INVENTORY = "/inventory"                 # the room inventory, a Markdown document beside the 3D view
+FALSE_LABELS = GT_ROOT + "/false_labels"  # the map's false labels, one child per what they landed on
 GT_COLOR = (255, 200, 0)     # ground truth's boxes and path: one colour of its own
 RUN_COLOR = (0, 200, 255)    # the run's path
 GENERIC_CLASSES = ("", "?", "object")  # a class that says nothing is left out of labels
@@ -83,6 +86,7 @@ class Source:
     name: str
     files: list[Path]
     prefix: str = ""
+    session: str = ""  # the session's name, for the inventory's title
     topics: dict[str, str] = field(default_factory=dict)  # topic -> type
 
 
@@ -131,6 +135,10 @@ class _Pass:
     poses: dict = field(default_factory=dict)          # frame (of the rover's poses) or topic:frame -> {t: pose}
     pose_frame: str | None = None                      # the frame the rover is placed in
     failed: set = field(default_factory=set)           # image topics matlens cannot decode
+    log: RunLog = field(default_factory=RunLog)        # what `report` and `eval` read, fed by this pass
+    objects_time: int | None = None                    # log time of the latest map objects
+    inventory_time: int | None = None                  # ... and of those the inventory was logged for
+    voxels_time: int | None = None                     # log time of the map that `log.voxels` holds
 
 
 class Viewer:
@@ -249,6 +257,7 @@ class Viewer:
         state = _Pass(source, next((t for t in POSE_PREFERENCE if t in source.topics), None), T_base_cam,
                       self._frame(source, BASE_LINK if T_base_cam is not _EYE else cam_frame),
                       None if self.frame_times else _frame_topic(source, topics))
+        state.log.frames = self.frame_times  # the session's colour frames: the inventory's time origin
         total = None if self.start is not None or self.end is not None else sum(
             c["count"] for f in source.files for c in self.summaries[f]["channels"] if c["topic"] in topics)
         progress = Progress(f"view {source.name}", total, unit="messages")
@@ -267,6 +276,9 @@ class Viewer:
         for t in list(state.pending):
             self._flush(state, t, rec, final=True)
         self._log_paths(state, rec)
+        if state.objects_time != state.inventory_time:  # objects after the last snapshot (or a log without one)
+            self._inventory(state, rec)
+        self._false_labels(state, rec)
         if self.root is None and state.pose_frame:
             self.root, self.poses = state.pose_frame, state.poses
 
@@ -280,7 +292,16 @@ class Viewer:
             self.frame_times.append(t)
         self._set_time(t, rec)
         for msg in group:
-            self._log_message(state, msg, msg.decode(registry), rec)
+            obj = msg.decode(registry)
+            self._log_message(state, msg, obj, rec)
+            if wanted(msg.topic):
+                state.log.add(msg.topic, msg.log_time, obj)
+                if msg.topic == OBJECTS:
+                    state.objects_time = t
+                elif msg.topic == MAP_VOXELS and state.log.voxels is obj:
+                    state.voxels_time = t
+        if any(m.topic == MAP_VOXELS for m in group) and state.log.objects is not None:
+            self._inventory(state, rec)  # at each map snapshot, once its objects are in
 
     def _log_message(self, state: _Pass, msg, obj, rec) -> None:
         rr, source = self.rr, state.source
@@ -455,6 +476,42 @@ class Viewer:
                     self.rr.CoordinateFrame(frame), recording=rec)
         self._count(entity)
 
+    def _inventory(self, state: _Pass, rec) -> None:
+        """The room inventory of the map so far (`matlens report`'s, as Markdown), beside the 3D view."""
+        from matlens.flows.analysis.inventory import inventory
+        from matlens.flows.report.tables import format_inventory
+
+        source = state.source
+        inv = inventory(source.session or source.name, source.name, state.log)
+        self._set_time(state.objects_time, rec)
+        self.rr.log(source.prefix + INVENTORY, self.rr.TextDocument(format_inventory(inv, markdown=True),
+                                                                    media_type="text/markdown"), recording=rec)
+        state.inventory_time = state.objects_time
+        self._count(source.prefix + INVENTORY)
+
+    def _false_labels(self, state: _Pass, rec) -> None:
+        """The final map's false labels (eval's: labelled voxels off their object) where they landed
+        in the ground truth, one entity per what they landed on, at the final map's time."""
+        from matlens.flows.analysis.eval import eval_poses, map_fates
+        from matlens.flows.analysis.mapmetrics import FALSE_FATES, FATES
+        from matlens.flows.report.plots import FATE_COLORS
+
+        log = state.log
+        fates = map_fates(log, eval_poses(log)[1])
+        if fates is None:
+            return
+        xyz, fate, size = fates
+        frame = self._frame(state.source, log.gt_voxels.header.frame_id or WORLD_FRAME)
+        self.frames_3d.add(frame)
+        self._set_time(state.voxels_time, rec)
+        for name in FALSE_FATES:
+            pick = fate == FATES.index(name)
+            entity = state.source.prefix + FALSE_LABELS + "/" + name.replace(" ", "_")
+            color = tuple(int(round(255 * c)) for c in FATE_COLORS[name])
+            self.rr.log(entity, self.rr.Points3D(xyz[pick], colors=[color], radii=size / 2),
+                        self.rr.CoordinateFrame(frame), recording=rec)
+            self._count(entity)
+
     def _pose(self, state: _Pass, msg, entity: str, obj, rec) -> None:
         """Every pose channel becomes a path; the chosen one also places the rover (and its camera)."""
         rr, source = self.rr, state.source
@@ -593,10 +650,13 @@ class Viewer:
                 flat.append(rrb.Spatial2DView(name=f"{s.name}: depth", origin=depth, contents=[depth]))
             others = [f"- {p}/**" for p in {o.prefix for o in self.sources} if p and p != s.prefix]
             views = [rrb.Horizontal(*flat)] if flat else []
-            views.append(rrb.Spatial3DView(
+            inventory = s.prefix + INVENTORY
+            three_d = rrb.Spatial3DView(
                 name=f"{s.name}: 3D", origin="/", overrides=hide_truth, eye_controls=self._eye(),
-                contents=[f"{s.prefix or ''}/**", "- /legend", *others,
-                          *(f"- {e}" for e in self.depth_entities), *(f"- {e}/**" for e in self.depth_entities)]))
+                contents=[f"{s.prefix or ''}/**", "- /legend", f"- {inventory}", *others,
+                          *(f"- {e}" for e in self.depth_entities), *(f"- {e}/**" for e in self.depth_entities)])
+            views.append(rrb.Horizontal(three_d, rrb.TextDocumentView(name=f"{s.name}: inventory", origin=inventory),
+                                        column_shares=[2, 1]) if inventory in self.frames_logged else three_d)
             columns.append(rrb.Vertical(*views, row_shares=[1, 2][-len(views):]))  # the 3D view the largest
         prefixes = [s.prefix for s in self.sources]
         series = rrb.Vertical(
@@ -676,10 +736,8 @@ def sources_for(target: str, runs: list[str]) -> list[Source]:
     session = Session.open(p)
     if not runs:
         return [Source(session.name, session.log(None))]
-    if len(runs) == 1:
-        return [Source(runs[0], session.log(runs[0]))]
-    first = Source(runs[0], session.log(runs[0]))
-    return [first] + [Source(r, session.sidecars(r), prefix=f"/runs/{r}") for r in runs[1:]]
+    first = Source(runs[0], session.log(runs[0]), session=session.name)
+    return [first] + [Source(r, session.sidecars(r), prefix=f"/runs/{r}", session=session.name) for r in runs[1:]]
 
 
 def view(target: str, runs: list[str], out: Path | None = None, spawn: bool = False, web: bool = False,

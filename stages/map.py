@@ -34,7 +34,8 @@ simulated rover, too few views for carving and material fusion.
   stage's class head) votes for its object: the hypotheses' probabilities (renormalised over
   the ones it carries), weighted by the detection's score (an `unknown`-only detection adds
   weight and no class); the object's class is the top of the weighted mean, `unknown` below
-  `class_threshold`, the detector's class without votes.
+  `class_threshold` (or, with `class_min_objectness`, when the head gave most of its views to
+  `background`), the detector's class without votes.
   Association still goes by the detector's class (`object` for the depth backend), so a
   class that flickers between frames never splits an object.
 - Segmentation (MSCC, stages/voxels.py) over the voxels seen in `min_voxel_obs` frames at
@@ -193,6 +194,7 @@ class MapObject:
         self.materials = 0
         self.class_votes: dict[str, float] = {}  # object class -> summed probability x detection score
         self.class_weight = 0.0                  # summed detection scores of the classified observations
+        self.objectness = 0.0                    # ... each times the head's share on named classes
         self.observations = 0
         self.centroid = np.zeros(3)
 
@@ -222,21 +224,25 @@ class MapObject:
         self.logp += np.log(p)
         self.materials += 1
 
-    def vote(self, probabilities: dict[str, float], weight: float) -> None:
+    def vote(self, probabilities: dict[str, float], weight: float, objectness: float) -> None:
         for name, p in probabilities.items():
             self.class_votes[name] = self.class_votes.get(name, 0.0) + weight * p
         self.class_weight += weight
+        self.objectness += weight * objectness
 
-    def object_class(self, threshold: float) -> tuple[str, float]:
+    def object_class(self, threshold: float, min_objectness: float = 0.0) -> tuple[str, float]:
         """(fused class, its probability): the detection-score-weighted mean of the observations'
-        class probabilities; `unknown` below `threshold`; the detector's class without votes."""
+        class probabilities; `unknown` below `threshold`, or when the head's mean share on the
+        classes it named is below `min_objectness` (it saw background, or nothing it knows, in
+        most views); the detector's class without votes."""
         if self.class_weight <= 0:
             return self.cls, 0.0
         if not self.class_votes:  # classified, but never like anything the class head knows
             return UNKNOWN, 0.0
         name = min(self.class_votes, key=lambda k: (-self.class_votes[k], k))
         p = self.class_votes[name] / self.class_weight
-        return (name if p >= threshold else UNKNOWN), float(p)
+        sure = p >= threshold and self.objectness >= min_objectness * self.class_weight
+        return (name if sure else UNKNOWN), float(p)
 
     def distribution(self) -> np.ndarray:
         if not self.materials:
@@ -250,20 +256,24 @@ def _by_id(array) -> dict:
 
 
 def class_votes(classified, det):
-    """(class -> probability, weight) of one detection from its classified copy, `unknown` left
-    out: the hypotheses' scores (detection score x class probability, the material stage's)
-    renormalised over themselves, so a class head's `background` share (a detection that may
-    be a piece of something) does not count against the object the map already holds; the
-    detection's own score (/matlens/detections) weighs the observation; `unknown` alone is
-    weight without a class. None without results."""
+    """(class -> probability, weight, objectness) of one detection from its classified copy,
+    `unknown` left out: the hypotheses' scores (detection score x class probability, the
+    material stage's) renormalised over themselves, so a class head's `background` share (a
+    detection that may be a piece of something) does not count against the object the map
+    already holds; the detection's own score (/matlens/detections) weighs the observation;
+    objectness is the head's probability on the classes named (at most 1 - p(background)),
+    which the object's class needs on average over its views when `class_min_objectness` asks:
+    on real frames a wall patch the head calls 99 % background otherwise becomes a confident
+    `door` (off by default: the head calls a simulated conference poster 99 % background too).
+    `unknown` alone is weight without a class or objectness. None without results."""
     hyps = [r.hypothesis for r in classified.results if r.hypothesis.class_id != UNKNOWN]
     score = float(det.results[0].hypothesis.score) if det.results else 1.0
     total = sum(float(h.score) for h in hyps)
     if not classified.results or score <= 0:
         return None
     if not hyps or total <= 0:  # `unknown` alone (a box unlike the training crops): weight, no class
-        return {}, score
-    return {h.class_id: float(h.score) / total for h in hyps}, score
+        return {}, score, 0.0
+    return {h.class_id: float(h.score) / total for h in hyps}, score, min(1.0, total / score)
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int, smooth: int, sigma: float,
@@ -290,7 +300,8 @@ def drawn(out: list[Output]) -> list[Output]:
 class Map(Stage):
     name = "map"
     version = "4"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
-    # 4: each object's class (class_id) fused from /matlens/detections/classified
+    # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
+    # by default, so the same output)
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -298,6 +309,8 @@ class Map(Stage):
         Param("classes_topic", str, CLASSIFIED, "the detections with object classes (optional; the material stage's)"),
         Param("class_threshold", float, 0.5, "fused class probability below which an object is `unknown`",
               min=0.0, max=1.0),
+        Param("class_min_objectness", float, 0.0, "mean share of the class head on the classes it named (not "
+              "background) below which an object is `unknown` (0: off; README, real sessions)", min=0.0, max=1.0),
         Param("pose_topic", str, SLAM_TRAJECTORY, "camera poses (PoseStamped of the optical frame)"),
         Param("state_topic", str, SLAM_STATE, "tracking states with keyframe flags (optional)"),
         Param("keyframes_only", bool, False, "map SLAM keyframes only (else every n-th frame)"),
@@ -672,7 +685,7 @@ class Map(Stage):
             lo, hi = centres.min(0) - vs / 2, centres.max(0) + vs / 2
             mid, size, cen = (lo + hi) / 2, hi - lo, centres.mean(0)
             label, p = self._label_of(obj)
-            cls, _ = obj.object_class(self.config["class_threshold"])
+            cls, _ = obj.object_class(self.config["class_threshold"], self.config["class_min_objectness"])
             bbox = REGISTRY.new("vision_msgs/msg/BoundingBox3D", center=REGISTRY.new(
                 "geometry_msgs/msg/Pose", position=REGISTRY.new("geometry_msgs/msg/Point", x=mid[0], y=mid[1], z=mid[2]),
                 orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)),

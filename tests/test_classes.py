@@ -123,6 +123,26 @@ def test_map_fuses_classes_weighted_by_detection_score():
     det = _det(0, "object", 0.8)
     stranger.vote(*class_votes(classified_detection(det, np.zeros(4), 0.5, classes, novel=True), det))
     assert stranger.object_class(0.5) == (UNKNOWN, 0.0)
+    assert obj.object_class(0.5, 0.3)[0] == "desk"  # the head named its classes with 0.95 and more
+
+
+def test_an_object_the_class_head_calls_background_is_unknown():
+    """A wall patch: the head gives 97 % to `background` in every view, so the renormalised
+    hypotheses alone would make it a confident door; below the mean objectness it is `unknown`,
+    and one whole view among pieces keeps the class."""
+    classes = ["chair", "desk", "door", "background"]
+    patch, piece = MapObject(1, "object"), MapObject(2, "object")
+    for _ in range(3):
+        det = _det(0, "object", 0.5)
+        votes = class_votes(classified_detection(det, np.log(np.array([0.005, 0.005, 0.02, 0.97])), 0.5, classes), det)
+        assert votes[0]["door"] > 0.6 and votes[2] == pytest.approx(0.03)
+        patch.vote(*votes)
+        piece.vote(*votes)
+    assert patch.object_class(0.5) == ("door", pytest.approx(0.02 / 0.03))  # without the check
+    assert patch.object_class(0.5, 0.3)[0] == UNKNOWN
+    det = _det(0, "object", 0.9)  # the same object seen whole once
+    piece.vote(*class_votes(classified_detection(det, np.log(np.array([0.02, 0.02, 0.95, 0.01])), 0.5, classes), det))
+    assert piece.object_class(0.5, 0.3)[0] == "door"  # mean objectness (1.5 x 0.03 + 0.9 x 0.99) / 2.4 = 0.39
 
 
 def _independent_table(gt: dict, det: dict, iou_min: float = 0.5) -> dict:

@@ -526,3 +526,26 @@ def test_ros2_mcap_imports_with_every_channel(tmp_path):
         factory = DecoderFactory()
         for schema, channel, message in make_reader(f).iter_messages(topics=["/rosout"]):
             assert factory.decoder_for(channel.message_encoding, schema)(message.data).name == "rover"
+
+
+@needs_bag
+def test_report_on_the_real_bag_lists_what_the_map_found(sdk_session, tmp_path):
+    """`matlens report` after the default flow on the real one-frame D435 session (a thin map:
+    one observation per object, seen at 0 s); the map's objectness check changes nothing but
+    classes, and only to `unknown` (the head gives this frame's wall patches to background)."""
+    import json
+
+    root = tmp_path / "d435"
+    root.mkdir()
+    shutil.copy(sdk_session, root / "session.mcap")
+    run_cli("run", str(root), check=True)
+    run_cli("run", str(root), "--run", "real", "--set", "map.class_min_objectness=0.3", check=True)
+    inv, strict = (json.loads(run_cli("report", str(root), r, "--json", "-", check=True).stdout) for r in ("default", "real"))
+    assert inv["objects"] and all(o["observations"] == 1 and o["first_seen_s"] == o["last_seen_s"] == 0
+                                  for o in inv["objects"])
+    assert sum(sum(row.values()) for row in inv["counts"].values()) == len(inv["objects"]) == sum(inv["materials"].values())
+    assert inv["unknown_class"] == sum(o["class"] == "unknown" for o in inv["objects"])
+    assert [{k: v for k, v in o.items() if k != "class"} for o in strict["objects"]] == \
+        [{k: v for k, v in o.items() if k != "class"} for o in inv["objects"]]
+    assert all(b["class"] in (a["class"], "unknown") for a, b in zip(inv["objects"], strict["objects"]))
+    assert strict["unknown_class"] > inv["unknown_class"]

@@ -12,8 +12,10 @@ pose, and time series of stage latency, detections per frame and tracking state.
 channel goes through Rerun's own MCAP importer (`rerun.chunk.McapReader`), untouched by Python
 (IMU, /rosout, JointState, point clouds, ...); a channel it makes nothing of is listed once as
 not shown. Ground truth stays under `/groundtruth`, drawn in its own colour and hidden by the
-blueprint until a user shows it. A second run (`--run A --run B`) gets its own entity tree and
-its own views beside the first.
+blueprint until a user shows it; with a map and the truth's voxels it holds the map's false
+labels too (eval's, by what they landed on). Beside the 3D view, `report`'s room inventory as
+Markdown, at each map snapshot; both come from a RunLog fed by this pass (one read of the log).
+A second run (`--run A --run B`) gets its own entity tree and its own views beside the first.
 
 Frames (Rerun 0.41's named frames): the root is the frame the rover is placed in (slam's `map`,
 or `world` for a raw session); ground truth in `world` is placed in `map` by the first frame both

@@ -10,7 +10,8 @@ too; and closed holes in the depth (glass returns nothing) are proposals. Class 
 
 Tuned on real frames (`matlens eval detect tests/data/real`) as well as on renders: a plane's
 band follows its own residuals on the z^2 law (real desks are not flat to the millimetre, a
-D435 at 2 m is noisier than the model), a plane under 0.8 m across is an object's face (a
+D435 at 2 m is noisier than the model) after a quadratic bend is taken off them (a sagging desk,
+a Kinect's radial depth error), a plane under 0.8 m across is an object's face (a
 monitor), depth edges are taken on the raw depth and only between two returns (a hole's rim
 is surface), holes count inside the sensor's footprint with their speckle closed (a black
 screen), boxes that reach the sensor's dead border go on to the image edge, touching objects
@@ -34,7 +35,7 @@ from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DETECTIONS, SLAM_ST
 
 class Detect(Stage):
     name = "detect"
-    version = "2"  # 2: the depth backend tuned on real frames (tests/data/real) as well as on renders
+    version = "3"  # 3: bent planes (a quadratic off their residuals), colour_threshold 0.12; 2: tuned on real frames
     stateless = True
     params = (
         Param("backend", str, "depth", "depth (no weights) or yolo", choices=("depth", "yolo")),
@@ -58,7 +59,7 @@ class Detect(Stage):
         Param("max_planes", int, 4, "planes removed per frame", min=0, max=10),
         Param("plane_fraction", float, 0.08, "a plane must cover this share of valid depth", min=0.0, max=1.0),
         Param("min_area", int, 400, "smallest proposal, pixels at full resolution", min=1),
-        Param("colour_threshold", float, 0.09, "colour departure from a plane that makes a proposal", min=0.0),
+        Param("colour_threshold", float, 0.12, "colour departure from a plane that makes a proposal", min=0.0),
         Param("split", int, 3, "depth backend: opening (pixels of the stride grid) that splits touching objects; 0: off",
               min=0, max=10),
         Param("max_boxes", int, 15, "depth backend: most proposals per frame, best scores first", min=1),
@@ -273,20 +274,47 @@ def plane_tolerance(z):
     return 0.01 + 0.003 * z**2
 
 
-def _plane_band(flat, n, d, remaining, tol_base):
+def _plane_band(flat, res, remaining, tol_base):
     """Per-pixel distance from the plane still counted on it, widened to the plane's own noise.
 
     The sensor model (plane_tolerance) is the floor of it; real depth spreads wider (a D435's
     error at 2 m, a desk not flat to the millimetre), so the spread of the pixels near the
     plane, as a multiple of z^2 (the stereo / structured-light error law), sets the band:
     1 cm + 2.5 robust sigma, at most twice the model's."""
-    res = np.abs(flat @ n + d)
+    res = np.abs(res)
     zz = np.maximum(flat[:, 2], 0.1) ** 2
     near = remaining & (res < 2 * tol_base)
     if near.sum() < 50:
         return tol_base
     sigma = 1.4826 * np.median(res[near] / zz[near])
     return np.clip(0.01 + 2.5 * sigma * zz, tol_base, 1.5 * tol_base)
+
+
+def _warp(res, remaining, tol, shape, step=3):
+    """A plane's slow departure from flat (a desk's sag, the sensor's own depth distortion): a
+    robust quadratic in the pixel coordinates fitted to the residuals near the plane, taken off
+    them so that the band can stay narrow and what stands a few cm proud of the desk survives.
+    A plane the quadratic does not straighten (the median residual down by 30 %) keeps its own."""
+    h, w = shape
+    v, u = np.divmod(np.arange(h * w), w)
+    x, y = u / w - 0.5, v / h - 0.5
+    near = remaining & (np.abs(res) < 2 * tol)
+    sub = np.flatnonzero(near)[::step]
+    if len(sub) < 50:
+        return 0.0
+    A = np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], 1)
+    keep = np.ones(len(sub), bool)
+    for _ in range(3):
+        Ai = A[sub[keep]]
+        coef = np.linalg.solve(Ai.T @ Ai + 1e-9 * np.eye(6), Ai.T @ res[sub[keep]])
+        keep = np.abs(res[sub] - A[sub] @ coef) < tol[sub]
+        if keep.sum() < 50:
+            return 0.0
+    before = np.median(np.abs(res[sub]))
+    after = np.median(np.abs(res[sub] - A[sub] @ coef))
+    if after > 0.7 * before:  # a flat plane (a render's, a wall's): its residual is noise, not a bend
+        return 0.0
+    return A @ coef
 
 
 def _least_normal(centred: np.ndarray) -> np.ndarray:
@@ -338,8 +366,10 @@ def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max
             centre = sel.mean(0)
             n = _least_normal(sel - centre)
             dd = -float(n @ centre)
-        tol = _plane_band(flat, n, dd, remaining.reshape(-1), tol_map.reshape(-1))
-        mask = (remaining.reshape(-1) & (np.abs(flat @ n + dd) < tol)).reshape(valid.shape)
+        res = flat @ n + dd
+        res = res - _warp(res, remaining.reshape(-1), tol_map.reshape(-1), valid.shape)
+        tol = _plane_band(flat, res, remaining.reshape(-1), tol_map.reshape(-1))
+        mask = (remaining.reshape(-1) & (np.abs(res) < tol)).reshape(valid.shape)
         if mask.sum() < min_fraction * n_valid:
             break
         remaining &= ~mask

@@ -1,4 +1,10 @@
-"""Detect stage speed against the backend's bare call on the same frames (target ratio >= 0.9).
+"""Detect speed: the depth backend against its v2 (bench/detect_v2.py) on one core, then the stage
+against the backend's bare call on the same frames (target ratio >= 0.9).
+
+The first part times `depth_proposals` and v2's on rendered frames (office, 100 frames) and on
+the real frames of tests/data/real, pinned to one core, one thread, alternating frame by frame so
+that load from elsewhere falls on both alike; it prints ms/frame and the ratio v2 / now (the
+speed-up; the target is 25 ms/frame). `--repeat N` times each real frame N times.
 
 For the depth backend the bare call is `depth_proposals` on already decoded arrays; for a YOLO
 model it is letterbox + the model's inference + decoding. The stage adds reading, decoding,
@@ -10,12 +16,17 @@ exported to ONNX here.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core: no BLAS threads
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import cv2  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -29,8 +40,11 @@ from matlens.flows.sim.simulate import simulate  # noqa: E402
 from matlens.stages.detect import Detect, depth_proposals  # noqa: E402
 from matlens.stages.images import image_array  # noqa: E402
 from matlens.stages.yolo import YoloModel, letterbox  # noqa: E402
+from matlens.flows.analysis.realset import read_labelled_set  # noqa: E402
+from detect_v2 import V2_PARAMS, depth_proposals_v2  # noqa: E402
 
 FRAMES = 100
+REAL = Path(__file__).resolve().parent.parent / "tests" / "data" / "real"
 
 
 class TinyYolo(torch.nn.Module):
@@ -54,10 +68,39 @@ class TinyYolo(torch.nn.Module):
         return torch.cat([preds[:, :4].sigmoid() * 640, preds[:, 4:].sigmoid() * 0.3], 1)
 
 
+def against_v2(name: str, arrays: list, repeat: int = 1) -> None:
+    """ms/frame of depth_proposals and of v2's on the same frames, alternating, on one core."""
+    config = Detect().config
+    old_config = {**config, **V2_PARAMS}
+    now = old = 0.0
+    for _ in range(repeat):
+        for rgb, depth, k in arrays:
+            t0 = time.perf_counter()
+            depth_proposals(rgb, depth, k, config)
+            t1 = time.perf_counter()
+            depth_proposals_v2(rgb, depth, k, old_config)
+            now, old = now + t1 - t0, old + time.perf_counter() - t1
+    n = len(arrays) * repeat
+    print(f"depth backend, {name:<28} now {now / n * 1000:6.1f} ms/frame   v2 {old / n * 1000:6.1f} ms/frame   "
+          f"speed-up {old / now:4.2f}x   (target <= 25 ms/frame)")
+
+
+def one_core() -> str:
+    cv2.setNumThreads(1)
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+        return "pinned to one core"
+    return "one thread (no core pinning on this system)"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", help="a YOLO .onnx or TorchScript file to time")
+    ap.add_argument("--repeat", type=int, default=5, help="times over the real frames")
     args = ap.parse_args()
+    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_setaffinity") else None
+    threads = cv2.getNumThreads()
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; {one_core()}")
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "s"
         simulate(root, "office", FRAMES, seed=3, quiet=True)
@@ -71,12 +114,20 @@ def main() -> None:
         for m, obj in LogReader([session.mcap]).decoded(topics=[COLOR, DEPTH, COLOR_INFO]):
             frames.setdefault(m.log_time, {})[m.topic] = obj
         frames = [frames[t] for t in sorted(frames)]
+        arrays = [(image_array(f[COLOR]), image_array(f[DEPTH]), np.asarray(f[COLOR_INFO].k)) for f in frames]
+        against_v2(f"rendered (office, {FRAMES} frames)", arrays)
+        real = read_labelled_set(REAL).frames
+        against_v2(f"real ({len(real)} frames x {args.repeat})",
+                   [(f.rgb, f.depth_mm, np.array([f.intrinsics[0], 0, f.intrinsics[2], 0, f.intrinsics[1],
+                                                  f.intrinsics[3], 0, 0, 1], float)) for f in real], args.repeat)
+        cv2.setNumThreads(threads)  # the stage runs as a user runs it
+        if allowed is not None:
+            os.sched_setaffinity(0, allowed)
         print(f"detect: {FRAMES} frames 640x480, office room")
         for backend in ("depth", "yolo"):
             stage = Detect(backend=backend, model=str(model) if backend == "yolo" else "")
             c = stage.config
             if backend == "depth":
-                arrays = [(image_array(f[COLOR]), image_array(f[DEPTH]), np.asarray(f[COLOR_INFO].k)) for f in frames]
                 t0 = time.perf_counter()
                 for rgb, depth, k in arrays:
                     depth_proposals(rgb, depth, k, c)

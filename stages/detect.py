@@ -329,6 +329,14 @@ def _quadratic_basis(u, v, w, h):
     return np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], 1)
 
 
+def _quadratic_grid(coef, h, w) -> np.ndarray:
+    """The quadratic of `_quadratic_basis` (6 coefficients) on the whole h x w grid, by rows and columns."""
+    c = coef.astype(np.float32)
+    x = np.arange(w, dtype=np.float32) / w - 0.5
+    y = (np.arange(h, dtype=np.float32) / h - 0.5)[:, None]
+    return (c[0] + c[1] * x + c[3] * x * x) + (c[2] * y + c[4] * y * y) + c[5] * y * x
+
+
 def _warp(res, remaining, tol, A):
     """A plane's slow departure from flat (a desk's sag, the sensor's own depth distortion): a
     robust quadratic in the pixel coordinates fitted to the residuals near the plane, taken off
@@ -339,10 +347,10 @@ def _warp(res, remaining, tol, A):
     sub = np.flatnonzero(remaining & (np.abs(res) < 2 * tol))
     if len(sub) < 50:
         return none
-    As, rs, ts = A[sub], res[sub], tol[sub]
+    As, rs, ts = A.take(sub, axis=0), res[sub], tol[sub]
     keep = np.ones(len(sub), bool)
     for _ in range(3):
-        Ai = As[keep]
+        Ai = _rows(As, keep)
         coef = np.linalg.solve(Ai.T @ Ai + 1e-9 * np.eye(6), Ai.T @ rs[keep])
         keep = np.abs(rs - As @ coef) < ts
         if keep.sum() < 50:
@@ -437,14 +445,10 @@ def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max
     tol_map = plane_tolerance(z)
     remaining = valid.reshape(-1).copy()
     found = []
-    basis = None
     for n, dd, coef, sigma, face, sign in fits:
         res = full @ n.astype(np.float32) + np.float32(dd)
         if coef.any():
-            if basis is None:
-                v, u = np.divmod(np.arange(h * w), w)
-                basis = _quadratic_basis(u.astype(np.float32), v.astype(np.float32), w, h)
-            res -= basis @ coef.astype(np.float32)
+            res -= _quadratic_grid(coef, h, w).reshape(-1)
         mask = remaining & (np.abs(res) < _band(z, sigma, tol_map))
         remaining &= ~mask
         if not face:  # normals up for floors, towards the camera for walls: d is then how far back it lies
@@ -464,36 +468,36 @@ def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float, step
     filling half of the view beside its wall fits the same plane within the noise): when the
     first model explains less than 60 % of it, the rest gets a model of its own, and the
     departures from each are returned. Models are fitted on every `step`-th pixel of the plane
-    (six coefficients need no more) and tested once on all of them."""
+    (six coefficients need no more) and tested once on the whole image."""
     idx = np.flatnonzero(mask)
     if len(idx) < 50:
         return []
     h, w = mask.shape
-    v, u = np.divmod(idx, w)
+    sub = idx[::step]
+    v, u = np.divmod(sub, w)
     A = _quadratic_basis(u.astype(np.float32), v.astype(np.float32), w, h)
-    target = col.reshape(-1, 3).take(idx, axis=0)
-    todo = np.ones(len(u), bool)
+    target = col.reshape(-1, 3).take(sub, axis=0)
+    todo = mask
     out = []
     for _ in range(2):
-        q = np.clip((target[todo][::step] * 8).astype(np.int64), 0, 7)
+        left = todo.reshape(-1)[sub]
+        q = np.clip((target[left] * 8).astype(np.int64), 0, 7)
         code = q[:, 0] * 64 + q[:, 1] * 8 + q[:, 2]
         mode = (np.array(np.unravel_index(np.bincount(code, minlength=512).argmax(), (8, 8, 8))) + 0.5) / 8
-        As, ts = A[::step], target[::step]
-        inlier = todo[::step] & (_distance(ts, mode) < 0.15)
+        inlier = left & (_distance(target, mode) < 0.15)
         for _ in range(3):
             if inlier.sum() < 12:
                 return out
-            Ai = As[inlier]
-            coef = np.linalg.solve(Ai.T @ Ai + 1e-6 * np.eye(6), Ai.T @ ts[inlier])
-            inlier = _distance(ts, As @ coef) < threshold
-        inlier = _distance(target, A @ coef) < threshold
-        departs = np.zeros_like(mask)
-        departs.reshape(-1)[idx] = ~inlier
+            Ai = _rows(A, inlier)
+            coef = np.linalg.solve(Ai.T @ Ai + 1e-6 * np.eye(6), Ai.T @ _rows(target, inlier))
+            inlier = _distance(target, A @ coef) < threshold
+        far = sum((col[..., k] - _quadratic_grid(coef[:, k], h, w)) ** 2 for k in range(3))
+        departs = mask & (far >= threshold**2)
         # close first: a texture (wood grain, print) crosses the plane's colour and would split a region
         out.append(_open(_close(departs, 3) & mask, 1))
-        if inlier.mean() >= 0.6:
+        if departs.sum() <= 0.4 * len(idx):
             break
-        todo = ~inlier
+        todo = departs
     return out
 
 

@@ -344,7 +344,7 @@ def _warp(res, remaining, tol, A):
     A plane the quadratic does not straighten (the median residual down by 30 %) keeps its own:
     the coefficients are then zero."""
     none = np.zeros(6)
-    sub = np.flatnonzero(remaining & (np.abs(res) < 2 * tol))
+    sub = np.flatnonzero(remaining & (np.abs(res) < 2 * tol))[::2]
     if len(sub) < 50:
         return none
     As, rs, ts = A.take(sub, axis=0), res[sub], tol[sub]
@@ -400,6 +400,7 @@ def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max
     A = _quadratic_basis(us.reshape(-1), vs.reshape(-1), w, h)
     z = flat[:, 2]
     tol_map = plane_tolerance(z)
+    flat32, tol32 = flat.astype(np.float32), tol_map.astype(np.float32)  # (the hypotheses' tests)
     remaining = valid[::step, ::step].reshape(-1).copy()
     n_valid = int(remaining.sum())
     fits = []
@@ -416,8 +417,8 @@ def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max
         normal = normal[good] / norm[good, None]
         d = -np.einsum("kj,kj->k", normal, sample[good, 0])
         probe = idx[rng.integers(0, len(idx), min(len(idx), 3000))]
-        dist = np.abs(flat[probe] @ normal.T + d)
-        inl = (dist < tol_map[probe, None]).sum(0)
+        dist = np.abs(flat32.take(probe, axis=0) @ normal.T.astype(np.float32) + d.astype(np.float32))
+        inl = (dist < tol32[probe, None]).sum(0)
         best = int(np.argmax(inl))
         n, dd = normal[best], d[best]
         for _refit in range(2):
@@ -538,8 +539,8 @@ def _components(mask: np.ndarray, min_area: int, base_score: float, pts=None, fl
     for k in np.flatnonzero(keep):
         sl = slice(y0[k], y0[k] + bh[k]), slice(x0[k], x0[k] + bw[k])
         y1 = int(y0[k] + bh[k])
-        comp = _rows(pts[sl].reshape(-1, 3), (labels[sl] == k + 1).reshape(-1))
-        comp = comp[:: max(1, len(comp) // 2000)]  # (its statistics need no more points)
+        every = max(1, int(np.sqrt(area[k] / 2000)))  # (its statistics need no more than ~2000 points)
+        comp = _rows(pts[sl][::every, ::every].reshape(-1, 3), (labels[sl][::every, ::every] == k + 1).reshape(-1))
         tol = 1.3 * plane_tolerance(comp[:, 2])
         if any(np.mean(np.abs(comp @ n + d) < tol) > 0.7 for n, d in planes):
             continue

@@ -186,8 +186,9 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
     v, u = np.mgrid[0:h, 0:w].astype(np.float32)
     pts = np.stack([(u + 0.5 - cx) / fx * z, (v + 0.5 - cy) / fy * z, z], -1)
     rng = np.random.default_rng(seed)
-    planes = _remove_planes(pts, valid, c["max_planes"], c["plane_fraction"], rng)
-    plane_any = np.any(planes, axis=0) if planes else np.zeros_like(valid)
+    fits = _remove_planes(pts, valid, c["max_planes"], c["plane_fraction"], rng)
+    planes = [(n, d) for _, n, d, _ in fits]
+    plane_any = np.any([m for m, *_ in fits], axis=0) if fits else np.zeros_like(valid)
     # depth discontinuities cut the surface into pieces: where neighbours differ by > 4 % of depth,
     # the far pixel (the occluded side) becomes boundary, so thin things in front (legs) survive
     edge = np.zeros_like(valid)
@@ -202,35 +203,34 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
     min_area = max(4, c["min_area"] // (s * s))
     props: list[tuple[np.ndarray, float]] = []
     surface = valid & ~plane_any & ~edge
-    fits = [_fit_plane(_rows(pts.reshape(-1, 3), m.reshape(-1))) for m in planes]
-    floor = next(((n, d) for n, d, centre in fits if abs(n[1]) > 0.85 and centre[1] > 0.1), None)
-    props += _components(surface, min_area, 1.0, pts=pts, floor=floor, camera=(fx, fy, cx, cy),
-                         planes=[(n, d) for n, d, _ in fits])
+    floor = next(((n, d) for _, n, d, centre in fits if abs(n[1]) > 0.85 and centre[1] > 0.1), None)
+    props += _components(surface, min_area, 1.0, pts=pts, floor=floor, camera=(fx, fy, cx, cy), planes=planes)
     # things side by side on a desk touch without a depth step between them: the surface opened
     # by a few pixels cuts the narrow bridges, and its pieces are proposed beside the whole
     opened = _open(surface, c["split"]) if c["split"] else None
     if opened is not None:
         props += [(b, 0.6 * sc) for b, sc in _components(opened, min_area, 1.0, pts=pts, floor=floor,
-                                                           camera=(fx, fy, cx, cy), planes=[(n, d) for n, d, _ in fits])]
-    smooth_col = _mean_filter(col, 3) if planes else None
-    for mask in planes:  # things flush with a plane, told apart by colour
+                                                           camera=(fx, fy, cx, cy), planes=planes)]
+    smooth_col = _mean_filter(col, 3) if fits else None
+    for mask, *_ in fits:  # things flush with a plane, told apart by colour
         for departs in _colour_departures(smooth_col, mask, c["colour_threshold"]):
             props += _components(departs, min_area, 0.8)
     # no return: glass, and black glossy screens; the speckle of stray returns inside a screen
-    # is closed over first, so one screen is one hole, not a dozen
     # is closed over first, so one screen is one hole, not a dozen. Only holes inside the sensor's
     # footprint count, and one that reaches its edge only if it is small (a screen at the top of
     # the view; a big one is what lies out of range)
     foot = _footprint(valid)
-    holes = _close(~valid, 2, border=1) & ~_dilate(edge, 2)
-    holes = _open(holes & foot, 2)
-    fx0, fy0, fx1, fy1 = _bounds(foot)
-    props += [p for p in _components(holes, min_area, 0.5)
-              if not _touches_border(np.subtract(p[0], [fx0, fy0, fx0, fy0]), fx1 - fx0, fy1 - fy0)
-              or (p[0][2] - p[0][0]) * (p[0][3] - p[0][1]) < 0.3 * h * w]
+    if foot is not None:
+        fx0, fy0, fx1, fy1 = foot
+        inside = np.zeros_like(valid)
+        inside[fy0:fy1, fx0:fx1] = True
+        holes = _open(_close(~valid, 2, border=1) & ~_dilate(edge, 2) & inside, 2)
+        props += [p for p in _components(holes, min_area, 0.5)
+                  if not _touches_border(np.subtract(p[0], [fx0, fy0, fx0, fy0]), fx1 - fx0, fy1 - fy0)
+                  or (p[0][2] - p[0][0]) * (p[0][3] - p[0][1]) < 0.3 * h * w]
     if not props:
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
-    boxes = _to_image_border(np.array([p[0] for p in props], np.float32), valid) * s
+    boxes = _to_image_border(np.array([p[0] for p in props], np.float32), foot or (0, 0, w, h), (w, h)) * s
     scores = np.array([p[1] for p in props], np.float32)
     keep = nms(boxes, scores, 0.7)[:c["max_boxes"]]
     return boxes[keep], scores[keep]
@@ -263,31 +263,24 @@ def _mean_filter(img: np.ndarray, k: int) -> np.ndarray:
     return cv2.blur(img, (k, k), borderType=cv2.BORDER_REFLECT)
 
 
-def _bounds(foot: np.ndarray) -> tuple[int, int, int, int]:
-    """x0, y0, x1, y1 of the sensor's footprint (the whole image when it has no depth at all)."""
-    ys, xs = np.nonzero(foot)
-    if len(xs) == 0:
-        return 0, 0, foot.shape[1], foot.shape[0]
-    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
-
-
-def _footprint(valid: np.ndarray) -> np.ndarray:
-    """The image less its dead bands: rows and columns at the sides with (almost) no depth at all."""
+def _footprint(valid: np.ndarray):
+    """x0, y0, x1, y1 of the image less its dead bands, the rows and columns at the sides with
+    (almost) no depth at all; None when it has no depth at all."""
     rows, cols = valid.mean(1) > 0.05, valid.mean(0) > 0.05
-    foot = np.zeros_like(valid)
-    if rows.any() and cols.any():
-        top, bottom = int(np.argmax(rows)), len(rows) - int(np.argmax(rows[::-1]))
-        left, right = int(np.argmax(cols)), len(cols) - int(np.argmax(cols[::-1]))
-        foot[top:bottom, left:right] = True
-    return foot
+    if not (rows.any() and cols.any()):
+        return None
+    top, bottom = int(np.argmax(rows)), len(rows) - int(np.argmax(rows[::-1]))
+    left, right = int(np.argmax(cols)), len(cols) - int(np.argmax(cols[::-1]))
+    return left, top, right, bottom
 
 
-def _to_image_border(boxes: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def _to_image_border(boxes: np.ndarray, foot, size) -> np.ndarray:
     """Boxes that reach a band of the image where the sensor returns no depth at all (a Kinect's
-    registered depth lacks its top rows and right columns, a D435's its left columns) carried
-    on to the image edge: the object goes on where the depth stops."""
-    h, w = valid.shape
-    left, top, right, bottom = _bounds(_footprint(valid))
+    registered depth lacks its top rows and right columns, a D435's its left columns; `foot`, the
+    rest, as `_footprint` gives it) carried on to the image edge: the object goes on where the
+    depth stops."""
+    w, h = size
+    left, top, right, bottom = foot
     out = boxes.copy()
     out[:, 0] = np.where(out[:, 0] <= left + 1, 0, out[:, 0])
     out[:, 1] = np.where(out[:, 1] <= top + 1, 0, out[:, 1])
@@ -388,8 +381,9 @@ def _extent(sel: np.ndarray) -> float:
 
 
 def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max_object=0.8, step=2):
-    """Masks of the dominant planes, largest first (RANSAC, then a least-squares refit, a bend and
-    a band); planes under `max_object` metres across are left to the object components.
+    """(mask, unit normal facing up or towards the camera, d, centroid) of the dominant planes,
+    largest first (RANSAC, then a least-squares refit, a bend and a band); planes under
+    `max_object` metres across are left to the object components.
 
     The search runs on every `step`-th pixel each way (a quarter of the points: the planes are
     big, the fractions the same); each plane found is then drawn once on the whole grid, in the
@@ -439,26 +433,26 @@ def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max
         face = _extent(sel) < max_object  # an object's face (a monitor, a box side), not background
         centre = _centroid(sel)
         up = (abs(n[1]) > 0.85 and n[1] > 0) or (abs(n[1]) <= 0.85 and n @ centre > 0)
-        fits.append((n, dd, coef, sigma, face, -1.0 if up else 1.0))
+        fits.append((n, dd, coef, sigma, face, -1.0 if up else 1.0, centre))
     # drawn on the whole grid
     full = pts.reshape(-1, 3)
     z = full[:, 2]
     tol_map = plane_tolerance(z)
     remaining = valid.reshape(-1).copy()
     found = []
-    for n, dd, coef, sigma, face, sign in fits:
+    for n, dd, coef, sigma, face, sign, centre in fits:
         res = full @ n.astype(np.float32) + np.float32(dd)
         if coef.any():
             res -= _quadratic_grid(coef, h, w).reshape(-1)
         mask = remaining & (np.abs(res) < _band(z, sigma, tol_map))
         remaining &= ~mask
         if not face:  # normals up for floors, towards the camera for walls: d is then how far back it lies
-            found.append((mask.reshape(h, w), sign * n, sign * dd))
+            found.append((mask.reshape(h, w), sign * n, sign * dd, centre))
     # Of parallel planes less than 60 cm apart, the farthest back (the wall, the floor) is the
     # background; the nearer ones are slabs standing proud of it (a door, a cupboard's front, a
     # box's top) and stay object surface, however much of the view they fill.
-    return [mask for mask, n, dd in found
-            if not any(abs(n @ n2) > 0.97 and d2 > dd and d2 - dd < 0.6 for _, n2, d2 in found)]
+    return [(mask, n, dd, centre) for mask, n, dd, centre in found
+            if not any(abs(n @ n2) > 0.97 and d2 > dd and d2 - dd < 0.6 for _, n2, d2, _ in found)]
 
 
 def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float, step: int = 4) -> list[np.ndarray]:
@@ -506,14 +500,6 @@ def _distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Euclidean distance between the rows of a and b (colours)."""
     d = a - b
     return np.sqrt(np.einsum("ij,ij->i", d, d))
-
-
-def _fit_plane(sel: np.ndarray):
-    """(unit normal facing up or towards the camera, d, centroid) of a least-squares plane."""
-    n, centre = _plane_through(sel.astype(np.float64))
-    if (abs(n[1]) > 0.85 and n[1] > 0) or (abs(n[1]) <= 0.85 and n @ centre > 0):
-        n = -n  # the floor's normal points up (optical y is down); a wall's towards the camera
-    return n, -float(n @ centre), centre
 
 
 def _components(mask: np.ndarray, min_area: int, base_score: float, pts=None, floor=None, camera=None,

@@ -183,8 +183,10 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
     # tests, so a plane's noise band no longer swallows what stands on it a few metres away
     weight = _mean_filter(valid.astype(np.float32), 5)
     z = np.where(valid, _mean_filter(raw, 5) / np.maximum(weight, 1e-6), 0.0).astype(np.float32)
-    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-    pts = np.stack([(u + 0.5 - cx) / fx * z, (v + 0.5 - cy) / fy * z, z], -1)
+    pts = np.empty((h, w, 3), np.float32)
+    pts[..., 0] = ((np.arange(w, dtype=np.float32) + 0.5 - cx) / fx) * z
+    pts[..., 1] = ((np.arange(h, dtype=np.float32)[:, None] + 0.5 - cy) / fy) * z
+    pts[..., 2] = z
     rng = np.random.default_rng(seed)
     fits = _remove_planes(pts, valid, c["max_planes"], c["plane_fraction"], rng)
     planes = [(n, d) for _, n, d, _ in fits]
@@ -301,7 +303,7 @@ def _band_sigma(z, res, remaining, tol_base):
     near = remaining & (res < 2 * tol_base)
     if near.sum() < 50:
         return None
-    return 1.4826 * float(np.median(res[near] / np.maximum(z[near], 0.1) ** 2))
+    return 1.4826 * float(_quantile(res[near] / np.maximum(z[near], 0.1) ** 2, 0.5))
 
 
 def _band(z, sigma, tol_base):
@@ -348,9 +350,17 @@ def _warp(res, remaining, tol, A):
         keep = np.abs(rs - As @ coef) < ts
         if keep.sum() < 50:
             return none
-    if np.median(np.abs(rs - As @ coef)) > 0.7 * np.median(np.abs(rs)):
+    if _quantile(np.abs(rs - As @ coef), 0.5) > 0.7 * _quantile(np.abs(rs), 0.5):
         return none  # a flat plane (a render's, a wall's): its residual is noise, not a bend
     return coef
+
+
+def _quantile(a: np.ndarray, q):
+    """The q-quantile(s) of `a` along its first axis, the nearest rank below (np.partition: a
+    fraction of np.percentile's overhead, which dominates on the small arrays here)."""
+    ranks = (np.atleast_1d(q) * (len(a) - 1)).astype(int)
+    part = np.partition(a, ranks, axis=0)[ranks]
+    return part if np.ndim(q) else part[0]
 
 
 def _rows(a: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -376,7 +386,7 @@ def _extent(sel: np.ndarray) -> float:
     sub = sel[:: max(1, len(sel) // 2000)].astype(np.float64)
     centre = _centroid(sub)
     axes = np.linalg.eigh(sub.T @ sub / len(sub) - np.outer(centre, centre))[1][:, 1:]  # the two widest
-    lo, hi = np.percentile((sub - centre) @ axes, [5, 95], axis=0)
+    lo, hi = _quantile((sub - centre) @ axes, (0.05, 0.95))
     return float((hi - lo).max())
 
 
@@ -533,15 +543,15 @@ def _components(mask: np.ndarray, min_area: int, base_score: float, pts=None, fl
         if floor is not None:
             normal, d = floor
             height = comp @ normal + d
-            if np.percentile(height, 5) < 0.15:
+            if _quantile(height, 0.05) < 0.15:
                 foot = comp - height[:, None] * normal  # dropped onto the floor
                 fx, fy, cx, cy = camera
                 front = foot[:, 2] > 0.05
                 if front.sum() > 10:
                     v = foot[front, 1] / foot[front, 2] * fy + cy
-                    y1 = int(min(h, max(y1, np.ceil(np.percentile(v, 97)))))
+                    y1 = int(min(h, max(y1, np.ceil(_quantile(v, 0.97)))))
         out.append(([int(x0[k]), int(y0[k]), int(x0[k] + bw[k]), y1], float(score[k])))
-        extents.append(np.percentile(comp, [2, 98], axis=0))
+        extents.append(_quantile(comp, (0.02, 0.98)))
     return out + _merged(out, extents)
 
 

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from scipy import ndimage
 
 from matlens.flows.pipeline.flowdef import load_flow
 from matlens.flows.log.reader import LogReader
@@ -16,7 +17,7 @@ from matlens.flows.sim.simulate import simulate
 from matlens.schemas import REGISTRY
 from matlens.stages.base import Frame
 from matlens.schemas.topics import DETECTIONS
-from matlens.stages.detect import Detect
+from matlens.stages.detect import Detect, _close, _dilate, _erode, _open, depth_proposals
 from tests.conftest import run_cli
 
 NAMES = ["a", "b", "c"]
@@ -212,3 +213,42 @@ def test_depth_backend_finds_most_objects(tmp_path):
         assert total >= 20
         recalls.append(recall)
     assert min(recalls) >= 0.7 and np.mean(recalls) >= 0.8, recalls
+
+
+def _bent_desk(sag: float, height: float = 0.02, seed: int = 0):
+    """A 640 x 480 frame of a bare desk 0.8 m away, seen at 45 degrees, its middle raised by
+    `sag` metres (falling off as a paraboloid to the corners), an 80 x 80 pixel box `height`
+    tall standing on it, depth noise growing with z^2."""
+    h, w, f = 480, 640, 525.0
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    ry = (v + 0.5 - h / 2) / f
+    z = 0.8 / (np.sqrt(0.5) * ry + np.sqrt(0.5))  # along each ray to the plane n = (0, -1, -1)/sqrt 2, d = 0.8
+    x, y = u / w - 0.5, v / h - 0.5
+    z = z * (1 - sag * (1 - 4 * (x * x + y * y)) / 0.8)
+    box = (u >= 280) & (u < 360) & (v >= 200) & (v < 280)
+    z = np.where(box, z * (1 - height / 0.8), z)
+    z = z + np.random.default_rng(seed).normal(0, 0.0015 * z * z)
+    K = np.array([f, 0, w / 2, 0, f, h / 2, 0, 0, 1.0])
+    return np.full((h, w, 3), 200, np.uint8), np.round(z * 1000).astype(np.uint16), K
+
+
+@pytest.mark.parametrize("sag", [0.0, 0.03])
+def test_a_bent_desk_is_background_and_a_low_box_on_it_is_found(sag):
+    """A desk 3 cm out of flat (v2 gave spurious boxes at its corners, or the whole image) is
+    removed whole; the 2 cm box on it is the one proposal, at its place."""
+    boxes, _ = depth_proposals(*_bent_desk(sag), Detect().config)
+    assert len(boxes) == 1
+    x0, y0, x1, y1 = boxes[0]
+    inter = max(0, min(x1, 360) - max(x0, 280)) * max(0, min(y1, 280) - max(y0, 200))
+    assert inter / ((x1 - x0) * (y1 - y0) + 80 * 80 - inter) >= 0.8, boxes[0]
+
+
+def test_opencv_morphology_is_scipy_ndimage_pixel_for_pixel():
+    """The detector's erosion, dilation, opening and closing (OpenCV, for speed) against scipy's."""
+    mask = ndimage.binary_opening(np.random.default_rng(1).random((120, 160)) > 0.45)
+    for n in (1, 2, 3):
+        assert np.array_equal(_erode(mask, n), ndimage.binary_erosion(mask, iterations=n))
+        assert np.array_equal(_dilate(mask, n), ndimage.binary_dilation(mask, iterations=n))
+        assert np.array_equal(_open(mask, n), ndimage.binary_opening(mask, iterations=n))
+        assert np.array_equal(_close(mask, n), ndimage.binary_closing(mask, iterations=n))
+        assert np.array_equal(_close(~mask, n, border=1), ndimage.binary_closing(~mask, iterations=n, border_value=1))

@@ -68,8 +68,9 @@ def test_eval_detect_json_matches_an_independent_recomputation(tmp_path):
     assert got["recall50"] == pytest.approx(np.mean(best >= 0.5))
     assert got["recall30"] == pytest.approx(np.mean(best >= 0.3))
     assert got["per_frame"] == pytest.approx(np.mean(counts))
-    # the depth backend as tuned on these frames (v1: 0.21 at IoU 0.5, 22.7 boxes per frame)
-    assert got["recall50"] >= 0.6 and got["per_frame"] <= 15
+    # the depth backend as tuned on these frames (v1: 0.21 at IoU 0.5, 22.7 boxes per frame; v2: 0.63;
+    # v3: 0.71, 27 of 38 boxes: the floor allows one box less)
+    assert got["recall50"] >= 0.68 and got["per_frame"] <= 15
     for b in got["per_box"]:  # the reported best box really has the reported IoU
         assert b["best_box"] is None or _iou(b["box"], b["best_box"]) == pytest.approx(b["best_iou"], abs=0.01)
 

@@ -35,7 +35,7 @@ from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DETECTIONS, SLAM_ST
 
 class Detect(Stage):
     name = "detect"
-    version = "3"  # 3: bent planes (a quadratic off their residuals), colour_threshold 0.12; 2: tuned on real frames
+    version = "3"  # 3: bent planes, colour_threshold 0.12, the fast path (issue 20); 2: tuned on real frames
     stateless = True
     params = (
         Param("backend", str, "depth", "depth (no weights) or yolo", choices=("depth", "yolo")),

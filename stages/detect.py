@@ -17,6 +17,10 @@ is surface), holes count inside the sensor's footprint with their speckle closed
 screen), boxes that reach the sensor's dead border go on to the image edge, touching objects
 are split by an opening, and at most `max_boxes` proposals are kept, by score.
 
+Speed (about 20 ms per 640x480 frame on one core, 3x v2's; bench/detect.py): OpenCV does the
+morphology, filtering and labelling; planes are searched on a quarter of the grid and drawn once
+on all of it; colour models are fitted on a sample and tested on the whole grid at once.
+
 `yolo` runs an exported YOLOv5/YOLOv8 model (see stages/yolo.py).
 """
 

@@ -17,7 +17,7 @@ from matlens.flows.sim.simulate import simulate
 from matlens.schemas import REGISTRY
 from matlens.stages.base import Frame
 from matlens.schemas.topics import DETECTIONS
-from matlens.stages.detect import Detect, _close, _dilate, _erode, _open, depth_proposals
+from matlens.stages.detect import Detect, _close, _dilate, _erode, _open, _quantile, depth_proposals
 from tests.conftest import run_cli
 
 NAMES = ["a", "b", "c"]
@@ -252,3 +252,10 @@ def test_opencv_morphology_is_scipy_ndimage_pixel_for_pixel():
         assert np.array_equal(_open(mask, n), ndimage.binary_opening(mask, iterations=n))
         assert np.array_equal(_close(mask, n), ndimage.binary_closing(mask, iterations=n))
         assert np.array_equal(_close(~mask, n, border=1), ndimage.binary_closing(~mask, iterations=n, border_value=1))
+
+
+def test_quantiles_are_numpys_lower_percentiles():
+    a = np.random.default_rng(2).normal(size=(1001, 3))
+    for q in (0.02, 0.5, 0.97):
+        assert np.array_equal(_quantile(a[:, 0], q), np.percentile(a[:, 0], 100 * q, method="lower"))
+    assert np.array_equal(_quantile(a, (0.02, 0.98)), np.percentile(a, [2, 98], axis=0, method="lower"))

@@ -10,19 +10,24 @@ too; and closed holes in the depth (glass returns nothing) are proposals. Class 
 
 Tuned on real frames (`matlens eval detect tests/data/real`) as well as on renders: a plane's
 band follows its own residuals on the z^2 law (real desks are not flat to the millimetre, a
-D435 at 2 m is noisier than the model), a plane under 0.8 m across is an object's face (a
+D435 at 2 m is noisier than the model) after a quadratic bend is taken off them (a sagging desk,
+a Kinect's radial depth error), a plane under 0.8 m across is an object's face (a
 monitor), depth edges are taken on the raw depth and only between two returns (a hole's rim
 is surface), holes count inside the sensor's footprint with their speckle closed (a black
 screen), boxes that reach the sensor's dead border go on to the image edge, touching objects
 are split by an opening, and at most `max_boxes` proposals are kept, by score.
+
+Speed (about 20 ms per 640x480 frame on one core, 3x v2's; bench/detect.py): OpenCV does the
+morphology, filtering and labelling; planes are searched on a quarter of the grid and drawn once
+on all of it; colour models are fitted on a sample and tested on the whole grid at once.
 
 `yolo` runs an exported YOLOv5/YOLOv8 model (see stages/yolo.py).
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
-from scipy import ndimage
 
 from matlens.schemas import REGISTRY
 
@@ -34,7 +39,7 @@ from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DETECTIONS, SLAM_ST
 
 class Detect(Stage):
     name = "detect"
-    version = "2"  # 2: the depth backend tuned on real frames (tests/data/real) as well as on renders
+    version = "3"  # 3: bent planes, colour_threshold 0.12, the fast path (issue 20); 2: tuned on real frames
     stateless = True
     params = (
         Param("backend", str, "depth", "depth (no weights) or yolo", choices=("depth", "yolo")),
@@ -58,7 +63,7 @@ class Detect(Stage):
         Param("max_planes", int, 4, "planes removed per frame", min=0, max=10),
         Param("plane_fraction", float, 0.08, "a plane must cover this share of valid depth", min=0.0, max=1.0),
         Param("min_area", int, 400, "smallest proposal, pixels at full resolution", min=1),
-        Param("colour_threshold", float, 0.09, "colour departure from a plane that makes a proposal", min=0.0),
+        Param("colour_threshold", float, 0.12, "colour departure from a plane that makes a proposal", min=0.0),
         Param("split", int, 3, "depth backend: opening (pixels of the stride grid) that splits touching objects; 0: off",
               min=0, max=10),
         Param("max_boxes", int, 15, "depth backend: most proposals per frame, best scores first", min=1),
@@ -180,13 +185,16 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
     valid = raw > 0
     # average valid depth over 5 x 5 pixels (normalised convolution): 5x less noise for the plane
     # tests, so a plane's noise band no longer swallows what stands on it a few metres away
-    weight = ndimage.uniform_filter(valid.astype(np.float32), 5)
-    z = np.where(valid, ndimage.uniform_filter(raw, 5) / np.maximum(weight, 1e-6), 0.0).astype(np.float32)
-    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-    pts = np.stack([(u + 0.5 - cx) / fx * z, (v + 0.5 - cy) / fy * z, z], -1)
+    weight = _mean_filter(valid.astype(np.float32), 5)
+    z = np.where(valid, _mean_filter(raw, 5) / np.maximum(weight, 1e-6), 0.0).astype(np.float32)
+    pts = np.empty((h, w, 3), np.float32)
+    pts[..., 0] = ((np.arange(w, dtype=np.float32) + 0.5 - cx) / fx) * z
+    pts[..., 1] = ((np.arange(h, dtype=np.float32)[:, None] + 0.5 - cy) / fy) * z
+    pts[..., 2] = z
     rng = np.random.default_rng(seed)
-    planes = _remove_planes(pts, valid, c["max_planes"], c["plane_fraction"], rng)
-    plane_any = np.any(planes, axis=0) if planes else np.zeros_like(valid)
+    fits = _remove_planes(pts, valid, c["max_planes"], c["plane_fraction"], rng)
+    planes = [(n, d) for _, n, d, _ in fits]
+    plane_any = np.any([m for m, *_ in fits], axis=0) if fits else np.zeros_like(valid)
     # depth discontinuities cut the surface into pieces: where neighbours differ by > 4 % of depth,
     # the far pixel (the occluded side) becomes boundary, so thin things in front (legs) survive
     edge = np.zeros_like(valid)
@@ -201,65 +209,84 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
     min_area = max(4, c["min_area"] // (s * s))
     props: list[tuple[np.ndarray, float]] = []
     surface = valid & ~plane_any & ~edge
-    fits = [_fit_plane(pts[m]) for m in planes]
-    floor = next(((n, d) for n, d, centre in fits if abs(n[1]) > 0.85 and centre[1] > 0.1), None)
-    props += _components(surface, min_area, 1.0, pts=pts, floor=floor, camera=(fx, fy, cx, cy),
-                         planes=[(n, d) for n, d, _ in fits])
+    floor = next(((n, d) for _, n, d, centre in fits if abs(n[1]) > 0.85 and centre[1] > 0.1), None)
+    props += _components(surface, min_area, 1.0, pts=pts, floor=floor, camera=(fx, fy, cx, cy), planes=planes)
     # things side by side on a desk touch without a depth step between them: the surface opened
     # by a few pixels cuts the narrow bridges, and its pieces are proposed beside the whole
-    opened = ndimage.binary_opening(surface, iterations=c["split"]) if c["split"] else None
+    opened = _open(surface, c["split"]) if c["split"] else None
     if opened is not None:
         props += [(b, 0.6 * sc) for b, sc in _components(opened, min_area, 1.0, pts=pts, floor=floor,
-                                                           camera=(fx, fy, cx, cy), planes=[(n, d) for n, d, _ in fits])]
-    smooth_col = ndimage.uniform_filter(col, size=(3, 3, 1)) if planes else None
-    for mask in planes:  # things flush with a plane, told apart by colour
+                                                           camera=(fx, fy, cx, cy), planes=planes)]
+    smooth_col = _mean_filter(col, 3) if fits else None
+    for mask, *_ in fits:  # things flush with a plane, told apart by colour
         for departs in _colour_departures(smooth_col, mask, c["colour_threshold"]):
             props += _components(departs, min_area, 0.8)
     # no return: glass, and black glossy screens; the speckle of stray returns inside a screen
-    # is closed over first, so one screen is one hole, not a dozen
     # is closed over first, so one screen is one hole, not a dozen. Only holes inside the sensor's
     # footprint count, and one that reaches its edge only if it is small (a screen at the top of
     # the view; a big one is what lies out of range)
     foot = _footprint(valid)
-    holes = ndimage.binary_closing(~valid, iterations=2, border_value=1) & ~ndimage.binary_dilation(edge, iterations=2)
-    holes = ndimage.binary_opening(holes & foot, iterations=2)
-    fx0, fy0, fx1, fy1 = _bounds(foot)
-    props += [p for p in _components(holes, min_area, 0.5)
-              if not _touches_border(np.subtract(p[0], [fx0, fy0, fx0, fy0]), fx1 - fx0, fy1 - fy0)
-              or (p[0][2] - p[0][0]) * (p[0][3] - p[0][1]) < 0.3 * h * w]
+    if foot is not None:
+        fx0, fy0, fx1, fy1 = foot
+        inside = np.zeros_like(valid)
+        inside[fy0:fy1, fx0:fx1] = True
+        holes = _open(_close(~valid, 2, border=1) & ~_dilate(edge, 2) & inside, 2)
+        props += [p for p in _components(holes, min_area, 0.5)
+                  if not _touches_border(np.subtract(p[0], [fx0, fy0, fx0, fy0]), fx1 - fx0, fy1 - fy0)
+                  or (p[0][2] - p[0][0]) * (p[0][3] - p[0][1]) < 0.3 * h * w]
     if not props:
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
-    boxes = _to_image_border(np.array([p[0] for p in props], np.float32), valid) * s
+    boxes = _to_image_border(np.array([p[0] for p in props], np.float32), foot or (0, 0, w, h), (w, h)) * s
     scores = np.array([p[1] for p in props], np.float32)
     keep = nms(boxes, scores, 0.7)[:c["max_boxes"]]
     return boxes[keep], scores[keep]
 
 
-def _bounds(foot: np.ndarray) -> tuple[int, int, int, int]:
-    """x0, y0, x1, y1 of the sensor's footprint (the whole image when it has no depth at all)."""
-    ys, xs = np.nonzero(foot)
-    if len(xs) == 0:
-        return 0, 0, foot.shape[1], foot.shape[0]
-    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+# Binary morphology with the 3 x 3 cross, n times over, and the mean over a k x k window (mirrored at
+# the image's edge): OpenCV's, 30x faster than scipy.ndimage's and the same pixels.
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
-def _footprint(valid: np.ndarray) -> np.ndarray:
-    """The image less its dead bands: rows and columns at the sides with (almost) no depth at all."""
+def _erode(mask: np.ndarray, n: int, border: int = 0) -> np.ndarray:
+    return cv2.erode(mask.view(np.uint8), _CROSS, iterations=n, borderType=cv2.BORDER_CONSTANT,
+                     borderValue=border).view(bool)
+
+
+def _dilate(mask: np.ndarray, n: int, border: int = 0) -> np.ndarray:
+    return cv2.dilate(mask.view(np.uint8), _CROSS, iterations=n, borderType=cv2.BORDER_CONSTANT,
+                      borderValue=border).view(bool)
+
+
+def _open(mask: np.ndarray, n: int) -> np.ndarray:
+    return _dilate(_erode(mask, n), n)
+
+
+def _close(mask: np.ndarray, n: int, border: int = 0) -> np.ndarray:
+    return _erode(_dilate(mask, n, border), n, border)
+
+
+def _mean_filter(img: np.ndarray, k: int) -> np.ndarray:
+    return cv2.blur(img, (k, k), borderType=cv2.BORDER_REFLECT)
+
+
+def _footprint(valid: np.ndarray):
+    """x0, y0, x1, y1 of the image less its dead bands, the rows and columns at the sides with
+    (almost) no depth at all; None when it has no depth at all."""
     rows, cols = valid.mean(1) > 0.05, valid.mean(0) > 0.05
-    foot = np.zeros_like(valid)
-    if rows.any() and cols.any():
-        top, bottom = int(np.argmax(rows)), len(rows) - int(np.argmax(rows[::-1]))
-        left, right = int(np.argmax(cols)), len(cols) - int(np.argmax(cols[::-1]))
-        foot[top:bottom, left:right] = True
-    return foot
+    if not (rows.any() and cols.any()):
+        return None
+    top, bottom = int(np.argmax(rows)), len(rows) - int(np.argmax(rows[::-1]))
+    left, right = int(np.argmax(cols)), len(cols) - int(np.argmax(cols[::-1]))
+    return left, top, right, bottom
 
 
-def _to_image_border(boxes: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def _to_image_border(boxes: np.ndarray, foot, size) -> np.ndarray:
     """Boxes that reach a band of the image where the sensor returns no depth at all (a Kinect's
-    registered depth lacks its top rows and right columns, a D435's its left columns) carried
-    on to the image edge: the object goes on where the depth stops."""
-    h, w = valid.shape
-    left, top, right, bottom = _bounds(_footprint(valid))
+    registered depth lacks its top rows and right columns, a D435's its left columns; `foot`, the
+    rest, as `_footprint` gives it) carried on to the image edge: the object goes on where the
+    depth stops."""
+    w, h = size
+    left, top, right, bottom = foot
     out = boxes.copy()
     out[:, 0] = np.where(out[:, 0] <= left + 1, 0, out[:, 0])
     out[:, 1] = np.where(out[:, 1] <= top + 1, 0, out[:, 1])
@@ -273,46 +300,118 @@ def plane_tolerance(z):
     return 0.01 + 0.003 * z**2
 
 
-def _plane_band(flat, n, d, remaining, tol_base):
+def _band_sigma(z, res, remaining, tol_base):
+    """A plane's own noise, as a multiple of z^2 (the stereo / structured-light error law), for
+    `_band`: the robust sigma of the pixels near it (None: too few to tell)."""
+    res = np.abs(res)
+    near = remaining & (res < 2 * tol_base)
+    if near.sum() < 50:
+        return None
+    return 1.4826 * float(_quantile(res[near] / np.maximum(z[near], 0.1) ** 2, 0.5))
+
+
+def _band(z, sigma, tol_base):
     """Per-pixel distance from the plane still counted on it, widened to the plane's own noise.
 
     The sensor model (plane_tolerance) is the floor of it; real depth spreads wider (a D435's
-    error at 2 m, a desk not flat to the millimetre), so the spread of the pixels near the
-    plane, as a multiple of z^2 (the stereo / structured-light error law), sets the band:
-    1 cm + 2.5 robust sigma, at most twice the model's."""
-    res = np.abs(flat @ n + d)
-    zz = np.maximum(flat[:, 2], 0.1) ** 2
-    near = remaining & (res < 2 * tol_base)
-    if near.sum() < 50:
+    error at 2 m, a desk not flat to the millimetre), so the plane's own spread sets the band:
+    1 cm + 2.5 robust sigma, at most 1.5 times the model's."""
+    if sigma is None:
         return tol_base
-    sigma = 1.4826 * np.median(res[near] / zz[near])
-    return np.clip(0.01 + 2.5 * sigma * zz, tol_base, 1.5 * tol_base)
+    return np.clip(0.01 + 2.5 * sigma * np.maximum(z, 0.1) ** 2, tol_base, 1.5 * tol_base)
 
 
-def _least_normal(centred: np.ndarray) -> np.ndarray:
-    """The direction of least spread of centred points: the plane's normal (the eigenvector of
-    the 3 x 3 scatter matrix, as the SVD's last right singular vector, without an N x 3 SVD)."""
-    return np.linalg.eigh(centred.T @ centred)[1][:, 0]
+def _quadratic_basis(u, v, w, h):
+    """1, x, y, x^2, y^2, xy of pixel coordinates scaled to -0.5..0.5 (N x 6): the smooth
+    surface that models a plane's bend and its colour's shading."""
+    x, y = u / w - 0.5, v / h - 0.5
+    return np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], 1)
+
+
+def _quadratic_grid(coef, h, w) -> np.ndarray:
+    """The quadratic of `_quadratic_basis` (6 coefficients) on the whole h x w grid, by rows and columns."""
+    c = coef.astype(np.float32)
+    x = np.arange(w, dtype=np.float32) / w - 0.5
+    y = (np.arange(h, dtype=np.float32) / h - 0.5)[:, None]
+    return (c[0] + c[1] * x + c[3] * x * x) + (c[2] * y + c[4] * y * y) + c[5] * y * x
+
+
+def _warp(res, remaining, tol, A):
+    """A plane's slow departure from flat (a desk's sag, the sensor's own depth distortion): a
+    robust quadratic in the pixel coordinates fitted to the residuals near the plane, taken off
+    them so that the band can stay narrow and what stands a few cm proud of the desk survives.
+    A plane the quadratic does not straighten (the median residual down by 30 %) keeps its own:
+    the coefficients are then zero."""
+    none = np.zeros(6)
+    sub = np.flatnonzero(remaining & (np.abs(res) < 2 * tol))[::2]
+    if len(sub) < 50:
+        return none
+    As, rs, ts = A.take(sub, axis=0), res[sub], tol[sub]
+    keep = np.ones(len(sub), bool)
+    for _ in range(3):
+        Ai = _rows(As, keep)
+        coef = np.linalg.solve(Ai.T @ Ai + 1e-9 * np.eye(6), Ai.T @ rs[keep])
+        keep = np.abs(rs - As @ coef) < ts
+        if keep.sum() < 50:
+            return none
+    if _quantile(np.abs(rs - As @ coef), 0.5) > 0.7 * _quantile(np.abs(rs), 0.5):
+        return none  # a flat plane (a render's, a wall's): its residual is noise, not a bend
+    return coef
+
+
+def _quantile(a: np.ndarray, q):
+    """The q-quantile(s) of `a` along its first axis, the nearest rank below (np.partition: a
+    fraction of np.percentile's overhead, which dominates on the small arrays here)."""
+    ranks = (np.atleast_1d(q) * (len(a) - 1)).astype(int)
+    part = np.partition(a, ranks, axis=0)[ranks]
+    return part if np.ndim(q) else part[0]
+
+
+def _rows(a: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The rows of `a` (N x k) where `mask` holds: np.compress, 5x faster than a[mask] here."""
+    return np.compress(mask, a, axis=0)
+
+
+def _centroid(a: np.ndarray) -> np.ndarray:
+    """The mean row of `a` (N x 3), as a matrix product: 20x faster than a.mean(0) on N x 3."""
+    return np.ones(len(a), a.dtype) @ a / len(a)
+
+
+def _plane_through(sel: np.ndarray):
+    """Unit normal and centroid of the least-squares plane of points (N x 3, float64): the normal
+    is the direction of least spread, the eigenvector of their 3 x 3 covariance (no N x 3 SVD)."""
+    centre = _centroid(sel)
+    cov = sel.T @ sel / len(sel) - np.outer(centre, centre)
+    return np.linalg.eigh(cov)[1][:, 0], centre
 
 
 def _extent(sel: np.ndarray) -> float:
     """The larger of a plane's two in-plane sizes, metres (5th to 95th percentile of its pixels)."""
-    sub = sel[:: max(1, len(sel) // 4000)]
-    centre = sub.mean(0)
-    axes = np.linalg.svd(sub - centre, full_matrices=False)[2][:2]
-    proj = (sub - centre) @ axes.T
-    return float((np.percentile(proj, 95, axis=0) - np.percentile(proj, 5, axis=0)).max())
+    sub = sel[:: max(1, len(sel) // 2000)].astype(np.float64)
+    centre = _centroid(sub)
+    axes = np.linalg.eigh(sub.T @ sub / len(sub) - np.outer(centre, centre))[1][:, 1:]  # the two widest
+    lo, hi = _quantile((sub - centre) @ axes, (0.05, 0.95))
+    return float((hi - lo).max())
 
 
-def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max_object=0.8):
-    """Masks of the dominant planes, largest first (RANSAC, then a least-squares refit); planes
-    under `max_object` metres across are left to the object components."""
-    found = []
-    remaining = valid.copy()
-    n_valid = int(valid.sum())
-    z = pts[..., 2]
+def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max_object=0.8, step=2):
+    """(mask, unit normal facing up or towards the camera, d, centroid) of the dominant planes,
+    largest first (RANSAC, then a least-squares refit, a bend and a band); planes under
+    `max_object` metres across are left to the object components.
+
+    The search runs on every `step`-th pixel each way (a quarter of the points: the planes are
+    big, the fractions the same); each plane found is then drawn once on the whole grid, in the
+    same order, so that a pixel goes to the first plane that claims it, as in the search."""
+    h, w = valid.shape
+    vs, us = np.mgrid[0:h:step, 0:w:step]
+    flat = pts[::step, ::step].reshape(-1, 3).astype(np.float64)  # once: every plane test is in float64
+    A = _quadratic_basis(us.reshape(-1), vs.reshape(-1), w, h)
+    z = flat[:, 2]
     tol_map = plane_tolerance(z)
-    flat = pts.reshape(-1, 3).astype(np.float64)  # once: every plane test below is in float64
+    flat32, tol32 = flat.astype(np.float32), tol_map.astype(np.float32)  # (the hypotheses' tests)
+    remaining = valid[::step, ::step].reshape(-1).copy()
+    n_valid = int(remaining.sum())
+    fits = []
     for _ in range(max_planes + 2):
         idx = np.flatnonzero(remaining)
         if len(idx) < max(50, min_fraction * n_valid):
@@ -326,83 +425,95 @@ def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max
         normal = normal[good] / norm[good, None]
         d = -np.einsum("kj,kj->k", normal, sample[good, 0])
         probe = idx[rng.integers(0, len(idx), min(len(idx), 3000))]
-        dist = np.abs(flat[probe] @ normal.T + d)
-        inl = (dist < tol_map.reshape(-1)[probe, None]).sum(0)
+        dist = np.abs(flat32.take(probe, axis=0) @ normal.T.astype(np.float32) + d.astype(np.float32))
+        inl = (dist < tol32[probe, None]).sum(0)
         best = int(np.argmax(inl))
         n, dd = normal[best], d[best]
         for _refit in range(2):
-            inliers = remaining.reshape(-1) & (np.abs(flat @ n + dd) < tol_map.reshape(-1))
-            sel = flat[inliers]
+            sel = _rows(flat, remaining & (np.abs(flat @ n + dd) < tol_map))
             if len(sel) < 3:
                 break
-            centre = sel.mean(0)
-            n = _least_normal(sel - centre)
+            n, centre = _plane_through(sel)
             dd = -float(n @ centre)
-        tol = _plane_band(flat, n, dd, remaining.reshape(-1), tol_map.reshape(-1))
-        mask = (remaining.reshape(-1) & (np.abs(flat @ n + dd) < tol)).reshape(valid.shape)
+        res = flat @ n + dd
+        coef = _warp(res, remaining, tol_map, A)
+        res -= A @ coef
+        sigma = _band_sigma(z, res, remaining, tol_map)
+        mask = remaining & (np.abs(res) < _band(z, sigma, tol_map))
         if mask.sum() < min_fraction * n_valid:
             break
         remaining &= ~mask
-        sel = flat[mask.reshape(-1)]
-        if _extent(sel) < max_object:
-            continue  # a plane smaller than this is an object's face (a monitor, a box side), not background
-        centre = sel.mean(0)
-        if (abs(n[1]) > 0.85 and n[1] > 0) or (abs(n[1]) <= 0.85 and n @ centre > 0):
-            n, dd = -n, -dd  # up for floors, towards the camera for walls: d is then how far back it lies
-        found.append((mask, n, dd))
+        sel = _rows(flat, mask)
+        face = _extent(sel) < max_object  # an object's face (a monitor, a box side), not background
+        centre = _centroid(sel)
+        up = (abs(n[1]) > 0.85 and n[1] > 0) or (abs(n[1]) <= 0.85 and n @ centre > 0)
+        fits.append((n, dd, coef, sigma, face, -1.0 if up else 1.0, centre))
+    # drawn on the whole grid
+    full = pts.reshape(-1, 3)
+    z = full[:, 2]
+    tol_map = plane_tolerance(z)
+    remaining = valid.reshape(-1).copy()
+    found = []
+    for n, dd, coef, sigma, face, sign, centre in fits:
+        res = full @ n.astype(np.float32) + np.float32(dd)
+        if coef.any():
+            res -= _quadratic_grid(coef, h, w).reshape(-1)
+        mask = remaining & (np.abs(res) < _band(z, sigma, tol_map))
+        remaining &= ~mask
+        if not face:  # normals up for floors, towards the camera for walls: d is then how far back it lies
+            found.append((mask.reshape(h, w), sign * n, sign * dd, centre))
     # Of parallel planes less than 60 cm apart, the farthest back (the wall, the floor) is the
     # background; the nearer ones are slabs standing proud of it (a door, a cupboard's front, a
     # box's top) and stay object surface, however much of the view they fill.
-    return [mask for mask, n, dd in found
-            if not any(abs(n @ n2) > 0.97 and d2 > dd and d2 - dd < 0.6 for _, n2, d2 in found)]
+    return [(mask, n, dd, centre) for mask, n, dd, centre in found
+            if not any(abs(n @ n2) > 0.97 and d2 > dd and d2 - dd < 0.6 for _, n2, d2, _ in found)]
 
 
-def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float) -> list[np.ndarray]:
+def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float, step: int = 4) -> list[np.ndarray]:
     """Plane pixels whose colour (`col`, averaged over 3 x 3 pixels) departs from the plane's
     own (robust quadratic colour model, fitted by its normal equations: 6 x 6, not N x 6).
 
     The model starts from the plane's commonest colour. A plane can be two-coloured (a door
     filling half of the view beside its wall fits the same plane within the noise): when the
     first model explains less than 60 % of it, the rest gets a model of its own, and the
-    departures from each are returned."""
-    v, u = np.nonzero(mask)
-    if len(u) < 50:
+    departures from each are returned. Models are fitted on every `step`-th pixel of the plane
+    (six coefficients need no more) and tested once on the whole image."""
+    idx = np.flatnonzero(mask)
+    if len(idx) < 50:
         return []
     h, w = mask.shape
-    x, y = u / w - 0.5, v / h - 0.5
-    A = np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], 1)
-    target = col[v, u]
-    todo = np.ones(len(u), bool)
+    sub = idx[::step]
+    v, u = np.divmod(sub, w)
+    A = _quadratic_basis(u.astype(np.float32), v.astype(np.float32), w, h)
+    target = col.reshape(-1, 3).take(sub, axis=0)
+    todo = mask
     out = []
     for _ in range(2):
-        q = np.clip((target[todo] * 8).astype(np.int64), 0, 7)
+        left = todo.reshape(-1)[sub]
+        q = np.clip((target[left] * 8).astype(np.int64), 0, 7)
         code = q[:, 0] * 64 + q[:, 1] * 8 + q[:, 2]
         mode = (np.array(np.unravel_index(np.bincount(code, minlength=512).argmax(), (8, 8, 8))) + 0.5) / 8
-        inlier = todo & (np.linalg.norm(target - mode, axis=1) < 0.15)
+        inlier = left & (_distance(target, mode) < 0.15)
         for _ in range(3):
             if inlier.sum() < 12:
                 return out
-            Ai = A[inlier]
-            coef = np.linalg.solve(Ai.T @ Ai + 1e-9 * np.eye(6), Ai.T @ target[inlier])
-            resid = np.linalg.norm(target - A @ coef, axis=1)
-            inlier = resid < threshold
-        departs = np.zeros_like(mask)
-        departs[v, u] = ~inlier
+            Ai = _rows(A, inlier)
+            coef = np.linalg.solve(Ai.T @ Ai + 1e-6 * np.eye(6), Ai.T @ _rows(target, inlier))
+            inlier = _distance(target, A @ coef) < threshold
+        far = sum((col[..., k] - _quadratic_grid(coef[:, k], h, w)) ** 2 for k in range(3))
+        departs = mask & (far >= threshold**2)
         # close first: a texture (wood grain, print) crosses the plane's colour and would split a region
-        out.append(ndimage.binary_opening(ndimage.binary_closing(departs, iterations=3) & mask, iterations=1))
-        if inlier.mean() >= 0.6:
+        out.append(_open(_close(departs, 3) & mask, 1))
+        if departs.sum() <= 0.4 * len(idx):
             break
-        todo = ~inlier
+        todo = departs
     return out
 
 
-def _fit_plane(sel: np.ndarray):
-    """(unit normal facing up or towards the camera, d, centroid) of a least-squares plane."""
-    centre = sel.mean(0)
-    n = np.linalg.svd(sel[:: max(1, len(sel) // 2000)] - centre, full_matrices=False)[2][-1]
-    if (abs(n[1]) > 0.85 and n[1] > 0) or (abs(n[1]) <= 0.85 and n @ centre > 0):
-        n = -n  # the floor's normal points up (optical y is down); a wall's towards the camera
-    return n, -float(n @ centre), centre
+def _distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Euclidean distance between the rows of a and b (colours)."""
+    d = a - b
+    return np.sqrt(np.einsum("ij,ij->i", d, d))
 
 
 def _components(mask: np.ndarray, min_area: int, base_score: float, pts=None, floor=None, camera=None,
@@ -412,41 +523,39 @@ def _components(mask: np.ndarray, min_area: int, base_score: float, pts=None, fl
     With 3D points: a component lying mostly within the noise band of a removed plane is what
     the plane's fit left over (strips along wall corners), not an object, and is dropped; a
     component within 15 cm of the floor is extended down to its footprint there, since the
-    bottom of things standing on the floor is lost in the floor's noise band."""
-    labels, n = ndimage.label(mask)
-    if n == 0:
-        return []
-    areas = np.bincount(labels.reshape(-1), minlength=n + 1)
+    bottom of things standing on the floor is lost in the floor's noise band. Boxes, areas and
+    fills come from OpenCV's labelling with statistics, at once for all components."""
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=4)
+    x0, y0, bw, bh, area = stats[1:].T.astype(np.int64)
+    score = np.clip(base_score * (0.4 + 0.6 * area / (bw * bh)) * (1 - np.exp(-area / (4 * min_area))), 0.01, 1.0)
+    keep = area >= min_area
+    if pts is None:  # without depth, a thin sliver is a crease or a shading edge, not a thing
+        short, long = np.minimum(bw, bh), np.maximum(bw, bh)
+        keep &= ~((short * 8 < long) & (short < 12))
+        return [([int(x0[k]), int(y0[k]), int(x0[k] + bw[k]), int(y0[k] + bh[k])], float(score[k]))
+                for k in np.flatnonzero(keep)]
     out, extents = [], []
-    h, w = mask.shape
-    for i, sl in enumerate(ndimage.find_objects(labels), start=1):
-        if sl is None or areas[i] < min_area:
+    h = mask.shape[0]
+    for k in np.flatnonzero(keep):
+        sl = slice(y0[k], y0[k] + bh[k]), slice(x0[k], x0[k] + bw[k])
+        y1 = int(y0[k] + bh[k])
+        every = max(1, int(np.sqrt(area[k] / 2000)))  # (its statistics need no more than ~2000 points)
+        comp = _rows(pts[sl][::every, ::every].reshape(-1, 3), (labels[sl][::every, ::every] == k + 1).reshape(-1))
+        tol = 1.3 * plane_tolerance(comp[:, 2])
+        if any(np.mean(np.abs(comp @ n + d) < tol) > 0.7 for n, d in planes):
             continue
-        ys, xs = sl
-        x0, y0, x1, y1 = xs.start, ys.start, xs.stop, ys.stop
-        box_area = (y1 - y0) * (x1 - x0)
-        if pts is not None:
-            comp = pts[sl][labels[sl] == i]
-            tol = 1.3 * plane_tolerance(comp[:, 2])
-            if any(np.mean(np.abs(comp @ n + d) < tol) > 0.7 for n, d in planes):
-                continue
-            if floor is not None:
-                normal, d = floor
-                height = comp @ normal + d
-                if np.percentile(height, 5) < 0.15:
-                    foot = comp - height[:, None] * normal  # dropped onto the floor
-                    fx, fy, cx, cy = camera
-                    front = foot[:, 2] > 0.05
-                    if front.sum() > 10:
-                        v = foot[front, 1] / foot[front, 2] * fy + cy
-                        y1 = int(min(h, max(y1, np.ceil(np.percentile(v, 97)))))
-        elif min(x1 - x0, y1 - y0) * 8 < max(x1 - x0, y1 - y0) and min(x1 - x0, y1 - y0) < 12:
-            continue  # without depth, a thin sliver is a crease or a shading edge, not a thing
-        fill = areas[i] / box_area
-        score = base_score * (0.4 + 0.6 * fill) * (1 - np.exp(-areas[i] / (4 * min_area)))
-        out.append(([x0, y0, x1, y1], float(np.clip(score, 0.01, 1.0))))
-        if pts is not None:
-            extents.append((np.percentile(comp, 2, axis=0), np.percentile(comp, 98, axis=0)))
+        if floor is not None:
+            normal, d = floor
+            height = comp @ normal + d
+            if _quantile(height, 0.05) < 0.15:
+                foot = comp - height[:, None] * normal  # dropped onto the floor
+                fx, fy, cx, cy = camera
+                front = foot[:, 2] > 0.05
+                if front.sum() > 10:
+                    v = foot[front, 1] / foot[front, 2] * fy + cy
+                    y1 = int(min(h, max(y1, np.ceil(_quantile(v, 0.97)))))
+        out.append(([int(x0[k]), int(y0[k]), int(x0[k] + bw[k]), y1], float(score[k])))
+        extents.append(_quantile(comp, (0.02, 0.98)))
     return out + _merged(out, extents)
 
 

@@ -203,8 +203,9 @@ def _stream(backbone: str, width: float, modality: str, classes: int) -> nn.Modu
 
 class SingleNet(nn.Module):
     """One stream. On the ImageNet classifier (EfficientNet) the material is the prior plus a
-    linear head on the standardised pooled features, and a crop whose features lie farther
-    from the training crops than `max_distance` (`novelty`) gets the prior alone: on real
+    linear head on the standardised pooled features (divided by `head_temperature`, fitted on
+    held-out renders), and a crop whose features lie farther from the training crops than
+    `max_distance` (`novelty`) gets the prior alone, as the classifier gives it: on real
     frames, unlike every render by an order of magnitude, a head learned from renders is
     confidently wrong, while the classifier knows real objects (README, "On real frames")."""
 
@@ -220,6 +221,7 @@ class SingleNet(nn.Module):
             self.register_buffer("feature_mean", torch.zeros(c))
             self.register_buffer("feature_std", torch.ones(c))
             self.register_buffer("max_distance", torch.tensor(math.inf))
+            self.register_buffer("head_temperature", torch.tensor(1.0))  # fitted on renders: not the prior's alone
 
     def levels(self, rgb, depth) -> dict:
         return {self.modality: getattr(self, self.modality).levels(rgb if self.modality == "rgb" else depth)}
@@ -235,8 +237,9 @@ class SingleNet(nn.Module):
         """The material logits from the classifier's pooled features and its logits (what a
         frozen backbone's training caches)."""
         z = (pooled - self.feature_mean) / self.feature_std
-        learned = torch.where(self.novelty(pooled)[:, None] > self.max_distance, 0.0, self.head(z))
-        return learned + self.prior(imagenet_logits)
+        prior = self.prior(imagenet_logits)
+        both = (self.head(z) + prior) / self.head_temperature
+        return torch.where(self.novelty(pooled)[:, None] > self.max_distance, prior, both)
 
     def novelty(self, pooled):
         """Mean squared standardised feature per crop (0-3 for renders like the training ones)."""

@@ -466,7 +466,9 @@ def frozen_backbone(cfg: TrainConfig) -> bool:
     """An `rgb` EfficientNet with even its classifier layer frozen: its features are a fixed
     function of the crop, computed once (`train_frozen`), and the model file names the wheel
     instead of holding its weights."""
-    return cfg.backbone in EFFICIENTNETS and cfg.arch == "rgb" and cfg.classifier_lr == 0 and not cfg.init
+    if cfg.init:  # fine-tuning a frozen model keeps it frozen
+        return read_model(cfg.init).meta.get("frozen") == "rgb"
+    return cfg.backbone in EFFICIENTNETS and cfg.arch == "rgb" and cfg.classifier_lr == 0
 
 
 def _imagenet_features(net, samples: Samples, rng, quiet: bool, label: str):
@@ -494,16 +496,22 @@ def train_frozen(samples: Samples, cfg: TrainConfig, val: Samples | None = None,
     """Train the head of a frozen EfficientNet `rgb` model on its cached features (each crop's
     `--jitter` copies augmented once): minutes where end-to-end training takes hours. The
     features' mean and spread become the model's standardisation, and the held-out crops'
-    NOVEL_QUANTILE novelty its `max_distance` (without `val`, the training crops')."""
+    NOVEL_QUANTILE novelty its `max_distance` (without `val`, the training crops'): after
+    fine-tuning on a user's real crops (`--init`), crops like theirs get the head."""
     import torch
 
     torch.manual_seed(cfg.seed)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)
-    net = build(cfg.arch, cfg.backbone, cfg.width, len(MATERIALS)).eval()
-    _start_efficientnet(net, cfg.backbone)
+    if cfg.init:  # its head is the start; the standardisation and the limit follow the new crops
+        net = read_model(cfg.init).net.eval()
+    else:
+        net = build(cfg.arch, cfg.backbone, cfg.width, len(MATERIALS)).eval()
+        _start_efficientnet(net, cfg.backbone)
     net.requires_grad_(False)
+    net.max_distance.fill_(math.inf)
+    net.head_temperature.fill_(1.0)
     name = label or cfg.arch
     f_tr, z_tr = _imagenet_features(net, samples, rng, quiet, name)
     f_va, z_va = _imagenet_features(net, val, None, quiet, f"{name} held-out") if val is not None and len(val) else (None, None)
@@ -824,6 +832,9 @@ def train_material_main(args) -> int:
     temperature = 1.0
     if val is not None and len(val):
         temperature = fit_temperature(predict(net, val), val.label)
+        if frozen_backbone(cfg):  # it calibrates the head's answers; novel crops keep the prior's own
+            net.head_temperature.fill_(temperature)
+            temperature = 1.0
     meta = {"arch": args.arch, "backbone": args.backbone, "width": args.width, "classes": list(MATERIALS),
             "size": args.size, "margin": args.margin, "crop": "square" if square else "box",
             "rgb_norm": norm, "depth_encoding": DEPTH_ENCODING, "temperature": temperature,
@@ -838,6 +849,7 @@ def train_material_main(args) -> int:
         meta["frozen"] = "rgb"
         meta["max_distance"] = float(net.max_distance)
         meta["max_distance_quantile"] = NOVEL_QUANTILE
+        meta["head_temperature"] = float(net.head_temperature)
     if effnet:
         from matlens.stages.efficientnet import imagenet_source
 
@@ -856,7 +868,7 @@ def train_material_main(args) -> int:
     best = max((h.get("val_mean_class", -1) for h in history), default=-1)
     tail = f", best validation mean class accuracy {best * 100:.1f} %" if best >= 0 else ""
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, {args.arch} {args.backbone} x{args.width}{tail}, "
-          f"temperature {temperature:.2f})")
+          f"temperature {meta.get('head_temperature', temperature):.2f})")
     return 0
 
 

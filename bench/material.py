@@ -1,5 +1,5 @@
 """Material classification speed of the shipped models: crops/s at batch 1 and batch 32, the
-default CA ResNet-18 x0.25 beside the EfficientNet-Lite0 model (material-effnet-rgb.npz).
+CA ResNet-18 x0.25 (material-ca.npz) beside the default frozen EfficientNet-Lite0 (material.npz).
 
 A crop's time is its encoding (crop, resize, depth normals) plus its share of the network
 call; the anchor is the network alone on already encoded crops at batch 32, so the ratio
@@ -34,13 +34,12 @@ CROPS = 256
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--model", action="append", help="model files (default the shipped material.npz and "
-                    "recordings/material-effnet-rgb.npz when it exists)")
+    ap.add_argument("--model", action="append", help="model files (default the shipped material-ca.npz, "
+                    "the anchor, and material.npz)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the stage's default is 1)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    effnet = ROOT / "recordings" / "material-effnet-rgb.npz"  # made by the README's command, not shipped
-    paths = args.model or [ROOT / "flows" / "models" / "material.npz"] + ([effnet] if effnet.is_file() else [])
+    paths = args.model or [ROOT / "flows" / "models" / n for n in ("material-ca.npz", "material.npz")]
     with tempfile.TemporaryDirectory() as tmp:
         simulate(Path(tmp) / "s", "office", 16, seed=3, fps=2.0, quiet=True)
         frames = {}

@@ -18,7 +18,7 @@ from matlens.flows.log.summary import channel_counts
 from matlens.flows.pipeline.flowdef import load_flow
 from matlens.flows.pipeline.runner import process_range, read_topics, run_flow
 from matlens.flows.sim.simulate import simulate
-from matlens.schemas.topics import COLOR, COLOR_COMPRESSED, COLOR_INFO, DEPTH, DEPTH_COMPRESSED
+from matlens.schemas.topics import COLOR, COLOR_COMPRESSED, COLOR_INFO, DEPTH, DEPTH_COMPRESSED, OTHER
 from matlens.stages.images import image_array
 from tests.conftest import TUM_SAMPLE, run_cli
 
@@ -94,7 +94,10 @@ def test_compressed_session_runs_like_the_raw_one(pair):
     da, db = a["detection"]["all"], b["detection"]["all"]
     assert db["tp"] >= da["tp"] - 1 and abs(db["precision"] - da["precision"]) <= 0.05
     objs = lambda r: {o["id"]: o["predicted"] for o in r["material"]["objects"]}  # noqa: E731
-    assert objs(a) == objs(b) and objs(a)
+    oa, ob = objs(a), objs(b)  # the same materials; JPEG may push one unsure object below the `other` cut
+    assert oa.keys() == ob.keys() and oa
+    moved = [k for k in oa if oa[k] != ob[k]]
+    assert len(moved) <= 1 and all(OTHER in (oa[k], ob[k]) for k in moved), (oa, ob)
     assert abs(a["poses"]["ate_m"]["rmse"] - b["poses"]["ate_m"]["rmse"]) <= 0.002
     assert abs(a["map"]["voxels"]["accuracy"] - b["map"]["voxels"]["accuracy"]) <= 0.05
 

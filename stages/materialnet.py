@@ -597,6 +597,16 @@ class Model:
         return z.cpu().numpy() / np.float32(self.temperature)
 
     @torch.no_grad()
+    def novel(self, rgb: np.ndarray) -> np.ndarray | None:
+        """Which of N encoded colour crops lie beyond the material head's `max_distance` (they
+        get the ImageNet prior alone); None for a model without the check."""
+        limit = getattr(self.net, "max_distance", None)
+        if limit is None or not math.isfinite(float(limit)):
+            return None
+        pooled = _pool(self.net.rgb.levels(self._tensor(rgb))[-1])
+        return (self.net.novelty(pooled) > limit).cpu().numpy()
+
+    @torch.no_grad()
     def predict(self, rgb: np.ndarray, depth: np.ndarray, geometry: np.ndarray):
         """(material logits, object-class logits, novel) of N encoded crops and their
         `box_geometry` rows, the logits divided by their calibrated temperatures; one pass

@@ -314,6 +314,8 @@ def test_eval_material_on_the_real_set(tmp_path):
     assert set(r) >= {"boxes", "accuracy", "confident_wrong", "per_material", "per_box"} and r["boxes"] == 38
     assert sum(m["boxes"] for m in r["per_material"].values()) == 38 and r["per_material"]["plastic"]["boxes"] == 19
     assert "boxes right" in proc.stdout and "confidently wrong" in proc.stdout
+    # the default model: every real crop lies beyond its renders (the prior answers), and few are confidently wrong
+    assert r["novel"] == 38 and r["confident_wrong"] <= 3 and r["accuracy"] >= 0.3
     # the crops are the stage's: scoring through the stage code path gives the same labels
     direct = evaluate_real(SHIPPED, REAL)
     assert [b["predicted"] for b in direct["per_box"]] == [b["predicted"] for b in r["per_box"]]

@@ -905,11 +905,12 @@ def evaluate_real(model_path: str | Path, folder: str | Path, threshold: float =
         depth = f.depth_mm.astype(np.float32)  # millimetres, as the stage gets them
         enc = [model.encode(f.rgb, depth, f.intrinsics, b.box) for b in f.boxes]
         logits = model.logits(np.stack([e[0] for e in enc]), np.stack([e[1] for e in enc])) if enc else []
-        for b, z in zip(f.boxes, logits):
+        novel = model.novel(np.stack([e[0] for e in enc])) if enc else None
+        for i, (b, z) in enumerate(zip(f.boxes, logits)):
             m = material_msg("", z, threshold, model.classes)
             per_box.append({"frame": f.name, "box": list(b.box), "class": b.cls, "material": b.material,
                             "predicted": m.label, "confidence": round(float(m.confidence), 4),
-                            "right": m.label == b.material})
+                            "right": m.label == b.material, "novel": None if novel is None else bool(novel[i])})
     for b in per_box:
         b["confident_wrong"] = not b["right"] and b["confidence"] >= CONFIDENT
     per_material = {}
@@ -918,9 +919,10 @@ def evaluate_real(model_path: str | Path, folder: str | Path, threshold: float =
         per_material[name] = {"boxes": len(mine), "right": sum(b["right"] for b in mine),
                               "accuracy": sum(b["right"] for b in mine) / len(mine)}
     n = len(per_box)
+    flags = [b["novel"] for b in per_box if b["novel"] is not None]
     return {"model": str(model_path), "boxes": n, "accuracy": sum(b["right"] for b in per_box) / max(1, n),
             "confident_wrong": sum(b["confident_wrong"] for b in per_box), "per_material": per_material,
-            "per_box": per_box}
+            "novel": sum(flags) if flags else None, "per_box": per_box}
 
 
 def format_real(r: dict) -> str:
@@ -928,12 +930,15 @@ def format_real(r: dict) -> str:
     for b in r["per_box"]:
         mark = "" if b["right"] else ("  WRONG (confident)" if b["confident_wrong"] else "  wrong")
         lines.append(f"{b['frame'][-34:]:<34} {b['class'][:14]:<14} {b['material']:<10} {b['predicted']:<10} "
-                     f"{b['confidence']:5.2f}{mark}")
+                     f"{b['confidence']:5.2f}{'  (prior: unlike the training crops)' if b.get('novel') else ''}{mark}")
     lines.append("")
     for name, m in r["per_material"].items():
         lines.append(f"{name:<10} {m['right']:>3}/{m['boxes']:<3} {m['accuracy'] * 100:5.1f} %")
     lines.append(f"{r['model']}: {r['accuracy'] * 100:.1f} % of {r['boxes']} boxes right, {r['confident_wrong']} "
                  f"confidently wrong (p >= {CONFIDENT}, {r['confident_wrong'] / max(1, r['boxes']) * 100:.1f} %)")
+    if r.get("novel") is not None:
+        lines.append(f"{r['novel']} of {r['boxes']} boxes lie beyond the training crops (the ImageNet prior answered "
+                     "them alone); labelled crops of your own rooms (README, bring your own labels) move the limit")
     return "\n".join(lines)
 
 

@@ -62,6 +62,7 @@ material`) divides the logits in `Model.logits`, so the stage's probabilities ar
 
 from __future__ import annotations
 
+import importlib.metadata
 import io
 import json
 import math
@@ -666,6 +667,8 @@ def check_meta(meta: dict) -> None:
     classes, (lo, hi) = meta.get("classes"), LIMITS["classes"]
     if not isinstance(classes, list) or not lo <= len(classes) <= hi or not all(isinstance(c, str) for c in classes):
         raise ModelError(f"has metadata classes that are not {lo} to {hi} names; the file is corrupt or from another tool")
+    if meta.get("frozen") not in (None, "rgb"):
+        raise ModelError(f"has frozen = {meta.get('frozen')!r}; this matlens knows only a frozen \"rgb\" stream")
     if meta.get("arch") not in ARCHS or meta.get("backbone") not in BACKBONES:
         raise ModelError(f"has arch {meta.get('arch')!r} / backbone {meta.get('backbone')!r}; known: "
                          f"{', '.join(ARCHS)} / {', '.join(BACKBONES)}")
@@ -698,12 +701,16 @@ def load(data: bytes) -> Model:
         if not all(isinstance(v, np.ndarray) and v.dtype.kind in "fiub" for v in arrays.values()):
             raise ModelError("holds arrays that are not numeric weights; the file is corrupt or from another tool")
         head_arrays = {k[len(CLASS_PREFIX):]: arrays.pop(k) for k in list(arrays) if k.startswith(CLASS_PREFIX)}
+        if getattr(net, "max_distance", None) is not None:
+            _check_novelty_arrays(arrays)
         if meta.get("frozen") == "rgb":
             _load_frozen_stream(net, meta)
             arrays.update({k: v.numpy() for k, v in net.state_dict().items() if k.startswith(FROZEN_PREFIX)})
         net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in arrays.items()}, strict=True)
         head = _load_class_head(meta.get("class_head"), head_arrays)
         model = Model(meta, net.eval(), head)
+    except ModelError:
+        raise
     except KeyError as exc:
         raise ModelError(f"lacks metadata field {exc}; the file is corrupt or from another tool") from None
     except (TypeError, ValueError, AttributeError) as exc:
@@ -714,16 +721,39 @@ def load(data: bytes) -> Model:
     return model
 
 
+NOVELTY_DEFAULTS = {"feature_mean": 0.0, "feature_std": 1.0, "max_distance": math.inf, "head_temperature": 1.0}
+
+
+def _check_novelty_arrays(arrays: dict) -> None:
+    """An EfficientNet `rgb` file's standardisation, limit and head temperature: the identity
+    where a file from before them lacks all four, else finite and positive (a NaN limit would
+    silently turn the check off)."""
+    missing = [k for k in NOVELTY_DEFAULTS if k not in arrays]
+    if len(missing) == len(NOVELTY_DEFAULTS):
+        c = arrays["head.weight"].shape[1]
+        arrays.update({k: np.full(() if k in ("max_distance", "head_temperature") else c, v, np.float32)
+                       for k, v in NOVELTY_DEFAULTS.items()})
+        return
+    std, limit, temp = (np.asarray(arrays.get(k, np.nan), np.float64) for k in ("feature_std", "max_distance", "head_temperature"))
+    if missing or not (np.all(np.isfinite(std)) and np.all(std > 0) and limit > 0 and np.isfinite(temp) and 1e-3 <= temp <= 1e3):
+        raise ModelError("has a feature spread, novelty limit or head temperature that is missing, not finite or not "
+                         "positive; the file is corrupt")
+
+
 def _load_frozen_stream(net: nn.Module, meta: dict) -> None:
     """The ImageNet stream of a model trained with it frozen, from the installed wheel; a
     different wheel (other weights than the head was trained on) is refused."""
     from .efficientnet import imagenet_source, imagenet_state
 
-    want = meta.get("initial_weights") or {}
+    want = meta.get("initial_weights")
+    if meta.get("arch") != "rgb" or meta.get("backbone") not in EFFICIENTNETS or not isinstance(want, dict) \
+            or not isinstance(want.get("sha256"), str) or len(want["sha256"]) != 64:
+        raise ModelError("says its ImageNet stream is frozen but is no EfficientNet `rgb` model naming the wheel's "
+                         "SHA-256; the file is corrupt or from another tool")
     variant = str(meta["backbone"]).split("-")[1]
     try:
         have = imagenet_source(variant)
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, importlib.metadata.PackageNotFoundError) as exc:
         raise ModelError(f"keeps its ImageNet weights in the {want.get('package')} wheel, which is missing: {exc}") from None
     if have["sha256"] != want.get("sha256"):
         raise ModelError(f"was trained on {want.get('package')} {want.get('version')} (SHA-256 {str(want.get('sha256'))[:12]}...), "

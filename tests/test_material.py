@@ -281,18 +281,34 @@ def test_frozen_efficientnet_trains_on_cached_features_and_names_its_wheel(data,
     model = load((tmp_path / "f.npz").read_bytes())
     rgb, depth = val.rgb[:6].astype(np.float32), val.depth[:6].astype(np.float32)
     np.testing.assert_allclose(model.logits(rgb, depth), predict(net, val.subset(np.arange(6))), rtol=1e-4, atol=1e-4)
-    with torch.no_grad():  # the limit is the held-out crops' 99.5th percentile
-        pooled = torch.flatten(torch.nn.functional.adaptive_avg_pool2d(net.rgb.levels(torch.from_numpy(val.rgb.astype(np.float32)))[-1], 1), 1)
-        assert int((net.novelty(pooled) > net.max_distance).sum()) <= max(1, len(val) // 200)
+    with torch.no_grad():  # the limit, the held-out crops' 99.5th percentile, holds the other (training) crops too
+        pooled = torch.flatten(torch.nn.functional.adaptive_avg_pool2d(net.rgb.levels(torch.from_numpy(train_set.rgb.astype(np.float32)))[-1], 1), 1)
+        assert float((net.novelty(pooled) <= net.max_distance).float().mean()) >= 0.9
         frame = read_labelled_set(REAL).frames[0]  # a real frame lies far beyond renders: the prior alone
         x = torch.from_numpy(encode(frame.rgb, frame.depth_mm, frame.intrinsics, frame.boxes[0].box, 64, 0.15, True, "tf")[0])[None]
         p = torch.flatten(torch.nn.functional.adaptive_avg_pool2d(net.rgb.levels(x)[-1], 1), 1)
         assert float(net.novelty(p)[0]) > float(net.max_distance)
         np.testing.assert_allclose(net(x, None)[0].numpy(), net.prior(net.rgb._fc(p)).numpy(), rtol=1e-5)
-    meta["initial_weights"] = {**meta["initial_weights"], "sha256": "0" * 64}
-    save(tmp_path / "g.npz", net, meta)
-    with pytest.raises(ModelError, match="install that version"):
+    # fine-tuning (--init) on other crops re-standardises the features without changing what the head says
+    again, _ = train(val, TrainConfig(arch="rgb", backbone="efficientnet-lite0", epochs=1, max_steps=0, classifier_lr=0,
+                                      init=str(tmp_path / "f.npz")), quiet=True)
+    assert not torch.allclose(again.feature_mean, net.feature_mean)
+    with torch.no_grad():
+        np.testing.assert_allclose((again.head((pooled - again.feature_mean) / again.feature_std)).numpy(),
+                                   (net.head((pooled - net.feature_mean) / net.feature_std)).numpy(), rtol=1e-3, atol=1e-3)
+    bad = {**meta, "initial_weights": {**meta["initial_weights"], "sha256": "0" * 64}}
+    save(tmp_path / "g.npz", net, bad)
+    with pytest.raises(ModelError, match=r"^was trained on .* install that version$") as err:
         load((tmp_path / "g.npz").read_bytes())
+    assert "corrupt" not in str(err.value)
+    # a file from before the novelty check (no standardisation, limit or head temperature) loads as the identity
+    z = dict(np.load(tmp_path / "f.npz"))
+    old = {k: v for k, v in z.items() if k not in ("feature_mean", "feature_std", "max_distance", "head_temperature")}
+    np.savez(tmp_path / "old.npz", **old)
+    assert float(load((tmp_path / "old.npz").read_bytes()).net.max_distance) == float("inf")
+    np.savez(tmp_path / "nan.npz", **{**z, "max_distance": np.array(np.nan, np.float32)})
+    with pytest.raises(ModelError, match="novelty limit"):
+        load((tmp_path / "nan.npz").read_bytes())
 
 
 def test_temperature_fit():

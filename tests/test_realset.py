@@ -113,4 +113,6 @@ def test_bring_your_own_labels_loop(tmp_path):
     assert (tuned.meta["arch"], tuned.meta["backbone"], tuned.meta["width"]) == \
         (base.meta["arch"], base.meta["backbone"], base.meta["width"])
     assert tuned.meta["init"]["model"] == str(initial) and len(tuned.meta["history"]) == 1
+    # the default is frozen: fine-tuning keeps it so, and keeps its class head (it reads only the frozen stream)
+    assert tuned.meta["frozen"] == "rgb" and tuned.object_classes == base.object_classes
     assert tuned.meta["samples"] == len(unsorted) - 1

@@ -64,10 +64,10 @@ WASHINGTON_MAP = shipped_file("models/washington_materials.toml")
 KINECT = (570.3, 570.3, 320.0, 240.0)
 
 
-def save(path, net, meta: dict) -> None:
+def save(path, net, meta: dict, class_head=None) -> None:
     """Write a checkpoint as `<path>.partial`, then rename: an interrupted training never
     leaves a half model where the old one was."""
-    write_atomic(path, to_bytes(net, meta))
+    write_atomic(path, to_bytes(net, meta, class_head))
 
 
 
@@ -515,8 +515,13 @@ def train_frozen(samples: Samples, cfg: TrainConfig, val: Samples | None = None,
     name = label or cfg.arch
     f_tr, z_tr = _imagenet_features(net, samples, rng, quiet, name)
     f_va, z_va = _imagenet_features(net, val, None, quiet, f"{name} held-out") if val is not None and len(val) else (None, None)
-    net.feature_mean.copy_(f_tr.mean(0))
-    net.feature_std.copy_(f_tr.std(0) + 1e-3)
+    mean, std = f_tr.mean(0), f_tr.std(0) + 1e-3
+    with torch.no_grad():  # a fine-tuned head keeps its answers under the new standardisation
+        w, b = net.head.weight, net.head.bias
+        b += w @ ((mean - net.feature_mean) / net.feature_std)
+        w *= (std / net.feature_std)[None, :]
+    net.feature_mean.copy_(mean)
+    net.feature_std.copy_(std)
     trainable = list(net.head.parameters()) + [net.prior.scale]
     for v in trainable:
         v.requires_grad_(True)
@@ -831,10 +836,13 @@ def train_material_main(args) -> int:
     net, history = train(samples.subset(tr), cfg, val)
     temperature = 1.0
     if val is not None and len(val):
-        temperature = fit_temperature(predict(net, val), val.label)
         if frozen_backbone(cfg):  # it calibrates the head's answers; novel crops keep the prior's own
-            net.head_temperature.fill_(temperature)
-            temperature = 1.0
+            limit = float(net.max_distance)
+            net.max_distance.fill_(math.inf)
+            net.head_temperature.fill_(fit_temperature(predict(net, val), val.label))
+            net.max_distance.fill_(limit)
+        else:
+            temperature = fit_temperature(predict(net, val), val.label)
     meta = {"arch": args.arch, "backbone": args.backbone, "width": args.width, "classes": list(MATERIALS),
             "size": args.size, "margin": args.margin, "crop": "square" if square else "box",
             "rgb_norm": norm, "depth_encoding": DEPTH_ENCODING, "temperature": temperature,
@@ -862,9 +870,12 @@ def train_material_main(args) -> int:
     if init is not None:
         meta["init"] = {"model": str(args.init), "digest": file_digest(args.init), "command": init.meta.get("command"),
                         "data": init.meta.get("data")}
+    class_head = None
+    if init is not None and frozen_backbone(cfg) and init.class_head is not None:
+        class_head, meta["class_head"] = init.class_head, init.meta["class_head"]  # it reads only the frozen stream
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    save(out, net, meta)
+    save(out, net, meta, class_head)
     best = max((h.get("val_mean_class", -1) for h in history), default=-1)
     tail = f", best validation mean class accuracy {best * 100:.1f} %" if best >= 0 else ""
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, {args.arch} {args.backbone} x{args.width}{tail}, "

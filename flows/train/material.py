@@ -460,6 +460,7 @@ def fit_temperature(logits: np.ndarray, label: np.ndarray) -> float:
 
 
 NOVEL_QUANTILE = 0.995  # of the held-out crops' novelty: beyond it a crop is unlike every render
+SPREAD_FLOOR = 0.1  # of the median channel spread: the least spread a channel is standardised by
 
 
 def frozen_backbone(cfg: TrainConfig) -> bool:
@@ -515,7 +516,8 @@ def train_frozen(samples: Samples, cfg: TrainConfig, val: Samples | None = None,
     name = label or cfg.arch
     f_tr, z_tr = _imagenet_features(net, samples, rng, quiet, name)
     f_va, z_va = _imagenet_features(net, val, None, quiet, f"{name} held-out") if val is not None and len(val) else (None, None)
-    mean, std = f_tr.mean(0), f_tr.std(0) + 1e-3
+    mean, std = f_tr.mean(0), f_tr.std(0)
+    std = std.clamp_min(SPREAD_FLOOR * float(std.median()) + 1e-6)  # a channel dead on renders must not rule the novelty
     with torch.no_grad():  # a fine-tuned head keeps its answers under the new standardisation
         w, b = net.head.weight, net.head.bias
         b += w @ ((mean - net.feature_mean) / net.feature_std)

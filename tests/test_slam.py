@@ -300,6 +300,29 @@ def test_motion_prior_predicts_a_steady_motion():
     assert not prior.plausible(pose, 8 / 30, max_speed=0.1, max_turn=45.0)  # 2.2 cm in 1/30 s: 0.67 m/s
 
 
+def test_motion_prior_holds_the_direction_a_wall_and_floor_leave_free():
+    """A floor and a wall ahead constrain every direction but sideways along both (x): an odometry
+    that slid 3 cm that way and stepped 1 cm towards the wall is pulled back to the prediction
+    sideways only; the wall's 1 cm stays (the surfaces decide where they can)."""
+    from matlens.stages.slam.rover import information
+    from matlens.stages.slam.tracking import towards
+
+    rng = np.random.default_rng(0)
+    floor = np.stack([rng.uniform(-2, 2, 5000), np.full(5000, 1.2), rng.uniform(0.5, 3.0, 5000)], 1)
+    wall = np.stack([rng.uniform(-2, 2, 5000), rng.uniform(-1.0, 1.2, 5000), np.full(5000, 3.0)], 1)
+    normals = np.concatenate([np.tile([0.0, -1.0, 0.0], (5000, 1)), np.tile([0.0, 0.0, -1.0], (5000, 1))])
+    H = information((np.concatenate([floor, wall]), normals))
+    guess = np.eye(4)
+    guess[:3, :3], guess[:3, 3] = _turn((0, 1, 0), 3.0), (0.02, 0.0, 0.05)
+    odo = guess.copy()
+    odo[:3, 3] += (0.03, 0.0, 0.01)
+    held = towards(odo, guess, H, sigma=0.005)
+    assert abs(held[0, 3] - guess[0, 3]) < 0.002, held[:3, 3]    # the free direction: the prediction
+    assert abs(held[2, 3] - odo[2, 3]) < 0.001, held[:3, 3]      # the wall's normal: the odometry
+    assert np.allclose(held[:3, :3], guess[:3, :3], atol=1e-3)
+    assert np.allclose(towards(guess, guess, H, sigma=0.005), guess, atol=1e-12)
+
+
 def test_one_plane_refuses_a_rug_on_the_floor():
     from matlens.stages.slam.rover import one_plane
 

@@ -17,7 +17,7 @@ class Keyframe:
         self.id, self.frame, self.image, self.pose = kid, frame, image, pose
         self.points, self.descriptors, self.uv = points, descriptors, uv  # ORB: 3D in the keyframe, N x 32, N x 2
         self.fpfh = None  # (cloud, FPFH features) for global registration
-        self.hessian = None  # rover: 6 x 6 point-to-plane information of the keyframe's surface (rotation, translation)
+        self.hessian = None  # 6 x 6 point-to-plane information of the keyframe's surface (rotation, translation)
 
 
 def is_new_keyframe(T_kf: np.ndarray, fitness: float, config: dict) -> bool:

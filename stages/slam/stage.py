@@ -71,7 +71,7 @@ class Passthrough:
 
 class Slam(Stage):
     name = "slam"
-    version = "4"  # 4: /tf (map -> base_link) of the trajectory
+    version = "5"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end
     stateless = False
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",
@@ -89,6 +89,8 @@ class Slam(Stage):
         Param("max_jump", float, 0.1, "largest departure from the constant-velocity prediction, metres", min=0.0),
         Param("max_speed", float, 2.0, "fastest plausible camera motion, m/s (the rover: 1.0)", min=0.0),
         Param("max_turn", float, 180.0, "fastest plausible camera rotation, degrees/s (the rover: 29)", min=0.0),
+        Param("prior_sigma", float, 0.005, "free motion model: how far a frame may depart from the constant-velocity "
+              "prediction, metres; where the surfaces leave the odometry free the prediction holds (0: off)", min=0.0),
         Param("motion_model", str, "auto", "rover: base_link steps only along its x axis (no sideways or vertical step); "
               "free: any motion; auto: rover when /tf_static gives the base_link mount", choices=("auto", "rover", "free")),
         Param("floor_lock", bool, True, "rover: hold the floor plane each keyframe sees to the first keyframe's, "
@@ -196,12 +198,21 @@ class Slam(Stage):
             return self.passthrough.finish()
         if not self.keyframes:
             return []
-        if self.closed:
+        if self.closed or self._chain_solve():
             self._optimise()
         out = [Output(SLAM_TRAJECTORY, self._pose_msg(hdr, self.keyframes[kid].pose @ T), t)
                for t, hdr, kid, T in self.frames]
         t, hdr = self.frames[-1][:2]
         return out + tf_of(out, self.camera.mount) + self._map_out(hdr, t)
+
+    def _chain_solve(self) -> bool:
+        """Whether to solve the graph at the end without a loop: without the rover locks (whose
+        position solve leaves them out) the local-refinement edges then correct the chain's drift
+        (kitchen handheld, 20 s: 2.37 -> 1.52 cm), once it is `loop_gap` keyframes long; on a
+        short chain there is little drift and the solve only adds those edges' own error
+        (TUM fr1/rpy head, 30 frames: 1.68 -> 2.04 cm)."""
+        return bool(self.graph.refinements) and not self.locks.locked() and \
+            len(self.keyframes) >= self.config["loop_gap"]
 
     # ---- the parts, joined --------------------------------------------------------------
     def _calibrate(self, frame: Frame) -> None:
@@ -229,7 +240,8 @@ class Slam(Stage):
         if not self.lost:
             kf = self.keyframes[-1]
             guess = np.linalg.inv(kf.pose) @ self.prior.predicted()
-            result = self.tracker.verified(image, kf, guess, after=self.prior.prev[0] if self.camera.rover else None)
+            result = self.tracker.verified(image, kf, guess, after=self.prior.prev[0] if self.camera.rover else None,
+                                           predicted=True)
             if result is not None and c["double_check"] and not self.tracker.consistent(image, kf, result[1]):
                 result = None
         if result is None:
@@ -260,7 +272,8 @@ class Slam(Stage):
         """Frame i as a keyframe: levelled by the rover locks, linked to its parent and (local
         refinement) the parent's predecessor, then tried for loops."""
         c = self.config
-        surf = surface(image.depth, self.camera.small(), c["depth_max"]) if self.camera.rover else None
+        with_surface = self.camera.rover or c["prior_sigma"] > 0
+        surf = surface(image.depth, self.camera.small(), c["depth_max"]) if with_surface else None
         if self.camera.rover and c["floor_lock"]:
             pose = self.locks.level(image, pose, surf, seed=len(self.keyframes))
             self.prior.replace(i, pose)

@@ -4,13 +4,19 @@ point-to-plane rather than ORB + PnP: DESIGN.md has the measurements."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import open3d as o3d
+from scipy.spatial.transform import Rotation
 
 from .camera import Camera
 from .keyframes import Keyframe, OrbFeatures
 from .rover import onto_axis
-from .se3 import blend, rotation_deg
+from .se3 import blend, exp, rotation_deg
+
+RESIDUAL = 0.1  # metres: the point-to-plane noise of one surface sample, as the motion prior weighs it (D435
+#                 depth errors are centimetres at 3 m and correlated over neighbouring pixels)
 
 od = o3d.t.pipelines.odometry
 METHODS = {"point_to_plane": od.Method.PointToPlane, "hybrid": od.Method.Hybrid, "intensity": od.Method.Intensity}
@@ -34,9 +40,11 @@ class Tracker:
         return r.transformation.numpy(), float(r.fitness), float(r.inlier_rmse)
 
     def verified(self, image, kf: Keyframe, guess: np.ndarray, min_fitness: float | None = None,
-                 check_jump: bool = True, after: np.ndarray | None = None):
+                 check_jump: bool = True, after: np.ndarray | None = None, predicted: bool = False):
         """(kf, T_kf_frame, fitness, rmse) when the odometry from `guess` passes every check;
-        `after` (the last verified pose) first moves it onto the rover's motion model."""
+        `after` (the last verified pose) first moves it onto the rover's motion model, and
+        `predicted` (the guess is the constant-velocity prediction) towards the guess where
+        the keyframe's surfaces leave it free."""
         c = self.config
         r = self.odometry(image, kf.image, guess)
         if r is None:
@@ -44,6 +52,8 @@ class Tracker:
         T, fitness, rmse = r
         if after is not None:
             T = onto_axis(T, kf.pose, kf.hessian, after, self.camera.mount)
+        elif predicted and c["prior_sigma"] > 0 and kf.hessian is not None:
+            T = towards(T, guess, kf.hessian, c["prior_sigma"])
         if fitness < (c["min_fitness"] if min_fitness is None else min_fitness) or rmse > c["max_residual"]:
             return None
         if check_jump and np.linalg.norm(T[:3, 3] - guess[:3, 3]) > c["max_jump"]:
@@ -78,6 +88,18 @@ class Tracker:
             if r is not None and self.consistent(image, kf, r[1]):
                 return r
         return None
+
+
+def towards(T: np.ndarray, guess: np.ndarray, hessian: np.ndarray, sigma: float) -> np.ndarray:
+    """T_kf_frame moved towards the prediction `guess` by the least squares of both: the
+    odometry weighted by the keyframe surface's point-to-plane information (samples of noise
+    RESIDUAL), the prediction by `sigma` metres a frame (and sigma x 100 degrees a metre of
+    turn). A wall-and-floor view leaves the odometry free along their common line, where it
+    slides by centimetres a frame; there the prediction decides."""
+    E = guess @ np.linalg.inv(T)
+    e = np.concatenate([Rotation.from_matrix(E[:3, :3]).as_rotvec(), E[:3, 3]])
+    W = np.diag([1 / math.radians(sigma * 100) ** 2] * 3 + [1 / sigma ** 2] * 3)
+    return exp(np.linalg.solve(hessian / RESIDUAL ** 2 + W, W @ e)) @ T
 
 
 class MotionPrior:

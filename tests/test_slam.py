@@ -336,12 +336,14 @@ def test_one_plane_refuses_a_rug_on_the_floor():
 
 @pytest.mark.slow
 def test_a_handheld_camera_is_tracked_without_the_rover_model(tmp_path):
-    """6-DoF turns near 1 rad/s with motion blur and no base_link mount (the free motion model),
-    at the D435's 640 x 480 (at 320 x 240 odometry on 160 x 120 loses these turns). About 3 min:
-    `pytest -m slow`; bench/handheld.py measures 60-s drives."""
-    simulate(tmp_path / "h", "office", frames=90, seed=5, motion="handheld", quiet=True)
+    """20 s in the kitchen: 6-DoF turns near 1 rad/s with motion blur and no base_link mount (the
+    free motion model), at the D435's 640 x 480 (at 320 x 240 odometry on 160 x 120 loses these
+    turns), mostly looking 3-4 m across the room at walls and floor. Within 2 cm (slam v4: 2.5 cm;
+    v5, the motion prior and the chain's graph solve: 1.5). About 3 min: `pytest -m slow`;
+    bench/handheld.py measures 60-s drives."""
+    simulate(tmp_path / "h", "kitchen", frames=600, seed=43, motion="handheld", quiet=True)
     out = _run(tmp_path, tmp_path / "h", "hand")
     assert sum(s.state == LOST for _, s in out[STATE]) <= 2
     gs, gT = from_pose_messages([o for _, o in _truth(tmp_path / "h")])
     ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
-    assert len(gs) == 90 and ate(gs, gT, ps, pT)["rmse"] < 0.02
+    assert len(gs) == 600 and ate(gs, gT, ps, pT)["rmse"] < 0.02

@@ -300,6 +300,29 @@ def test_motion_prior_predicts_a_steady_motion():
     assert not prior.plausible(pose, 8 / 30, max_speed=0.1, max_turn=45.0)  # 2.2 cm in 1/30 s: 0.67 m/s
 
 
+def test_motion_prior_holds_the_direction_a_wall_and_floor_leave_free():
+    """A floor and a wall ahead constrain every direction but sideways along both (x): an odometry
+    that slid 3 cm that way and stepped 1 cm towards the wall is pulled back to the prediction
+    sideways only; the wall's 1 cm stays (the surfaces decide where they can)."""
+    from matlens.stages.slam.rover import information
+    from matlens.stages.slam.tracking import towards
+
+    rng = np.random.default_rng(0)
+    floor = np.stack([rng.uniform(-2, 2, 5000), np.full(5000, 1.2), rng.uniform(0.5, 3.0, 5000)], 1)
+    wall = np.stack([rng.uniform(-2, 2, 5000), rng.uniform(-1.0, 1.2, 5000), np.full(5000, 3.0)], 1)
+    normals = np.concatenate([np.tile([0.0, -1.0, 0.0], (5000, 1)), np.tile([0.0, 0.0, -1.0], (5000, 1))])
+    H = information((np.concatenate([floor, wall]), normals))
+    guess = np.eye(4)
+    guess[:3, :3], guess[:3, 3] = _turn((0, 1, 0), 3.0), (0.02, 0.0, 0.05)
+    odo = guess.copy()
+    odo[:3, 3] += (0.03, 0.0, 0.01)
+    held = towards(odo, guess, H, sigma=0.005)
+    assert abs(held[0, 3] - guess[0, 3]) < 0.002, held[:3, 3]    # the free direction: the prediction
+    assert abs(held[2, 3] - odo[2, 3]) < 0.001, held[:3, 3]      # the wall's normal: the odometry
+    assert np.allclose(held[:3, :3], guess[:3, :3], atol=1e-3)
+    assert np.allclose(towards(guess, guess, H, sigma=0.005), guess, atol=1e-12)
+
+
 def test_one_plane_refuses_a_rug_on_the_floor():
     from matlens.stages.slam.rover import one_plane
 
@@ -313,12 +336,14 @@ def test_one_plane_refuses_a_rug_on_the_floor():
 
 @pytest.mark.slow
 def test_a_handheld_camera_is_tracked_without_the_rover_model(tmp_path):
-    """6-DoF turns near 1 rad/s with motion blur and no base_link mount (the free motion model),
-    at the D435's 640 x 480 (at 320 x 240 odometry on 160 x 120 loses these turns). About 3 min:
-    `pytest -m slow`; bench/handheld.py measures 60-s drives."""
-    simulate(tmp_path / "h", "office", frames=90, seed=5, motion="handheld", quiet=True)
+    """20 s in the kitchen: 6-DoF turns near 1 rad/s with motion blur and no base_link mount (the
+    free motion model), at the D435's 640 x 480 (at 320 x 240 odometry on 160 x 120 loses these
+    turns), mostly looking 3-4 m across the room at walls and floor. Within 2 cm (slam v4: 2.5 cm;
+    v5, the motion prior and the chain's graph solve: 1.5). About 3 min: `pytest -m slow`;
+    bench/handheld.py measures 60-s drives."""
+    simulate(tmp_path / "h", "kitchen", frames=600, seed=43, motion="handheld", quiet=True)
     out = _run(tmp_path, tmp_path / "h", "hand")
     assert sum(s.state == LOST for _, s in out[STATE]) <= 2
     gs, gT = from_pose_messages([o for _, o in _truth(tmp_path / "h")])
     ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
-    assert len(gs) == 90 and ate(gs, gT, ps, pT)["rmse"] < 0.02
+    assert len(gs) == 600 and ate(gs, gT, ps, pT)["rmse"] < 0.02

@@ -29,7 +29,10 @@ the `prior.table` array), as log-probabilities times a learned scale. The learne
 start at zero and add to it: `rgb` one linear layer on the pooled features, `late` the fully
 connected head on both streams, `ca` the deepest level of the cascade and every RGB side
 classifier. A model trained from the classifier therefore starts as the classifier's own
-material prediction and learns what it lacks (depth, the render's materials).
+material prediction and learns what it lacks (depth, the render's materials). An `rgb` model
+trained with the stream frozen whole (`frozen: "rgb"`, the shipped default) standardises the
+pooled features, gives a crop beyond `max_distance` of them the prior alone (`SingleNet`), and
+keeps the stream out of its file: it is read back from the wheel, checked by SHA-256.
 
 Inputs: the box plus `margin` (a fraction of its size, each side, clipped at the image border)
 is cropped and resized to size x size without keeping the aspect (the squeeze keeps every

@@ -149,9 +149,10 @@ RERUN_LOG = re.compile(r"^\s*(WARN|ERROR) re_")
 NOT_OURS = re.compile(r"Software rasterizer|welcome_screen|Failed to fetch")
 
 
-def _serve_and_look(rrd, chromium, tmp_path, name):
-    """Rerun's web viewer serving `rrd`, opened in headless Chromium until the layout has drawn:
-    the viewer's own warnings and errors, the screenshot (kept in tmp_path) and its colours."""
+def _serve_and_look(rrd, chromium, tmp_path, name, expect: str | None = None):
+    """Rerun's web viewer serving `rrd`, opened in headless Chromium until the layout has drawn
+    (and, with `expect`, until a log line holds it or the deadline passes: a loaded machine logs
+    late): the viewer's own warnings and errors, the screenshot (kept in tmp_path) and its colours."""
     import socket
     import time
 
@@ -183,9 +184,11 @@ def _serve_and_look(rrd, chromium, tmp_path, name):
                 colours = len(np.unique(img.reshape(-1, 3), axis=0)) if img is not None else 0
                 if colours > 500 and drawn_at is None:
                     drawn_at = time.monotonic()
-                if drawn_at is not None and time.monotonic() - drawn_at > 10:  # every entity in, every view drawn
+                logs += browser.console()
+                found = expect is None or any(expect in text for _, text in logs)
+                if drawn_at is not None and time.monotonic() - drawn_at > 10 and found:  # every entity in, every view drawn
                     break
-            logs = browser.console()
+            logs += browser.console()
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
@@ -217,7 +220,7 @@ def test_web_viewer_shows_the_recording_without_errors_in_headless_chromium(sess
     rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
     subprocess.run([rerun, "mcap", "convert", str(session.mcap), "-o", str(theirs)], check=True, capture_output=True,
                    timeout=300)
-    problems, shot, _ = _serve_and_look(theirs, chromium, tmp_path, "convert")
+    problems, shot, _ = _serve_and_look(theirs, chromium, tmp_path, "convert", expect="same child frame")
     assert any("same child frame" in p for p in problems), (problems, shot)
 
 

@@ -1,4 +1,4 @@
-"""Detect speed: the depth backend against its v2 (bench/detect_v2.py) on one core, then the stage
+"""Detect speed: the depth backend against its v2 (stages/detect.py at V2_COMMIT, read from git) on one core, then the stage
 against the backend's bare call on the same frames (target ratio >= 0.9).
 
 The first part times `depth_proposals` and v2's on rendered frames (office, 100 frames) and on
@@ -41,7 +41,26 @@ from matlens.stages.detect import Detect, depth_proposals  # noqa: E402
 from matlens.stages.images import image_array  # noqa: E402
 from matlens.stages.yolo import YoloModel, letterbox  # noqa: E402
 from matlens.flows.analysis.realset import read_labelled_set  # noqa: E402
-from detect_v2 import V2_PARAMS, depth_proposals_v2  # noqa: E402
+import importlib.util  # noqa: E402
+import subprocess  # noqa: E402
+
+V2_COMMIT = "dbadc0b"  # main before detect v3: the anchor, read from the repository's history, never copied
+V2_PARAMS = {"colour_threshold": 0.09}  # v2's defaults where today's differ
+
+
+def _load_v2():
+    """v2's `depth_proposals`, compiled from `git show V2_COMMIT:stages/detect.py` as a module of
+    matlens.stages (its relative imports resolve against today's package)."""
+    root = Path(__file__).resolve().parent.parent
+    src = subprocess.run(["git", "-C", str(root), "show", f"{V2_COMMIT}:stages/detect.py"], check=True,
+                         capture_output=True, text=True).stdout
+    module = importlib.util.module_from_spec(importlib.util.spec_from_loader("matlens.stages.detect_v2", loader=None))
+    module.__package__ = "matlens.stages"
+    exec(compile(src, f"{V2_COMMIT}:stages/detect.py", "exec"), module.__dict__)
+    return module.depth_proposals
+
+
+depth_proposals_v2 = _load_v2()
 
 FRAMES = 100
 REAL = Path(__file__).resolve().parent.parent / "tests" / "data" / "real"

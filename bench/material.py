@@ -6,6 +6,8 @@ call; the anchor is the network alone on already encoded crops at batch 32, so t
 says how much of the time the encoding and small batches cost. Crops are the ground-truth
 boxes of a simulated office session (640x480). `--model F` (repeatable) times other model files.
 A model with a class head is also timed through `Model.predict` (both heads, one backbone pass).
+Each model runs in torch and in onnxruntime (the stage's CPU runtime, stages/onnxgraph.py),
+and the last line gives onnxruntime's rates over torch's (the anchor of that ratio).
 """
 
 from __future__ import annotations
@@ -53,12 +55,20 @@ def main() -> None:
             jobs.append((rgb, depth, (k[0], k[4], k[2], k[5]), box_corners(b.bbox)))
     jobs = (jobs * (CROPS // max(1, len(jobs)) + 1))[:CROPS]
     for path in paths:
-        bench(load(Path(path).read_bytes()), jobs)
+        rates = {}
+        for runtime in ("torch", "onnxruntime"):
+            model = load(Path(path).read_bytes())
+            rates[runtime] = bench(model.use_onnxruntime(args.threads) if runtime == "onnxruntime" else model, jobs,
+                                   runtime)
+        print("onnxruntime / torch: " + "   ".join(f"batch {b} {rates['onnxruntime'][b] / rates['torch'][b]:.2f}x"
+                                                  for b in (1, 32)) + "\n")
 
 
-def bench(model, jobs) -> None:
+def bench(model, jobs, runtime: str) -> dict:
+    """crops/s at batch 1 and 32, the encoding included."""
     print(f"material: {CROPS} crops of a 640x480 office session, {model.meta['arch']} {model.meta['backbone']} "
-          f"x{model.meta['width']} at {model.size} px ({model.meta.get('crop', 'box')} crops), {torch.get_num_threads()} torch threads")
+          f"x{model.meta['width']} at {model.size} px ({model.meta.get('crop', 'box')} crops), {runtime}, "
+          f"{torch.get_num_threads()} threads")
 
     def run(batch: int) -> float:
         t0 = time.perf_counter()
@@ -74,8 +84,9 @@ def bench(model, jobs) -> None:
     for s in range(0, CROPS, 32):
         model.logits(rgb[s:s + 32], depth[s:s + 32])
     anchor = CROPS / (time.perf_counter() - t0)
+    rates = {}
     for batch in (1, 32):
-        rate = run(batch)
+        rate = rates[batch] = run(batch)
         print(f"batch {batch:>2}: {rate:7.1f} crops/s   network alone at batch 32 {anchor:7.1f} crops/s   "
               f"ratio {rate / anchor:.2f}")
     if model.class_head is not None:  # both heads from one backbone pass, the geometry included
@@ -86,6 +97,7 @@ def bench(model, jobs) -> None:
         both = CROPS / (time.perf_counter() - t0)
         print(f"material + class heads at batch 32: {both:7.1f} crops/s   ratio to the material network alone "
               f"{both / anchor:.2f}")
+    return rates
 
 
 if __name__ == "__main__":

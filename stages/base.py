@@ -91,6 +91,7 @@ class Output:
 class Frame:
     log_time: int
     messages: dict[str, Any] = field(default_factory=dict)
+    index: int = 0  # the frame's place among the stage's frames in the log (0 for the first)
 
     def get(self, topic: str, default=None):
         return self.messages.get(topic, default)

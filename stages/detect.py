@@ -40,7 +40,7 @@ from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DETECTIONS, SLAM_ST
 class Detect(Stage):
     name = "detect"
     version = "3"  # 3: bent planes, colour_threshold 0.12, the fast path (issue 20); 2: tuned on real frames
-    stateless = True
+    stateless = True  # `every` goes by the frame's index in the log, which workers and ranges are given
     params = (
         Param("backend", str, "depth", "depth (no weights) or yolo", choices=("depth", "yolo")),
         Param("model", str, "", "YOLO model file (.onnx or TorchScript)", file=True),
@@ -86,7 +86,6 @@ class Detect(Stage):
 
     def setup(self) -> None:
         c = self.config
-        self.frame_index = 0
         if c["backend"] == "yolo":
             if not c["model"]:
                 raise StageError("detect.backend yolo needs detect.model, a .onnx or TorchScript file")
@@ -111,9 +110,8 @@ class Detect(Stage):
         todo = []
         for f in frames:
             keyframe = not c["keyframes"] or bool(f.messages[c["state_topic"]].keyframe)
-            if keyframe and self.frame_index % c["every"] == 0:
+            if keyframe and f.index % c["every"] == 0:
                 todo.append(f)
-            self.frame_index += 1
         if c["backend"] == "yolo":
             found = self._yolo(todo)
         else:

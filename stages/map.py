@@ -3,7 +3,9 @@
 Per processed frame: every `every`-th frame with a pose (frames SLAM reports LOST are skipped),
 or with `keyframes_only` the SLAM keyframes of /matlens/slam/state. Every 3rd frame is the
 default because SLAM keyframes are picked for tracking, not mapping: 8 in 300 frames of the
-simulated rover, too few views for carving and material fusion.
+simulated rover, too few views for carving and material fusion. `every = 0` maps the frames
+that carry detections instead (the shipped flows: detect runs on every third frame, so the
+networks spend nothing on frames the map would skip).
 
 - Dense cloud: the depth, averaged over `smooth` x `smooth` pixels in inverse depth (see
   smooth_depth: without it D435 noise at 3 m smears every surface over a 20 cm thick shell),
@@ -314,7 +316,8 @@ class Map(Stage):
         Param("pose_topic", str, SLAM_TRAJECTORY, "camera poses (PoseStamped of the optical frame)"),
         Param("state_topic", str, SLAM_STATE, "tracking states with keyframe flags (optional)"),
         Param("keyframes_only", bool, False, "map SLAM keyframes only (else every n-th frame)"),
-        Param("every", int, 3, "map every n-th frame (unless keyframes_only)", min=1),
+        Param("every", int, 3, "map every n-th frame (unless keyframes_only); 0: the frames detect ran on "
+              "(those with a detections message: detect.every then sets the pace)", min=0),
         Param("voxel_size", float, 0.04, "metres", min=0.005, max=1.0),
         Param("stride", int, 2, "back-project every n-th pixel", min=1, max=16),
         Param("smooth", int, 5, "depth averaged over n x n pixels (1: raw)", min=1, max=15),
@@ -381,7 +384,9 @@ class Map(Stage):
         state = frame.get(c["state_topic"])
         if state is not None and (state.state == TrackingState.LOST or (c["keyframes_only"] and not state.keyframe)):
             return []
-        if (state is None or not c["keyframes_only"]) and self.frame_index % c["every"]:
+        if c["every"] == 0 and frame.get(c["detections_topic"]) is None:
+            return []
+        if c["every"] and (state is None or not c["keyframes_only"]) and self.frame_index % c["every"]:
             return []
         T = pose_matrix(pose.pose.position, pose.pose.orientation)
         self._observe_up(T)

@@ -20,8 +20,9 @@ of its own (a YOLO model's; anything but `object`) keeps its results as they are
 every detection when the model has no class head. The material stays on /matlens/materials.
 The networks, the
 crop and depth encoding and the model file are in stages/materialnet.py; the crops of all
-frames of a runner batch go through the network together, on one torch thread by default
-(at batch 1 two threads on a shared two-core machine ran ten times slower than one).
+frames of a runner batch go through the network together, on one thread by default (at batch
+1 two threads on a shared two-core machine ran ten times slower than one), in onnxruntime on
+the CPU (`runtime`, stages/onnxgraph.py: three times torch's speed there) and in torch on a GPU.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from matlens.schemas.topics import UNKNOWN
 from matlens.schemas.rosviz import image_annotations
 from matlens.schemas.topics import BOX_MATERIALS, CLASSIFIED, COLOR, COLOR_INFO, DEPTH, DETECTION_ANNOTATIONS, DETECTIONS
 
+RUNTIMES = ("auto", "onnxruntime", "torch")
 DEFAULT_MODEL = "models/material.npz"  # relative paths are looked up in the cwd, then among the shipped files
 CLASS_HYPOTHESES = 3    # object classes each classified detection carries
 AGNOSTIC = ("", "object")  # detector classes that say nothing (the depth backend's)
@@ -48,8 +50,8 @@ AGNOSTIC = ("", "object")  # detector classes that say nothing (the depth backen
 
 class Material(Stage):
     name = "material"
-    version = "4"  # 2: the model's crop shape and calibrated temperature; 3: /matlens/detections/annotations;
-    # 4: /matlens/detections/classified (object classes) and the class in the annotations
+    version = "5"  # 2: the model's crop shape and calibrated temperature; 3: /matlens/detections/annotations;
+    # 4: /matlens/detections/classified (object classes) and the class in the annotations; 5: onnxruntime on the CPU
     stateless = True
     params = (
         Param("model", str, DEFAULT_MODEL, "material model (.npz from `matlens train material`)", file=True),
@@ -58,6 +60,8 @@ class Material(Stage):
         Param("threads", int, 1, "torch threads (0: torch's default; more than 1 is slower on a busy CPU)", min=0),
         Param("device", str, "auto", "where the networks run: auto (a GPU when torch sees one), cpu or cuda",
               choices=DEVICES),
+        Param("runtime", str, "auto", "what runs the networks on the CPU: auto (onnxruntime, three times faster "
+              "than torch there), onnxruntime or torch; a GPU is always torch's", choices=RUNTIMES),
         Param("rgb_topic", str, COLOR), Param("depth_topic", str, DEPTH), Param("info_topic", str, COLOR_INFO),
         Param("detections_topic", str, DETECTIONS),
     )
@@ -79,8 +83,14 @@ class Material(Stage):
             raise StageError("material.model must name a model file (the shipped one is models/material.npz)")
         if self.config["threads"]:
             torch.set_num_threads(self.config["threads"])
+        device, runtime = torch_device(self.config["device"], "material"), self.config["runtime"]
+        if runtime == "onnxruntime" and device != "cpu":
+            raise StageError("material.runtime = \"onnxruntime\" runs on the CPU only; set material.device = "
+                             "\"cpu\", or runtime = \"auto\" to use the GPU through torch")
         try:
-            self.model = load(self.files["model"]).to(torch_device(self.config["device"], "material"))
+            self.model = load(self.files["model"]).to(device)
+            if device == "cpu" and runtime != "torch":
+                self.model.use_onnxruntime(self.config["threads"])
         except ModelError as exc:
             raise StageError(f"material.model {self.config['model']} {exc}") from None
 

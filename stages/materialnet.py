@@ -575,6 +575,20 @@ class Model:
         self.class_temperature = float(head["temperature"]) if head else 1.0
         self.max_distance = float(head.get("max_distance", math.inf)) if head else math.inf
         self.device = "cpu"
+        self.onnx = None  # an OnnxNetwork of _Heads once `use_onnxruntime` is called
+
+    def use_onnxruntime(self, threads: int = 1) -> "Model":
+        """Run `logits` and `predict` through onnxruntime on the CPU (stages/onnxgraph.py)."""
+        from .onnxgraph import OnnxNetwork
+
+        s, n = self.size, 2  # two example crops: a batch axis the exporter cannot mistake for a constant
+        examples = (torch.zeros(n, 3, s, s), torch.zeros(n, DEPTH_CHANNELS, s, s), torch.zeros(n, len(GEOMETRY)))
+        outputs = ("materials",) if self.class_head is None else ("materials", "classes", "distance")
+        self.net.to("cpu")
+        self.device = "cpu"
+        self.onnx = OnnxNetwork(_Heads(self.net, self.class_head), examples, ("rgb", "depth", "geometry"), outputs,
+                                threads)
+        return self
 
     def to(self, device: str) -> "Model":
         """The networks on `device` ("cpu" or "cuda"); inputs and outputs stay numpy arrays."""
@@ -597,6 +611,9 @@ class Model:
         model's calibrated temperature (so their softmax is the calibrated probability)."""
         if len(rgb) == 0:
             return np.zeros((0, len(self.classes)), np.float32)
+        if self.onnx is not None:
+            return self.onnx.run(rgb=rgb, depth=depth, geometry=np.zeros((len(rgb), len(GEOMETRY))))[0] \
+                / np.float32(self.temperature)
         z = self.net(self._tensor(rgb), self._tensor(depth))[0]
         return z.cpu().numpy() / np.float32(self.temperature)
 
@@ -621,12 +638,30 @@ class Model:
             return self.logits(rgb, depth), None, None
         if len(rgb) == 0:
             return self.logits(rgb, depth), np.zeros((0, len(self.object_classes)), np.float32), np.zeros(0, bool)
-        r, d = self._tensor(rgb), self._tensor(depth)
-        lv = self.net.levels(r, d)
-        z = self.net(r, d, lv)[0].cpu().numpy() / np.float32(self.temperature)
-        x = torch.cat([pooled_levels(lv), self._tensor(geometry)], 1)
-        novel = self.class_head.distance(x).cpu().numpy() > self.max_distance
-        return z, self.class_head(x).cpu().numpy() / np.float32(self.class_temperature), novel
+        if self.onnx is not None:
+            z, zc, distance = self.onnx.run(rgb=rgb, depth=depth, geometry=geometry)
+        else:
+            z, zc, distance = (t.cpu().numpy() for t in _Heads(self.net, self.class_head)(
+                self._tensor(rgb), self._tensor(depth), self._tensor(geometry)))
+        return (z / np.float32(self.temperature), zc / np.float32(self.class_temperature),
+                distance > self.max_distance)
+
+
+class _Heads(nn.Module):
+    """One backbone pass to the material logits and, with a class head, its class logits and
+    distance (before the temperatures): what `Model.predict` runs, in torch or exported."""
+
+    def __init__(self, net: nn.Module, class_head: nn.Module | None):
+        super().__init__()
+        self.net, self.class_head = net, class_head
+
+    def forward(self, rgb, depth, geometry):
+        lv = self.net.levels(rgb, depth)
+        z = self.net(rgb, depth, lv)[0]
+        if self.class_head is None:
+            return z
+        x = torch.cat([pooled_levels(lv), geometry], 1)
+        return z, self.class_head(x), self.class_head.distance(x)
 
 
 MAX_MODEL_BYTES = 1 << 30   # all arrays together, uncompressed

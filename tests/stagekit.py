@@ -136,3 +136,59 @@ class EveryThirdKeyframe(Stage):
                              keyframe=self.n % 3 == 0, keyframe_id=self.n // 3)
         self.n += 1
         return [Output("/matlens/slam/state", state)]
+
+
+class SparseStats(ImageStats):
+    """ImageStats on every `every`-th frame only (as detect.every does); the rest get no answer."""
+
+    name = "sparsestats"
+    stateless = False
+    params = ImageStats.params + (Param("every", int, 8, min=1),)
+
+    def setup(self):
+        self.n = 0
+
+    def process(self, frame: Frame):
+        self.n += 1
+        return super().process(frame) if (self.n - 1) % self.config["every"] == 0 else []
+
+
+class Batched(Stage):
+    """Answers its frames `batch` at a time (as the material stage's batches do), one per frame."""
+
+    name = "batched"
+    params = (Param("batch", int, 12, min=1),)
+
+    def inputs(self):
+        return [Input("/test/stats", trigger=True)]
+
+    def outputs(self):
+        return {"/test/batched": "vision_msgs/msg/Detection2DArray"}
+
+    def final_topics(self):
+        return set()
+
+    def process_batch(self, frames: list[Frame]):
+        return [[Output("/test/batched", f.messages["/test/stats"])] for f in frames]
+
+    def process(self, frame: Frame):
+        return self.process_batch([frame])[0]
+
+
+class Joiner(Stage):
+    """Every colour frame, with the upstream's answer where there is one (as the map reads detections)."""
+
+    name = "joiner"
+
+    def inputs(self):
+        return [Input(RGB, trigger=True), Input("/test/batched", required=False)]
+
+    def outputs(self):
+        return {"/test/joined": "vision_msgs/msg/Detection2DArray"}
+
+    def final_topics(self):
+        return set()
+
+    def process(self, frame: Frame):
+        up = frame.get("/test/batched")
+        return [Output("/test/joined", up)] if up is not None else []

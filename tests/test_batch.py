@@ -153,7 +153,7 @@ def test_ray_batch_matches_run_then_reuses_everything(made, tmp_path, ray_local)
     assert "does not exist" in rows["missing"]["error"] and rows["missing"]["material_agreement"] is None
     for name in ("kitchen", "office"):
         one, _ = diff_runs(tmp_path / name, *FLOWS)
-        assert one["material"]["compared"] > 20  # boxes with materials in both runs
+        assert one["material"]["compared"] > 10  # boxes with materials in both runs (detect on every third frame)
         assert rows[name]["material_agreement"] == one["material"]["agreement"]
         assert rows[name]["map_label_agreement"] == one["map"]["label_agreement"]
         assert rows[name]["detection_agreement"] == 1.0  # detect is shared: the same sidecar
@@ -212,5 +212,5 @@ def test_process_range_reads_only_its_frames(made):
     info = [m.log_time for m in LogReader([s.mcap]).messages(["/camera/camera/color/camera_info"])]
     seed = max(t for t in info if t <= times[5])
     out = process_range(("tests.stagekit:ImageStats", {"gain": 1.0, "sleep": 0.0}, {}, [str(s.mcap)],
-                         times[5], times[9] + 1, {"/camera/camera/color/camera_info": seed}, {}))
+                         times[5], times[9] + 1, {"/camera/camera/color/camera_info": seed}, {}, 5))
     assert [r[0] for r in out] == times[5:10]

@@ -352,6 +352,39 @@ def test_device_auto_is_the_cpu_here_and_cuda_without_a_gpu_is_one_sentence():
     assert auto.model.device == ("cuda" if torch.cuda.is_available() else "cpu")
 
 
+@pytest.mark.parametrize("name", ["material.npz", "material-ca.npz", "material-late.npz"])
+def test_onnxruntime_gives_the_outputs_of_torch(name):
+    """The stage's CPU runtime (the network exported to onnxruntime) against torch, on the real
+    set's crops: logits within float rounding, the same labels and the same novel boxes."""
+    from matlens.flows.analysis.realset import read_labelled_set
+
+    path = ROOT / "flows" / "models" / name
+    torch_model, ort_model = load(path.read_bytes()), load(path.read_bytes()).use_onnxruntime(1)
+    enc, geometry = [], []
+    for frame in read_labelled_set(REAL).frames:
+        for b in frame.boxes:
+            enc.append(torch_model.encode(frame.rgb, frame.depth_mm, frame.intrinsics, b.box))
+            geometry.append(box_geometry(b.box, frame.intrinsics, frame.rgb.shape, enc[-1][1]))
+    rgb, depth = np.stack([e[0] for e in enc]), np.stack([e[1] for e in enc])
+    want, got = torch_model.predict(rgb, depth, np.array(geometry)), ort_model.predict(rgb, depth, np.array(geometry))
+    np.testing.assert_allclose(got[0], want[0], atol=1e-4)
+    assert np.array_equal(got[0].argmax(1), want[0].argmax(1))
+    if want[1] is not None:
+        np.testing.assert_allclose(got[1], want[1], atol=2e-3)
+        assert np.array_equal(got[2], want[2])
+    np.testing.assert_allclose(ort_model.logits(rgb[:3], depth[:3]), want[0][:3], atol=1e-4)
+    assert ort_model.logits(rgb[:0], depth[:0]).shape == (0, len(torch_model.classes))
+
+
+def test_the_stage_runs_onnxruntime_on_the_cpu_unless_told_torch():
+    stages = {r: Material(runtime=r) for r in ("auto", "torch")}
+    for stage in stages.values():
+        stage.files["model"] = SHIPPED.read_bytes()
+        stage.setup()
+    assert (stages["auto"].model.onnx is not None) == (not torch.cuda.is_available())
+    assert stages["torch"].model.onnx is None
+
+
 def test_the_networks_give_the_same_outputs_on_a_gpu():
     """Material and class logits on the GPU against the CPU, within float tolerance."""
     if not torch.cuda.is_available():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import threading
 import signal
 import subprocess
 import sys
@@ -140,6 +141,41 @@ def test_one_pass_gives_the_sidecars_of_a_stage_by_stage_run(session, flow_file)
         for name in ("stats", "total"):
             assert _content(session.run_dir(f"together{workers}") / f"{name}.mcap") == \
                 _content(session.run_dir("apart") / f"{name}.mcap")
+
+
+def test_detect_every_third_frame_picks_the_same_frames_on_workers(session, tmp_path):
+    """`detect.every` goes by the frame's index in the log: one process and two workers (each
+    seeing every other batch of 8) detect on frames 0, 3, 6, ... alike."""
+    flow = tmp_path / "every.toml"
+    flow.write_text('[stages.detect]\nbackend = "depth"\nevery = 3\n')
+    colour = [m.log_time for m in LogReader([session.mcap]).messages(["/camera/camera/color/image_raw"])]
+    for workers in (1, 2):
+        run_flow(session, load_flow(str(flow)), f"w{workers}", workers=workers, force=True, quiet=True)
+    got = [m.log_time for m in LogReader([session.run_dir("w1") / "detect.mcap"]).messages(["/matlens/detections"])]
+    assert got == colour[::3] and len(colour) == 16
+    assert _content(session.run_dir("w2") / "detect.mcap") == _content(session.run_dir("w1") / "detect.mcap")
+
+
+def test_a_sparse_upstream_with_a_deep_batch_does_not_stall_the_pass(tmp_path):
+    """detect on every eighth frame, a stage answering 12 of those at a time, and a reader of
+    every frame: the batch spans 96 disk frames, more than the reader's share of the hub's
+    window, so a hub that waited for the idle reader would never feed the batch (it hung)."""
+    simulate(tmp_path / "s", "swarm", frames=120, seed=1, width=32, height=24, quiet=True)
+    session = Session.open(tmp_path / "s")
+    flow = tmp_path / "sparse.toml"
+    flow.write_text('[stages.stats]\nuses = "tests.stagekit:SparseStats"\nevery = 8\n'
+                    '[stages.batched]\nuses = "tests.stagekit:Batched"\nbatch = 12\n'
+                    '[stages.joiner]\nuses = "tests.stagekit:Joiner"\n')
+    nodes = plan(load_flow(str(flow)), set(channel_counts(session.mcap)))
+    assert [[n.spec.name for n in p] for p in passes(nodes)] == [["stats", "batched", "joiner"]]
+    box: dict = {}
+    worker = threading.Thread(target=lambda: box.update(report=run_flow(session, load_flow(str(flow)), "r", quiet=True)),
+                              daemon=True)
+    worker.start()
+    worker.join(120)
+    assert not worker.is_alive(), "the pass stalled"
+    joined = [m for m in LogReader([session.run_dir("r") / "joiner.mcap"]).messages() if m.topic == "/test/joined"]
+    assert len(joined) == 15  # frames 0, 8, ..., 112
 
 
 def test_a_reader_of_what_a_stage_writes_at_its_end_runs_in_the_next_pass(session):

@@ -15,10 +15,11 @@ files. An upstream stage's watermark is the oldest frame it has taken in and not
 frame's log time or later. What a stage writes only in `finish` cannot be streamed; the
 planner puts its readers into a later pass (`Stage.final_topics`).
 
-Memory: the hub stays at most `window` frames ahead of the slowest stage, so a pass holds a
-bounded number of frames whatever the session's length. The window covers the frames a stage
-may hold back (its batch, its workers' queue), so a stage waiting for its upstream never
-blocks the hub that upstream needs.
+Memory: the hub stays at most `window` frames ahead of the slowest busy stage, so a pass holds
+a bounded number of frames whatever the session's length. The window covers the frames a stage
+may hold back (its batch, its workers' queue); a stage that is idle, waiting for its upstream,
+never blocks the hub that upstream needs (an upstream that answers only every third frame holds
+three times its lag in disk frames).
 """
 
 from __future__ import annotations
@@ -83,6 +84,7 @@ class Feed:
         self._seq = 0
         self.released = -math.inf  # log time of the last message given to the stage
         self.pending_disk = 0       # hub messages taken in and not yet given to the stage
+        self.idle = False           # the stage waits for input: holding the hub back would stall it
         self._room = threading.Condition()
         self.on_wait: Callable[[], None] | None = None  # called before blocking (the stage's watermark)
 
@@ -101,9 +103,12 @@ class Feed:
             self._room.notify_all()
 
     def wait_room(self) -> None:
-        """The hub waits here while this stage holds `limit` of its messages unread."""
+        """The hub waits here while this stage holds `limit` of its messages unread and is busy.
+        A stage that is idle, waiting for an upstream stage's watermark, is not waited for: that
+        upstream may need more frames first (detect on every third frame, material's workers
+        filling their batches, hold many more disk frames than their own lag)."""
         with self._room:
-            while self.pending_disk > self.limit and not self.abort.is_set():
+            while self.pending_disk > self.limit and not self.idle and not self.abort.is_set():
                 self._room.wait(0.5)
 
     def messages(self) -> Iterator:
@@ -121,7 +126,14 @@ class Feed:
                 return
             if self.on_wait is not None and self._queue.empty():
                 self.on_wait()
+            if self._queue.empty():
+                with self._room:
+                    self.idle = True
+                    self._room.notify_all()
             item = self._queue.get()
+            if self.idle:
+                with self._room:
+                    self.idle = False
             if item is None or self.abort.is_set():
                 raise Aborted()
             source, x = item

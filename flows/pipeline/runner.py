@@ -430,10 +430,12 @@ def _as_declared(declared: list[Input], read_as: dict[str, str] | None) -> dict[
 
 
 def _frames(messages, declared: list[Input], trigger: Input, stage: Stage, latest: dict | None = None,
-            read_as: dict[str, str] | None = None):
-    """Yield (log_time, {topic: LogMessage}) per trigger message of `messages` (the stage's
+            read_as: dict[str, str] | None = None, first: int = 0):
+    """Yield (log_time, {topic: LogMessage}, index) per trigger message of `messages` (the stage's
     inputs merged in log-time order): all inputs with its log time,
     and the latest message of latched inputs (`latest` seeds them when reading from `start`).
+    `index` counts the stage's frames from `first` (a range's first frame), so a stage that
+    acts on every n-th frame picks the same ones in one process, on workers and in ranges.
     Frames missing a required input are skipped. `read_as` (from `read_topics`) names the topic
     a declared input is read from; the frame holds it under the declared name."""
     latched = {i.topic for i in declared if i.latched}
@@ -442,9 +444,10 @@ def _frames(messages, declared: list[Input], trigger: Input, stage: Stage, lates
     group: dict = {}
     group_time = None
     skipped = 0
+    index = first
 
     def flush():
-        nonlocal skipped
+        nonlocal skipped, index
         if trigger.topic not in group:
             return None
         if any(t not in group for t in required):
@@ -452,7 +455,8 @@ def _frames(messages, declared: list[Input], trigger: Input, stage: Stage, lates
             return None
         msgs = {t: latest[t] for t in latched if t in latest}
         msgs.update(group)
-        return group_time, msgs
+        index += 1
+        return group_time, msgs, index - 1
 
     as_declared = _as_declared(declared, read_as)
     for m in messages:
@@ -482,7 +486,7 @@ def _setup(stage: Stage) -> None:
 
 def _process_frames(stage: Stage, batch: list) -> list[tuple]:
     """Decode, process and encode a batch of frames: (log_time, encoded outputs, seconds, warnings)."""
-    frames = [Frame(log_time, {t: m.decode() for t, m in msgs.items()}) for log_time, msgs in batch]
+    frames = [Frame(log_time, {t: m.decode() for t, m in msgs.items()}, index) for log_time, msgs, index in batch]
     declared = stage.outputs()
     before = len(stage.warnings)
     t0 = time.perf_counter()
@@ -521,7 +525,8 @@ def _range_item(node: Planned, inputs: list[Path], declared: list[Input], read_a
     latched = {i.topic for i in declared if i.latched}
     seeds = {t: m.log_time for t, m in frames[0][1].items() if t in latched}
     paths = [str(Path(p).resolve()) for p in inputs]
-    return node.spec.uses, node.spec.params, node.files, paths, frames[0][0], frames[-1][0] + 1, seeds, read_as
+    return (node.spec.uses, node.spec.params, node.files, paths, frames[0][0], frames[-1][0] + 1, seeds, read_as,
+            frames[0][2])
 
 
 _RANGE_STAGES: dict = {}  # set-up stages of this worker process, reused by its next ranges
@@ -530,7 +535,7 @@ _RANGE_STAGES: dict = {}  # set-up stages of this worker process, reused by its 
 def process_range(item: tuple) -> list[tuple]:
     """One range of a stateless stage, read from the log files (a shared path on a cluster):
     the same (log_time, encoded, seconds, warnings) per frame as the single process gives."""
-    uses, params, files, paths, start, end, seeds, read_as = item
+    uses, params, files, paths, start, end, seeds, read_as, first = item
     cache_key = json.dumps([uses, params, files], sort_keys=True)
     stage = _RANGE_STAGES.get(cache_key)
     if stage is None:
@@ -548,14 +553,14 @@ def process_range(item: tuple) -> list[tuple]:
     trigger = next((i for i in declared if i.trigger), next(i for i in declared if not i.latched))
     size = max(1, int(stage.config.get("batch", 1)))
     frames = _frames(reader.messages(list(_as_declared(declared, read_as)), start, end), declared, trigger, stage,
-                     latest, read_as)
+                     latest, read_as, first)
     return [r for b in _batched(frames, size) for r in _process_frames(stage, b)]
 
 
 def _raw_batch(batch: list) -> list:
     """Frames as plain (type, bytes, schema) tuples, to send to a worker process."""
-    return [(log_time, {t: (m.type, m.data, m.schema.data if m.schema else b"") for t, m in msgs.items()})
-            for log_time, msgs in batch]
+    return [(log_time, {t: (m.type, m.data, m.schema.data if m.schema else b"") for t, m in msgs.items()}, index)
+            for log_time, msgs, index in batch]
 
 
 _WORKER_STAGE: Stage | None = None
@@ -572,13 +577,13 @@ def _worker_init(uses: str, params: dict) -> None:
 
 def _worker_process(batch) -> list:
     frames = []
-    for log_time, raw in batch:
+    for log_time, raw, index in batch:
         msgs = {}
         for topic, (typ, data, schema) in raw.items():
             if typ not in _WORKER_TYPES and schema:
                 _WORKER_TYPES.add_schema_text(typ, schema.decode())
             msgs[topic] = _Raw(typ, data)
-        frames.append((log_time, msgs))
+        frames.append((log_time, msgs, index))
     size = max(1, int(_WORKER_STAGE.config.get("batch", 1)))
     return [r for i in range(0, len(frames), size) for r in _process_frames(_WORKER_STAGE, frames[i:i + size])]
 

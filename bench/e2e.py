@@ -2,8 +2,9 @@
 
 For each session length (300 and 1800 frames of the conference room at 640x480 @ 30 fps:
 10 s and 60 s of drive), `matlens run --flow default --workers 2` in a process of its own,
-first stage by stage (the anchor: each stage reads the log itself) and then in one pass;
-then `matlens view` of the one-pass run. Prints per run the wall time over the recorded
+first as the flow was before detect ran on every third frame and material in onnxruntime
+(`before`: one pass, every frame detected, torch), then stage by stage (each stage reads
+the log itself) and in one pass; then `matlens view` of the one-pass run. Prints per run the wall time over the recorded
 duration (the real-time ratio; target <= 1.5), the ratio of one pass to the anchor, each
 stage's ms/frame (p50), the peak memory (RSS of the run and of its largest worker), and the
 bytes per second of drive of the session and of the `.rrd`.
@@ -25,6 +26,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 MATLENS = [sys.executable, "-m", "matlens.flows.cli"]
 FPS = 30
+# The default flow as session 7 left it, in one pass: detect on every frame, the map on every
+# third, the material network in torch (the anchor of this session's change).
+BEFORE = ["--set", "detect.every=1", "--set", "map.every=3", "--set", "material.runtime=torch"]
 # Runs the CLI in this process and prints its peak RSS (own, largest child) as the last line.
 PEAK = ("import resource, sys; from matlens.flows.cli import main; rc = main(sys.argv[1:]) or 0; "
         "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, "
@@ -65,14 +69,15 @@ def main() -> None:
             size = (session / "session.mcap").stat().st_size
             print(f"e2e: conference, {frames} frames ({seconds:.0f} s of drive), session {size / seconds / 1e6:.1f} MB/s")
             walls = {}
-            for mode, extra in (("stage-by-stage", ["--stage-by-stage"]), ("one-pass", [])):
+            for mode, extra in (("before", BEFORE), ("stage-by-stage", ["--stage-by-stage"]), ("one-pass", [])):
                 wall, own, child = measured(["run", str(session), "--run", mode, "--force", "--workers", "2", *extra])
                 walls[mode] = wall
                 peaks[(frames, mode)] = own
                 stages = "  ".join(f"{k} {v:.0f}" for k, v in stage_ms(session, mode).items())
                 print(f"  {mode:<15} {wall:7.1f} s  {wall / seconds:5.2f}x real time (target <= 1.5)  "
                       f"peak RSS {own} MiB (largest worker {child} MiB)  ms/frame p50: {stages}")
-            print(f"  one pass / stage by stage: {walls['one-pass'] / walls['stage-by-stage']:.2f}")
+            print(f"  one pass / stage by stage: {walls['one-pass'] / walls['stage-by-stage']:.2f}   "
+                  f"one pass / before: {walls['one-pass'] / walls['before']:.2f}")
             rrd = session / "view.rrd"
             wall, own, _ = measured(["view", str(session), "--run", "one-pass", "--output", str(rrd)])
             print(f"  view {wall:.1f} s, .rrd {rrd.stat().st_size / seconds / 1e6:.1f} MB/s of drive "

@@ -657,7 +657,9 @@ def test_a_killed_simulate_leaves_a_partial_that_repair_recovers(tmp_path, after
 
 
 @pytest.mark.skipif(not REAL_BAG.is_file(), reason=f"{REAL_BAG} is missing")
-@pytest.mark.parametrize("after_bytes", [1 << 20, 5 << 20])
+# Kill points past the first whole chunk (4 MiB before lz4): at 1 MiB a loaded machine could see
+# the file mid-way through writing its first chunk, when there is nothing to recover yet.
+@pytest.mark.parametrize("after_bytes", [5 << 20, 9 << 20])
 def test_a_killed_record_is_recovered_by_the_command_it_recommends(tmp_path, after_bytes):
     pytest.importorskip("pyrealsense2")
     bag = repeated_bag(tmp_path / "long.bag", 30)

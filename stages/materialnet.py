@@ -484,9 +484,12 @@ def backbone_norm(backbone: str) -> str:
     return "tf" if backbone in EFFICIENTNETS else "imagenet"
 
 
-def encode_depth(depth_mm: np.ndarray, K: tuple[float, float, float, float], size: int) -> np.ndarray:
+def encode_depth(depth_mm: np.ndarray, K: tuple[float, float, float, float], size: int,
+                 normals: bool = True) -> np.ndarray:
     """DEPTH_CHANNELS x size x size float32 of a depth crop (millimetres, 0 = none); K = (fx, fy, cx, cy)
-    in the crop's own pixel coordinates."""
+    in the crop's own pixel coordinates. `normals=False` leaves the normals and the relative
+    depth at zero: a network without a depth stream reads only the scale and validity (through
+    `box_geometry`), and the normals are a tenth of its time per crop."""
     fx, fy, cx, cy = K
     h, w = depth_mm.shape
     # sample the crop on a size x size grid of pixel centres (nearest: never mixes invalid depth in)
@@ -500,8 +503,11 @@ def encode_depth(depth_mm: np.ndarray, K: tuple[float, float, float, float], siz
     z = raw.astype(np.float32) / 1000.0
     mask = valid.astype(np.float32)
     med = float(np.median(raw[valid])) / 1000.0  # on the integers: half the cost
-    out[0] = np.clip(z - med, -1.0, 1.0) * mask
     out[1] = mask * (med / 5.0)
+    out[5] = valid
+    if not normals:
+        return out
+    out[0] = np.clip(z - med, -1.0, 1.0) * mask
     u = (us.astype(np.float32) + 0.5 - cx) / fx
     v = (vs.astype(np.float32) + 0.5 - cy) / fy
     px, py = u[None, :] * z, v[:, None] * z
@@ -515,7 +521,6 @@ def encode_depth(depth_mm: np.ndarray, K: tuple[float, float, float, float], siz
     ok[:-1] &= valid[1:]
     n *= (ok / np.maximum(norm, 1e-9) * np.where(n[2] > 0, -1.0, 1.0)).astype(np.float32)  # unit, facing the camera
     out[2:5] = n
-    out[5] = valid
     return out
 
 
@@ -530,13 +535,13 @@ def _edge_difference(a: np.ndarray, axis: int) -> np.ndarray:
 
 
 def encode(rgb: np.ndarray, depth_mm: np.ndarray, K, box, size: int, margin: float, square: bool = False,
-           norm: str = "imagenet"):
+           norm: str = "imagenet", normals: bool = True):
     """Both inputs of one box of a frame (K = (fx, fy, cx, cy) of the frame). The one crop
     function: the material stage, `matlens eval material` and training all cut through here."""
     a, b, c, d = crop_box(box, rgb.shape, margin, square)
     fx, fy, cx, cy = K
     return (encode_rgb(rgb[b:d, a:c], size, norm),
-            encode_depth(depth_mm[b:d, a:c], (fx, fy, cx - a, cy - b), size))
+            encode_depth(depth_mm[b:d, a:c], (fx, fy, cx - a, cy - b), size, normals))
 
 
 # ---- checkpoints --------------------------------------------------------------------------
@@ -602,8 +607,10 @@ class Model:
         return torch.from_numpy(np.asarray(a, np.float32)).to(self.device)
 
     def encode(self, rgb: np.ndarray, depth_mm: np.ndarray, K, box):
-        """Both inputs of one box, cut as this model was trained (see `encode`)."""
-        return encode(rgb, depth_mm, K, box, self.size, self.margin, self.square, self.norm)
+        """Both inputs of one box, cut as this model was trained (see `encode`); an RGB-only
+        network's depth holds only what `box_geometry` reads."""
+        return encode(rgb, depth_mm, K, box, self.size, self.margin, self.square, self.norm,
+                      normals=self.meta["arch"] != "rgb")
 
     @torch.no_grad()
     def logits(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:

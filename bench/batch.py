@@ -110,7 +110,8 @@ def main() -> None:
         times = sorted({m.log_time for m in LogReader([s / "session.mcap"]).messages([COLOR])})
         info = "/camera/camera/color/camera_info"
         seeds = {info: max(m.log_time for m in LogReader([s / "session.mcap"]).messages([info]) if m.log_time <= times[0])}
-        item = lambda n: (spec.uses, spec.params, {}, [str(s / "session.mcap")], times[0], times[n - 1] + 1, seeds)
+        item = lambda n: (spec.uses, spec.params, {}, [str(s / "session.mcap")], times[0], times[n - 1] + 1, seeds,
+                          {}, 0)
         process_range(item(1))  # set up
         t0 = time.perf_counter()
         for _ in range(5):

@@ -39,7 +39,8 @@ from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DETECTIONS, SLAM_ST
 
 class Detect(Stage):
     name = "detect"
-    version = "3"  # 3: bent planes, colour_threshold 0.12, the fast path (issue 20); 2: tuned on real frames
+    version = "4"  # 3: bent planes, colour_threshold 0.12, the fast path (issue 20); 2: tuned on real frames;
+    # 4: `every` by the frame's index in the log (workers counted their own frames)
     stateless = True  # `every` goes by the frame's index in the log, which workers and ranges are given
     params = (
         Param("backend", str, "depth", "depth (no weights) or yolo", choices=("depth", "yolo")),

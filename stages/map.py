@@ -409,6 +409,9 @@ class Map(Stage):
         return drawn(out)
 
     def finish(self) -> list[Output]:
+        if self.config["every"] == 0 and self.frame_index >= 0 and not self.processed:
+            self.warn(f"map.every = 0 mapped no frame: none of its {self.frame_index + 1} depth frames had a "
+                      f"{self.config['detections_topic']} message at its log time; set map.every = 3")
         if self.last_header is None or not self.processed:
             return []
         kept = self.confirmed()

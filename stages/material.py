@@ -57,7 +57,8 @@ class Material(Stage):
         Param("model", str, DEFAULT_MODEL, "material model (.npz from `matlens train material`)", file=True),
         Param("threshold", float, 0.5, "below this top probability the label is `other`", min=0.0, max=1.0),
         Param("batch", int, 8, "frames whose crops go through the network together", min=1),
-        Param("threads", int, 1, "torch threads (0: torch's default; more than 1 is slower on a busy CPU)", min=0),
+        Param("threads", int, 1, "threads of the network (0: the runtime's default, every core; more than 1 is "
+              "slower on a busy CPU)", min=0),
         Param("device", str, "auto", "where the networks run: auto (a GPU when torch sees one), cpu or cuda",
               choices=DEVICES),
         Param("runtime", str, "auto", "what runs the networks on the CPU: auto (onnxruntime, three times faster "

@@ -28,23 +28,24 @@ class OnnxNetwork:
 
     def __init__(self, module: nn.Module, examples: tuple[torch.Tensor, ...], names: tuple[str, ...],
                  outputs: tuple[str, ...], threads: int = 1):
-        import onnxruntime as ort
-
         buf = io.BytesIO()
         try:
+            import onnxruntime as ort
+
             with warnings.catch_warnings(), torch.no_grad():
                 warnings.simplefilter("ignore")  # the tracer's notes on shapes fixed by the crop size
                 torch.onnx.export(module.eval(), examples, buf, input_names=list(names), output_names=list(outputs),
                                   dynamic_axes={n: {0: "n"} for n in (*names, *outputs)}, opset_version=17,
                                   dynamo=False)
-        except (ImportError, torch.onnx.OnnxExporterError) as exc:
-            raise ModelError(f"cannot be exported for onnxruntime ({exc}); install the onnx package or use "
+            options = ort.SessionOptions()
+            options.intra_op_num_threads = threads  # 0: onnxruntime's default (every core)
+            options.inter_op_num_threads = 1
+            options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # a shared machine
+            self.session = ort.InferenceSession(buf.getvalue(), options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # noqa: BLE001 - the exporter and onnxruntime raise many kinds; all mean the same here
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise ModelError(f"cannot run in onnxruntime ({first}); install the onnx package, or set "
                              "material.runtime = \"torch\"") from None
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads  # 0: onnxruntime's default (every core)
-        options.inter_op_num_threads = 1
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # a shared machine
-        self.session = ort.InferenceSession(buf.getvalue(), options, providers=["CPUExecutionProvider"])
         self.inputs = [i.name for i in self.session.get_inputs()]
 
     def run(self, **arrays: np.ndarray) -> list[np.ndarray]:

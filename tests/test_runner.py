@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -20,6 +21,7 @@ from matlens.flows.log.summary import summarize
 from matlens.flows.log.summary import read_provenance
 from matlens.flows.errors import FlowError
 from matlens.flows.log.summary import channel_counts
+from matlens.flows.pipeline import onepass
 from matlens.flows.pipeline.runner import passes, plan, run_flow
 from matlens.schemas.topics import timing_topic
 from matlens.flows.log.session import Session
@@ -156,26 +158,57 @@ def test_detect_every_third_frame_picks_the_same_frames_on_workers(session, tmp_
     assert _content(session.run_dir("w2") / "detect.mcap") == _content(session.run_dir("w1") / "detect.mcap")
 
 
-def test_a_sparse_upstream_with_a_deep_batch_does_not_stall_the_pass(tmp_path):
+@pytest.fixture(scope="module")
+def long_session(tmp_path_factory):
+    root = tmp_path_factory.mktemp("long")
+    simulate(root / "s", "swarm", frames=120, seed=1, width=32, height=24, quiet=True)
+    return root / "s"
+
+
+def _sparse_flow(path: Path, every: int) -> Path:
+    path.write_text(f'[stages.stats]\nuses = "tests.stagekit:SparseStats"\nevery = {every}\n'
+                    '[stages.batched]\nuses = "tests.stagekit:Batched"\nbatch = 12\n'
+                    '[stages.joiner]\nuses = "tests.stagekit:Joiner"\n')
+    return path
+
+
+def _run_in_thread(session, flow: Path, run: str, seconds: float = 120) -> dict:
+    box: dict = {}
+
+    def body():
+        try:
+            box["report"] = run_flow(session, load_flow(str(flow)), run, quiet=True)
+        except FlowError as exc:
+            box["error"] = exc
+    worker = threading.Thread(target=body, daemon=True)
+    worker.start()
+    worker.join(seconds)
+    assert not worker.is_alive(), "the pass hung"
+    return box
+
+
+def test_a_sparse_upstream_with_a_deep_batch_does_not_stall_the_pass(long_session, tmp_path):
     """detect on every eighth frame, a stage answering 12 of those at a time, and a reader of
     every frame: the batch spans 96 disk frames, more than the reader's share of the hub's
     window, so a hub that waited for the idle reader would never feed the batch (it hung)."""
-    simulate(tmp_path / "s", "swarm", frames=120, seed=1, width=32, height=24, quiet=True)
-    session = Session.open(tmp_path / "s")
-    flow = tmp_path / "sparse.toml"
-    flow.write_text('[stages.stats]\nuses = "tests.stagekit:SparseStats"\nevery = 8\n'
-                    '[stages.batched]\nuses = "tests.stagekit:Batched"\nbatch = 12\n'
-                    '[stages.joiner]\nuses = "tests.stagekit:Joiner"\n')
+    session = Session.open(long_session)
+    flow = _sparse_flow(tmp_path / "sparse.toml", 8)
     nodes = plan(load_flow(str(flow)), set(channel_counts(session.mcap)))
     assert [[n.spec.name for n in p] for p in passes(nodes)] == [["stats", "batched", "joiner"]]
-    box: dict = {}
-    worker = threading.Thread(target=lambda: box.update(report=run_flow(session, load_flow(str(flow)), "r", quiet=True)),
-                              daemon=True)
-    worker.start()
-    worker.join(120)
-    assert not worker.is_alive(), "the pass stalled"
+    assert "report" in _run_in_thread(session, flow, "r")
     joined = [m for m in LogReader([session.run_dir("r") / "joiner.mcap"]).messages() if m.topic == "/test/joined"]
     assert len(joined) == 15  # frames 0, 8, ..., 112
+
+
+def test_an_upstream_that_never_fills_its_batch_stops_the_pass_in_one_sentence(long_session, tmp_path, monkeypatch):
+    """One answer in 120 frames never fills a batch of 12: the reader would hold every frame of
+    the drive. Past IDLE_WINDOWS (1 here, so that 120 frames are past it) of its limit, with
+    every stage idle, the pass stops with a sentence naming the way out, and nothing is finished."""
+    monkeypatch.setattr(onepass, "IDLE_WINDOWS", 1)
+    session = Session.open(long_session)
+    box = _run_in_thread(session, _sparse_flow(tmp_path / "never.toml", 1000), "n")
+    assert "stalled" in str(box.get("error")) and "--stage-by-stage" in str(box["error"])
+    assert not (session.run_dir("n") / "report.json").exists()
 
 
 def test_a_reader_of_what_a_stage_writes_at_its_end_runs_in_the_next_pass(session):

@@ -23,6 +23,7 @@ from matlens.stages.images import image_array
 from tests.conftest import TUM_SAMPLE, run_cli
 
 FRAMES, W, H = 15, 320, 240
+EVERY_FRAME = ["detect.every=1", "map.every=3"]
 
 
 def _images(path, topics):
@@ -32,13 +33,14 @@ def _images(path, topics):
 
 @pytest.fixture(scope="module")
 def pair(tmp_path_factory):
-    """The same drive simulated twice, raw and compressed, each run through the default flow."""
+    """The same drive simulated twice, raw and compressed, each run through the default flow
+    with boxes on every frame (15 votes per object, as before detect went to every third frame)."""
     root = tmp_path_factory.mktemp("transport")
     out = {}
     for transport in ("raw", "compressed"):
         simulate(root / transport, "conference", FRAMES, 0, W, H, quiet=True, transport=transport)
         session = Session.open(root / transport)
-        run_flow(session, load_flow("default"), "default", quiet=True)
+        run_flow(session, load_flow("default", EVERY_FRAME), "default", quiet=True)
         out[transport] = session
     return out
 
@@ -106,22 +108,25 @@ def test_worker_processes_and_ranges_read_the_compressed_session(pair, tmp_path)
     """detect over two worker processes, and one range as `matlens batch` hands it to Ray, give
     the single-process run's detections on the compressed session."""
     session = pair["compressed"]
-    (tmp_path / "detect.toml").write_text('[stages.detect]\nbackend = "depth"\n')  # default.toml's detect
-    run_flow(session, load_flow(str(tmp_path / "detect.toml")), "w2", workers=2, force=True, quiet=True)
+    (tmp_path / "detect.toml").write_text('[stages.detect]\nbackend = "depth"\nevery = 3\n')  # default.toml's detect
+    for workers in (1, 2):
+        run_flow(session, load_flow(str(tmp_path / "detect.toml")), f"w{workers}", workers=workers, force=True,
+                 quiet=True)
     one, two = ({m.log_time: bytes(m.data) for m in LogReader([session.run_dir(r) / "detect.mcap"]).messages(
-        ["/matlens/detections"])} for r in ("default", "w2"))
-    assert len(one) == FRAMES and one == two
+        ["/matlens/detections"])} for r in ("w1", "w2"))
+    times = sorted(m.log_time for m in LogReader([session.mcap]).messages([COLOR_COMPRESSED]))
+    assert sorted(one) == times[::3] and one == two
     spec = next(s for s in load_flow("default").stages if s.name == "detect")
     counts = channel_counts(session.mcap)
     declared = spec.stage.inputs()
     read_as = read_topics(declared, {i.topic: "session" for i in declared}, counts)
     assert read_as == {COLOR: COLOR_COMPRESSED, DEPTH: DEPTH_COMPRESSED}
-    times = sorted(one)
     info = max(m.log_time for m in LogReader([session.mcap]).messages([COLOR_INFO]) if m.log_time <= times[5])
     out = process_range((spec.uses, spec.params, {}, [str(session.mcap)], times[5], times[9] + 1,
-                         {COLOR_INFO: info}, read_as))
+                         {COLOR_INFO: info}, read_as, 5))  # frames 5..9 of the log: 6 and 9 are detected
     assert [r[0] for r in out] == times[5:10]
-    assert all(dict((t, d) for t, d, _ in r[1])["/matlens/detections"] == one[r[0]] for r in out)
+    got = {r[0]: dict((t, d) for t, d, _ in r[1]).get("/matlens/detections") for r in out}
+    assert got == {t: one.get(t) for t in times[5:10]} and sum(v is not None for v in got.values()) == 2
 
 
 @pytest.mark.skipif(not TUM_SAMPLE.is_dir(), reason=f"{TUM_SAMPLE} is missing")
@@ -139,9 +144,10 @@ def test_tum_import_compressed_keeps_depth_exact(tmp_path):
         else:
             err = image_array(other).astype(float) - image_array(msg)
             assert 28 < 10 * np.log10(255 ** 2 / np.mean(err ** 2)) < 60  # quality 80
-    # the stages read the compressed import: every real frame is detected and tracked
+    # the stages read the compressed import: every real frame is tracked, every third classified
     report = run_flow(Session.open(tmp_path / "compressed"), load_flow("default"), "default", quiet=True)
-    assert all(report["stages"][s]["frames"] == 10 for s in ("detect", "material", "slam", "map"))
+    assert all(report["stages"][s]["frames"] == 10 for s in ("detect", "slam", "map"))
+    assert report["stages"]["material"]["frames"] == 4  # frames 0, 3, 6, 9
 
 
 @pytest.mark.parametrize("args, words", [(["--transport", "jpeg"], "--transport must be one of raw, compressed"),

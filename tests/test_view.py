@@ -23,6 +23,7 @@ from matlens.schemas.topics import MATERIALS
 from tests.conftest import ROOT, run_cli
 
 FRAMES = 12
+DETECTED = len(range(0, FRAMES, 3))  # the shipped flows detect on every third frame
 
 
 def _read_rrd(path):
@@ -63,15 +64,16 @@ def test_session_with_a_run(session, tmp_path):
     _verify(out)
     rows, times, static = _read_rrd(out)
     image, depth = "/camera/camera/color/image_raw", "/camera/camera/aligned_depth_to_color/image_raw"
-    for entity in (image, depth, "/matlens/detections", "/groundtruth/boxes", "/timing/detect",
-                   "/stats/detections"):
+    for entity in (image, depth, "/groundtruth/boxes", "/timing/detect"):
         assert rows[entity] == FRAMES, entity
+    assert rows["/matlens/detections"] == rows["/stats/detections"] == DETECTED
     # the rover follows the SLAM trajectory: one pose per tracked frame
     tracked = channel_counts(session.run_dir("a") / "slam.mcap")["/matlens/slam/trajectory"]
     assert 0 < rows["/rover"] == tracked <= FRAMES
     assert rows["/groundtruth/objects"] == 1 and rows["/groundtruth/voxels"] == 1
     assert {"/legend", "/groundtruth/pose"} <= static  # the legend and the whole trajectory
-    assert times["/matlens/detections"] == times[image] == times["/groundtruth/boxes"]
+    assert times[image] == times["/groundtruth/boxes"]
+    assert times["/matlens/detections"] == set(sorted(times[image])[::3])  # frames 0, 3, 6, 9
 
 
 def test_two_runs_side_by_side(session, tmp_path):
@@ -79,8 +81,8 @@ def test_two_runs_side_by_side(session, tmp_path):
     run_cli("view", str(session.root), "--run", "a", "--run", "b", "-o", str(out), check=True)
     _verify(out)
     rows, times, _ = _read_rrd(out)
-    assert rows["/matlens/detections"] == rows["/runs/b/matlens/detections"] == FRAMES
-    assert times["/runs/b/matlens/detections"] == times["/camera/camera/color/image_raw"]
+    assert rows["/matlens/detections"] == rows["/runs/b/matlens/detections"] == DETECTED
+    assert times["/runs/b/matlens/detections"] == set(sorted(times["/camera/camera/color/image_raw"])[::3])
     assert rows["/runs/b/timing/detect"] == FRAMES
 
 
@@ -134,8 +136,8 @@ def test_time_range_and_topic_filter(session, tmp_path):
     out = tmp_path / "part.rrd"
     result = view(str(session.root), ["a"], out, topics="detections|color/image_raw", start=0.0, end=0.2)
     rows, _, _ = _read_rrd(out)
-    assert rows["/matlens/detections"] == rows["/camera/camera/color/image_raw"] == 6  # frames 0..5 at 30 fps
-    assert "/groundtruth/boxes" not in rows and result["frames"]["/matlens/detections"] == 6
+    assert rows["/camera/camera/color/image_raw"] == 6 and rows["/matlens/detections"] == 2  # frames 0..5 at 30 fps
+    assert "/groundtruth/boxes" not in rows and result["frames"]["/matlens/detections"] == 2
 
 
 def test_bad_targets_exit_2(tmp_path):
@@ -321,7 +323,7 @@ def test_images_are_encoded_and_decode_to_the_session(session, tmp_path):
     (_, Kc), = _column(out, "/camera/camera/color/camera_info", "Pinhole:image_from_camera")
     assert np.allclose(np.array(K[0]).reshape(3, 3)[:2], np.array(Kc[0]).reshape(3, 3)[:2] / 2)
     # boxes, time series and imported channels are on the frame timeline too
-    assert [f for f, _ in _column(out, "/matlens/detections", "Boxes2D:half_sizes")] == list(range(FRAMES))
+    assert [f for f, _ in _column(out, "/matlens/detections", "Boxes2D:half_sizes")] == list(range(0, FRAMES, 3))
     assert [f for f, _ in _column(out, "/timing/detect", "Scalars:scalars")] == list(range(FRAMES))
     assert {f for f, _ in _column(out, "/matlens/slam/map_points", "Points3D:positions")} <= set(range(FRAMES))
 
@@ -441,7 +443,7 @@ def test_view_of_a_session_shows_its_latest_run(session, tmp_path):
     latest = max((r for r in runs if r["state"] == "complete"), key=lambda r: (r["finished"], r["run"]))["run"]  # ties: by name
     assert f"showing run {latest} " in proc.stdout
     rows, _, _ = _read_rrd(tmp_path / "latest.rrd")
-    assert rows["/matlens/detections"] == FRAMES and "/rover" in rows
+    assert rows["/matlens/detections"] == DETECTED and "/rover" in rows
     # the printed command works from any folder: an absolute rerun and an absolute .rrd
     cmd = proc.stdout.strip().splitlines()[-1].split("open it with: ")[1].split()
     assert all(_os.path.isabs(p) for p in cmd) and _os.access(cmd[0], _os.X_OK)

@@ -17,9 +17,11 @@ planner puts its readers into a later pass (`Stage.final_topics`).
 
 Memory: the hub stays at most `window` frames ahead of the slowest busy stage, so a pass holds
 a bounded number of frames whatever the session's length. The window covers the frames a stage
-may hold back (its batch, its workers' queue); a stage that is idle, waiting for its upstream,
-never blocks the hub that upstream needs (an upstream that answers only every third frame holds
-three times its lag in disk frames).
+may hold back (its batch, its workers' queue). A stage downstream of one whose frames are sparse
+(material, triggered by detections on every third frame) waits on a lag counted in that stage's
+frames, several windows of disk frames: while it is idle (nothing queued, waiting for its
+upstream) the hub does not wait for it, up to IDLE_WINDOWS windows. Past that, with every stage
+idle, nothing can move, and the pass stops with one sentence instead of hanging.
 """
 
 from __future__ import annotations
@@ -36,6 +38,9 @@ from matlens.schemas import REGISTRY
 from matlens.flows.errors import FlowError
 
 DISK = "disk"  # the source name of the hub (session and finished sidecars)
+
+
+IDLE_WINDOWS = 4  # how far past its limit an idle stage's feed may fill before the pass is declared stalled
 
 
 class Aborted(Exception):
@@ -89,26 +94,38 @@ class Feed:
         self.on_wait: Callable[[], None] | None = None  # called before blocking (the stage's watermark)
 
     def put(self, source: str, msg) -> None:
-        if source == DISK:
-            with self._room:
-                self.pending_disk += 1
-        self._queue.put((source, msg))
+        self._push((source, msg), disk=source == DISK)
 
     def mark(self, source: str, log_time: float) -> None:
-        self._queue.put((source, log_time))
+        self._push((source, log_time))
 
     def wake(self) -> None:
-        self._queue.put(None)
+        self._push(None)
         with self._room:
             self._room.notify_all()
 
-    def wait_room(self) -> None:
-        """The hub waits here while this stage holds `limit` of its messages unread and is busy.
-        A stage that is idle, waiting for an upstream stage's watermark, is not waited for: that
-        upstream may need more frames first (detect on every third frame, material's workers
-        filling their batches, hold many more disk frames than their own lag)."""
+    def _push(self, item, disk: bool = False) -> None:
+        """Queue an item; under the lock the stage checks its queue with, so `idle` is never
+        left set on a stage that has input."""
         with self._room:
-            while self.pending_disk > self.limit and not self.idle and not self.abort.is_set():
+            if disk:
+                self.pending_disk += 1
+            self._queue.put(item)
+            self.idle = False
+
+    def wait_room(self, feeds: list["Feed"]) -> None:
+        """The hub waits here while this stage holds `limit` of its messages unread, unless the
+        stage is idle, waiting for an upstream stage that may need more frames first (see the
+        module docstring), and holds less than IDLE_WINDOWS times its limit. `feeds`: every
+        feed of the pass, all idle meaning that no stage can move."""
+        with self._room:
+            while self.pending_disk > self.limit and not self.abort.is_set():
+                if self.idle and self.pending_disk <= IDLE_WINDOWS * self.limit:
+                    return
+                if self.idle and all(f.idle for f in feeds):
+                    raise FlowError(f"the one-pass run stalled: {self.stage} holds {self.pending_disk} messages "
+                                    f"waiting for a stage of its pass that answers too rarely; run it with "
+                                    f"--stage-by-stage.")
                 self._room.wait(0.5)
 
     def messages(self) -> Iterator:
@@ -126,14 +143,11 @@ class Feed:
                 return
             if self.on_wait is not None and self._queue.empty():
                 self.on_wait()
-            if self._queue.empty():
-                with self._room:
+            with self._room:
+                if self._queue.empty():
                     self.idle = True
                     self._room.notify_all()
             item = self._queue.get()
-            if self.idle:
-                with self._room:
-                    self.idle = False
             if item is None or self.abort.is_set():
                 raise Aborted()
             source, x = item
@@ -209,7 +223,7 @@ def hub(messages: Iterator, feeds: dict[str, list[Feed]], all_feeds: list[Feed],
             current = m.log_time
             for f in all_feeds:
                 f.mark(DISK, current)
-                f.wait_room()
+                f.wait_room(all_feeds)
         readers = feeds.get(m.topic)
         if readers:
             shared = Decoded(m, m.decode())

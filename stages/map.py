@@ -299,9 +299,9 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "4"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "5"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
-    # by default, so the same output)
+    # by default, so the same output); 5: walls that bound the view found small, sought first and remembered
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -362,6 +362,7 @@ class Map(Stage):
         self.frame_index = -1
         self.processed = 0
         self.heights = np.zeros(4000, np.int64)  # point heights, 1 cm bins from -20 m
+        self.walls: list[tuple[np.ndarray, float]] = []  # (horizontal normal, offset) of walls that bounded a view
         self.cam_up: list[np.ndarray] = []
         self.cam_pos: list[np.ndarray] = []
         self.up = None
@@ -434,6 +435,7 @@ class Map(Stage):
         up = np.array([0.0, 0.0, 1.0]) if mean[2] > np.cos(np.radians(30)) else self.cam_up[0]
         if self.up is not None and not np.allclose(up, self.up):
             self.heights[:] = 0  # the histogram was in another up direction
+            self.walls = []
         self.up = up
 
     def _height_bins(self, pts: np.ndarray) -> np.ndarray:
@@ -451,10 +453,15 @@ class Map(Stage):
 
     def _walls(self, pts: np.ndarray, cam: np.ndarray, candidates: np.ndarray, planes: int = 6,
                iterations: int = 80) -> np.ndarray:
-        """Points on the frame's dominant vertical planes (walls, 2-point RANSAC about `up`),
-        each holding at least `wall_fraction` of the points and 1.2 m tall. Of parallel planes
-        less than 60 cm apart, only the farthest from the camera is a wall: a nearer one is the
-        front of something standing before it (a cupboard, a refrigerator)."""
+        """Points on walls: vertical planes (2-point RANSAC about `up`) 1.2 m tall that hold at
+        least `wall_fraction` of the frame's points, or a fifth of that if the plane bounds the
+        view (under 0.5 % of the points seen beyond it: a side wall at a grazing angle, a strip
+        of wall in a corner; the side of a cupboard has the room beyond it), the bounding ones
+        sought first. Of parallel planes less than 60 cm apart, only the farthest from the
+        camera is a wall: a nearer one is the front of something standing before it (a
+        cupboard, a refrigerator). A bounding wall is remembered (self.walls, map frame), and
+        its points are walls in any later frame whose view it still bounds, so a wall seen
+        whole once stays a wall where a frame shows only a sliver of it."""
         c = self.config
         flags = np.zeros(len(pts), bool)
         idx = np.flatnonzero(candidates)
@@ -469,25 +476,43 @@ class Map(Stage):
         dist_cam = np.linalg.norm(pts - cam, axis=1)
         tol = 0.02 + 0.004 * dist_cam**2
         rng = np.random.default_rng(self.processed)
-        found = []
+        view = rng.integers(0, len(pts), min(len(pts), 2000))  # the whole view, for what lies beyond a plane
+        cam2 = np.array([cam @ e1, cam @ e2])
+        big, least = c["wall_fraction"] * len(pts), c["wall_fraction"] * len(pts) / 5
         remaining = idx
+        for n3, off in self.walls:  # remembered walls that still bound the view
+            n = np.array([n3 @ e1, n3 @ e2])
+            ahead = flat[view] @ n + off
+            if np.mean(ahead < -tol[view]) <= 0.005 and np.median(ahead) > 0:
+                on = np.abs(flat[remaining] @ n + off) < tol[remaining]
+                flags[remaining[on]] = True
+                remaining = remaining[~on]
+        found = []
         for _ in range(planes):
-            if len(remaining) < c["wall_fraction"] * len(pts):
+            if len(remaining) < least:
                 break
             probe = remaining[rng.integers(0, len(remaining), min(len(remaining), 2000))]
             a, b = flat[probe[rng.integers(0, len(probe), (iterations, 2))]].transpose(1, 0, 2)
             d = b - a
             norm = np.linalg.norm(d, axis=1)
-            good = norm > 0.3
+            good = norm > 0.15  # a wall seen in a corner may show only 40 cm of its length
             if not good.any():
                 break
             n = np.stack([-d[good, 1], d[good, 0]], 1) / norm[good, None]
             off = -(n * a[good]).sum(1)
-            score = (np.abs(flat[probe] @ n.T + off) < tol[probe, None]).sum(0)
-            n, off = n[score.argmax()], off[score.argmax()]
+            side = np.where(n @ cam2 + off < 0, -1.0, 1.0)  # the normals face the camera
+            n, off = n * side[:, None], off * side
+            score = (np.abs(flat[probe] @ n.T + off) < tol[probe, None]).sum(0) * (len(remaining) / len(probe))
+            bounds = ((flat[view] @ n.T + off) < -tol[view, None]).mean(0) <= 0.005
+            score[~bounds & (score < big)] = 0
+            score[bounds & (score < least)] = 0
+            if not score.any():
+                break
+            best = int(np.argmax(np.where(bounds, score, 0))) if (bounds & (score > 0)).any() else int(score.argmax())
+            n, off = n[best], off[best]
             on = np.abs(flat[remaining] @ n + off) < tol[remaining]
             sel = remaining[on]
-            if len(sel) < c["wall_fraction"] * len(pts):
+            if len(sel) < least:
                 break
             if np.ptp(height[sel]) < 1.2:  # the side of something, not a wall: look further
                 remaining = remaining[~on]
@@ -495,15 +520,18 @@ class Map(Stage):
             centre = flat[sel].mean(0)
             n = np.linalg.svd(flat[sel] - centre, full_matrices=False)[2][-1]
             off = -float(n @ centre)
-            cam2 = np.array([cam @ e1, cam @ e2])
             if n @ cam2 + off < 0:
                 n, off = -n, -off  # the normal faces the camera: n.x + off is how far in front
             on = np.abs(flat[remaining] @ n + off) < tol[remaining]
-            found.append((remaining[on], n, off, float(n @ cam2 + off)))
+            found.append((remaining[on], n, off, float(n @ cam2 + off), bool(bounds[best])))
             remaining = remaining[~on]
-        for sel, n, off, dist in found:
-            if not any(abs(n @ n2) > 0.97 and d2 > dist and d2 - dist < 0.6 for _, n2, _, d2 in found):
-                flags[sel] = True
+        for sel, n, off, dist, bounding in found:
+            if any(abs(n @ n2) > 0.97 and d2 > dist and d2 - dist < 0.6 for _, n2, _, d2, _ in found):
+                continue
+            flags[sel] = True
+            n3 = n[0] * e1 + n[1] * e2
+            if bounding and not any(abs(n3 @ m) > 0.99 and abs(off - o * np.sign(n3 @ m)) < 0.05 for m, o in self.walls):
+                self.walls.append((n3, off))
         return flags
 
     # ---- lifting and association ----------------------------------------------------

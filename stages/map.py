@@ -480,14 +480,15 @@ class Map(Stage):
         cam2 = np.array([cam @ e1, cam @ e2])
         big, least = c["wall_fraction"] * len(pts), c["wall_fraction"] * len(pts) / 5
         remaining = idx
+        found = []  # (points, normal facing the camera, offset, bounds the view)
         for n3, off in self.walls:  # remembered walls that still bound the view
             n = np.array([n3 @ e1, n3 @ e2])
             ahead = flat[view] @ n + off
             if np.mean(ahead < -tol[view]) <= 0.005 and np.median(ahead) > 0:
                 on = np.abs(flat[remaining] @ n + off) < tol[remaining]
-                flags[remaining[on]] = True
+                flags[remaining[on]] = True  # and a reference for the parallel planes before it
+                found.append((remaining[:0], n, off, False))
                 remaining = remaining[~on]
-        found = []
         for _ in range(planes):
             if len(remaining) < least:
                 break
@@ -495,7 +496,7 @@ class Map(Stage):
             a, b = flat[probe[rng.integers(0, len(probe), (iterations, 2))]].transpose(1, 0, 2)
             d = b - a
             norm = np.linalg.norm(d, axis=1)
-            good = norm > 0.15  # a wall seen in a corner may show only 40 cm of its length
+            good = norm > 0.05  # a wall seen past a corner may show only 15 cm of its length
             if not good.any():
                 break
             n = np.stack([-d[good, 1], d[good, 0]], 1) / norm[good, None]
@@ -523,11 +524,12 @@ class Map(Stage):
             if n @ cam2 + off < 0:
                 n, off = -n, -off  # the normal faces the camera: n.x + off is how far in front
             on = np.abs(flat[remaining] @ n + off) < tol[remaining]
-            found.append((remaining[on], n, off, float(n @ cam2 + off), bool(bounds[best])))
+            found.append((remaining[on], n, off, bool(bounds[best])))
             remaining = remaining[~on]
-        for sel, n, off, dist, bounding in found:
-            if any(abs(n @ n2) > 0.97 and d2 > dist and d2 - dist < 0.6 for _, n2, _, d2, _ in found):
-                continue
+        for sel, n, off, bounding in found:
+            if not len(sel) or any(abs(n @ n2) > 0.97 and 0.1 < np.median(flat[sel] @ n2 + o2) < 0.6
+                                   for _, n2, o2, _ in found):
+                continue  # (10 cm: the same wall found twice, or a door on it)
             flags[sel] = True
             n3 = n[0] * e1 + n[1] * e2
             if bounding and not any(abs(n3 @ m) > 0.99 and abs(off - o * np.sign(n3 @ m)) < 0.05 for m, o in self.walls):

@@ -380,3 +380,47 @@ def test_report_lists_the_maps_objects_with_their_true_materials(session, run, t
     assert files["png"].stat().st_size > 5000
     bad = run_cli("report", str(session.root), "nosuchrun")
     assert bad.returncode == 2 and "no run 'nosuchrun'" in bad.stderr
+
+
+def _room_points(rng, sliver: int):
+    """Map-frame points of one view from (0, 0, 0.4) of a room's corner (up +z): the far wall
+    x = 4, the floor, `sliver` points of the side wall y = 2 seen only 40 cm long (nothing lies
+    beyond it), and a cupboard against the far wall, 1.8 m tall, whose side (y = -1) has the
+    floor and its own front beyond it. Returns points and the truth: which are wall."""
+    def patch(n, fixed_axis, value, lo, hi):
+        p = rng.uniform(lo, hi, (n, 3))
+        p[:, fixed_axis] = value + rng.normal(0, 0.005, n)
+        return p
+    parts = {"far": patch(6000, 0, 4.0, (0, -1.0, 0), (0, 2.0, 2.5)),
+             "floor": patch(3000, 2, 0.0, (0.5, -2.0, 0), (4.0, 2.0, 0)),
+             "sliver": patch(sliver, 1, 2.0, (3.5, 0, 0), (3.9, 0, 2.5)),
+             "cupboard side": patch(300, 1, -1.0, (3.5, 0, 0), (4.0, 0, 1.8)),
+             "cupboard front": patch(400, 0, 3.5, (0, -1.5, 0), (0, -1.0, 1.8))}
+    pts = np.concatenate(list(parts.values()))
+    kind = np.concatenate([[k] * len(v) for k, v in parts.items()])
+    return pts, kind
+
+
+def test_a_wall_seen_only_as_a_sliver_is_a_wall_and_a_cupboard_side_is_not():
+    """A side wall seen at a grazing angle in a corner holds 3 % of the view (under
+    wall_fraction): it bounds the view, so it is a wall (map v4 took it for an object's part);
+    the cupboard's side, as tall and as small, has the room beyond it and is not; the far wall
+    is. A later view that shows only 60 points of that side wall still marks them: the wall
+    is remembered."""
+    rng = np.random.default_rng(3)
+    stage = Map()
+    stage.setup()
+    stage.up = np.array([0.0, 0, 1])
+    cam = np.array([0.0, 0, 0.4])
+    pts, kind = _room_points(rng, 300)
+    assert 0.02 < (kind == "sliver").mean() < 0.05
+    wall = stage._walls(pts, cam, kind != "floor")
+    kind[(kind == "cupboard side") & (pts[:, 0] > 3.85)] = "corner"  # within the far wall's depth noise
+    share = {k: wall[kind == k].mean() for k in np.unique(kind)}
+    assert share["far"] > 0.95 and share["sliver"] > 0.95, share
+    assert share["cupboard side"] < 0.05 and share["cupboard front"] < 0.05 and share["floor"] == 0, share
+    stage.processed += 1
+    pts, kind = _room_points(rng, 60)
+    wall = stage._walls(pts, cam, kind != "floor")
+    side = (kind == "cupboard side") & (pts[:, 0] < 3.85)
+    assert wall[kind == "sliver"].mean() > 0.95 and wall[side].mean() < 0.05

@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from matlens.schemas import REGISTRY
 from matlens.schemas.topics import MATERIALS, OTHER
@@ -117,17 +118,17 @@ def _finest(detections, min_score: float) -> list:
     return [d for d, n in zip(dets, inside.sum(1)) if n < 2]
 
 
-def _stands_out(rgb: np.ndarray, patch: np.ndarray, rest: np.ndarray) -> bool:
+def _stands_out(rgb: np.ndarray, patch: np.ndarray, rest: np.ndarray, brighter: float = 1.35) -> bool:
     """Whether the median colour of points `patch` departs from that of points `rest` (the same
     kind of structure elsewhere) by hue (rg-chromaticity 0.004 apart: a brown door on a grey
     wall is 0.2, an off-white board on an off-white wall 0.008, a wall in a corner's shade
-    0.0005: shading scales all three channels) or by brightness (a third).
+    0.0005: shading scales all three channels) or by brightness (`brighter` times: a third).
     Without enough of the rest to compare with, it cannot be told apart: no."""
     if len(rest) < 50 or not len(patch):
         return False
     a, b = np.median(rgb[patch], 0) + 1.0, np.median(rgb[rest], 0) + 1.0
     hue = np.linalg.norm(a[:2] / a.sum() - b[:2] / b.sum())
-    return bool(hue > 0.004 or abs(np.log(a.sum() / b.sum())) > np.log(1.35))
+    return bool(hue > 0.004 or abs(np.log(a.sum() / b.sum())) > np.log(brighter))
 
 
 class _PlainStructure:
@@ -138,7 +139,8 @@ class _PlainStructure:
     it, or wall) within `REACH` metres around it that no object took. The map's voxels are
     read once per call of `confirmed`, and only when some object is mostly structure."""
 
-    REACH = 1.0
+    REACH, RING = 1.0, 0.3
+    BRIGHTER = 1.6  # a voxel's colour is the mean of its views: a wall seen only at a grazing angle is darker
 
     def __init__(self, stage: "Map"):
         self.stage = stage
@@ -179,7 +181,17 @@ class _PlainStructure:
         lo, hi = self.ijk[rows].min(0) - reach, self.ijk[rows].max(0) + reach
         near = np.all((self.ijk >= lo) & (self.ijk <= hi), 1) & self.free
         kind = self.floorish[struct].mean() >= 0.5
-        return not _stands_out(self.colours, struct, np.flatnonzero(near & (self.floorish == kind)))
+        near &= self.floorish == kind
+        if not kind and self.stage.walls:  # a wall: compared with the same wall only (another is lit otherwise)
+            centres = (self.ijk + 0.5) * vm.voxel_size
+            gap = np.abs(np.stack([centres @ n for n, _ in self.stage.walls], 1) + [o for _, o in self.stage.walls])
+            mine = np.bincount(gap[struct].argmin(1), minlength=gap.shape[1]).argmax()
+            near &= gap[:, mine] < 2.5 * vm.voxel_size
+        near = np.flatnonzero(near)
+        ring = near[cKDTree(self.ijk[struct]).query(self.ijk[near], distance_upper_bound=self.RING / vm.voxel_size)[0]
+                    < np.inf] if len(near) else near
+        # the structure right around it first: light falls off across a wall, a poster's edge is sharp
+        return not _stands_out(self.colours, struct, ring if len(ring) >= 50 else near, self.BRIGHTER)
 
 
 class MapObject:
@@ -390,12 +402,13 @@ class Map(Stage):
         self.heights += np.bincount(self._height_bins(pts), minlength=len(self.heights))
         floor = self.floor_height()
         on_floor = pts @ self.up < floor + c["floor_clearance"] if floor is not None else np.zeros(len(pts), bool)
-        structure = on_floor | self._walls(pts, T[:3, 3], ~on_floor)
+        walls = self._walls(pts, T[:3, 3], ~on_floor)
+        structure = on_floor | (walls > 0)
         frame_keys, inverse = self.vmap.integrate(pts, rgb, self.processed, structure)
         dets = frame.get(c["detections_topic"])
         mats = frame.get(c["materials_topic"])
         if dets is not None and len(pts):
-            self._objects_from(dets, mats, pts, z, pu, pv, rgb, structure, on_floor, frame_keys, inverse,
+            self._objects_from(dets, mats, pts, z, pu, pv, rgb, walls, on_floor, frame_keys, inverse,
                                frame.get(c["classes_topic"]))
         self.processed += 1
         kept = self.confirmed()
@@ -463,7 +476,7 @@ class Map(Stage):
         its points are walls in any later frame whose view it still bounds, so a wall seen
         whole once stays a wall where a frame shows only a sliver of it."""
         c = self.config
-        flags = np.zeros(len(pts), bool)
+        flags = np.zeros(len(pts), np.int32)
         idx = np.flatnonzero(candidates)
         if len(idx) < 100:
             return flags
@@ -486,7 +499,7 @@ class Map(Stage):
             ahead = flat[view] @ n + off
             if np.mean(ahead < -tol[view]) <= 0.005 and np.median(ahead) > 0:
                 on = np.abs(flat[remaining] @ n + off) < tol[remaining]
-                flags[remaining[on]] = True  # and a reference for the parallel planes before it
+                flags[remaining[on]] = len(found) + 1  # and a reference for the parallel planes before it
                 found.append((remaining[:0], n, off, False))
                 remaining = remaining[~on]
         for _ in range(planes):
@@ -526,19 +539,21 @@ class Map(Stage):
             on = np.abs(flat[remaining] @ n + off) < tol[remaining]
             found.append((remaining[on], n, off, bool(bounds[best])))
             remaining = remaining[~on]
-        for sel, n, off, bounding in found:
+        for label, (sel, n, off, bounding) in enumerate(found, 1):
             if not len(sel) or any(abs(n @ n2) > 0.97 and 0.1 < np.median(flat[sel] @ n2 + o2) < 0.6
                                    for _, n2, o2, _ in found):
                 continue  # (10 cm: the same wall found twice, or a door on it)
-            flags[sel] = True
+            flags[sel] = label
             n3 = n[0] * e1 + n[1] * e2
             if bounding and not any(abs(n3 @ m) > 0.99 and abs(off - o * np.sign(n3 @ m)) < 0.05 for m, o in self.walls):
                 self.walls.append((n3, off))
         return flags
 
     # ---- lifting and association ----------------------------------------------------
-    def _lift(self, box, z, pu, pv, structure, on_floor, pkeys, rgb):
-        """Indices of the points of one detection that belong to the object (None: too few)."""
+    def _lift(self, box, z, pu, pv, walls, on_floor, pkeys, rgb):
+        """Indices of the points of one detection that belong to the object (None: too few);
+        `walls` the plane of each point (_walls: 0 none)."""
+        structure = on_floor | (walls > 0)
         c = self.config
         x1, y1, x2, y2 = box_corners(box)
         idx = np.flatnonzero((pu >= x1) & (pu < x2) & (pv >= y1) & (pv < y2))
@@ -551,8 +566,12 @@ class Map(Stage):
             # if its colour departs from the rest of that structure (a strip of wall between a
             # corner and a door is a plane's face to the detector, and no object); wall and
             # floor both (a desk seen through its legs) is not a flush object
-            kind = on_floor if floor_share >= 0.9 else structure & ~on_floor
-            if rgb is not None and not _stands_out(rgb, idx[flush], np.setdiff1d(np.flatnonzero(kind), idx)):
+            if floor_share >= 0.9:
+                kind = on_floor
+            else:  # the same wall (a side wall seen at a grazing angle is darker than the far one)
+                kind = walls == np.bincount(walls[idx][flush]).argmax()
+            if rgb is not None and not _stands_out(rgb, idx[flush & kind[idx]],
+                                                   np.setdiff1d(np.flatnonzero(kind), idx)):
                 return None
             idx, contact = idx[flush], idx[:0]
         else:
@@ -572,7 +591,7 @@ class Map(Stage):
         near = np.unique((pkeys[idx][:, None] + _NEIGHBOUR_STEPS[None]).reshape(-1))
         return np.concatenate([idx, contact[np.isin(pkeys[contact], near)]])
 
-    def _objects_from(self, dets, mats, pts, z, pu, pv, rgb, structure, on_floor, frame_keys, inverse,
+    def _objects_from(self, dets, mats, pts, z, pu, pv, rgb, walls, on_floor, frame_keys, inverse,
                       classified=None) -> None:
         c = self.config
         by_id = _by_id(classified)
@@ -587,7 +606,7 @@ class Map(Stage):
         lifted = []
         pkeys = frame_keys[inverse]
         for det in _finest(dets.detections, c["min_score"]):
-            idx = self._lift(det.bbox, z, pu, pv, structure, on_floor, pkeys, rgb)
+            idx = self._lift(det.bbox, z, pu, pv, walls, on_floor, pkeys, rgb)
             if idx is None:
                 continue
             keys = frame_keys[np.unique(inverse[idx])]

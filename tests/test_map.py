@@ -414,13 +414,13 @@ def test_a_wall_seen_only_as_a_sliver_is_a_wall_and_a_cupboard_side_is_not():
     cam = np.array([0.0, 0, 0.4])
     pts, kind = _room_points(rng, 300)
     assert 0.02 < (kind == "sliver").mean() < 0.05
-    wall = stage._walls(pts, cam, kind != "floor")
+    wall = stage._walls(pts, cam, kind != "floor") > 0
     kind[(kind == "cupboard side") & (pts[:, 0] > 3.85)] = "corner"  # within the far wall's depth noise
     share = {k: wall[kind == k].mean() for k in np.unique(kind)}
     assert share["far"] > 0.95 and share["sliver"] > 0.95, share
     assert share["cupboard side"] < 0.05 and share["cupboard front"] < 0.05 and share["floor"] == 0, share
     stage.processed += 1
     pts, kind = _room_points(rng, 60)
-    wall = stage._walls(pts, cam, kind != "floor")
+    wall = stage._walls(pts, cam, kind != "floor") > 0
     side = (kind == "cupboard side") & (pts[:, 0] < 3.85)
     assert wall[kind == "sliver"].mean() > 0.95 and wall[side].mean() < 0.05

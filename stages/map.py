@@ -162,7 +162,7 @@ class _PlainStructure:
         self.floorish = height < floor + 0.15 if floor is not None else np.zeros(len(vm.keys), bool)
         self.colours = vm.colours().astype(np.float64)
 
-    def __call__(self, keys: np.ndarray) -> bool:
+    def __call__(self, keys: np.ndarray, views: int = 2) -> bool:
         vm = self.vm
         if len(vm.keys) == 0:
             return False
@@ -175,6 +175,8 @@ class _PlainStructure:
         struct = rows[self.structure[rows]]
         if len(struct) < 0.6 * len(rows):
             return False
+        if views < 2:
+            return True  # a patch of wall or floor seen once: its colour may be one view's light
         if self.ijk is None:
             self._prepare()
         reach = int(np.ceil(self.REACH / vm.voxel_size))
@@ -694,7 +696,7 @@ class Map(Stage):
         plain = _PlainStructure(self)
         for o in sorted(range(len(self.objects)), key=lambda i: -self.objects[i].observations):
             mk, ms = self.objects[o].members(c["member_ratio"], c["min_hits"])
-            if not len(mk) or plain(mk):
+            if not len(mk) or plain(mk, self.objects[o].observations):
                 continue
             if any(self.objects[k].cls == self.objects[o].cls and np.isin(mk, km, assume_unique=True).mean() >= 0.4
                    for k, (km, _) in kept.items()):

@@ -233,9 +233,11 @@ class MapObject:
         ok = (self.hits >= need) & (share >= ratio)
         return self.keys[ok], share[ok] + 1e-3 * np.minimum(self.hits[ok], 100)
 
-    def fuse(self, probabilities: np.ndarray) -> None:
+    def fuse(self, probabilities: np.ndarray, weight: float = 1.0) -> None:
+        """One view's material, its log-probabilities scaled by `weight` (the share of the box
+        that is the object: the material stage saw the whole crop, mostly wall if the box was)."""
         p = (1 - ALPHA) * probabilities + ALPHA / len(MATERIALS)
-        self.logp += np.log(p)
+        self.logp += weight * np.log(p)
         self.materials += 1
 
     def vote(self, probabilities: dict[str, float], weight: float, objectness: float) -> None:
@@ -613,10 +615,13 @@ class Map(Stage):
                 continue
             keys = frame_keys[np.unique(inverse[idx])]
             cls = det.results[0].hypothesis.class_id if len(det.results) else ""
-            lifted.append((det.id, cls, keys, pts[idx].mean(0)))
+            x1, y1, x2, y2 = box_corners(det.bbox)
+            inside = np.count_nonzero((pu >= x1) & (pu < x2) & (pv >= y1) & (pv < y2))
+            share = len(idx) / max(inside, 1)  # how much of the box (and of the crop the material saw) is the object
+            lifted.append((det.id, cls, keys, pts[idx].mean(0), share))
         # greedy association: best voxel overlap first, then nearest centroid
         pairs = []
-        for d, (_, cls, keys, centre) in enumerate(lifted):
+        for d, (_, cls, keys, centre, _) in enumerate(lifted):
             for o, obj in enumerate(self.objects):
                 if obj.cls != cls:
                     continue
@@ -635,7 +640,7 @@ class Map(Stage):
             if d not in match and o not in used:
                 match[d] = o
                 used.add(o)
-        for d, (det_id, cls, keys, centre) in enumerate(lifted):
+        for d, (det_id, cls, keys, centre, share) in enumerate(lifted):
             if d in match:
                 obj = self.objects[match[d]]
             else:
@@ -643,7 +648,7 @@ class Map(Stage):
                 self.objects.append(obj)
             obj.add(keys, frame_keys, centre)
             if det_id in probs:
-                obj.fuse(probs[det_id])
+                obj.fuse(probs[det_id], min(1.0, share))
             if votes.get(det_id):
                 obj.vote(*votes[det_id])
 

@@ -9,12 +9,17 @@ simulated rover, too few views for carving and material fusion.
   smooth_depth: without it D435 noise at 3 m smears every surface over a 20 cm thick shell),
   every `stride`-th pixel up to `max_depth`, is back-projected with the frame's pose into the
   voxel hash of stages/voxels.py (colour, observation counts, bounded by `max_voxels`).
-- Structure: points within `floor_clearance` of the floor and points on the frame's dominant
-  vertical planes (walls, see _walls) are structure; each voxel counts the frames it was.
+- Structure: points within `floor_clearance` of the floor and points on walls are structure;
+  each voxel counts the frames it was. Walls (_walls) are the frame's vertical planes 1.2 m
+  tall holding `wall_fraction` of its points, or a fifth of that when the plane bounds the
+  view (a side wall at a grazing angle, the strip past a corner), less the fronts of things
+  10-60 cm before a wall; a wall that bounded a view is remembered and marks its points in
+  every later frame whose view it still bounds.
 - Lifting: structure points inside a detection's box are dropped, unless the box holds almost
   nothing else (85 %) and they lie on one kind of structure, floor or wall (90 %): a poster, a
-  door, a mat, where the object is that patch of plane (a desk seen through its legs shows
-  both floor and wall). The
+  door, a mat, where the object is that patch of plane if its colour departs from the rest of
+  the same floor or the same wall in the frame (a desk seen through its legs shows both floor
+  and wall). The
   rest is cut at depth gaps (larger than `gap`, or 3 % of the depth) and the nearest cluster
   holding a quarter of the points is the object; background seen around and through it is the
   rest. Structure points in voxels touching the object's are added back: its foot on the
@@ -25,11 +30,15 @@ simulated rover, too few views for carving and material fusion.
   frames it was detected in that saw the voxel (`seen`) and those whose lifted points fell in
   it (`hits`); its voxels are those with hits / seen >= `member_ratio`. This carves away
   what only some views put inside the box (floor in the box's corners, wall beside it). An
-  object mostly made of another's voxels and seen less often is a duplicate and not shown.
+  object mostly made of another's voxels and seen less often is a duplicate and not shown;
+  one mostly made of structure is shown only if seen twice and its colour departs from that
+  floor or wall around it (_PlainStructure).
 - Materials: log-probability Bayesian fusion (Kimera-Semantics): each observation adds
-  log((1 - a) p + a / K), a = 0.1 (an observation is right at most 90 % of the time, so one
-  confident wrong frame cannot outvote many right ones); the label is the fused argmax, or
-  `other` below `other_threshold`. Objects without any material message stay `other`.
+  w log((1 - a) p + a / K), a = 0.1 (an observation is right at most 90 % of the time, so one
+  confident wrong frame cannot outvote many right ones), w the share of the box's points that
+  are the object (the material stage judged the whole crop: a box mostly wall is mostly the
+  wall's material); the label is the fused argmax, or `other` below `other_threshold`.
+  Objects without any material message stay `other`.
 - Classes: each detection's classified copy (/matlens/detections/classified, the material
   stage's class head) votes for its object: the hypotheses' probabilities (renormalised over
   the ones it carries), weighted by the detection's score (an `unknown`-only detection adds
@@ -134,10 +143,12 @@ def _stands_out(rgb: np.ndarray, patch: np.ndarray, rest: np.ndarray, brighter: 
 class _PlainStructure:
     """Tells an object that is only a piece of wall or floor (a strip of wall a detection
     took for a face, a slab behind what stood in front of it) from a poster, a door or a mat:
-    most (60 %) of its voxels are structure in most of their frames, and their median colour
-    does not stand out from the structure voxels of the same kind (floor, up to 15 cm above
-    it, or wall) within `REACH` metres around it that no object took. The map's voxels are
-    read once per call of `confirmed`, and only when some object is mostly structure."""
+    most (60 %) of its voxels are structure in most of their frames, and it was seen once
+    only, or their median colour does not stand out from the structure voxels of the same
+    kind (floor, up to 15 cm above it, or the same remembered wall) that no object took,
+    within `RING` metres of it if there are enough of those, else within `REACH` metres,
+    by `BRIGHTER` times in brightness. The map's voxels are read once per call of
+    `confirmed`, and only when some object is mostly structure."""
 
     REACH, RING = 1.0, 0.3
     BRIGHTER = 1.6  # a voxel's colour is the mean of its views: a wall seen only at a grazing angle is darker

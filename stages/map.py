@@ -22,7 +22,8 @@ simulated rover, too few views for carving and material fusion.
   and wall). The
   rest is cut at depth gaps (larger than `gap`, or 3 % of the depth) and the nearest cluster
   holding a quarter of the points is the object; background seen around and through it is the
-  rest. Structure points in voxels touching the object's are added back: its foot on the
+  rest; of that, the largest piece, 26-connected in cells of 3 voxels (two things side by side
+  at one depth in one box). Structure points in voxels touching the object's are added back: its foot on the
   floor, its back against the wall (such a voxel holds both surfaces; the object's claim wins).
 - Objects over time: a detection joins the persistent object of the same class whose voxels
   it overlaps most (at least `assoc_overlap` of its voxels), or failing that the nearest one
@@ -81,7 +82,7 @@ from .geometry import box_corners, pose_matrix
 from .images import image_array
 from matlens.schemas.topics import UNKNOWN
 from .voxels import NEIGHBOUR_STEPS as _NEIGHBOUR_STEPS
-from .voxels import VoxelMap, mscc, unpack
+from .voxels import VoxelMap, components, mscc, unpack
 from matlens.schemas.rosviz import map_markers
 from matlens.schemas.topics import MAP_MARKERS
 from matlens.schemas.topics import (BOX_MATERIALS, CLASSIFIED, COLOR, COLOR_INFO, DEPTH, DETECTIONS, MAP_VOXELS, OBJECTS, SLAM_STATE,
@@ -328,7 +329,9 @@ class Map(Stage):
     name = "map"
     version = "5"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
-    # by default, so the same output); 5: walls that bound the view found small, sought first and remembered
+    # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
+    # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
+    # object's share of its box; the largest piece of a lifted box
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -601,6 +604,11 @@ class Map(Stage):
         big = np.flatnonzero(sizes >= 0.25 * len(zs))
         k = int(big[0]) if len(big) else int(sizes.argmax())
         idx = idx[order[bounds[k]:bounds[k + 1]]]
+        # of what is left, the largest piece, 26-connected in cells of 3 voxels (a gap narrower
+        # than a cell never splits): with the wall between them taken out, two things side by
+        # side at one depth in one box are two pieces
+        piece = components(unpack(pkeys[idx]) // 3)
+        idx = idx[piece == np.bincount(piece).argmax()]
         # wall or floor points in voxels touching the object's are its contact (its foot, its
         # back against the wall): the voxel holds both surfaces, and the object's claim wins
         near = np.unique((pkeys[idx][:, None] + _NEIGHBOUR_STEPS[None]).reshape(-1))

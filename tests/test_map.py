@@ -147,16 +147,17 @@ def _header(t):
                         stamp=REGISTRY.new("builtin_interfaces/msg/Time", sec=t // 10**9, nanosec=t % 10**9))
 
 
-def _wall_and_box_frames(n=8, w=320, h=240, f=300.0):
+def _wall_and_box_frames(n=8, w=320, h=240, f=300.0, margins=None, materials=None, slide=0.6):
     """A wall 3 m away filling the view and a 0.4 m square face 2 m away, from n camera positions
-    sliding sideways; its 2D box has a 20 px margin of wall all round."""
+    `slide` m apart end to end; its 2D box has a margin of wall all round (`margins[i]` px, 20
+    by default) and the material stage calls it `materials[i]` (wood by default) at confidence 8."""
     cx, cy = w / 2, h / 2
     info = REGISTRY.new("sensor_msgs/msg/CameraInfo", height=h, width=w, k=[f, 0, cx, 0, f, cy, 0, 0, 1])
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     rng = np.random.default_rng(1)
     for i in range(n):
         t = 10**9 * (i + 1)
-        shift = -0.3 + 0.6 * i / (n - 1)           # camera x in the map frame
+        shift = slide * (i / (n - 1) - 0.5)        # camera x in the map frame
         x, y = (u - cx) / f, (v - cy) / f          # ray directions at z = 1
         z = np.full((h, w), 3.0)
         on_box = (np.abs(x * 2.0 + shift) <= 0.2) & (np.abs(y * 2.0) <= 0.2)
@@ -165,7 +166,8 @@ def _wall_and_box_frames(n=8, w=320, h=240, f=300.0):
         depth = np.round(z * 1000).astype(np.uint16)
         cols = np.flatnonzero(on_box.any(0))
         rows = np.flatnonzero(on_box.any(1))
-        x1, x2, y1, y2 = cols[0] - 20, cols[-1] + 21, rows[0] - 20, rows[-1] + 21
+        m = margins[i] if margins else 20
+        x1, x2, y1, y2 = max(cols[0] - m, 0), min(cols[-1] + 1 + m, w), max(rows[0] - m, 0), min(rows[-1] + 1 + m, h)
         bbox = REGISTRY.new("vision_msgs/msg/BoundingBox2D", center=REGISTRY.new(
             "vision_msgs/msg/Pose2D", position=REGISTRY.new("vision_msgs/msg/Point2D", x=(x1 + x2) / 2, y=(y1 + y2) / 2)),
             size_x=float(x2 - x1), size_y=float(y2 - y1))
@@ -174,7 +176,7 @@ def _wall_and_box_frames(n=8, w=320, h=240, f=300.0):
         dets = REGISTRY.new("vision_msgs/msg/Detection2DArray", header=_header(t), detections=[
             REGISTRY.new("vision_msgs/msg/Detection2D", header=_header(t), results=[hyp], bbox=bbox, id="0")])
         mats = REGISTRY.new("matlens_msgs/msg/MaterialArray", header=_header(t), classes=list(MATERIALS),
-                            materials=[material_of("0", "wood", 8.0)])
+                            materials=[material_of("0", materials[i] if materials else "wood", 8.0)])
         pose = REGISTRY.new("geometry_msgs/msg/PoseStamped", header=_header(t), pose=REGISTRY.new(
             "geometry_msgs/msg/Pose", position=REGISTRY.new("geometry_msgs/msg/Point", x=-shift, y=0.0, z=0.0),
             orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)))
@@ -424,3 +426,24 @@ def test_a_wall_seen_only_as_a_sliver_is_a_wall_and_a_cupboard_side_is_not():
     wall = stage._walls(pts, cam, kind != "floor") > 0
     side = (kind == "cupboard side") & (pts[:, 0] < 3.85)
     assert wall[kind == "sliver"].mean() > 0.95 and wall[side].mean() < 0.05
+
+
+def test_a_view_whose_box_is_mostly_wall_votes_little_for_the_material():
+    """Five views box the face with 40 px of wall all round (the face is a fifth of the box) and
+    call it wood, as the material stage does for a crop that is mostly wall; three tight boxes
+    call it cardboard. The face is cardboard: each view's material counts by the share of its
+    box that is the object (map v4 counted them alike: wood, 5 to 3)."""
+    tight, loose = 2, 40
+    margins = [tight, loose, tight, loose, loose, tight, loose, loose]
+    materials = ["cardboard" if m == tight else "wood" for m in margins]
+    stage = Map(every=1, snapshot_every=0)
+    stage.setup()
+    for frame in _wall_and_box_frames(margins=margins, materials=materials, slide=0.0):
+        stage.process(frame)
+    outs = {o.topic: o.msg for o in stage.finish()}
+    objects = outs["/matlens/objects"].objects
+    assert len(objects) == 1 and objects[0].observations == 8
+    assert objects[0].material == "cardboard"
+    vox = outs["/matlens/map/voxels"]
+    labels = np.asarray(vox.labels)
+    assert set(np.unique(labels)) == {UNLABELLED, MATERIALS.index("cardboard")}

@@ -146,7 +146,8 @@ class _PlainStructure:
     took for a face, a slab behind what stood in front of it) from a poster, a door or a mat:
     most (60 %) of its voxels are structure in most of their frames, and it was seen once
     only, or their median colour does not stand out from the structure voxels of the same
-    kind (floor, up to 15 cm above it, or the same remembered wall) that no object took,
+    kind (floor, up to 15 cm above it, or the same remembered wall) that no object took or
+    touches,
     within `RING` metres of it if there are enough of those, else within `REACH` metres,
     by `BRIGHTER` times in brightness. The map's voxels are read once per call of
     `confirmed`, and only when some object is mostly structure."""
@@ -167,6 +168,9 @@ class _PlainStructure:
         claimed = np.isin(vm.keys, np.concatenate(hit)) if hit else np.zeros(len(vm.keys), bool)
         # the structure to compare with: what no object ever took (a door's voxels are structure too)
         self.free = self.structure & ~claimed
+        if hit:  # nor touches it: a door's edge voxel mixes the door's colour into the wall's
+            edge = np.unique((np.concatenate(hit)[:, None] + _NEIGHBOUR_STEPS[None]).reshape(-1))
+            self.free &= ~np.isin(vm.keys, edge)
         self.ijk = unpack(vm.keys)
         floor = self.stage.floor_height() if self.stage.up is not None else None
         height = ((self.ijk + 0.5) * vm.voxel_size) @ self.stage.up if floor is not None else None

@@ -11,15 +11,21 @@ networks spend nothing on frames the map would skip).
   smooth_depth: without it D435 noise at 3 m smears every surface over a 20 cm thick shell),
   every `stride`-th pixel up to `max_depth`, is back-projected with the frame's pose into the
   voxel hash of stages/voxels.py (colour, observation counts, bounded by `max_voxels`).
-- Structure: points within `floor_clearance` of the floor and points on the frame's dominant
-  vertical planes (walls, see _walls) are structure; each voxel counts the frames it was.
+- Structure: points within `floor_clearance` of the floor and points on walls are structure;
+  each voxel counts the frames it was. Walls (_walls) are the frame's vertical planes 1.2 m
+  tall holding `wall_fraction` of its points, or a fifth of that when the plane bounds the
+  view (a side wall at a grazing angle, the strip past a corner), less the fronts of things
+  10-60 cm before a wall; a wall that bounded a view is remembered and marks its points in
+  every later frame whose view it still bounds.
 - Lifting: structure points inside a detection's box are dropped, unless the box holds almost
   nothing else (85 %) and they lie on one kind of structure, floor or wall (90 %): a poster, a
-  door, a mat, where the object is that patch of plane (a desk seen through its legs shows
-  both floor and wall). The
+  door, a mat, where the object is that patch of plane if its colour departs from the rest of
+  the same floor or the same wall in the frame (a desk seen through its legs shows both floor
+  and wall). The
   rest is cut at depth gaps (larger than `gap`, or 3 % of the depth) and the nearest cluster
   holding a quarter of the points is the object; background seen around and through it is the
-  rest. Structure points in voxels touching the object's are added back: its foot on the
+  rest; of that, the largest piece, 26-connected in cells of 3 voxels (two things side by side
+  at one depth in one box). Structure points in voxels touching the object's are added back: its foot on the
   floor, its back against the wall (such a voxel holds both surfaces; the object's claim wins).
 - Objects over time: a detection joins the persistent object of the same class whose voxels
   it overlaps most (at least `assoc_overlap` of its voxels), or failing that the nearest one
@@ -27,11 +33,15 @@ networks spend nothing on frames the map would skip).
   frames it was detected in that saw the voxel (`seen`) and those whose lifted points fell in
   it (`hits`); its voxels are those with hits / seen >= `member_ratio`. This carves away
   what only some views put inside the box (floor in the box's corners, wall beside it). An
-  object mostly made of another's voxels and seen less often is a duplicate and not shown.
+  object mostly made of another's voxels and seen less often is a duplicate and not shown;
+  one mostly made of structure is shown only if seen twice and its colour departs from that
+  floor or wall around it (_PlainStructure).
 - Materials: log-probability Bayesian fusion (Kimera-Semantics): each observation adds
-  log((1 - a) p + a / K), a = 0.1 (an observation is right at most 90 % of the time, so one
-  confident wrong frame cannot outvote many right ones); the label is the fused argmax, or
-  `other` below `other_threshold`. Objects without any material message stay `other`.
+  w log((1 - a) p + a / K), a = 0.1 (an observation is right at most 90 % of the time, so one
+  confident wrong frame cannot outvote many right ones), w the share of the box's points that
+  are the object (the material stage judged the whole crop: a box mostly wall is mostly the
+  wall's material); the label is the fused argmax, or `other` below `other_threshold`.
+  Objects without any material message stay `other`.
 - Classes: each detection's classified copy (/matlens/detections/classified, the material
   stage's class head) votes for its object: the hypotheses' probabilities (renormalised over
   the ones it carries), weighted by the detection's score (an `unknown`-only detection adds
@@ -64,6 +74,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from matlens.schemas import REGISTRY
 from matlens.schemas.topics import MATERIALS, OTHER
@@ -73,7 +84,7 @@ from .geometry import box_corners, pose_matrix
 from .images import image_array
 from matlens.schemas.topics import UNKNOWN
 from .voxels import NEIGHBOUR_STEPS as _NEIGHBOUR_STEPS
-from .voxels import VoxelMap, mscc, unpack
+from .voxels import VoxelMap, components, mscc, unpack
 from matlens.schemas.rosviz import map_markers
 from matlens.schemas.topics import MAP_MARKERS
 from matlens.schemas.topics import (BOX_MATERIALS, CLASSIFIED, COLOR, COLOR_INFO, DEPTH, DETECTIONS, MAP_VOXELS, OBJECTS, SLAM_STATE,
@@ -119,28 +130,32 @@ def _finest(detections, min_score: float) -> list:
     return [d for d, n in zip(dets, inside.sum(1)) if n < 2]
 
 
-def _stands_out(rgb: np.ndarray, patch: np.ndarray, rest: np.ndarray) -> bool:
+def _stands_out(rgb: np.ndarray, patch: np.ndarray, rest: np.ndarray, brighter: float = 1.35) -> bool:
     """Whether the median colour of points `patch` departs from that of points `rest` (the same
     kind of structure elsewhere) by hue (rg-chromaticity 0.004 apart: a brown door on a grey
     wall is 0.2, an off-white board on an off-white wall 0.008, a wall in a corner's shade
-    0.0005: shading scales all three channels) or by brightness (a third).
+    0.0005: shading scales all three channels) or by brightness (`brighter` times: a third).
     Without enough of the rest to compare with, it cannot be told apart: no."""
     if len(rest) < 50 or not len(patch):
         return False
     a, b = np.median(rgb[patch], 0) + 1.0, np.median(rgb[rest], 0) + 1.0
     hue = np.linalg.norm(a[:2] / a.sum() - b[:2] / b.sum())
-    return bool(hue > 0.004 or abs(np.log(a.sum() / b.sum())) > np.log(1.35))
+    return bool(hue > 0.004 or abs(np.log(a.sum() / b.sum())) > np.log(brighter))
 
 
 class _PlainStructure:
     """Tells an object that is only a piece of wall or floor (a strip of wall a detection
     took for a face, a slab behind what stood in front of it) from a poster, a door or a mat:
-    most (60 %) of its voxels are structure in most of their frames, and their median colour
-    does not stand out from the structure voxels of the same kind (floor, up to 15 cm above
-    it, or wall) within `REACH` metres around it that no object took. The map's voxels are
-    read once per call of `confirmed`, and only when some object is mostly structure."""
+    most (60 %) of its voxels are structure in most of their frames, and it was seen once
+    only, or their median colour does not stand out from the structure voxels of the same
+    kind (floor, up to 15 cm above it, or the same remembered wall) that no object took or
+    touches,
+    within `RING` metres of it if there are enough of those, else within `REACH` metres,
+    by `BRIGHTER` times in brightness. The map's voxels are read once per call of
+    `confirmed`, and only when some object is mostly structure."""
 
-    REACH = 1.0
+    REACH, RING = 1.0, 0.3
+    BRIGHTER = 1.6  # a voxel's colour is the mean of its views: a wall seen only at a grazing angle is darker
 
     def __init__(self, stage: "Map"):
         self.stage = stage
@@ -155,6 +170,9 @@ class _PlainStructure:
         claimed = np.isin(vm.keys, np.concatenate(hit)) if hit else np.zeros(len(vm.keys), bool)
         # the structure to compare with: what no object ever took (a door's voxels are structure too)
         self.free = self.structure & ~claimed
+        if hit:  # nor touches it: a door's edge voxel mixes the door's colour into the wall's
+            edge = np.unique((np.concatenate(hit)[:, None] + _NEIGHBOUR_STEPS[None]).reshape(-1))
+            self.free &= ~np.isin(vm.keys, edge)
         self.ijk = unpack(vm.keys)
         floor = self.stage.floor_height() if self.stage.up is not None else None
         height = ((self.ijk + 0.5) * vm.voxel_size) @ self.stage.up if floor is not None else None
@@ -162,7 +180,7 @@ class _PlainStructure:
         self.floorish = height < floor + 0.15 if floor is not None else np.zeros(len(vm.keys), bool)
         self.colours = vm.colours().astype(np.float64)
 
-    def __call__(self, keys: np.ndarray) -> bool:
+    def __call__(self, keys: np.ndarray, views: int = 2) -> bool:
         vm = self.vm
         if len(vm.keys) == 0:
             return False
@@ -175,13 +193,25 @@ class _PlainStructure:
         struct = rows[self.structure[rows]]
         if len(struct) < 0.6 * len(rows):
             return False
+        if views < 2:
+            return True  # a patch of wall or floor seen once: its colour may be one view's light
         if self.ijk is None:
             self._prepare()
         reach = int(np.ceil(self.REACH / vm.voxel_size))
         lo, hi = self.ijk[rows].min(0) - reach, self.ijk[rows].max(0) + reach
         near = np.all((self.ijk >= lo) & (self.ijk <= hi), 1) & self.free
         kind = self.floorish[struct].mean() >= 0.5
-        return not _stands_out(self.colours, struct, np.flatnonzero(near & (self.floorish == kind)))
+        near &= self.floorish == kind
+        if not kind and self.stage.walls:  # a wall: compared with the same wall only (another is lit otherwise)
+            centres = (self.ijk + 0.5) * vm.voxel_size
+            gap = np.abs(np.stack([centres @ n for n, _ in self.stage.walls], 1) + [o for _, o in self.stage.walls])
+            mine = np.bincount(gap[struct].argmin(1), minlength=gap.shape[1]).argmax()
+            near &= gap[:, mine] < 2.5 * vm.voxel_size
+        near = np.flatnonzero(near)
+        ring = near[cKDTree(self.ijk[struct]).query(self.ijk[near], distance_upper_bound=self.RING / vm.voxel_size)[0]
+                    < np.inf] if len(near) else near
+        # the structure right around it first: light falls off across a wall, a poster's edge is sharp
+        return not _stands_out(self.colours, struct, ring if len(ring) >= 50 else near, self.BRIGHTER)
 
 
 class MapObject:
@@ -221,9 +251,11 @@ class MapObject:
         ok = (self.hits >= need) & (share >= ratio)
         return self.keys[ok], share[ok] + 1e-3 * np.minimum(self.hits[ok], 100)
 
-    def fuse(self, probabilities: np.ndarray) -> None:
+    def fuse(self, probabilities: np.ndarray, weight: float = 1.0) -> None:
+        """One view's material, its log-probabilities scaled by `weight` (the share of the box
+        that is the object: the material stage saw the whole crop, mostly wall if the box was)."""
         p = (1 - ALPHA) * probabilities + ALPHA / len(MATERIALS)
-        self.logp += np.log(p)
+        self.logp += weight * np.log(p)
         self.materials += 1
 
     def vote(self, probabilities: dict[str, float], weight: float, objectness: float) -> None:
@@ -301,9 +333,11 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "4"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "5"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
-    # by default, so the same output)
+    # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
+    # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
+    # object's share of its box; the largest piece of a lifted box
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -365,6 +399,7 @@ class Map(Stage):
         self.frame_index = -1
         self.processed = 0
         self.heights = np.zeros(4000, np.int64)  # point heights, 1 cm bins from -20 m
+        self.walls: list[tuple[np.ndarray, float]] = []  # (horizontal normal, offset) of walls that bounded a view
         self.cam_up: list[np.ndarray] = []
         self.cam_pos: list[np.ndarray] = []
         self.up = None
@@ -394,12 +429,13 @@ class Map(Stage):
         self.heights += np.bincount(self._height_bins(pts), minlength=len(self.heights))
         floor = self.floor_height()
         on_floor = pts @ self.up < floor + c["floor_clearance"] if floor is not None else np.zeros(len(pts), bool)
-        structure = on_floor | self._walls(pts, T[:3, 3], ~on_floor)
+        walls = self._walls(pts, T[:3, 3], ~on_floor)
+        structure = on_floor | (walls > 0)
         frame_keys, inverse = self.vmap.integrate(pts, rgb, self.processed, structure)
         dets = frame.get(c["detections_topic"])
         mats = frame.get(c["materials_topic"])
         if dets is not None and len(pts):
-            self._objects_from(dets, mats, pts, z, pu, pv, rgb, structure, on_floor, frame_keys, inverse,
+            self._objects_from(dets, mats, pts, z, pu, pv, rgb, walls, on_floor, frame_keys, inverse,
                                frame.get(c["classes_topic"]))
         self.processed += 1
         kept = self.confirmed()
@@ -442,6 +478,7 @@ class Map(Stage):
         up = np.array([0.0, 0.0, 1.0]) if mean[2] > np.cos(np.radians(30)) else self.cam_up[0]
         if self.up is not None and not np.allclose(up, self.up):
             self.heights[:] = 0  # the histogram was in another up direction
+            self.walls = []
         self.up = up
 
     def _height_bins(self, pts: np.ndarray) -> np.ndarray:
@@ -459,12 +496,17 @@ class Map(Stage):
 
     def _walls(self, pts: np.ndarray, cam: np.ndarray, candidates: np.ndarray, planes: int = 6,
                iterations: int = 80) -> np.ndarray:
-        """Points on the frame's dominant vertical planes (walls, 2-point RANSAC about `up`),
-        each holding at least `wall_fraction` of the points and 1.2 m tall. Of parallel planes
-        less than 60 cm apart, only the farthest from the camera is a wall: a nearer one is the
-        front of something standing before it (a cupboard, a refrigerator)."""
+        """Points on walls: vertical planes (2-point RANSAC about `up`) 1.2 m tall that hold at
+        least `wall_fraction` of the frame's points, or a fifth of that if the plane bounds the
+        view (under 0.5 % of the points seen beyond it: a side wall at a grazing angle, a strip
+        of wall in a corner; the side of a cupboard has the room beyond it), the bounding ones
+        sought first. Of parallel planes less than 60 cm apart, only the farthest from the
+        camera is a wall: a nearer one is the front of something standing before it (a
+        cupboard, a refrigerator). A bounding wall is remembered (self.walls, map frame), and
+        its points are walls in any later frame whose view it still bounds, so a wall seen
+        whole once stays a wall where a frame shows only a sliver of it."""
         c = self.config
-        flags = np.zeros(len(pts), bool)
+        flags = np.zeros(len(pts), np.int32)
         idx = np.flatnonzero(candidates)
         if len(idx) < 100:
             return flags
@@ -477,25 +519,44 @@ class Map(Stage):
         dist_cam = np.linalg.norm(pts - cam, axis=1)
         tol = 0.02 + 0.004 * dist_cam**2
         rng = np.random.default_rng(self.processed)
-        found = []
+        view = rng.integers(0, len(pts), min(len(pts), 2000))  # the whole view, for what lies beyond a plane
+        cam2 = np.array([cam @ e1, cam @ e2])
+        big, least = c["wall_fraction"] * len(pts), c["wall_fraction"] * len(pts) / 5
         remaining = idx
+        found = []  # (points, normal facing the camera, offset, bounds the view)
+        for n3, off in self.walls:  # remembered walls that still bound the view
+            n = np.array([n3 @ e1, n3 @ e2])
+            ahead = flat[view] @ n + off
+            if np.mean(ahead < -tol[view]) <= 0.005 and np.median(ahead) > 0:
+                on = np.abs(flat[remaining] @ n + off) < tol[remaining]
+                flags[remaining[on]] = len(found) + 1  # and a reference for the parallel planes before it
+                found.append((remaining[:0], n, off, False))
+                remaining = remaining[~on]
         for _ in range(planes):
-            if len(remaining) < c["wall_fraction"] * len(pts):
+            if len(remaining) < least:
                 break
             probe = remaining[rng.integers(0, len(remaining), min(len(remaining), 2000))]
             a, b = flat[probe[rng.integers(0, len(probe), (iterations, 2))]].transpose(1, 0, 2)
             d = b - a
             norm = np.linalg.norm(d, axis=1)
-            good = norm > 0.3
+            good = norm > 0.05  # a wall seen past a corner may show only 15 cm of its length
             if not good.any():
                 break
             n = np.stack([-d[good, 1], d[good, 0]], 1) / norm[good, None]
             off = -(n * a[good]).sum(1)
-            score = (np.abs(flat[probe] @ n.T + off) < tol[probe, None]).sum(0)
-            n, off = n[score.argmax()], off[score.argmax()]
+            side = np.where(n @ cam2 + off < 0, -1.0, 1.0)  # the normals face the camera
+            n, off = n * side[:, None], off * side
+            score = (np.abs(flat[probe] @ n.T + off) < tol[probe, None]).sum(0) * (len(remaining) / len(probe))
+            bounds = ((flat[view] @ n.T + off) < -tol[view, None]).mean(0) <= 0.005
+            score[~bounds & (score < big)] = 0
+            score[bounds & (score < least)] = 0
+            if not score.any():
+                break
+            best = int(np.argmax(np.where(bounds, score, 0))) if (bounds & (score > 0)).any() else int(score.argmax())
+            n, off = n[best], off[best]
             on = np.abs(flat[remaining] @ n + off) < tol[remaining]
             sel = remaining[on]
-            if len(sel) < c["wall_fraction"] * len(pts):
+            if len(sel) < least:
                 break
             if np.ptp(height[sel]) < 1.2:  # the side of something, not a wall: look further
                 remaining = remaining[~on]
@@ -503,20 +564,26 @@ class Map(Stage):
             centre = flat[sel].mean(0)
             n = np.linalg.svd(flat[sel] - centre, full_matrices=False)[2][-1]
             off = -float(n @ centre)
-            cam2 = np.array([cam @ e1, cam @ e2])
             if n @ cam2 + off < 0:
                 n, off = -n, -off  # the normal faces the camera: n.x + off is how far in front
             on = np.abs(flat[remaining] @ n + off) < tol[remaining]
-            found.append((remaining[on], n, off, float(n @ cam2 + off)))
+            found.append((remaining[on], n, off, bool(bounds[best])))
             remaining = remaining[~on]
-        for sel, n, off, dist in found:
-            if not any(abs(n @ n2) > 0.97 and d2 > dist and d2 - dist < 0.6 for _, n2, _, d2 in found):
-                flags[sel] = True
+        for label, (sel, n, off, bounding) in enumerate(found, 1):
+            if not len(sel) or any(abs(n @ n2) > 0.97 and 0.1 < np.median(flat[sel] @ n2 + o2) < 0.6
+                                   for _, n2, o2, _ in found):
+                continue  # (10 cm: the same wall found twice, or a door on it)
+            flags[sel] = label
+            n3 = n[0] * e1 + n[1] * e2
+            if bounding and not any(abs(n3 @ m) > 0.99 and abs(off - o * np.sign(n3 @ m)) < 0.05 for m, o in self.walls):
+                self.walls.append((n3, off))
         return flags
 
     # ---- lifting and association ----------------------------------------------------
-    def _lift(self, box, z, pu, pv, structure, on_floor, pkeys, rgb):
-        """Indices of the points of one detection that belong to the object (None: too few)."""
+    def _lift(self, box, z, pu, pv, walls, on_floor, pkeys, rgb):
+        """Indices of the points of one detection that belong to the object (None: too few);
+        `walls` the plane of each point (_walls: 0 none)."""
+        structure = on_floor | (walls > 0)
         c = self.config
         x1, y1, x2, y2 = box_corners(box)
         idx = np.flatnonzero((pu >= x1) & (pu < x2) & (pv >= y1) & (pv < y2))
@@ -529,8 +596,12 @@ class Map(Stage):
             # if its colour departs from the rest of that structure (a strip of wall between a
             # corner and a door is a plane's face to the detector, and no object); wall and
             # floor both (a desk seen through its legs) is not a flush object
-            kind = on_floor if floor_share >= 0.9 else structure & ~on_floor
-            if rgb is not None and not _stands_out(rgb, idx[flush], np.setdiff1d(np.flatnonzero(kind), idx)):
+            if floor_share >= 0.9:
+                kind = on_floor
+            else:  # the same wall (a side wall seen at a grazing angle is darker than the far one)
+                kind = walls == np.bincount(walls[idx][flush]).argmax()
+            if rgb is not None and not _stands_out(rgb, idx[flush & kind[idx]],
+                                                   np.setdiff1d(np.flatnonzero(kind), idx)):
                 return None
             idx, contact = idx[flush], idx[:0]
         else:
@@ -545,12 +616,17 @@ class Map(Stage):
         big = np.flatnonzero(sizes >= 0.25 * len(zs))
         k = int(big[0]) if len(big) else int(sizes.argmax())
         idx = idx[order[bounds[k]:bounds[k + 1]]]
+        # of what is left, the largest piece, 26-connected in cells of 3 voxels (a gap narrower
+        # than a cell never splits): with the wall between them taken out, two things side by
+        # side at one depth in one box are two pieces
+        piece = components(unpack(pkeys[idx]) // 3)
+        idx = idx[piece == np.bincount(piece).argmax()]
         # wall or floor points in voxels touching the object's are its contact (its foot, its
         # back against the wall): the voxel holds both surfaces, and the object's claim wins
         near = np.unique((pkeys[idx][:, None] + _NEIGHBOUR_STEPS[None]).reshape(-1))
         return np.concatenate([idx, contact[np.isin(pkeys[contact], near)]])
 
-    def _objects_from(self, dets, mats, pts, z, pu, pv, rgb, structure, on_floor, frame_keys, inverse,
+    def _objects_from(self, dets, mats, pts, z, pu, pv, rgb, walls, on_floor, frame_keys, inverse,
                       classified=None) -> None:
         c = self.config
         by_id = _by_id(classified)
@@ -565,15 +641,18 @@ class Map(Stage):
         lifted = []
         pkeys = frame_keys[inverse]
         for det in _finest(dets.detections, c["min_score"]):
-            idx = self._lift(det.bbox, z, pu, pv, structure, on_floor, pkeys, rgb)
+            idx = self._lift(det.bbox, z, pu, pv, walls, on_floor, pkeys, rgb)
             if idx is None:
                 continue
             keys = frame_keys[np.unique(inverse[idx])]
             cls = det.results[0].hypothesis.class_id if len(det.results) else ""
-            lifted.append((det.id, cls, keys, pts[idx].mean(0)))
+            x1, y1, x2, y2 = box_corners(det.bbox)
+            inside = np.count_nonzero((pu >= x1) & (pu < x2) & (pv >= y1) & (pv < y2))
+            share = len(idx) / max(inside, 1)  # how much of the box (and of the crop the material saw) is the object
+            lifted.append((det.id, cls, keys, pts[idx].mean(0), share))
         # greedy association: best voxel overlap first, then nearest centroid
         pairs = []
-        for d, (_, cls, keys, centre) in enumerate(lifted):
+        for d, (_, cls, keys, centre, _) in enumerate(lifted):
             for o, obj in enumerate(self.objects):
                 if obj.cls != cls:
                     continue
@@ -592,7 +671,7 @@ class Map(Stage):
             if d not in match and o not in used:
                 match[d] = o
                 used.add(o)
-        for d, (det_id, cls, keys, centre) in enumerate(lifted):
+        for d, (det_id, cls, keys, centre, share) in enumerate(lifted):
             if d in match:
                 obj = self.objects[match[d]]
             else:
@@ -600,7 +679,7 @@ class Map(Stage):
                 self.objects.append(obj)
             obj.add(keys, frame_keys, centre)
             if det_id in probs:
-                obj.fuse(probs[det_id])
+                obj.fuse(probs[det_id], min(1.0, share))
             if votes.get(det_id):
                 obj.vote(*votes[det_id])
 
@@ -653,7 +732,7 @@ class Map(Stage):
         plain = _PlainStructure(self)
         for o in sorted(range(len(self.objects)), key=lambda i: -self.objects[i].observations):
             mk, ms = self.objects[o].members(c["member_ratio"], c["min_hits"])
-            if not len(mk) or plain(mk):
+            if not len(mk) or plain(mk, self.objects[o].observations):
                 continue
             if any(self.objects[k].cls == self.objects[o].cls and np.isin(mk, km, assume_unique=True).mean() >= 0.4
                    for k, (km, _) in kept.items()):

@@ -147,16 +147,17 @@ def _header(t):
                         stamp=REGISTRY.new("builtin_interfaces/msg/Time", sec=t // 10**9, nanosec=t % 10**9))
 
 
-def _wall_and_box_frames(n=8, w=320, h=240, f=300.0):
+def _wall_and_box_frames(n=8, w=320, h=240, f=300.0, margins=None, materials=None, slide=0.6):
     """A wall 3 m away filling the view and a 0.4 m square face 2 m away, from n camera positions
-    sliding sideways; its 2D box has a 20 px margin of wall all round."""
+    `slide` m apart end to end; its 2D box has a margin of wall all round (`margins[i]` px, 20
+    by default) and the material stage calls it `materials[i]` (wood by default) at confidence 8."""
     cx, cy = w / 2, h / 2
     info = REGISTRY.new("sensor_msgs/msg/CameraInfo", height=h, width=w, k=[f, 0, cx, 0, f, cy, 0, 0, 1])
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     rng = np.random.default_rng(1)
     for i in range(n):
         t = 10**9 * (i + 1)
-        shift = -0.3 + 0.6 * i / (n - 1)           # camera x in the map frame
+        shift = slide * (i / (n - 1) - 0.5)        # camera x in the map frame
         x, y = (u - cx) / f, (v - cy) / f          # ray directions at z = 1
         z = np.full((h, w), 3.0)
         on_box = (np.abs(x * 2.0 + shift) <= 0.2) & (np.abs(y * 2.0) <= 0.2)
@@ -165,7 +166,8 @@ def _wall_and_box_frames(n=8, w=320, h=240, f=300.0):
         depth = np.round(z * 1000).astype(np.uint16)
         cols = np.flatnonzero(on_box.any(0))
         rows = np.flatnonzero(on_box.any(1))
-        x1, x2, y1, y2 = cols[0] - 20, cols[-1] + 21, rows[0] - 20, rows[-1] + 21
+        m = margins[i] if margins else 20
+        x1, x2, y1, y2 = max(cols[0] - m, 0), min(cols[-1] + 1 + m, w), max(rows[0] - m, 0), min(rows[-1] + 1 + m, h)
         bbox = REGISTRY.new("vision_msgs/msg/BoundingBox2D", center=REGISTRY.new(
             "vision_msgs/msg/Pose2D", position=REGISTRY.new("vision_msgs/msg/Point2D", x=(x1 + x2) / 2, y=(y1 + y2) / 2)),
             size_x=float(x2 - x1), size_y=float(y2 - y1))
@@ -174,7 +176,7 @@ def _wall_and_box_frames(n=8, w=320, h=240, f=300.0):
         dets = REGISTRY.new("vision_msgs/msg/Detection2DArray", header=_header(t), detections=[
             REGISTRY.new("vision_msgs/msg/Detection2D", header=_header(t), results=[hyp], bbox=bbox, id="0")])
         mats = REGISTRY.new("matlens_msgs/msg/MaterialArray", header=_header(t), classes=list(MATERIALS),
-                            materials=[material_of("0", "wood", 8.0)])
+                            materials=[material_of("0", materials[i] if materials else "wood", 8.0)])
         pose = REGISTRY.new("geometry_msgs/msg/PoseStamped", header=_header(t), pose=REGISTRY.new(
             "geometry_msgs/msg/Pose", position=REGISTRY.new("geometry_msgs/msg/Point", x=-shift, y=0.0, z=0.0),
             orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)))
@@ -380,3 +382,68 @@ def test_report_lists_the_maps_objects_with_their_true_materials(session, run, t
     assert files["png"].stat().st_size > 5000
     bad = run_cli("report", str(session.root), "nosuchrun")
     assert bad.returncode == 2 and "no run 'nosuchrun'" in bad.stderr
+
+
+def _room_points(rng, sliver: int):
+    """Map-frame points of one view from (0, 0, 0.4) of a room's corner (up +z): the far wall
+    x = 4, the floor, `sliver` points of the side wall y = 2 seen only 40 cm long (nothing lies
+    beyond it), and a cupboard against the far wall, 1.8 m tall, whose side (y = -1) has the
+    floor and its own front beyond it. Returns points and the truth: which are wall."""
+    def patch(n, fixed_axis, value, lo, hi):
+        p = rng.uniform(lo, hi, (n, 3))
+        p[:, fixed_axis] = value + rng.normal(0, 0.005, n)
+        return p
+    parts = {"far": patch(6000, 0, 4.0, (0, -1.0, 0), (0, 2.0, 2.5)),
+             "floor": patch(3000, 2, 0.0, (0.5, -2.0, 0), (4.0, 2.0, 0)),
+             "sliver": patch(sliver, 1, 2.0, (3.5, 0, 0), (3.9, 0, 2.5)),
+             "cupboard side": patch(300, 1, -1.0, (3.5, 0, 0), (4.0, 0, 1.8)),
+             "cupboard front": patch(400, 0, 3.5, (0, -1.5, 0), (0, -1.0, 1.8))}
+    pts = np.concatenate(list(parts.values()))
+    kind = np.concatenate([[k] * len(v) for k, v in parts.items()])
+    return pts, kind
+
+
+def test_a_wall_seen_only_as_a_sliver_is_a_wall_and_a_cupboard_side_is_not():
+    """A side wall seen at a grazing angle in a corner holds 3 % of the view (under
+    wall_fraction): it bounds the view, so it is a wall (map v4 took it for an object's part);
+    the cupboard's side, as tall and as small, has the room beyond it and is not; the far wall
+    is. A later view that shows only 60 points of that side wall still marks them: the wall
+    is remembered."""
+    rng = np.random.default_rng(3)
+    stage = Map()
+    stage.setup()
+    stage.up = np.array([0.0, 0, 1])
+    cam = np.array([0.0, 0, 0.4])
+    pts, kind = _room_points(rng, 300)
+    assert 0.02 < (kind == "sliver").mean() < 0.05
+    wall = stage._walls(pts, cam, kind != "floor") > 0
+    kind[(kind == "cupboard side") & (pts[:, 0] > 3.85)] = "corner"  # within the far wall's depth noise
+    share = {k: wall[kind == k].mean() for k in np.unique(kind)}
+    assert share["far"] > 0.95 and share["sliver"] > 0.95, share
+    assert share["cupboard side"] < 0.05 and share["cupboard front"] < 0.05 and share["floor"] == 0, share
+    stage.processed += 1
+    pts, kind = _room_points(rng, 60)
+    wall = stage._walls(pts, cam, kind != "floor") > 0
+    side = (kind == "cupboard side") & (pts[:, 0] < 3.85)
+    assert wall[kind == "sliver"].mean() > 0.95 and wall[side].mean() < 0.05
+
+
+def test_a_view_whose_box_is_mostly_wall_votes_little_for_the_material():
+    """Five views box the face with 40 px of wall all round (the face is a fifth of the box) and
+    call it wood, as the material stage does for a crop that is mostly wall; three tight boxes
+    call it cardboard. The face is cardboard: each view's material counts by the share of its
+    box that is the object (map v4 counted them alike: wood, 5 to 3)."""
+    tight, loose = 2, 40
+    margins = [tight, loose, tight, loose, loose, tight, loose, loose]
+    materials = ["cardboard" if m == tight else "wood" for m in margins]
+    stage = Map(every=1, snapshot_every=0)
+    stage.setup()
+    for frame in _wall_and_box_frames(margins=margins, materials=materials, slide=0.0):
+        stage.process(frame)
+    outs = {o.topic: o.msg for o in stage.finish()}
+    objects = outs["/matlens/objects"].objects
+    assert len(objects) == 1 and objects[0].observations == 8
+    assert objects[0].material == "cardboard"
+    vox = outs["/matlens/map/voxels"]
+    labels = np.asarray(vox.labels)
+    assert set(np.unique(labels)) == {UNLABELLED, MATERIALS.index("cardboard")}

@@ -135,7 +135,7 @@ def test_annotations_draw_every_detection(run, read):
     dets = dict(ours(run, run.run_dir("default") / "detect.mcap", DETECTIONS))
     mats = dict(ours(run, sidecar, BOX_MATERIALS))
     classified = dict(ours(run, sidecar, CLASSIFIED))
-    assert len(notes) == len(dets) == len(classified) == 24
+    assert len(notes) == len(dets) == len(classified) == 8  # 24 frames, detected on every third
     boxes = 0
     for t, note in notes:
         d, m = dets[t], mats[t]

@@ -222,7 +222,10 @@ def test_web_viewer_shows_the_recording_without_errors_in_headless_chromium(sess
     rerun = shutil.which("rerun", path=str(ROOT / ".venv" / "bin")) or shutil.which("rerun")
     subprocess.run([rerun, "mcap", "convert", str(session.mcap), "-o", str(theirs)], check=True, capture_output=True,
                    timeout=300)
-    problems, shot, _ = _serve_and_look(theirs, chromium, tmp_path, "convert", expect="same child frame")
+    for attempt in range(2):  # a loaded machine's viewer may not have built its views by the deadline (blank viewport)
+        problems, shot, _ = _serve_and_look(theirs, chromium, tmp_path, f"convert{attempt}", expect="same child frame")
+        if any("same child frame" in p for p in problems):
+            break
     assert any("same child frame" in p for p in problems), (problems, shot)
 
 

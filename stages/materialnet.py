@@ -500,13 +500,13 @@ def encode_depth(depth_mm: np.ndarray, K: tuple[float, float, float, float], siz
     out = np.zeros((DEPTH_CHANNELS, size, size), np.float32)
     if valid.sum() < 4:
         return out
-    z = raw.astype(np.float32) / 1000.0
     mask = valid.astype(np.float32)
     med = float(np.median(raw[valid])) / 1000.0  # on the integers: half the cost
     out[1] = mask * (med / 5.0)
     out[5] = valid
     if not normals:
         return out
+    z = raw.astype(np.float32) / 1000.0
     out[0] = np.clip(z - med, -1.0, 1.0) * mask
     u = (us.astype(np.float32) + 0.5 - cx) / fx
     v = (vs.astype(np.float32) + 0.5 - cy) / fy

@@ -285,6 +285,39 @@ def test_motion_model_removes_the_sideways_and_vertical_step():
     assert np.allclose(stiff[:3, :3], step[:3, :3], atol=1e-4)  # corrected by translation, not by turning
 
 
+def test_motion_model_corrects_a_wall_slide_without_rolling():
+    """A rendered kitchen view (seed 701, frame 390 as the keyframe, 408 tracked): a wall, the
+    floor and one box, which leave the odometry free to slide along the wall. Seeded at the
+    truth it slides 2-3 cm; held to the rover's model the step comes back within 3 mm, and the
+    rotation stays the odometry's, within 0.2 degrees of the truth. Version 5 corrected along
+    the keyframe's whole metric and traded the slide for 1.5 degrees of roll, which the floor
+    lock then refused to fix (the 600-frame kitchen drive: ATE 70 mm, now 3 mm)."""
+    from scipy.spatial.transform import Rotation
+
+    from matlens.flows.sim.simulate import FrameMaker
+    from matlens.stages.slam.camera import Camera
+    from matlens.stages.slam.rover import information, onto_axis
+    from matlens.stages.slam.tracking import Tracker
+
+    maker = FrameMaker("kitchen", 600, 701, 320, 240, 30.0)
+    config = Slam().config
+    images = {}
+    for i in (390, 407, 408):
+        frame = maker.renderer.render(maker.poses[i], i, maker.exposure(i))
+        images[i] = rgbd(frame.rgb, frame.depth_mm, config["scale"], config["depth_max"], config["min_valid"])[0]
+    cam = maker.camera
+    camera = Camera()
+    camera.calibrate(np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1.0]]), config["scale"], mount(), True)
+    kf_pose, truth = maker.poses[390], np.linalg.inv(maker.poses[390]) @ maker.poses[408]
+    T = Tracker(config, camera, None).odometry(images[408], images[390], truth)[0]
+    assert np.linalg.norm(T[:3, 3] - truth[:3, 3]) > 0.01  # the slide this test is about
+    H = information(surface(images[390].depth, camera.small(), config["depth_max"]))
+    held = onto_axis(T, kf_pose, H, maker.poses[407], mount())
+    assert np.linalg.norm(held[:3, 3] - truth[:3, 3]) < 0.003, held[:3, 3] - truth[:3, 3]
+    assert np.allclose(held[:3, :3], T[:3, :3], atol=1e-9)
+    assert Rotation.from_matrix(truth[:3, :3].T @ held[:3, :3]).magnitude() < np.radians(0.2)
+
+
 def test_motion_prior_predicts_a_steady_motion():
     from matlens.stages.slam.tracking import MotionPrior
 

@@ -11,7 +11,6 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .camera import Camera
-from .se3 import exp
 
 
 def surface(depth, K: np.ndarray, depth_max: float):
@@ -49,11 +48,14 @@ def information(surf) -> np.ndarray:
 def onto_axis(T: np.ndarray, kf_pose: np.ndarray, hessian: np.ndarray, prev: np.ndarray,
               mount: np.ndarray) -> np.ndarray:
     """T_kf_frame moved onto the rover's motion model (base_link steps along its own x axis
-    only, from the previous verified pose `prev`), by the least change in the point-to-plane
-    metric `hessian` of the keyframe's surface: the correction goes along the directions the
-    surfaces leave free, which is where the odometry slid (two Gauss-Newton steps, numeric Jacobian)."""
-    H = hessian + np.eye(6) * (1e-4 * np.trace(hessian) / 6)
-    Hi = np.linalg.inv(H)
+    only, from the previous verified pose `prev`) by the least change in the point-to-plane
+    metric `hessian` of the keyframe's surface, within translations: the odometry slides along
+    the line a wall and the floor leave free, while its rotation stays well held (two planes
+    fix all three). Letting the correction turn as well, the keyframe's metric (not the
+    frame's overlap) traded the slide for roll: 1-2 degrees a frame on a kitchen wall (DESIGN.md).
+    Two Gauss-Newton steps, numeric Jacobian."""
+    Ht = hessian[3:, 3:] + np.eye(3) * (1e-4 * np.trace(hessian[3:, 3:]) / 3)
+    Hi = np.linalg.inv(Ht)
     M, Mi = mount, np.linalg.inv(mount)
     Bp_inv = np.linalg.inv(M @ prev @ Mi)
 
@@ -62,12 +64,14 @@ def onto_axis(T: np.ndarray, kf_pose: np.ndarray, hessian: np.ndarray, prev: np.
 
     for _ in range(2):
         c0 = c(T)
-        C = np.empty((len(c0), 6))
-        for k in range(6):
-            xi = np.zeros(6)
-            xi[k] = 1e-6
-            C[:, k] = (c(exp(xi) @ T) - c0) / 1e-6
-        T = exp(-Hi @ C.T @ np.linalg.solve(C @ Hi @ C.T, c0)) @ T
+        C = np.empty((len(c0), 3))
+        for k in range(3):
+            step = np.eye(4)
+            step[k, 3] = 1e-6
+            C[:, k] = (c(step @ T) - c0) / 1e-6
+        shift = np.eye(4)
+        shift[:3, 3] = -Hi @ C.T @ np.linalg.solve(C @ Hi @ C.T, c0)
+        T = shift @ T
     return T
 
 

@@ -12,6 +12,7 @@ what the cache does not hold. A full run (6 rooms x 90 and 600 frames, two flows
 about an hour on two cores; `--frames 90` alone about 10 minutes.
 
     python bench/accuracy.py [--frames 90 600] [--rooms conference kitchen ...] [--seed 701]
+                             [--flows default] [--set map.pose_topic=... --suffix -stream]
 """
 
 from __future__ import annotations
@@ -53,6 +54,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=HELD_OUT_SEED)
     ap.add_argument("--flows", nargs="+", default=["gt-poses", "default"])
     ap.add_argument("--out", type=Path, default=Path("recordings/accuracy"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a flow override for every flow (as `matlens run --set`)")
+    ap.add_argument("--suffix", default="", help="appended to each run's name (to keep runs with --set apart)")
     args = ap.parse_args()
     rows, by_flow = [], {f: [] for f in args.flows}
     for frames in args.frames:
@@ -63,12 +67,13 @@ def main() -> None:
             session = Session.open(path)
             for name in args.flows:
                 t0 = time.perf_counter()
-                run_flow(session, load_flow(name, []), name)
-                f = figures(evaluate(path, name))
+                run = name + args.suffix
+                run_flow(session, load_flow(name, args.set), run)
+                f = figures(evaluate(path, run))
                 by_flow[name].append(f)
                 false = ", ".join(f"{k} {v}" for k, v in f["false"].items() if v)
-                rows.append([path.name, name] + [_fmt(f[c]) for c in COLUMNS] + [false or "-"])
-                print(f"{path.name} {name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+                rows.append([path.name, run] + [_fmt(f[c]) for c in COLUMNS] + [false or "-"])
+                print(f"{path.name} {run}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     for name, fs in by_flow.items():
         for label, pick in (("mean", np.mean), ("worst", None)):
             vals = []
@@ -80,7 +85,7 @@ def main() -> None:
                     vals.append(_fmt(float(np.mean(xs))))
                 else:  # the worst: lowest score, highest error
                     vals.append(_fmt(max(xs) if c == "ate_m" else min(xs)))
-            rows.append([label, name] + vals + [""])
+            rows.append([label, name + args.suffix] + vals + [""])
     print(table(["session", "flow", *COLUMNS, "false labels landed on"], rows, False))
 
 

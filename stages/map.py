@@ -94,6 +94,11 @@ CLASSES = list(MATERIALS) + [OTHER]
 UNLABELLED = 255
 ALPHA = 0.1  # share of an observation's probability spread uniformly (measurement model)
 HEIGHT_BIN = 0.01
+MEMORABLE_WALL, WALL_SLOPE = 1.0, 0.02  # a wall is remembered once a metre of it is seen (5th to 95th
+# percentile along it) and its points' spread is under 2 % of that (its heading then known within a degree):
+# a sliver past a corner 5 m away (16 cm, spread 2 cm) gave a heading 5 degrees off, and that plane, 30 cm
+# before the wall further along, then passed the wall itself for the front of a cupboard (office seed 701,
+# 600 frames: 8,108 labelled wall voxels)
 
 
 def smooth_depth(z: np.ndarray, n: int, sigma: float) -> np.ndarray:
@@ -333,11 +338,12 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "5"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "6"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
-    # object's share of its box; the largest piece of a lifted box
+    # object's share of its box; the largest piece of a lifted box; 6: a wall is remembered once a metre of it
+    # is seen, and a remembered wall not in view holds no plane before it back from being a wall
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -523,14 +529,14 @@ class Map(Stage):
         cam2 = np.array([cam @ e1, cam @ e2])
         big, least = c["wall_fraction"] * len(pts), c["wall_fraction"] * len(pts) / 5
         remaining = idx
-        found = []  # (points, normal facing the camera, offset, bounds the view)
+        found = []  # (points, normal facing the camera, offset, bounds the view, a reference for planes before it)
         for n3, off in self.walls:  # remembered walls that still bound the view
             n = np.array([n3 @ e1, n3 @ e2])
             ahead = flat[view] @ n + off
             if np.mean(ahead < -tol[view]) <= 0.005 and np.median(ahead) > 0:
                 on = np.abs(flat[remaining] @ n + off) < tol[remaining]
-                flags[remaining[on]] = len(found) + 1  # and a reference for the parallel planes before it
-                found.append((remaining[:0], n, off, False))
+                flags[remaining[on]] = len(found) + 1  # and, if this view shows it, a reference for the planes before it
+                found.append((remaining[:0], n, off, False, on.sum() >= least))
                 remaining = remaining[~on]
         for _ in range(planes):
             if len(remaining) < least:
@@ -567,15 +573,17 @@ class Map(Stage):
             if n @ cam2 + off < 0:
                 n, off = -n, -off  # the normal faces the camera: n.x + off is how far in front
             on = np.abs(flat[remaining] @ n + off) < tol[remaining]
-            found.append((remaining[on], n, off, bool(bounds[best])))
+            found.append((remaining[on], n, off, bool(bounds[best]), True))
             remaining = remaining[~on]
-        for label, (sel, n, off, bounding) in enumerate(found, 1):
-            if not len(sel) or any(abs(n @ n2) > 0.97 and 0.1 < np.median(flat[sel] @ n2 + o2) < 0.6
-                                   for _, n2, o2, _ in found):
+        for label, (sel, n, off, bounding, _) in enumerate(found, 1):
+            if not len(sel) or any(reference and abs(n @ n2) > 0.97 and 0.1 < np.median(flat[sel] @ n2 + o2) < 0.6
+                                   for _, n2, o2, _, reference in found):
                 continue  # (10 cm: the same wall found twice, or a door on it)
             flags[sel] = label
             n3 = n[0] * e1 + n[1] * e2
-            if bounding and not any(abs(n3 @ m) > 0.99 and abs(off - o * np.sign(n3 @ m)) < 0.05 for m, o in self.walls):
+            length = np.subtract(*np.percentile(flat[sel] @ np.array([-n[1], n[0]]), [95, 5]))
+            if bounding and length >= MEMORABLE_WALL and np.std(flat[sel] @ n + off) < WALL_SLOPE * length \
+                    and not any(abs(n3 @ m) > 0.99 and abs(off - o * np.sign(n3 @ m)) < 0.05 for m, o in self.walls):
                 self.walls.append((n3, off))
         return flags
 

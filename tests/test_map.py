@@ -386,7 +386,7 @@ def test_report_lists_the_maps_objects_with_their_true_materials(session, run, t
 
 def _room_points(rng, sliver: int):
     """Map-frame points of one view from (0, 0, 0.4) of a room's corner (up +z): the far wall
-    x = 4, the floor, `sliver` points of the side wall y = 2 seen only 40 cm long (nothing lies
+    x = 4, the floor, `sliver` points of the side wall y = 2 seen only 1.3 m long (nothing lies
     beyond it), and a cupboard against the far wall, 1.8 m tall, whose side (y = -1) has the
     floor and its own front beyond it. Returns points and the truth: which are wall."""
     def patch(n, fixed_axis, value, lo, hi):
@@ -395,7 +395,7 @@ def _room_points(rng, sliver: int):
         return p
     parts = {"far": patch(6000, 0, 4.0, (0, -1.0, 0), (0, 2.0, 2.5)),
              "floor": patch(3000, 2, 0.0, (0.5, -2.0, 0), (4.0, 2.0, 0)),
-             "sliver": patch(sliver, 1, 2.0, (3.5, 0, 0), (3.9, 0, 2.5)),
+             "sliver": patch(sliver, 1, 2.0, (2.6, 0, 0), (3.9, 0, 2.5)),
              "cupboard side": patch(300, 1, -1.0, (3.5, 0, 0), (4.0, 0, 1.8)),
              "cupboard front": patch(400, 0, 3.5, (0, -1.5, 0), (0, -1.0, 1.8))}
     pts = np.concatenate(list(parts.values()))
@@ -426,6 +426,35 @@ def test_a_wall_seen_only_as_a_sliver_is_a_wall_and_a_cupboard_side_is_not():
     wall = stage._walls(pts, cam, kind != "floor") > 0
     side = (kind == "cupboard side") & (pts[:, 0] < 3.85)
     assert wall[kind == "sliver"].mean() > 0.95 and wall[side].mean() < 0.05
+
+
+def test_a_wall_glimpsed_far_away_does_not_hide_the_wall_later():
+    """A first view glimpses the side wall y = 2 past a corner 5 m away: 30 cm of it, at 2 cm
+    of depth noise, its fitted heading a few degrees off (here 5). Map v5 remembered that plane;
+    a later view along the whole wall then found the wall 10-60 cm before the remembered plane
+    and took it for the front of a cupboard: not a wall (office seed 701). Only a wall seen a
+    metre long is remembered now, and the whole wall is a wall."""
+    rng = np.random.default_rng(5)
+    stage = Map()
+    stage.setup()
+    stage.up = np.array([0.0, 0, 1])
+
+    def patch(n, lo, hi):
+        return rng.uniform(lo, hi, (n, 3))
+
+    far = patch(6000, (5.0, -2.0, 0), (5.0, 2.0, 2.5))
+    x = rng.uniform(4.55, 4.85, 400)
+    glimpse = np.stack([x, 2.0 - np.tan(np.radians(5)) * (x - 4.7) + rng.normal(0, 0.02, 400),
+                        rng.uniform(0, 2.5, 400)], 1)
+    far[:, 0] += rng.normal(0, 0.02, len(far))
+    stage._walls(np.concatenate([far, glimpse]), np.array([0.0, 0, 0.4]), np.ones(6400, bool))
+    stage.processed += 1
+    side = patch(6000, (0.0, 2.0, 0), (4.9, 2.0, 2.5))
+    side[:, 1] += rng.normal(0, 0.005, len(side))
+    floor = patch(3000, (0.0, 0.0, 0), (4.9, 2.0, 0))
+    pts = np.concatenate([side, floor])
+    wall = stage._walls(pts, np.array([2.5, 0.5, 0.4]), np.arange(len(pts)) < len(side)) > 0
+    assert wall[:len(side)].mean() > 0.95, wall[:len(side)].mean()
 
 
 def test_a_view_whose_box_is_mostly_wall_votes_little_for_the_material():

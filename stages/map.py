@@ -94,11 +94,6 @@ CLASSES = list(MATERIALS) + [OTHER]
 UNLABELLED = 255
 ALPHA = 0.1  # share of an observation's probability spread uniformly (measurement model)
 HEIGHT_BIN = 0.01
-MEMORABLE_WALL, WALL_SLOPE = 1.0, 0.02  # a wall is remembered once a metre of it is seen (5th to 95th
-# percentile along it) and its points' spread is under 2 % of that (its heading then known within a degree):
-# a sliver past a corner 5 m away (16 cm, spread 2 cm) gave a heading 5 degrees off, and that plane, 30 cm
-# before the wall further along, then passed the wall itself for the front of a cupboard (office seed 701,
-# 600 frames: 8,108 labelled wall voxels)
 
 
 def smooth_depth(z: np.ndarray, n: int, sigma: float) -> np.ndarray:
@@ -209,7 +204,7 @@ class _PlainStructure:
         near &= self.floorish == kind
         if not kind and self.stage.walls:  # a wall: compared with the same wall only (another is lit otherwise)
             centres = (self.ijk + 0.5) * vm.voxel_size
-            gap = np.abs(np.stack([centres @ n for n, _ in self.stage.walls], 1) + [o for _, o in self.stage.walls])
+            gap = np.abs(np.stack([centres @ n for n, _, _ in self.stage.walls], 1) + [o for _, o, _ in self.stage.walls])
             mine = np.bincount(gap[struct].argmin(1), minlength=gap.shape[1]).argmax()
             near &= gap[:, mine] < 2.5 * vm.voxel_size
         near = np.flatnonzero(near)
@@ -342,8 +337,8 @@ class Map(Stage):
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
-    # object's share of its box; the largest piece of a lifted box; 6: a wall is remembered once a metre of it
-    # is seen, and a remembered wall not in view holds no plane before it back from being a wall
+    # object's share of its box; the largest piece of a lifted box; 6: a remembered wall holds back only
+    # planes no longer than it was seen
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -405,7 +400,8 @@ class Map(Stage):
         self.frame_index = -1
         self.processed = 0
         self.heights = np.zeros(4000, np.int64)  # point heights, 1 cm bins from -20 m
-        self.walls: list[tuple[np.ndarray, float]] = []  # (horizontal normal, offset) of walls that bounded a view
+        self.walls: list[tuple[np.ndarray, float, float]] = []  # (horizontal normal, offset, longest seen, m)
+        # of walls that bounded a view
         self.cam_up: list[np.ndarray] = []
         self.cam_pos: list[np.ndarray] = []
         self.up = None
@@ -510,7 +506,12 @@ class Map(Stage):
         camera is a wall: a nearer one is the front of something standing before it (a
         cupboard, a refrigerator). A bounding wall is remembered (self.walls, map frame), and
         its points are walls in any later frame whose view it still bounds, so a wall seen
-        whole once stays a wall where a frame shows only a sliver of it."""
+        whole once stays a wall where a frame shows only a sliver of it. A remembered wall holds a
+        parallel plane before it back only if the plane is no longer than the wall was ever seen:
+        a glimpse past a corner 5 m away (16 cm, 2 cm of noise) gave a heading 5 degrees off, and
+        that plane, 30 cm before the wall further along, then held the whole wall back as the
+        front of a cupboard (office seed 701, 600 frames: 8,108 labelled wall voxels). Remembering
+        only walls seen a metre long fixed that too, but lost the conference room's glimpses."""
         c = self.config
         flags = np.zeros(len(pts), np.int32)
         idx = np.flatnonzero(candidates)
@@ -529,14 +530,14 @@ class Map(Stage):
         cam2 = np.array([cam @ e1, cam @ e2])
         big, least = c["wall_fraction"] * len(pts), c["wall_fraction"] * len(pts) / 5
         remaining = idx
-        found = []  # (points, normal facing the camera, offset, bounds the view, a reference for planes before it)
-        for n3, off in self.walls:  # remembered walls that still bound the view
+        found = []  # (points, normal facing the camera, offset, bounds the view, length it holds planes back to)
+        for n3, off, seen in self.walls:  # remembered walls that still bound the view
             n = np.array([n3 @ e1, n3 @ e2])
             ahead = flat[view] @ n + off
             if np.mean(ahead < -tol[view]) <= 0.005 and np.median(ahead) > 0:
                 on = np.abs(flat[remaining] @ n + off) < tol[remaining]
-                flags[remaining[on]] = len(found) + 1  # and, if this view shows it, a reference for the planes before it
-                found.append((remaining[:0], n, off, False, on.sum() >= least))
+                flags[remaining[on]] = len(found) + 1  # and a reference for the parallel planes before it
+                found.append((remaining[:0], n, off, False, seen))
                 remaining = remaining[~on]
         for _ in range(planes):
             if len(remaining) < least:
@@ -573,18 +574,24 @@ class Map(Stage):
             if n @ cam2 + off < 0:
                 n, off = -n, -off  # the normal faces the camera: n.x + off is how far in front
             on = np.abs(flat[remaining] @ n + off) < tol[remaining]
-            found.append((remaining[on], n, off, bool(bounds[best]), True))
+            found.append((remaining[on], n, off, bool(bounds[best]), np.inf))
             remaining = remaining[~on]
         for label, (sel, n, off, bounding, _) in enumerate(found, 1):
-            if not len(sel) or any(reference and abs(n @ n2) > 0.97 and 0.1 < np.median(flat[sel] @ n2 + o2) < 0.6
-                                   for _, n2, o2, _, reference in found):
+            if not len(sel):
+                continue
+            length = float(np.subtract(*np.percentile(flat[sel] @ np.array([-n[1], n[0]]), [95, 5])))
+            if any(reach > length and abs(n @ n2) > 0.97 and 0.1 < np.median(flat[sel] @ n2 + o2) < 0.6
+                   for _, n2, o2, _, reach in found):
                 continue  # (10 cm: the same wall found twice, or a door on it)
             flags[sel] = label
             n3 = n[0] * e1 + n[1] * e2
-            length = np.subtract(*np.percentile(flat[sel] @ np.array([-n[1], n[0]]), [95, 5]))
-            if bounding and length >= MEMORABLE_WALL and np.std(flat[sel] @ n + off) < WALL_SLOPE * length \
-                    and not any(abs(n3 @ m) > 0.99 and abs(off - o * np.sign(n3 @ m)) < 0.05 for m, o in self.walls):
-                self.walls.append((n3, off))
+            if bounding:
+                for k, (m, o, seen) in enumerate(self.walls):
+                    if abs(n3 @ m) > 0.99 and abs(off - o * np.sign(n3 @ m)) < 0.05:
+                        self.walls[k] = (m, o, max(seen, length))
+                        break
+                else:
+                    self.walls.append((n3, off, length))
         return flags
 
     # ---- lifting and association ----------------------------------------------------

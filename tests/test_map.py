@@ -386,7 +386,7 @@ def test_report_lists_the_maps_objects_with_their_true_materials(session, run, t
 
 def _room_points(rng, sliver: int):
     """Map-frame points of one view from (0, 0, 0.4) of a room's corner (up +z): the far wall
-    x = 4, the floor, `sliver` points of the side wall y = 2 seen only 1.3 m long (nothing lies
+    x = 4, the floor, `sliver` points of the side wall y = 2 seen only 40 cm long (nothing lies
     beyond it), and a cupboard against the far wall, 1.8 m tall, whose side (y = -1) has the
     floor and its own front beyond it. Returns points and the truth: which are wall."""
     def patch(n, fixed_axis, value, lo, hi):
@@ -395,7 +395,7 @@ def _room_points(rng, sliver: int):
         return p
     parts = {"far": patch(6000, 0, 4.0, (0, -1.0, 0), (0, 2.0, 2.5)),
              "floor": patch(3000, 2, 0.0, (0.5, -2.0, 0), (4.0, 2.0, 0)),
-             "sliver": patch(sliver, 1, 2.0, (2.6, 0, 0), (3.9, 0, 2.5)),
+             "sliver": patch(sliver, 1, 2.0, (3.5, 0, 0), (3.9, 0, 2.5)),
              "cupboard side": patch(300, 1, -1.0, (3.5, 0, 0), (4.0, 0, 1.8)),
              "cupboard front": patch(400, 0, 3.5, (0, -1.5, 0), (0, -1.0, 1.8))}
     pts = np.concatenate(list(parts.values()))
@@ -432,8 +432,8 @@ def test_a_wall_glimpsed_far_away_does_not_hide_the_wall_later():
     """A first view glimpses the side wall y = 2 past a corner 5 m away: 30 cm of it, at 2 cm
     of depth noise, its fitted heading a few degrees off (here 5). Map v5 remembered that plane;
     a later view along the whole wall then found the wall 10-60 cm before the remembered plane
-    and took it for the front of a cupboard: not a wall (office seed 701). Only a wall seen a
-    metre long is remembered now, and the whole wall is a wall."""
+    and took it for the front of a cupboard: not a wall (office seed 701). A remembered wall now
+    holds back only planes no longer than it was seen, and the whole wall is a wall."""
     rng = np.random.default_rng(5)
     stage = Map()
     stage.setup()

@@ -12,7 +12,9 @@ Tuned on real frames (`matlens eval detect tests/data/real`) as well as on rende
 band follows its own residuals on the z^2 law (real desks are not flat to the millimetre, a
 D435 at 2 m is noisier than the model) after a quadratic bend is taken off them (a sagging desk,
 a Kinect's radial depth error), a plane under 0.8 m across is an object's face (a
-monitor), depth edges are taken on the raw depth and only between two returns (a hole's rim
+monitor), and so is an upright one under 1 m wide along the floor whose colour is not the wider
+walls' (a refrigerator's side cut by the image's edge is 1.7 m tall: as big as a wall strip past
+a corner, which keeps the walls' colour; issue 22), depth edges are taken on the raw depth and only between two returns (a hole's rim
 is surface), holes count inside the sensor's footprint with their speckle closed (a black
 screen), boxes that reach the sensor's dead border go on to the image edge, touching objects
 are split by an opening, and at most `max_boxes` proposals are kept, by score.
@@ -39,8 +41,9 @@ from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DETECTIONS, SLAM_ST
 
 class Detect(Stage):
     name = "detect"
-    version = "4"  # 3: bent planes, colour_threshold 0.12, the fast path (issue 20); 2: tuned on real frames;
-    # 4: `every` by the frame's index in the log (workers counted their own frames)
+    version = "5"  # 3: bent planes, colour_threshold 0.12, the fast path (issue 20); 2: tuned on real frames;
+    # 4: `every` by the frame's index in the log (workers counted their own frames); 5: narrow upright
+    # planes not of the walls' colour are object surface (a refrigerator's side, issue 22)
     stateless = True  # `every` goes by the frame's index in the log, which workers and ranges are given
     params = (
         Param("backend", str, "depth", "depth (no weights) or yolo", choices=("depth", "yolo")),
@@ -191,7 +194,7 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
     pts[..., 1] = ((np.arange(h, dtype=np.float32)[:, None] + 0.5 - cy) / fy) * z
     pts[..., 2] = z
     rng = np.random.default_rng(seed)
-    fits = _remove_planes(pts, valid, c["max_planes"], c["plane_fraction"], rng)
+    fits = _object_sides(_remove_planes(pts, valid, c["max_planes"], c["plane_fraction"], rng), pts, col)
     planes = [(n, d) for _, n, d, _ in fits]
     plane_any = np.any([m for m, *_ in fits], axis=0) if fits else np.zeros_like(valid)
     # depth discontinuities cut the surface into pieces: where neighbours differ by > 4 % of depth,
@@ -466,6 +469,37 @@ def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max
     # box's top) and stay object surface, however much of the view they fill.
     return [(mask, n, dd, centre) for mask, n, dd, centre in found
             if not any(abs(n @ n2) > 0.97 and d2 > dd and d2 - dd < 0.6 for _, n2, d2, _ in found)]
+
+
+def _object_sides(fits: list, pts: np.ndarray, col: np.ndarray, narrow: float = 1.0) -> list:
+    """`fits` less the upright planes narrower than `narrow` metres along the floor whose colour
+    is not the walls': a refrigerator's side at the image's edge, 1.7 m tall, is as big as a wall
+    strip past a corner (both are 'over 0.8 m across'), but of its own colour. The walls' colour
+    is that of the upright planes at least `narrow` wide; without one, every plane stays. (Every
+    7th pixel of a plane is enough for its width and colour.)"""
+    flat, rgb = pts.reshape(-1, 3), col.reshape(-1, 3)
+    sample = [np.flatnonzero(m.reshape(-1))[::7] for m, *_ in fits]
+    upright = [abs(n[1]) <= 0.85 for _, n, _, _ in fits]
+    width = [float(np.diff(_quantile(flat[i] @ _along_floor(n), (0.05, 0.95)))[0]) if u else 0.0
+             for i, (_, n, _, _), u in zip(sample, fits, upright)]
+    wide = [i for i, u, w in zip(sample, upright, width) if u and w >= narrow]
+    if not wide:
+        return fits
+    walls = _chromaticity(np.median(rgb[np.concatenate(wide)], 0))
+    return [f for f, i, u, w in zip(fits, sample, upright, width)
+            if not (u and w < narrow and np.linalg.norm(_chromaticity(np.median(rgb[i], 0)) - walls) > 0.004)]
+
+
+def _along_floor(n: np.ndarray) -> np.ndarray:
+    """The horizontal direction in a plane of normal `n` (camera frame, y down: the rover's camera is level)."""
+    a = np.cross(n, [0.0, 1.0, 0.0])
+    return (a / max(np.linalg.norm(a), 1e-9)).astype(np.float32)
+
+
+def _chromaticity(rgb: np.ndarray) -> np.ndarray:
+    """r and g over r + g + b: a colour less its brightness (shading scales all three channels)."""
+    rgb = np.asarray(rgb, np.float64) + 1.0 / 255
+    return rgb[:2] / rgb.sum()
 
 
 def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float, step: int = 4) -> list[np.ndarray]:

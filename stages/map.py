@@ -16,7 +16,11 @@ networks spend nothing on frames the map would skip).
   tall holding `wall_fraction` of its points, or a fifth of that when the plane bounds the
   view (a side wall at a grazing angle, the strip past a corner), less the fronts of things
   10-60 cm before a wall; a wall that bounded a view is remembered and marks its points in
-  every later frame whose view it still bounds.
+  every later frame whose view it still bounds. A plane narrower than NARROW_WALL (1 m) along the
+  floor is a wall only if its colour does not stand out (hue) from the frame's other walls, the
+  remembered and the wide ones: a refrigerator's side at the image's edge bounds the view like a
+  wall strip past a corner and is as tall, and remembered as a wall it made every later box of
+  the refrigerator flush wall (issue 22, kitchen seed 822).
 - Lifting: structure points inside a detection's box are dropped, unless the box holds almost
   nothing else (85 %) and they lie on one kind of structure, floor or wall (90 %): a poster, a
   door, a mat, where the object is that patch of plane if its colour departs from the rest of
@@ -332,12 +336,14 @@ def drawn(out: list[Output]) -> list[Output]:
 
 
 class Map(Stage):
+    NARROW_WALL = 1.0  # metres: a wall found narrower than this must have the walls' colour
     name = "map"
-    version = "5"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "6"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
-    # object's share of its box; the largest piece of a lifted box
+    # object's share of its box; the largest piece of a lifted box; 6: a wall narrower than NARROW_WALL
+    # must have the other walls' colour (a refrigerator's side is no wall, issue 22)
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -429,7 +435,7 @@ class Map(Stage):
         self.heights += np.bincount(self._height_bins(pts), minlength=len(self.heights))
         floor = self.floor_height()
         on_floor = pts @ self.up < floor + c["floor_clearance"] if floor is not None else np.zeros(len(pts), bool)
-        walls = self._walls(pts, T[:3, 3], ~on_floor)
+        walls = self._walls(pts, T[:3, 3], ~on_floor, rgb)
         structure = on_floor | (walls > 0)
         frame_keys, inverse = self.vmap.integrate(pts, rgb, self.processed, structure)
         dets = frame.get(c["detections_topic"])
@@ -494,13 +500,15 @@ class Map(Stage):
             return None  # no level surface below the cameras stands out: no floor handling
         return (int(below.argmax()) - 2000 + 0.5) * HEIGHT_BIN
 
-    def _walls(self, pts: np.ndarray, cam: np.ndarray, candidates: np.ndarray, planes: int = 6,
+    def _walls(self, pts: np.ndarray, cam: np.ndarray, candidates: np.ndarray, rgb: np.ndarray | None = None,
+               planes: int = 6,
                iterations: int = 80) -> np.ndarray:
         """Points on walls: vertical planes (2-point RANSAC about `up`) 1.2 m tall that hold at
         least `wall_fraction` of the frame's points, or a fifth of that if the plane bounds the
         view (under 0.5 % of the points seen beyond it: a side wall at a grazing angle, a strip
         of wall in a corner; the side of a cupboard has the room beyond it), the bounding ones
-        sought first. Of parallel planes less than 60 cm apart, only the farthest from the
+        sought first; one narrower than NARROW_WALL of another hue than the rest (`rgb`) is an
+        object's side. Of parallel planes less than 60 cm apart, only the farthest from the
         camera is a wall: a nearer one is the front of something standing before it (a
         cupboard, a refrigerator). A bounding wall is remembered (self.walls, map frame), and
         its points are walls in any later frame whose view it still bounds, so a wall seen
@@ -569,10 +577,17 @@ class Map(Stage):
             on = np.abs(flat[remaining] @ n + off) < tol[remaining]
             found.append((remaining[on], n, off, bool(bounds[best])))
             remaining = remaining[~on]
-        for label, (sel, n, off, bounding) in enumerate(found, 1):
-            if not len(sel) or any(abs(n @ n2) > 0.97 and 0.1 < np.median(flat[sel] @ n2 + o2) < 0.6
-                                   for _, n2, o2, _ in found):
-                continue  # (10 cm: the same wall found twice, or a door on it)
+        kept = [(label, sel, n, off, bounding) for label, (sel, n, off, bounding) in enumerate(found, 1)
+                if len(sel) and not any(abs(n @ n2) > 0.97 and 0.1 < np.median(flat[sel] @ n2 + o2) < 0.6
+                                        for _, n2, o2, _ in found)]  # (10 cm: the same wall found twice, or a door on it)
+        width = {label: float(np.diff(np.percentile(flat[sel] @ [-n[1], n[0]], [5, 95]))[0])  # along the floor
+                 for label, sel, n, _, _ in kept}
+        if rgb is not None:  # the colour of the walls: those remembered and those found wide
+            ref = np.concatenate([np.flatnonzero(flags > 0)] +
+                                 [sel for label, sel, *_ in kept if width[label] >= self.NARROW_WALL])
+        for label, sel, n, off, bounding in kept:
+            if rgb is not None and width[label] < self.NARROW_WALL and _stands_out(rgb, sel, ref, 2.0):
+                continue  # a tall face no wider than a refrigerator, of another colour than the walls: its side
             flags[sel] = label
             n3 = n[0] * e1 + n[1] * e2
             if bounding and not any(abs(n3 @ m) > 0.99 and abs(off - o * np.sign(n3 @ m)) < 0.05 for m, o in self.walls):

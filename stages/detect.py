@@ -474,13 +474,17 @@ def _remove_planes(pts, valid, max_planes, min_fraction, rng, iterations=60, max
 def _object_sides(fits: list, pts: np.ndarray, col: np.ndarray, narrow: float = 1.0) -> list:
     """`fits` less the upright planes narrower than `narrow` metres along the floor whose colour
     is not the walls': a refrigerator's side at the image's edge, 1.7 m tall, is as big as a wall
-    strip past a corner (both are 'over 0.8 m across'), but of its own colour. The walls' colour
-    is that of the upright planes at least `narrow` wide; without one, every plane stays. (Every
-    7th pixel of a plane is enough for its width and colour.)"""
+    strip past a corner (both are 'over 0.8 m across'), but of its own colour. Upright is square
+    to the floor the frame shows (within 10 degrees); the walls' colour is that of the upright
+    planes at least `narrow` wide. Without a floor or such a wall (a desk seen from above, a
+    TUM frame), every plane stays. (Every 7th pixel of a plane is enough for its width and colour.)"""
+    floor = next((n for _, n, _, centre in fits if abs(n[1]) > 0.85 and centre[1] > 0.1), None)
+    if floor is None:
+        return fits
     flat, rgb = pts.reshape(-1, 3), col.reshape(-1, 3)
     sample = [np.flatnonzero(m.reshape(-1))[::7] for m, *_ in fits]
-    upright = [abs(n[1]) <= 0.85 for _, n, _, _ in fits]
-    width = [float(np.diff(_quantile(flat[i] @ _along_floor(n), (0.05, 0.95)))[0]) if u else 0.0
+    upright = [abs(n @ floor) < 0.17 for _, n, _, _ in fits]
+    width = [float(np.diff(_quantile(flat[i] @ _unit(np.cross(n, floor)), (0.05, 0.95)))[0]) if u else 0.0
              for i, (_, n, _, _), u in zip(sample, fits, upright)]
     wide = [i for i, u, w in zip(sample, upright, width) if u and w >= narrow]
     if not wide:
@@ -490,10 +494,8 @@ def _object_sides(fits: list, pts: np.ndarray, col: np.ndarray, narrow: float = 
             if not (u and w < narrow and np.linalg.norm(_chromaticity(np.median(rgb[i], 0)) - walls) > 0.004)]
 
 
-def _along_floor(n: np.ndarray) -> np.ndarray:
-    """The horizontal direction in a plane of normal `n` (camera frame, y down: the rover's camera is level)."""
-    a = np.cross(n, [0.0, 1.0, 0.0])
-    return (a / max(np.linalg.norm(a), 1e-9)).astype(np.float32)
+def _unit(v: np.ndarray) -> np.ndarray:
+    return (v / max(float(np.linalg.norm(v)), 1e-9)).astype(np.float32)
 
 
 def _chromaticity(rgb: np.ndarray) -> np.ndarray:

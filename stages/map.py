@@ -51,7 +51,11 @@ networks spend nothing on frames the map would skip).
   the ones it carries), weighted by the detection's score (an `unknown`-only detection adds
   weight and no class); the object's class is the top of the weighted mean, `unknown` below
   `class_threshold` (or, with `class_min_objectness`, when the head gave most of its views to
-  `background`), the detector's class without votes.
+  `background`), the detector's class without votes. A class is also `unknown` when the object's
+  box is no size for it (`class_size_ratio`, plausible_size: its largest side under a third of
+  the least that class measures along its largest side in schemas/classes.py, or over three
+  times the most: a 0.24 m `refrigerator` on a real frame); only that clear a case, since a
+  partial view measures an object smaller.
   Association still goes by the detector's class (`object` for the depth backend), so a
   class that flickers between frames never splits an object.
 - Segmentation (MSCC, stages/voxels.py) over the voxels seen in `min_voxel_obs` frames at
@@ -81,6 +85,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from matlens.schemas import REGISTRY
+from matlens.schemas.classes import largest_dimension
 from matlens.schemas.topics import MATERIALS, OTHER
 
 from .base import Frame, Input, Output, Param, Stage, StageError
@@ -268,11 +273,13 @@ class MapObject:
         self.class_weight += weight
         self.objectness += weight * objectness
 
-    def object_class(self, threshold: float, min_objectness: float = 0.0) -> tuple[str, float]:
+    def object_class(self, threshold: float, min_objectness: float = 0.0, largest: float | None = None,
+                     size_ratio: float = 0.0) -> tuple[str, float]:
         """(fused class, its probability): the detection-score-weighted mean of the observations'
         class probabilities; `unknown` below `threshold`, or when the head's mean share on the
         classes it named is below `min_objectness` (it saw background, or nothing it knows, in
-        most views); the detector's class without votes."""
+        most views), or when the object's measured largest dimension `largest` (m) is no size
+        for that class (plausible_size, `size_ratio`); the detector's class without votes."""
         if self.class_weight <= 0:
             return self.cls, 0.0
         if not self.class_votes:  # classified, but never like anything the class head knows
@@ -280,6 +287,7 @@ class MapObject:
         name = min(self.class_votes, key=lambda k: (-self.class_votes[k], k))
         p = self.class_votes[name] / self.class_weight
         sure = p >= threshold and self.objectness >= min_objectness * self.class_weight
+        sure = sure and (largest is None or plausible_size(name, largest, size_ratio))
         return (name if sure else UNKNOWN), float(p)
 
     def distribution(self) -> np.ndarray:
@@ -287,6 +295,19 @@ class MapObject:
             return np.full(len(MATERIALS), 1.0 / len(MATERIALS))
         e = np.exp(self.logp - self.logp.max())
         return e / e.sum()
+
+
+def plausible_size(cls: str, largest: float, ratio: float) -> bool:
+    """Whether a map object whose box measures `largest` metres along its largest side can be a
+    `cls` (schemas/classes.py): no less than 1/`ratio` of the least a `cls` measures along its
+    largest side, no more than `ratio` times the most. Only the clearly impossible is refused
+    (ratio 3 by default): a partial view measures an object smaller, a box in the map's axes a
+    turned object up to 1.4 times larger, and a merge of two objects larger still; a class of
+    no known size (a YOLO model's own) and `ratio` 0 are always plausible."""
+    known = largest_dimension(cls)
+    if known is None or ratio <= 0:
+        return True
+    return known[0] / ratio <= largest <= known[1] * ratio
 
 
 def _by_id(array) -> dict:
@@ -343,7 +364,8 @@ class Map(Stage):
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
     # object's share of its box; the largest piece of a lifted box; 6: a wall narrower than NARROW_WALL
-    # must have the other walls' colour (a refrigerator's side is no wall, issue 22)
+    # must have the other walls' colour (a refrigerator's side is no wall, issue 22); an object's class
+    # `unknown` when its box is no size for it (class_size_ratio)
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -353,6 +375,8 @@ class Map(Stage):
               min=0.0, max=1.0),
         Param("class_min_objectness", float, 0.0, "mean share of the class head on the classes it named (not "
               "background) below which an object is `unknown` (0: off; README, real sessions)", min=0.0, max=1.0),
+        Param("class_size_ratio", float, 3.0, "an object whose largest side is under 1/ratio of the least its "
+              "class measures, or over ratio times the most, is `unknown` (0: off)", min=0.0),
         Param("pose_topic", str, SLAM_TRAJECTORY, "camera poses (PoseStamped of the optical frame)"),
         Param("state_topic", str, SLAM_STATE, "tracking states with keyframe flags (optional)"),
         Param("keyframes_only", bool, False, "map SLAM keyframes only (else every n-th frame)"),
@@ -787,7 +811,8 @@ class Map(Stage):
             lo, hi = centres.min(0) - vs / 2, centres.max(0) + vs / 2
             mid, size, cen = (lo + hi) / 2, hi - lo, centres.mean(0)
             label, p = self._label_of(obj)
-            cls, _ = obj.object_class(self.config["class_threshold"], self.config["class_min_objectness"])
+            cls, _ = obj.object_class(self.config["class_threshold"], self.config["class_min_objectness"],
+                                      float(size.max()), self.config["class_size_ratio"])
             bbox = REGISTRY.new("vision_msgs/msg/BoundingBox3D", center=REGISTRY.new(
                 "geometry_msgs/msg/Pose", position=REGISTRY.new("geometry_msgs/msg/Point", x=mid[0], y=mid[1], z=mid[2]),
                 orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)),

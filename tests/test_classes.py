@@ -16,7 +16,9 @@ from matlens.flows.train.classes import class_features, crop_records, fit_head, 
 from matlens.flows.train.material import export_crops
 from matlens.schemas import REGISTRY
 from matlens.schemas.topics import UNKNOWN
-from matlens.stages.map import MapObject, class_votes
+from matlens.flows.sim.room import ROOMS, build_room
+from matlens.schemas.classes import CLASS_SIZES, largest_dimension
+from matlens.stages.map import Map, MapObject, class_votes, plausible_size
 from matlens.stages.material import CLASS_HYPOTHESES, classified_detection
 from matlens.stages.materialnet import box_geometry, load, to_bytes
 from tests.conftest import ROOT, run_cli
@@ -143,6 +145,45 @@ def test_an_object_the_class_head_calls_background_is_unknown():
     det = _det(0, "object", 0.9)  # the same object seen whole once
     piece.vote(*class_votes(classified_detection(det, np.log(np.array([0.02, 0.02, 0.95, 0.01])), 0.5, classes), det))
     assert piece.object_class(0.5, 0.3)[0] == "door"  # mean objectness (1.5 x 0.03 + 0.9 x 0.99) / 2.4 = 0.39
+
+
+def test_a_class_of_no_possible_size_is_unknown():
+    """The RealSense frame's 0.24 x 0.16 x 0.16 m object, voted a confident refrigerator, is
+    `unknown` (a refrigerator measures at least 1.66 m along its largest side, a third of that is
+    0.55 m); the same votes on a 1.7 m object, or on a 0.6 m piece of one seen in part, keep the
+    class; a 1.2 m `bottle` is refused from above; `class_size_ratio` 0 is the old answer."""
+    classes = ["bottle", "cupboard", "refrigerator", "trash bin"]
+    obj = MapObject(1, "object")
+    det = _det(0, "object", 0.8)
+    obj.vote(*class_votes(classified_detection(det, np.log(np.array([0.02, 0.08, 0.85, 0.05])), 0.5, classes), det))
+    name, p = obj.object_class(0.5)
+    assert name == "refrigerator" and p > 0.8
+    ratio = Map.params[[q.name for q in Map.params].index("class_size_ratio")].default
+    assert ratio == 3.0
+    assert obj.object_class(0.5, 0.0, 0.24, ratio) == (UNKNOWN, pytest.approx(p))
+    assert obj.object_class(0.5, 0.0, 1.7, ratio)[0] == "refrigerator"
+    assert obj.object_class(0.5, 0.0, 0.6, ratio)[0] == "refrigerator"
+    assert obj.object_class(0.5, 0.0, 0.24, 0.0)[0] == "refrigerator"
+    least, most = largest_dimension("bottle")
+    assert (least, most) == pytest.approx((0.25 * 0.85, 0.25 * 1.15))
+    assert not plausible_size("bottle", 1.2, ratio) and plausible_size("bottle", 0.8, ratio)
+    assert plausible_size("person", 25.0, ratio)  # a class of no known size (a YOLO model's) is never refused
+
+
+def test_every_simulated_object_has_a_plausible_size_for_its_class():
+    """The oracle is the simulator's own objects (their parts' extent, not the table they were
+    drawn from): seen whole, each one's box, in its own axes and in the world's (turned by its
+    yaw), passes the map's size check for its class, over every room and three seeds; and every
+    class the simulator places has a size."""
+    seen = set()
+    for room in ROOMS:
+        for seed in range(3):
+            for o in build_room(room, seed).objects:
+                seen.add(o.cls)
+                world = np.ptp(o.corners(), axis=0)
+                assert plausible_size(o.cls, float(max(o.size)), 3.0), (room, seed, o.cls, o.size)
+                assert plausible_size(o.cls, float(max(world)), 3.0), (room, seed, o.cls, world)
+    assert seen <= set(CLASS_SIZES) and len(seen) == len(CLASS_SIZES)
 
 
 def _independent_table(gt: dict, det: dict, iou_min: float = 0.5) -> dict:

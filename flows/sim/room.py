@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from matlens.schemas.classes import CLASS_SIZES
 from matlens.schemas.topics import MATERIALS, OTHER
 
 # Thesis inventories: (class, material as the thesis names it, count). fiber/polyester -> other.
@@ -41,33 +42,35 @@ INVENTORIES = {
 ROOMS = tuple(INVENTORIES) + ("random",)
 HEIGHT = 2.8
 
-# Where each class goes, and its size range (x along the wall or width, y depth, z height), metres.
+# Where each class goes, and at what height a wall-mounted one hangs (m); its size range (x along the wall
+# or width, y depth, z height) is schemas/classes.py's, which the map judges its classes by.
 WALL, AGAINST, CENTRE, ON_DESK, FLOOR = "wall", "against", "centre", "on_desk", "floor"
-CATALOGUE = {
-    "door": (WALL, (0.9, 0.04, 2.05), 0.05, 0.0),
-    "poster": (WALL, (0.6, 0.004, 0.85), 0.15, 1.05),
-    "plastic board": (WALL, (1.0, 0.015, 0.7), 0.15, 0.9),
-    "screen": (WALL, (1.8, 0.01, 1.25), 0.1, 0.9),
-    "white board": (WALL, (1.5, 0.02, 1.0), 0.1, 0.85),
-    "cupboard": (AGAINST, (0.9, 0.45, 1.8), 0.15, 0.0),
-    "refrigerator": (AGAINST, (0.7, 0.68, 1.75), 0.05, 0.0),
-    "cardboard box": (AGAINST, (0.45, 0.35, 0.35), 0.3, 0.0),
-    "trash bin": (AGAINST, (0.36, 0.36, 0.45), 0.15, 0.0),
-    "robot": (AGAINST, (0.55, 0.42, 0.3), 0.2, 0.0),
-    "cpu": (AGAINST, (0.2, 0.45, 0.45), 0.1, 0.0),
-    "metal plate": (AGAINST, (0.6, 0.01, 0.45), 0.2, 0.0),
-    "desk": (CENTRE, (1.4, 0.7, 0.74), 0.15, 0.0),
-    "metal desk": (CENTRE, (1.2, 0.6, 0.74), 0.1, 0.0),
-    "chair": (CENTRE, (0.48, 0.48, 0.9), 0.08, 0.0),
-    "mat": (FLOOR, (1.2, 0.8, 0.012), 0.2, 0.0),
-    "cloth sheet": (FLOOR, (1.1, 0.7, 0.02), 0.2, 0.0),
-    "monitor": (ON_DESK, (0.55, 0.18, 0.42), 0.1, 0.0),
-    "keyboard": (ON_DESK, (0.45, 0.15, 0.025), 0.05, 0.0),
-    "bottle": (ON_DESK, (0.07, 0.07, 0.25), 0.15, 0.0),
-    "microwave": (ON_DESK, (0.5, 0.38, 0.3), 0.08, 0.0),
-    "coffee machine": (ON_DESK, (0.3, 0.35, 0.4), 0.1, 0.0),
-    "printer": (ON_DESK, (0.45, 0.4, 0.28), 0.1, 0.0),
+PLACES = {
+    "door": (WALL, 0.0),
+    "poster": (WALL, 1.05),
+    "plastic board": (WALL, 0.9),
+    "screen": (WALL, 0.9),
+    "white board": (WALL, 0.85),
+    "cupboard": (AGAINST, 0.0),
+    "refrigerator": (AGAINST, 0.0),
+    "cardboard box": (AGAINST, 0.0),
+    "trash bin": (AGAINST, 0.0),
+    "robot": (AGAINST, 0.0),
+    "cpu": (AGAINST, 0.0),
+    "metal plate": (AGAINST, 0.0),
+    "desk": (CENTRE, 0.0),
+    "metal desk": (CENTRE, 0.0),
+    "chair": (CENTRE, 0.0),
+    "mat": (FLOOR, 0.0),
+    "cloth sheet": (FLOOR, 0.0),
+    "monitor": (ON_DESK, 0.0),
+    "keyboard": (ON_DESK, 0.0),
+    "bottle": (ON_DESK, 0.0),
+    "microwave": (ON_DESK, 0.0),
+    "coffee machine": (ON_DESK, 0.0),
+    "printer": (ON_DESK, 0.0),
 }
+CATALOGUE = {cls: (mode, *CLASS_SIZES[cls], mount_z) for cls, (mode, mount_z) in PLACES.items()}
 
 
 @dataclass

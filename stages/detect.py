@@ -12,12 +12,13 @@ Tuned on real frames (`matlens eval detect tests/data/real`) as well as on rende
 band follows its own residuals on the z^2 law (real desks are not flat to the millimetre, a
 D435 at 2 m is noisier than the model) after a quadratic bend is taken off them (a sagging desk,
 a Kinect's radial depth error), a plane under 0.8 m across is an object's face (a
-monitor), and so is an upright one under 1 m wide along the floor whose colour is not the wider
+monitor), and so is an upright one under 1 m wide along the floor whose hue is not the wider
 walls' (a refrigerator's side cut by the image's edge is 1.7 m tall: as big as a wall strip past
-a corner, which keeps the walls' colour; issue 22), depth edges are taken on the raw depth and only between two returns (a hole's rim
-is surface), holes count inside the sensor's footprint with their speckle closed (a black
-screen), boxes that reach the sensor's dead border go on to the image edge, touching objects
-are split by an opening, and at most `max_boxes` proposals are kept, by score.
+a corner, which keeps the walls' hue; issue 22), depth edges are taken on the raw depth and only
+between two returns (a hole's rim is surface), holes count inside the sensor's footprint with
+their speckle closed (a black screen), boxes that reach the sensor's dead border go on to the
+image edge, touching objects are split by an opening, and at most `max_boxes` proposals are
+kept, by score.
 
 Speed (about 20 ms per 640x480 frame on one core, 3x v2's; bench/detect.py): OpenCV does the
 morphology, filtering and labelling; planes are searched on a quarter of the grid and drawn once

@@ -17,8 +17,8 @@ networks spend nothing on frames the map would skip).
   view (a side wall at a grazing angle, the strip past a corner), less the fronts of things
   10-60 cm before a wall; a wall that bounded a view is remembered and marks its points in
   every later frame whose view it still bounds. A plane narrower than NARROW_WALL (1 m) along the
-  floor is a wall only if its colour does not stand out (hue) from the frame's other walls, the
-  remembered and the wide ones: a refrigerator's side at the image's edge bounds the view like a
+  floor is a wall only if its colour does not stand out (by hue, or twice the brightness) from
+  the frame's other walls, the remembered and the wide ones: a refrigerator's side at the image's edge bounds the view like a
   wall strip past a corner and is as tall, and remembered as a wall it made every later box of
   the refrigerator flush wall (issue 22, kitchen seed 822).
 - Lifting: structure points inside a detection's box are dropped, unless the box holds almost
@@ -52,7 +52,8 @@ networks spend nothing on frames the map would skip).
   weight and no class); the object's class is the top of the weighted mean, `unknown` below
   `class_threshold` (or, with `class_min_objectness`, when the head gave most of its views to
   `background`), the detector's class without votes. A class is also `unknown` when the object's
-  box is no size for it (`class_size_ratio`, plausible_size: its largest side under a third of
+  box (its voxels' 2nd-98th percentiles along each axis, so a few stray ones do not count) is no
+  size for it (`class_size_ratio`, plausible_size: its largest side under a third of
   the least that class measures along its largest side in schemas/classes.py, or over three
   times the most: a 0.24 m `refrigerator` on a real frame); only that clear a case, since a
   partial view measures an object smaller.
@@ -357,7 +358,6 @@ def drawn(out: list[Output]) -> list[Output]:
 
 
 class Map(Stage):
-    NARROW_WALL = 1.0  # metres: a wall found narrower than this must have the walls' colour
     name = "map"
     version = "6"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
@@ -366,6 +366,7 @@ class Map(Stage):
     # object's share of its box; the largest piece of a lifted box; 6: a wall narrower than NARROW_WALL
     # must have the other walls' colour (a refrigerator's side is no wall, issue 22); an object's class
     # `unknown` when its box is no size for it (class_size_ratio)
+    NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -525,8 +526,7 @@ class Map(Stage):
         return (int(below.argmax()) - 2000 + 0.5) * HEIGHT_BIN
 
     def _walls(self, pts: np.ndarray, cam: np.ndarray, candidates: np.ndarray, rgb: np.ndarray | None = None,
-               planes: int = 6,
-               iterations: int = 80) -> np.ndarray:
+               planes: int = 6, iterations: int = 80) -> np.ndarray:
         """Points on walls: vertical planes (2-point RANSAC about `up`) 1.2 m tall that hold at
         least `wall_fraction` of the frame's points, or a fifth of that if the plane bounds the
         view (under 0.5 % of the points seen beyond it: a side wall at a grazing angle, a strip
@@ -811,8 +811,11 @@ class Map(Stage):
             lo, hi = centres.min(0) - vs / 2, centres.max(0) + vs / 2
             mid, size, cen = (lo + hi) / 2, hi - lo, centres.mean(0)
             label, p = self._label_of(obj)
+            # the size check goes by the 2nd-98th percentile of its voxels along each axis: a few stray
+            # voxels (kitchen 811: a trash bin's box 2.36 m tall, 0.56 m without them) judge no class
+            largest = float((np.diff(np.percentile(centres, [2, 98], axis=0), axis=0)[0] + vs).max())
             cls, _ = obj.object_class(self.config["class_threshold"], self.config["class_min_objectness"],
-                                      float(size.max()), self.config["class_size_ratio"])
+                                      largest, self.config["class_size_ratio"])
             bbox = REGISTRY.new("vision_msgs/msg/BoundingBox3D", center=REGISTRY.new(
                 "geometry_msgs/msg/Pose", position=REGISTRY.new("geometry_msgs/msg/Point", x=mid[0], y=mid[1], z=mid[2]),
                 orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)),

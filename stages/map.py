@@ -16,7 +16,11 @@ networks spend nothing on frames the map would skip).
   tall holding `wall_fraction` of its points, or a fifth of that when the plane bounds the
   view (a side wall at a grazing angle, the strip past a corner), less the fronts of things
   10-60 cm before a wall; a wall that bounded a view is remembered and marks its points in
-  every later frame whose view it still bounds.
+  every later frame whose view it still bounds. A plane narrower than NARROW_WALL (1 m) along the
+  floor is a wall only if its colour does not stand out (by hue, or twice the brightness) from
+  the frame's other walls, the remembered and the wide ones: a refrigerator's side at the image's edge bounds the view like a
+  wall strip past a corner and is as tall, and remembered as a wall it made every later box of
+  the refrigerator flush wall (issue 22, kitchen seed 822).
 - Lifting: structure points inside a detection's box are dropped, unless the box holds almost
   nothing else (85 %) and they lie on one kind of structure, floor or wall (90 %): a poster, a
   door, a mat, where the object is that patch of plane if its colour departs from the rest of
@@ -47,7 +51,12 @@ networks spend nothing on frames the map would skip).
   the ones it carries), weighted by the detection's score (an `unknown`-only detection adds
   weight and no class); the object's class is the top of the weighted mean, `unknown` below
   `class_threshold` (or, with `class_min_objectness`, when the head gave most of its views to
-  `background`), the detector's class without votes.
+  `background`), the detector's class without votes. A class is also `unknown` when the object's
+  box (its voxels' 2nd-98th percentiles along each axis, so a few stray ones do not count) is no
+  size for it (`class_size_ratio`, plausible_size: its largest side under a third of
+  the least that class measures along its largest side in schemas/classes.py, or over three
+  times the most: a 0.24 m `refrigerator` on a real frame); only that clear a case, since a
+  partial view measures an object smaller.
   Association still goes by the detector's class (`object` for the depth backend), so a
   class that flickers between frames never splits an object.
 - Segmentation (MSCC, stages/voxels.py) over the voxels seen in `min_voxel_obs` frames at
@@ -77,6 +86,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from matlens.schemas import REGISTRY
+from matlens.schemas.classes import largest_dimension
 from matlens.schemas.topics import MATERIALS, OTHER
 
 from .base import Frame, Input, Output, Param, Stage, StageError
@@ -264,11 +274,13 @@ class MapObject:
         self.class_weight += weight
         self.objectness += weight * objectness
 
-    def object_class(self, threshold: float, min_objectness: float = 0.0) -> tuple[str, float]:
+    def object_class(self, threshold: float, min_objectness: float = 0.0, largest: float | None = None,
+                     size_ratio: float = 0.0) -> tuple[str, float]:
         """(fused class, its probability): the detection-score-weighted mean of the observations'
         class probabilities; `unknown` below `threshold`, or when the head's mean share on the
         classes it named is below `min_objectness` (it saw background, or nothing it knows, in
-        most views); the detector's class without votes."""
+        most views), or when the object's measured largest dimension `largest` (m) is no size
+        for that class (plausible_size, `size_ratio`); the detector's class without votes."""
         if self.class_weight <= 0:
             return self.cls, 0.0
         if not self.class_votes:  # classified, but never like anything the class head knows
@@ -276,6 +288,7 @@ class MapObject:
         name = min(self.class_votes, key=lambda k: (-self.class_votes[k], k))
         p = self.class_votes[name] / self.class_weight
         sure = p >= threshold and self.objectness >= min_objectness * self.class_weight
+        sure = sure and (largest is None or plausible_size(name, largest, size_ratio))
         return (name if sure else UNKNOWN), float(p)
 
     def distribution(self) -> np.ndarray:
@@ -283,6 +296,19 @@ class MapObject:
             return np.full(len(MATERIALS), 1.0 / len(MATERIALS))
         e = np.exp(self.logp - self.logp.max())
         return e / e.sum()
+
+
+def plausible_size(cls: str, largest: float, ratio: float) -> bool:
+    """Whether a map object whose box measures `largest` metres along its largest side can be a
+    `cls` (schemas/classes.py): no less than 1/`ratio` of the least a `cls` measures along its
+    largest side, no more than `ratio` times the most. Only the clearly impossible is refused
+    (ratio 3 by default): a partial view measures an object smaller, a box in the map's axes a
+    turned object up to 1.4 times larger, and a merge of two objects larger still; a class of
+    no known size (a YOLO model's own) and `ratio` 0 are always plausible."""
+    known = largest_dimension(cls)
+    if known is None or ratio <= 0:
+        return True
+    return known[0] / ratio <= largest <= known[1] * ratio
 
 
 def _by_id(array) -> dict:
@@ -337,8 +363,11 @@ class Map(Stage):
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
-    # object's share of its box; the largest piece of a lifted box; 6: a remembered wall holds back only
-    # planes no longer than it was seen
+    # object's share of its box; the largest piece of a lifted box; 6: a wall narrower than NARROW_WALL
+    # must have the other walls' colour (a refrigerator's side is no wall, issue 22); an object's class
+    # `unknown` when its box is no size for it (class_size_ratio); a remembered wall holds back only planes
+    # no longer than it was seen
+    NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
         Param("info_topic", str, COLOR_INFO), Param("detections_topic", str, DETECTIONS),
@@ -348,6 +377,8 @@ class Map(Stage):
               min=0.0, max=1.0),
         Param("class_min_objectness", float, 0.0, "mean share of the class head on the classes it named (not "
               "background) below which an object is `unknown` (0: off; README, real sessions)", min=0.0, max=1.0),
+        Param("class_size_ratio", float, 3.0, "an object whose largest side is under 1/ratio of the least its "
+              "class measures, or over ratio times the most, is `unknown` (0: off)", min=0.0),
         Param("pose_topic", str, SLAM_TRAJECTORY, "camera poses (PoseStamped of the optical frame)"),
         Param("state_topic", str, SLAM_STATE, "tracking states with keyframe flags (optional)"),
         Param("keyframes_only", bool, False, "map SLAM keyframes only (else every n-th frame)"),
@@ -431,7 +462,7 @@ class Map(Stage):
         self.heights += np.bincount(self._height_bins(pts), minlength=len(self.heights))
         floor = self.floor_height()
         on_floor = pts @ self.up < floor + c["floor_clearance"] if floor is not None else np.zeros(len(pts), bool)
-        walls = self._walls(pts, T[:3, 3], ~on_floor)
+        walls = self._walls(pts, T[:3, 3], ~on_floor, rgb)
         structure = on_floor | (walls > 0)
         frame_keys, inverse = self.vmap.integrate(pts, rgb, self.processed, structure)
         dets = frame.get(c["detections_topic"])
@@ -496,13 +527,14 @@ class Map(Stage):
             return None  # no level surface below the cameras stands out: no floor handling
         return (int(below.argmax()) - 2000 + 0.5) * HEIGHT_BIN
 
-    def _walls(self, pts: np.ndarray, cam: np.ndarray, candidates: np.ndarray, planes: int = 6,
-               iterations: int = 80) -> np.ndarray:
+    def _walls(self, pts: np.ndarray, cam: np.ndarray, candidates: np.ndarray, rgb: np.ndarray | None = None,
+               planes: int = 6, iterations: int = 80) -> np.ndarray:
         """Points on walls: vertical planes (2-point RANSAC about `up`) 1.2 m tall that hold at
         least `wall_fraction` of the frame's points, or a fifth of that if the plane bounds the
         view (under 0.5 % of the points seen beyond it: a side wall at a grazing angle, a strip
         of wall in a corner; the side of a cupboard has the room beyond it), the bounding ones
-        sought first. Of parallel planes less than 60 cm apart, only the farthest from the
+        sought first; one narrower than NARROW_WALL of another hue than the rest (`rgb`) is an
+        object's side. Of parallel planes less than 60 cm apart, only the farthest from the
         camera is a wall: a nearer one is the front of something standing before it (a
         cupboard, a refrigerator). A bounding wall is remembered (self.walls, map frame), and
         its points are walls in any later frame whose view it still bounds, so a wall seen
@@ -576,22 +608,29 @@ class Map(Stage):
             on = np.abs(flat[remaining] @ n + off) < tol[remaining]
             found.append((remaining[on], n, off, bool(bounds[best]), np.inf))
             remaining = remaining[~on]
+        kept = []
         for label, (sel, n, off, bounding, _) in enumerate(found, 1):
             if not len(sel):
                 continue
-            length = float(np.subtract(*np.percentile(flat[sel] @ np.array([-n[1], n[0]]), [95, 5])))
-            if any(reach > length and abs(n @ n2) > 0.97 and 0.1 < np.median(flat[sel] @ n2 + o2) < 0.6
+            width = float(np.subtract(*np.percentile(flat[sel] @ np.array([-n[1], n[0]]), [95, 5])))  # along the floor
+            if any(reach > width and abs(n @ n2) > 0.97 and 0.1 < np.median(flat[sel] @ n2 + o2) < 0.6
                    for _, n2, o2, _, reach in found):
                 continue  # (10 cm: the same wall found twice, or a door on it)
+            kept.append((label, sel, n, off, bounding, width))
+        if rgb is not None:  # the colour of the walls: those remembered and those found wide
+            ref = np.concatenate([np.flatnonzero(flags > 0)] + [sel for _, sel, *_, w in kept if w >= self.NARROW_WALL])
+        for label, sel, n, off, bounding, width in kept:
+            if rgb is not None and width < self.NARROW_WALL and _stands_out(rgb, sel, ref, 2.0):
+                continue  # a tall face no wider than a refrigerator, of another colour than the walls: its side
             flags[sel] = label
             n3 = n[0] * e1 + n[1] * e2
             if bounding:
                 for k, (m, o, seen) in enumerate(self.walls):
                     if abs(n3 @ m) > 0.99 and abs(off - o * np.sign(n3 @ m)) < 0.05:
-                        self.walls[k] = (m, o, max(seen, length))
+                        self.walls[k] = (m, o, max(seen, width))
                         break
                 else:
-                    self.walls.append((n3, off, length))
+                    self.walls.append((n3, off, width))
         return flags
 
     # ---- lifting and association ----------------------------------------------------
@@ -787,7 +826,11 @@ class Map(Stage):
             lo, hi = centres.min(0) - vs / 2, centres.max(0) + vs / 2
             mid, size, cen = (lo + hi) / 2, hi - lo, centres.mean(0)
             label, p = self._label_of(obj)
-            cls, _ = obj.object_class(self.config["class_threshold"], self.config["class_min_objectness"])
+            # the size check goes by the 2nd-98th percentile of its voxels along each axis: a few stray
+            # voxels (kitchen 811: a trash bin's box 2.36 m tall, 0.56 m without them) judge no class
+            largest = float((np.diff(np.percentile(centres, [2, 98], axis=0), axis=0)[0] + vs).max())
+            cls, _ = obj.object_class(self.config["class_threshold"], self.config["class_min_objectness"],
+                                      largest, self.config["class_size_ratio"])
             bbox = REGISTRY.new("vision_msgs/msg/BoundingBox3D", center=REGISTRY.new(
                 "geometry_msgs/msg/Pose", position=REGISTRY.new("geometry_msgs/msg/Point", x=mid[0], y=mid[1], z=mid[2]),
                 orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)),

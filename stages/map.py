@@ -104,6 +104,8 @@ CLASSES = list(MATERIALS) + [OTHER]
 UNLABELLED = 255
 ALPHA = 0.1  # share of an observation's probability spread uniformly (measurement model)
 HEIGHT_BIN = 0.01
+NARROW_HUE = 0.025  # how far (rg-chromaticity) a narrow upright plane's colour departs from the walls' to be
+# an object's side: the kitchen-822 refrigerator's 0.036-0.15; strips of the conference-701 walls 0.015
 
 
 def smooth_depth(z: np.ndarray, n: int, sigma: float) -> np.ndarray:
@@ -140,17 +142,18 @@ def _finest(detections, min_score: float) -> list:
     return [d for d, n in zip(dets, inside.sum(1)) if n < 2]
 
 
-def _stands_out(rgb: np.ndarray, patch: np.ndarray, rest: np.ndarray, brighter: float = 1.35) -> bool:
+def _stands_out(rgb: np.ndarray, patch: np.ndarray, rest: np.ndarray, brighter: float = 1.35,
+                hue: float = 0.004) -> bool:
     """Whether the median colour of points `patch` departs from that of points `rest` (the same
-    kind of structure elsewhere) by hue (rg-chromaticity 0.004 apart: a brown door on a grey
+    kind of structure elsewhere) by `hue` (rg-chromaticity 0.004 apart: a brown door on a grey
     wall is 0.2, an off-white board on an off-white wall 0.008, a wall in a corner's shade
     0.0005: shading scales all three channels) or by brightness (`brighter` times: a third).
     Without enough of the rest to compare with, it cannot be told apart: no."""
     if len(rest) < 50 or not len(patch):
         return False
     a, b = np.median(rgb[patch], 0) + 1.0, np.median(rgb[rest], 0) + 1.0
-    hue = np.linalg.norm(a[:2] / a.sum() - b[:2] / b.sum())
-    return bool(hue > 0.004 or abs(np.log(a.sum() / b.sum())) > np.log(brighter))
+    apart = np.linalg.norm(a[:2] / a.sum() - b[:2] / b.sum())
+    return bool(apart > hue or abs(np.log(a.sum() / b.sum())) > np.log(brighter))
 
 
 class _PlainStructure:
@@ -359,14 +362,14 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "6"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "7"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
     # object's share of its box; the largest piece of a lifted box; 6: a wall narrower than NARROW_WALL
     # must have the other walls' colour (a refrigerator's side is no wall, issue 22); an object's class
     # `unknown` when its box is no size for it (class_size_ratio); a remembered wall holds back only planes
-    # no longer than it was seen
+    # no longer than it was seen; 7: a narrow wall's colour must depart by NARROW_HUE to make it a side
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
@@ -620,7 +623,7 @@ class Map(Stage):
         if rgb is not None:  # the colour of the walls: those remembered and those found wide
             ref = np.concatenate([np.flatnonzero(flags > 0)] + [sel for _, sel, *_, w in kept if w >= self.NARROW_WALL])
         for label, sel, n, off, bounding, width in kept:
-            if rgb is not None and width < self.NARROW_WALL and _stands_out(rgb, sel, ref, 2.0):
+            if rgb is not None and width < self.NARROW_WALL and _stands_out(rgb, sel, ref, 2.0, NARROW_HUE):
                 continue  # a tall face no wider than a refrigerator, of another colour than the walls: its side
             flags[sel] = label
             n3 = n[0] * e1 + n[1] * e2

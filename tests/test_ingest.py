@@ -532,7 +532,8 @@ def test_ros2_mcap_imports_with_every_channel(tmp_path):
 def test_report_on_the_real_bag_lists_what_the_map_found(sdk_session, tmp_path):
     """`matlens report` after the default flow on the real one-frame D435 session (a thin map:
     one observation per object, seen at 0 s); the map's objectness check changes nothing but
-    classes, and only to `unknown` (the head gives this frame's wall patches to background)."""
+    classes, and only to `unknown` (the head gives this frame's wall patches to background), and
+    the size check already names no class that the object's size rules out."""
     import json
 
     root = tmp_path / "d435"
@@ -548,4 +549,6 @@ def test_report_on_the_real_bag_lists_what_the_map_found(sdk_session, tmp_path):
     assert [{k: v for k, v in o.items() if k != "class"} for o in strict["objects"]] == \
         [{k: v for k, v in o.items() if k != "class"} for o in inv["objects"]]
     assert all(b["class"] in (a["class"], "unknown") for a, b in zip(inv["objects"], strict["objects"]))
-    assert strict["unknown_class"] > inv["unknown_class"]
+    assert strict["unknown_class"] >= inv["unknown_class"]
+    # the map's size check: the 0.24 m object the class head calls a refrigerator is `unknown`
+    assert not any(o["class"] == "refrigerator" for o in inv["objects"]), inv["objects"]

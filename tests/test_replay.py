@@ -38,7 +38,10 @@ def frames_of(path: Path) -> dict:
 
 
 def raw_messages(path: Path) -> list:
-    return [(m.topic, m.log_time, bytes(m.data)) for m in LogReader([path]).messages()]
+    """Every message as (topic, log time, bytes), in log-time order; messages of one log time by
+    topic (the recorder's threads may write a frame's camera_info and images in either order)."""
+    return sorted(((m.topic, m.log_time, bytes(m.data)) for m in LogReader([path]).messages()),
+                  key=lambda x: (x[1], x[0]))
 
 
 def pair(source: dict, recorded: dict) -> dict:

@@ -512,7 +512,9 @@ def test_inventory_beside_the_3d_view_evolves_with_the_map(session, tmp_path):
     assert [f for f, _ in docs] == [f for f, _ in maps]
     reader = LogReader([session.run_dir("snap") / "map.mcap"])
     snapshots = {m.log_time for m in reader.messages(topics=[MAP_VOXELS])}
-    at_snapshots = [o.objects for m, o in reader.decoded(topics=[OBJECTS]) if m.log_time in snapshots]
+    # the last objects at each snapshot's time (the final map may share the last snapshot's frame)
+    at_snapshots = list({m.log_time: o.objects for m, o in reader.decoded(topics=[OBJECTS])
+                         if m.log_time in snapshots}.values())
     assert len(at_snapshots) == len(docs)
     for (_, text), objects in zip(docs, at_snapshots):
         assert len(_markdown_rows(text[0], "Objects")) == len(objects)

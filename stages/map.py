@@ -104,6 +104,9 @@ CLASSES = list(MATERIALS) + [OTHER]
 UNLABELLED = 255
 ALPHA = 0.1  # share of an observation's probability spread uniformly (measurement model)
 HEIGHT_BIN = 0.01
+WALL_SLOPE = 0.02  # a wall is remembered when its points' spread from the plane is under this share of its
+# width seen (its heading then known within about a degree): a 22-degree plane across a desk and the wall
+# behind, 4 cm spread over 1.4 m, was remembered long and held the wall back (office seed 701, 600 frames)
 NARROW_HUE = 0.025  # how far (rg-chromaticity) a narrow upright plane's colour departs from the walls' to be
 # an object's side: the kitchen-822 refrigerator's 0.036-0.15; strips of the conference-701 walls 0.015
 
@@ -369,7 +372,8 @@ class Map(Stage):
     # object's share of its box; the largest piece of a lifted box; 6: a wall narrower than NARROW_WALL
     # must have the other walls' colour (a refrigerator's side is no wall, issue 22); an object's class
     # `unknown` when its box is no size for it (class_size_ratio); a remembered wall holds back only planes
-    # no longer than it was seen; 7: a narrow wall's colour must depart by NARROW_HUE to make it a side
+    # no longer than it was seen; 7: a narrow wall's colour must depart by NARROW_HUE to make it a side,
+    # a wall is remembered only if it is flat within WALL_SLOPE of its width
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
@@ -546,7 +550,8 @@ class Map(Stage):
         a glimpse past a corner 5 m away (16 cm, 2 cm of noise) gave a heading 5 degrees off, and
         that plane, 30 cm before the wall further along, then held the whole wall back as the
         front of a cupboard (office seed 701, 600 frames: 8,108 labelled wall voxels). Remembering
-        only walls seen a metre long fixed that too, but lost the conference room's glimpses."""
+        only walls seen a metre long fixed that too, but lost the conference room's glimpses; a
+        wall is remembered if it is flat (WALL_SLOPE)."""
         c = self.config
         flags = np.zeros(len(pts), np.int32)
         idx = np.flatnonzero(candidates)
@@ -627,7 +632,7 @@ class Map(Stage):
                 continue  # a tall face no wider than a refrigerator, of another colour than the walls: its side
             flags[sel] = label
             n3 = n[0] * e1 + n[1] * e2
-            if bounding:
+            if bounding and np.std(flat[sel] @ n + off) < WALL_SLOPE * width:
                 for k, (m, o, seen) in enumerate(self.walls):
                     if abs(n3 @ m) > 0.99 and abs(off - o * np.sign(n3 @ m)) < 0.05:
                         self.walls[k] = (m, o, max(seen, width))

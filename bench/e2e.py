@@ -4,12 +4,13 @@ For each session length (300 and 1800 frames of the conference room at 640x480 @
 10 s and 60 s of drive), `matlens run --flow default --workers 2` in a process of its own,
 first as the flow was before detect ran on every third frame and material in onnxruntime
 (`before`: one pass, every frame detected, torch), then stage by stage (each stage reads
-the log itself) and in one pass; then `matlens view` of the one-pass run. Prints per run the wall time over the recorded
+the log itself), in one pass, and in one pass with the map on slam's streamed poses (`streamed-map`:
+the map then runs in the first pass); then `matlens view` of the one-pass run. Prints per run the wall time over the recorded
 duration (the real-time ratio; target <= 1.5), the ratio of one pass to the anchor, each
 stage's ms/frame (p50), the peak memory (RSS of the run and of its largest worker), and the
 bytes per second of drive of the session and of the `.rrd`.
 
-    .venv/bin/python bench/e2e.py [--frames 300 1800] [--keep DIR]
+    .venv/bin/python bench/e2e.py [--frames 300 1800] [--keep DIR] [--modes one-pass streamed-map ...]
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ FPS = 30
 # The default flow as session 7 left it, in one pass: detect on every frame, the map on every
 # third, the material network in torch (the anchor of this session's change).
 BEFORE = ["--set", "detect.every=1", "--set", "map.every=3", "--set", "material.runtime=torch"]
+# The map on slam's streamed poses instead of its optimised trajectory: it then joins the first pass.
+STREAMED = ["--set", "map.pose_topic=/matlens/slam/pose"]
+MODES = {"before": BEFORE, "stage-by-stage": ["--stage-by-stage"], "one-pass": [], "streamed-map": STREAMED}
 # Runs the CLI in this process and prints its peak RSS (own, largest child) as the last line.
 PEAK = ("import resource, sys; from matlens.flows.cli import main; rc = main(sys.argv[1:]) or 0; "
         "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, "
@@ -55,6 +59,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, nargs="+", default=[300, 1800])
     ap.add_argument("--keep", type=Path, help="keep the sessions in this folder")
+    ap.add_argument("--modes", nargs="+", choices=list(MODES), default=list(MODES))
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="matlens-e2e-"))
     base = args.keep or tmp
@@ -69,20 +74,23 @@ def main() -> None:
             size = (session / "session.mcap").stat().st_size
             print(f"e2e: conference, {frames} frames ({seconds:.0f} s of drive), session {size / seconds / 1e6:.1f} MB/s")
             walls = {}
-            for mode, extra in (("before", BEFORE), ("stage-by-stage", ["--stage-by-stage"]), ("one-pass", [])):
+            for mode in args.modes:
+                extra = MODES[mode]
                 wall, own, child = measured(["run", str(session), "--run", mode, "--force", "--workers", "2", *extra])
                 walls[mode] = wall
                 peaks[(frames, mode)] = own
                 stages = "  ".join(f"{k} {v:.0f}" for k, v in stage_ms(session, mode).items())
                 print(f"  {mode:<15} {wall:7.1f} s  {wall / seconds:5.2f}x real time (target <= 1.5)  "
                       f"peak RSS {own} MiB (largest worker {child} MiB)  ms/frame p50: {stages}")
-            print(f"  one pass / stage by stage: {walls['one-pass'] / walls['stage-by-stage']:.2f}   "
-                  f"one pass / before: {walls['one-pass'] / walls['before']:.2f}")
+            for a, b in (("one-pass", "stage-by-stage"), ("one-pass", "before"), ("streamed-map", "one-pass")):
+                if a in walls and b in walls:
+                    print(f"  {a} / {b}: {walls[a] / walls[b]:.2f}")
             rrd = session / "view.rrd"
-            wall, own, _ = measured(["view", str(session), "--run", "one-pass", "--output", str(rrd)])
+            shown = "one-pass" if "one-pass" in walls else args.modes[-1]
+            wall, own, _ = measured(["view", str(session), "--run", shown, "--output", str(rrd)])
             print(f"  view {wall:.1f} s, .rrd {rrd.stat().st_size / seconds / 1e6:.1f} MB/s of drive "
                   f"({rrd.stat().st_size / size:.0%} of the session), peak RSS {own} MiB")
-        if len(args.frames) > 1:
+        if len(args.frames) > 1 and "one-pass" in args.modes:
             lo, hi = min(args.frames), max(args.frames)
             print(f"e2e: peak RSS of the one-pass run, {hi} against {lo} frames: "
                   f"{peaks[(hi, 'one-pass')] / peaks[(lo, 'one-pass')]:.2f} (target <= 1.5)")

@@ -15,8 +15,9 @@ networks spend nothing on frames the map would skip).
   each voxel counts the frames it was. Walls (_walls) are the frame's vertical planes 1.2 m
   tall holding `wall_fraction` of its points, or a fifth of that when the plane bounds the
   view (a side wall at a grazing angle, the strip past a corner), less the fronts of things
-  10-60 cm before a wall; a wall that bounded a view is remembered and marks its points in
-  every later frame whose view it still bounds. A plane narrower than NARROW_WALL (1 m) along the
+  10-60 cm before a wall; a wall that bounded a view is remembered (if flat: WALL_SLOPE) and
+  marks its points in every later frame whose view it still bounds, and it holds back only the
+  planes before it no longer than it was seen. A plane narrower than NARROW_WALL (1 m) along the
   floor is a wall only if its colour does not stand out (by hue, or twice the brightness) from
   the frame's other walls, the remembered and the wide ones: a refrigerator's side at the image's edge bounds the view like a
   wall strip past a corner and is as tall, and remembered as a wall it made every later box of

@@ -626,10 +626,11 @@ class Map(Stage):
                    for _, n2, o2, _, reach in found):
                 continue  # (10 cm: the same wall found twice, or a door on it)
             kept.append((label, sel, n, off, bounding, width))
-        if rgb is not None:  # the colour of the walls: those remembered and those found wide
+        judge = rgb is not None and any(w < self.NARROW_WALL for *_, w in kept)
+        if judge:  # the colour of the walls: those remembered and those found wide
             ref = np.concatenate([np.flatnonzero(flags > 0)] + [sel for _, sel, *_, w in kept if w >= self.NARROW_WALL])
         for label, sel, n, off, bounding, width in kept:
-            if rgb is not None and width < self.NARROW_WALL and _stands_out(rgb, sel, ref, 2.0, NARROW_HUE):
+            if judge and width < self.NARROW_WALL and _stands_out(rgb, sel, ref, 2.0, NARROW_HUE):
                 continue  # a tall face no wider than a refrigerator, of another colour than the walls: its side
             flags[sel] = label
             n3 = n[0] * e1 + n[1] * e2

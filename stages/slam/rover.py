@@ -53,26 +53,16 @@ def onto_axis(T: np.ndarray, kf_pose: np.ndarray, hessian: np.ndarray, prev: np.
     the line a wall and the floor leave free, while its rotation stays well held (two planes
     fix all three). Letting the correction turn as well, the keyframe's metric (not the
     frame's overlap) traded the slide for roll: 1-2 degrees a frame on a kitchen wall (DESIGN.md).
-    Two Gauss-Newton steps, numeric Jacobian."""
+    The constraint is linear in the shift, so one least-squares step solves it exactly."""
     Ht = hessian[3:, 3:] + np.eye(3) * (1e-4 * np.trace(hessian[3:, 3:]) / 3)
     Hi = np.linalg.inv(Ht)
     M, Mi = mount, np.linalg.inv(mount)
-    Bp_inv = np.linalg.inv(M @ prev @ Mi)
-
-    def c(T_):  # the step since `prev` in its base_link frame: sideways and up
-        return (Bp_inv @ M @ kf_pose @ T_ @ Mi)[1:3, 3]
-
-    for _ in range(2):
-        c0 = c(T)
-        C = np.empty((len(c0), 3))
-        for k in range(3):
-            step = np.eye(4)
-            step[k, 3] = 1e-6
-            C[:, k] = (c(step @ T) - c0) / 1e-6
-        shift = np.eye(4)
-        shift[:3, 3] = -Hi @ C.T @ np.linalg.solve(C @ Hi @ C.T, c0)
-        T = shift @ T
-    return T
+    A = np.linalg.inv(M @ prev @ Mi) @ M @ kf_pose  # keyframe optical frame -> the previous base_link
+    c0 = (A @ T @ Mi)[1:3, 3]  # the step since `prev` in its base_link frame: sideways and up
+    C = A[1:3, :3]             # how a shift of T (in the keyframe's frame) moves it
+    out = T.copy()
+    out[:3, 3] -= Hi @ C.T @ np.linalg.solve(C @ Hi @ C.T, c0)
+    return out
 
 
 def one_plane(residual, depth, column) -> bool:

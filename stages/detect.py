@@ -6,7 +6,8 @@ remove them; the remaining surface, cut at depth discontinuities, falls into con
 components, each an object proposal. Things flush with a plane (posters, doors, boards, mats)
 have no depth of their own, so each plane's colour is modelled (a quadratic in the pixel
 coordinates absorbs shading and vignetting) and regions that depart from it become proposals
-too; and closed holes in the depth (glass returns nothing) are proposals. Class `object`.
+too, as do regions of a plane whose grain (local contrast once shading is taken off) is well above
+the plane's own: a woven screen of the wall's colour; and closed holes in the depth (glass returns nothing) are proposals. Class `object`.
 
 Tuned on real frames (`matlens eval detect tests/data/real`) as well as on renders: a plane's
 band follows its own residuals on the z^2 law (real desks are not flat to the millimetre, a
@@ -42,9 +43,10 @@ from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DETECTIONS, SLAM_ST
 
 class Detect(Stage):
     name = "detect"
-    version = "5"  # 3: bent planes, colour_threshold 0.12, the fast path (issue 20); 2: tuned on real frames;
+    version = "6"  # 3: bent planes, colour_threshold 0.12, the fast path (issue 20); 2: tuned on real frames;
     # 4: `every` by the frame's index in the log (workers counted their own frames); 5: narrow upright
-    # planes not of the walls' colour are object surface (a refrigerator's side, issue 22)
+    # planes not of the walls' colour are object surface (a refrigerator's side, issue 22); 6: regions of a plane
+    # busier than the plane (a woven screen on a wall, its colour the wall's) are proposals
     stateless = True  # `every` goes by the frame's index in the log, which workers and ranges are given
     params = (
         Param("backend", str, "depth", "depth (no weights) or yolo", choices=("depth", "yolo")),
@@ -178,6 +180,9 @@ class Detect(Stage):
 
 # ---- the depth backend ------------------------------------------------------------------
 
+TEXTURE_RATIO = 1.6  # local contrast over the plane's own that makes a proposal
+
+
 def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dict, seed: int = 0):
     """Boxes (x1, y1, x2, y2) and scores of object proposals from one RGB-D frame."""
     s = c["stride"]
@@ -221,9 +226,12 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
         props += [(b, 0.6 * sc) for b, sc in _components(opened, min_area, 1.0, pts=pts, floor=floor,
                                                            camera=(fx, fy, cx, cy), planes=planes)]
     smooth_col = _mean_filter(col, 3) if fits else None
-    for mask, *_ in fits:  # things flush with a plane, told apart by colour
-        for departs in _colour_departures(smooth_col, mask, c["colour_threshold"]):
+    texture = _texture(rgb, s) if fits else None
+    for mask, *_ in fits:  # things flush with a plane, told apart by colour or by texture
+        coloured = _colour_departures(smooth_col, mask, c["colour_threshold"])
+        for departs in coloured:
             props += _components(departs, min_area, 0.8)
+        props += _components(_texture_departures(texture, mask, coloured), min_area, 0.7)
     # no return: glass, and black glossy screens; the speckle of stray returns inside a screen
     # is closed over first, so one screen is one hole, not a dozen. Only holes inside the sensor's
     # footprint count, and one that reaches its edge only if it is small (a screen at the top of
@@ -544,6 +552,30 @@ def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float, step
             break
         todo = departs
     return out
+
+
+def _texture(rgb: np.ndarray, stride: int) -> np.ndarray:
+    """Grain: the RMS over 7 x 7 pixels of the grey level less its blur (sigma 1.5 pixels), on the
+    full image, taken on the stride grid. A woven screen on a wall is the wall's colour, not its
+    grain; shading, shadows and vignetting are smooth and leave no grain."""
+    g = rgb.astype(np.float32).mean(axis=2) / 255.0
+    fine = g - cv2.GaussianBlur(g, (0, 0), 1.5)
+    return np.sqrt(cv2.blur(fine * fine, (7, 7)))[::stride, ::stride]
+
+
+def _texture_departures(texture: np.ndarray, mask: np.ndarray, coloured: list[np.ndarray],
+                        ratio: float = TEXTURE_RATIO) -> np.ndarray:
+    """Plane pixels whose grain is `ratio` times the plane's commonest, away from the plane's rim
+    (where the window takes in what lies beside it) and from what departs in colour already (a
+    board is proposed whole by its colour, and its grain would cut it into pieces)."""
+    inner = _erode(mask, 2)
+    for c in coloured:
+        inner &= ~_dilate(c, 2)
+    if inner.sum() < 50:
+        return np.zeros_like(mask)
+    level = float(np.median(texture[inner]))
+    busy = inner & (texture > ratio * level + 0.5 / 255)
+    return _open(_close(busy, 3) & mask, 1)
 
 
 def _distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:

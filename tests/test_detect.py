@@ -259,3 +259,29 @@ def test_quantiles_are_numpys_lower_percentiles():
     for q in (0.02, 0.5, 0.97):
         assert np.array_equal(_quantile(a[:, 0], q), np.percentile(a[:, 0], 100 * q, method="lower"))
     assert np.array_equal(_quantile(a, (0.02, 0.98)), np.percentile(a, [2, 98], axis=0, method="lower"))
+
+
+def _woven_screen_on_a_wall(screen: bool, seed: int = 0):
+    """A 640 x 480 frame of a grey wall 2.5 m away, face on, colour noise of 3 grey levels, and
+    (`screen`) a 200 x 140 pixel panel flush with it, of the wall's mean colour but woven: a
+    fine pattern of +-12 grey levels with a 3-pixel period, as the simulator's polyester screen."""
+    h, w, f = 480, 640, 525.0
+    rng = np.random.default_rng(seed)
+    grey = np.full((h, w), 120.0)
+    if screen:
+        v, u = np.mgrid[100:240, 220:420]
+        grey[100:240, 220:420] += 12 * np.sign(np.sin(2 * np.pi * u / 3.0) * np.sin(2 * np.pi * v / 3.0))
+    rgb = np.clip(grey[..., None] + rng.normal(0, 3, (h, w, 3)), 0, 255).astype(np.uint8)
+    z = 2.5 + rng.normal(0, 0.0015 * 2.5 * 2.5, (h, w))
+    K = np.array([f, 0, w / 2, 0, f, h / 2, 0, 0, 1.0])
+    return rgb, np.round(z * 1000).astype(np.uint16), K
+
+
+def test_a_woven_screen_of_the_walls_colour_is_proposed_and_a_bare_wall_is_not():
+    """A screen flush with its wall and of its colour has no depth and no colour of its own, only
+    its grain (detect v5 proposed nothing: conference seed 821's screen, 0 of 27 boxes); a bare
+    wall with the same colour noise gives no proposal at all."""
+    assert len(depth_proposals(*_woven_screen_on_a_wall(False), Detect().config)[0]) == 0
+    boxes, _ = depth_proposals(*_woven_screen_on_a_wall(True), Detect().config)
+    assert len(boxes) >= 1
+    assert max(_iou(tuple(b), (220, 100, 420, 240)) for b in boxes) >= 0.8, boxes

@@ -555,12 +555,15 @@ def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float, step
 
 
 def _texture(rgb: np.ndarray, stride: int) -> np.ndarray:
-    """Grain: the RMS over 7 x 7 pixels of the grey level less its blur (sigma 1.5 pixels), on the
-    full image, taken on the stride grid. A woven screen on a wall is the wall's colour, not its
+    """Grain: the RMS over 3 x 3 cells of the stride grid of the grey level less its blur (sigma 1.5
+    pixels of the full image). A woven screen on a wall is the wall's colour, not its
     grain; shading, shadows and vignetting are smooth and leave no grain."""
-    g = rgb.astype(np.float32).mean(axis=2) / 255.0
-    fine = g - cv2.GaussianBlur(g, (0, 0), 1.5)
-    return np.sqrt(cv2.blur(fine * fine, (7, 7)))[::stride, ::stride]
+    g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(1 / 255)
+    fine = g - cv2.GaussianBlur(g, (7, 7), 1.5)
+    h, w = g.shape
+    grid = ((w + stride - 1) // stride, (h + stride - 1) // stride)
+    energy = cv2.resize(fine * fine, grid, interpolation=cv2.INTER_AREA)
+    return np.sqrt(cv2.blur(energy, (3, 3)))
 
 
 def _texture_departures(texture: np.ndarray, mask: np.ndarray, coloured: list[np.ndarray],

@@ -573,12 +573,12 @@ def _texture_departures(texture: np.ndarray, mask: np.ndarray, coloured: list[np
     board is proposed whole by its colour, and its grain would cut it into pieces)."""
     inner = _erode(mask, 2)
     for c in coloured:
-        inner &= ~_dilate(c, 2)
+        inner &= ~_dilate(c, 3)
     if inner.sum() < 50:
         return np.zeros_like(mask)
     level = float(np.median(texture[inner]))
     busy = inner & (texture > ratio * level + 0.5 / 255)
-    return _open(_close(busy, 3) & mask, 1)
+    return _open(_close(busy, 3) & mask, 3)
 
 
 def _distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:

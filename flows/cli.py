@@ -647,6 +647,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "and the temperature")
     p.add_argument("--epochs", type=int, default=60)
     p.add_argument("--hidden", type=_positive_int, default=128, help="units of the head's hidden layer")
+    p.add_argument("--members", type=_positive_int, default=5, help="heads trained from successive seeds and "
+                   "merged into one that gives their mean logits")
     p.add_argument("--jitter", type=int, default=1, help="extra copies of each crop with its box moved by up to 10 %%")
     p.add_argument("--threshold", type=float, default=0.5, help="below this top class probability the class is unknown")
     p.add_argument("--seed", type=int, default=0)

@@ -12,7 +12,7 @@ import pytest
 from matlens.flows.analysis.eval import agnostic_matches, average_precision, eval_classes, eval_detection, thesis_table
 from matlens.flows.analysis.runlog import Boxes, iou_matrix, read_files
 from matlens.flows.sim.simulate import simulate
-from matlens.flows.train.classes import class_features, crop_records, fit_head, head_logits
+from matlens.flows.train.classes import class_features, crop_records, fit_head, fit_heads, head_logits, merged
 from matlens.flows.train.material import export_crops
 from matlens.schemas import REGISTRY
 from matlens.schemas.topics import UNKNOWN
@@ -72,6 +72,21 @@ def test_class_head_learns_reloads_and_keeps_the_materials(crops, tmp_path):
     assert again.object_classes == classes and again.class_threshold == 0.5
 
 
+def test_merged_heads_give_the_mean_of_their_logits(crops):
+    """Heads from three seeds merged into one wider head: its logits are the members' mean, to
+    float precision, on every crop; the members differ (else there was nothing to average)."""
+    model = load(SHIPPED.read_bytes())
+    samples = class_features(model, crop_records([crops / "crops"]), quiet=True)
+    classes = sorted(set(samples.label.tolist()))
+    members = [fit_head(samples, classes, None, epochs=5, seed=k, quiet=True)[0] for k in range(3)]
+    each = np.stack([head_logits(h, samples) for h in members])
+    assert np.abs(each[0] - each[1]).max() > 1e-3
+    assert np.allclose(head_logits(merged(members), samples), each.mean(0), atol=1e-4)
+    head, history = fit_heads(samples, classes, None, epochs=5, seed=0, members=3)
+    assert np.allclose(head_logits(head, samples), each.mean(0), atol=1e-4)  # the same seeds, the same head
+    assert [e["member"] for e in history] == [0] * 5 + [1] * 5 + [2] * 5
+
+
 def test_cli_writes_a_model_with_both_heads_and_refuses_its_input(crops, tmp_path):
     out = tmp_path / "m.npz"
     proc = run_cli("train", "classes", str(crops / "crops"), "--model", str(SHIPPED), "--val", str(crops / "crops"),
@@ -81,7 +96,8 @@ def test_cli_writes_a_model_with_both_heads_and_refuses_its_input(crops, tmp_pat
     head = m.meta["class_head"]
     assert m.class_head is not None and "frozen" in head["backbone"] and head["temperature"] > 0
     assert 0 < m.max_distance < 1e9
-    assert head["validation"]["n"] > 0 and len(head["history"]) == 3
+    assert head["validation"]["n"] > 0 and head["members"] == 5 and len(head["history"]) == 3 * 5
+    assert head["hidden"] == 128 * 5 and m.class_head.mlp[0].out_features == 128 * 5
     assert out.stat().st_size - SHIPPED.stat().st_size < 1e6
     proc = run_cli("train", "classes", str(crops / "crops"), "--model", str(out), "--out", str(out))
     assert proc.returncode == 2 and "input model" in proc.stderr

@@ -8,7 +8,9 @@ detector's boxes are not the ground truth's); every level of both streams is ave
 and concatenated with the box geometry (stages/materialnet.py `box_geometry`), once, and the
 head (one hidden layer) is trained on those vectors: AdamW, class-weighted cross-entropy
 (inverse square root of the class frequency), the epoch with the best mean per-class accuracy
-on the `--val` crops (held-out seeds) kept, then a temperature fitted on them (NLL), so the
+on the `--val` crops (held-out seeds) kept; `--members` heads from successive seeds (5 by default)
+merged into one that gives their mean logits (one head's classes swing with its seed); then a
+temperature fitted on them (NLL), so the
 probabilities the stage writes are calibrated and the `unknown` threshold means what it says;
 and `max_distance`, the 99.5th percentile of the held-out crops' distance from the training
 crops (ClassHead.distance): a box beyond it (a real frame, unlike any render) is `unknown`.
@@ -240,6 +242,53 @@ def fit_head(train: ClassSamples, classes: list[str], val: ClassSamples | None, 
     return head.eval(), history
 
 
+def fit_heads(train: ClassSamples, classes: list[str], val: ClassSamples | None, epochs: int = 60,
+              hidden: int = 128, seed: int = 0, members: int = 1):
+    """(head, history): `members` heads trained from seeds seed, seed + 1, ... and merged into
+    one whose logits are their mean (history: every member's epochs, each with its `member`).
+    One head's classes swing with its seed (the epoch that wins on the held-out mean class, the
+    dropout), most of all on views the renders hold few of; the mean of several swings less.
+    The merged head is the same module, `members` times wider."""
+    heads, history = [], []
+    for k in range(members):
+        head, epochs_seen = fit_head(train, classes, val, epochs, hidden, seed=seed + k, quiet=members > 1)
+        heads.append(head)
+        history += [dict(e, member=k) for e in epochs_seen]
+    head = merged(heads)
+    if members > 1:
+        best = [max((e.get("val_mean_class", -1.0) for e in history if e["member"] == k), default=-1.0)
+                for k in range(members)]
+        line = f"class head: {members} heads of {len(classes)} classes merged, {len(train.label)} crops"
+        if val is not None:
+            vy = np.array([classes.index(c) if c in classes else -1 for c in val.label])
+            mean_class = class_scores(vy, head_logits(head, val).argmax(1), len(classes))["mean_class"]
+            line += (f", validation mean class {mean_class * 100:.1f} % (each head's best: "
+                     f"{', '.join(f'{b * 100:.1f}' for b in best)} %)")
+        note(line)
+    return head, history
+
+
+def merged(heads: list):
+    """One ClassHead computing the mean of the heads' logits: their hidden layers side by side,
+    the output layer's weights divided by their number and its biases averaged (exact: the
+    dropout is off at inference)."""
+    import torch
+
+    if len(heads) == 1:
+        return heads[0]
+    first = heads[0]
+    inputs, hidden = first.mlp[0].in_features, first.mlp[0].out_features
+    out = ClassHead(inputs, hidden * len(heads), first.mlp[3].out_features)
+    with torch.no_grad():
+        out.mean.copy_(first.mean)
+        out.std.copy_(first.std)
+        out.mlp[0].weight.copy_(torch.cat([h.mlp[0].weight for h in heads]))
+        out.mlp[0].bias.copy_(torch.cat([h.mlp[0].bias for h in heads]))
+        out.mlp[3].weight.copy_(torch.cat([h.mlp[3].weight for h in heads], dim=1) / len(heads))
+        out.mlp[3].bias.copy_(torch.stack([h.mlp[3].bias for h in heads]).mean(0))
+    return out.eval()
+
+
 def head_logits(head, samples: ClassSamples):
     import torch
 
@@ -277,7 +326,7 @@ def train_classes_main(args) -> int:
     classes = sorted(set(train.label.tolist()))
     if UNKNOWN in classes:
         raise TrainError(f"the crops have an object class named {UNKNOWN!r}, which the head keeps for unsure boxes.")
-    head, history = fit_head(train, classes, val, args.epochs, args.hidden, seed=args.seed)
+    head, history = fit_heads(train, classes, val, args.epochs, args.hidden, seed=args.seed, members=args.members)
     temperature, scores = 1.0, None
     if val is not None:
         known = np.isin(val.label, classes)
@@ -299,7 +348,8 @@ def train_classes_main(args) -> int:
     meta["class_head"] = {
         "classes": classes, "threshold": args.threshold, "temperature": temperature, "max_distance": max_distance,
         "max_distance_quantile": NOVEL_QUANTILE,
-        "inputs": int(train.features.shape[1]), "hidden": args.hidden, "geometry": list(GEOMETRY),
+        "inputs": int(train.features.shape[1]), "hidden": args.hidden * args.members, "members": args.members,
+        "geometry": list(GEOMETRY),
         "features": "every level of both streams average-pooled, then the box geometry",
         "backbone": "frozen: the material network's own weights, unchanged; only the class head was trained",
         "command": "matlens " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),

@@ -45,7 +45,9 @@ networks spend nothing on frames the map would skip).
   w log((1 - a) p + a / K), a = 0.1 (an observation is right at most 90 % of the time, so one
   confident wrong frame cannot outvote many right ones), w the share of the box's points that
   are the object (the material stage judged the whole crop: a box mostly wall is mostly the
-  wall's material); the label is the fused argmax, or `other` below `other_threshold`.
+  wall's material); the label is the fused argmax, or `other` below `other_threshold`, or
+  `other` when the object's fused class is one of `other_classes` (a person; the thesis's
+  screens, polyester, which the ten materials do not hold and the renders weave like cloth).
   Objects without any material message stay `other`.
 - Classes: each detection's classified copy (/matlens/detections/classified, the material
   stage's class head) votes for its object: the hypotheses' probabilities (renormalised over
@@ -366,7 +368,7 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "7"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "8"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
@@ -374,7 +376,8 @@ class Map(Stage):
     # must have the other walls' colour (a refrigerator's side is no wall, issue 22); an object's class
     # `unknown` when its box is no size for it (class_size_ratio); a remembered wall holds back only planes
     # no longer than it was seen; 7: a narrow wall's colour must depart by NARROW_HUE to make it a side,
-    # a wall is remembered only if it is flat within WALL_SLOPE of its width
+    # a wall is remembered only if it is flat within WALL_SLOPE of its width; 8: objects of `other_classes`
+    # (a screen, a person) are `other`
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
@@ -412,6 +415,8 @@ class Map(Stage):
         Param("min_segment", int, 20, "voxels of a piece for MSCC to split a segment", min=1),
         Param("fill_ratio", float, 0.5, "claimed share for a segment to become its object", min=0.0, max=1.0),
         Param("other_threshold", float, 0.5, "fused probability below which an object is `other`", min=0.0, max=1.0),
+        Param("other_classes", str, "screen,person", "object classes whose material is `other` whatever the views "
+              "say (comma-separated; the thesis's polyester screens, a person)"),
         Param("snapshot_every", int, 10, "voxel snapshot every n processed frames (0: final only)", min=0),
     )
 
@@ -434,6 +439,7 @@ class Map(Stage):
             raise StageError(f"map.scales must be comma-separated whole numbers of voxels, not {c['scales']!r}") from None
         if not self.factors or min(self.factors) < 1 or list(self.factors) != sorted(self.factors, reverse=True):
             raise StageError(f"map.scales must be positive and coarse to fine (e.g. 4,2,1), not {c['scales']!r}")
+        self.other_classes = {n.strip() for n in c["other_classes"].split(",") if n.strip()}
         self.vmap = VoxelMap(c["voxel_size"], c["max_voxels"])
         self.objects: list[MapObject] = []
         self.frame_index = -1
@@ -749,9 +755,12 @@ class Map(Stage):
 
     # ---- the map ----------------------------------------------------------------------
     def _label_of(self, obj: MapObject) -> tuple[str, np.ndarray]:
+        c = self.config
         p = obj.distribution()
         top = int(p.argmax())
-        return (MATERIALS[top] if p[top] >= self.config["other_threshold"] else OTHER), p
+        if obj.object_class(c["class_threshold"], c["class_min_objectness"])[0] in self.other_classes:
+            return OTHER, p
+        return (MATERIALS[top] if p[top] >= c["other_threshold"] else OTHER), p
 
     def labelled(self, kept: dict):
         """Voxels of the map with (label, segment, object id) each, `kept` the `confirmed()`

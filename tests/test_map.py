@@ -476,3 +476,26 @@ def test_a_view_whose_box_is_mostly_wall_votes_little_for_the_material():
     vox = outs["/matlens/map/voxels"]
     labels = np.asarray(vox.labels)
     assert set(np.unique(labels)) == {UNLABELLED, MATERIALS.index("cardboard")}
+
+
+def test_an_object_of_an_other_class_is_other_whatever_its_views_say():
+    """A screen (the thesis's polyester: none of the ten materials) whose views all say wood is
+    `other` once the class head calls it a screen; with `other_classes` empty, or when the class
+    is unsure, the views decide."""
+    from matlens.stages.map import MapObject
+    wood = np.full(len(MATERIALS), 0.01)
+    wood[MATERIALS.index("wood")] = 1 - 0.01 * (len(MATERIALS) - 1)
+
+    def screen(class_p: float) -> MapObject:
+        obj = MapObject(1, "object")
+        for _ in range(5):
+            obj.fuse(wood)
+            obj.vote({"screen": class_p, "door": 1 - class_p}, 1.0, 1.0)
+        return obj
+
+    stage, plain = Map(), Map(other_classes="")
+    stage.setup()
+    plain.setup()
+    assert stage._label_of(screen(0.9))[0] == "other"
+    assert plain._label_of(screen(0.9))[0] == "wood"
+    assert stage._label_of(screen(0.4))[0] == "wood"  # a screen at 0.4, a door at 0.6: no screen

@@ -7,7 +7,8 @@ components, each an object proposal. Things flush with a plane (posters, doors, 
 have no depth of their own, so each plane's colour is modelled (a quadratic in the pixel
 coordinates absorbs shading and vignetting) and regions that depart from it become proposals
 too, as do regions of a plane whose grain (local contrast once shading is taken off) is well above
-the plane's own: a woven screen of the wall's colour; and closed holes in the depth (glass returns nothing) are proposals. Class `object`.
+the plane's own (a woven screen of the wall's colour) and large regions of a wall whose colour
+departs only faintly (a white board on a beige wall); and closed holes in the depth (glass returns nothing) are proposals. Class `object`.
 
 Tuned on real frames (`matlens eval detect tests/data/real`) as well as on renders: a plane's
 band follows its own residuals on the z^2 law (real desks are not flat to the millimetre, a
@@ -43,10 +44,11 @@ from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH, DETECTIONS, SLAM_ST
 
 class Detect(Stage):
     name = "detect"
-    version = "6"  # 3: bent planes, colour_threshold 0.12, the fast path (issue 20); 2: tuned on real frames;
+    version = "7"  # 3: bent planes, colour_threshold 0.12, the fast path (issue 20); 2: tuned on real frames;
     # 4: `every` by the frame's index in the log (workers counted their own frames); 5: narrow upright
     # planes not of the walls' colour are object surface (a refrigerator's side, issue 22); 6: regions of a plane
-    # busier than the plane (a woven screen on a wall, its colour the wall's) are proposals
+    # busier than the plane (a woven screen on a wall, its colour the wall's) are proposals; 7: a faint colour
+    # departure over a large region of a plane (a white board on a beige wall)
     stateless = True  # `every` goes by the frame's index in the log, which workers and ranges are given
     params = (
         Param("backend", str, "depth", "depth (no weights) or yolo", choices=("depth", "yolo")),
@@ -181,6 +183,7 @@ class Detect(Stage):
 # ---- the depth backend ------------------------------------------------------------------
 
 TEXTURE_RATIO = 1.6  # local contrast over the plane's own that makes a proposal
+FAINT, FAINT_AREA = 0.67, 0.05  # a colour departure of FAINT x colour_threshold counts over FAINT_AREA of a plane
 
 
 def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dict, seed: int = 0):
@@ -227,10 +230,15 @@ def depth_proposals(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, c: dic
                                                            camera=(fx, fy, cx, cy), planes=planes)]
     smooth_col = _mean_filter(col, 3) if fits else None
     texture = _texture(rgb, s) if fits else None
-    for mask, *_ in fits:  # things flush with a plane, told apart by colour or by texture
+    faint = FAINT * c["colour_threshold"]
+    for mask, normal, *_ in fits:  # things flush with a plane, told apart by colour or by texture
         coloured = _colour_departures(smooth_col, mask, c["colour_threshold"])
         for departs in coloured:
             props += _components(departs, min_area, 0.8)
+        if abs(normal[1]) < 0.5:  # a wall's faint colour over a large region (a white board on a beige wall)
+            big = max(min_area, int(FAINT_AREA * mask.sum()))
+            for departs in _colour_departures(smooth_col, mask, faint, fit=faint / 2):
+                props += _components(departs, big, 0.6)
         props += _components(_texture_departures(texture, mask, coloured), min_area, 0.7)
     # no return: glass, and black glossy screens; the speckle of stray returns inside a screen
     # is closed over first, so one screen is one hole, not a dozen. Only holes inside the sensor's
@@ -513,7 +521,8 @@ def _chromaticity(rgb: np.ndarray) -> np.ndarray:
     return rgb[:2] / rgb.sum()
 
 
-def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float, step: int = 4) -> list[np.ndarray]:
+def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float, step: int = 4,
+                       fit: float | None = None) -> list[np.ndarray]:
     """Plane pixels whose colour (`col`, averaged over 3 x 3 pixels) departs from the plane's
     own (robust quadratic colour model, fitted by its normal equations: 6 x 6, not N x 6).
 
@@ -521,7 +530,10 @@ def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float, step
     filling half of the view beside its wall fits the same plane within the noise): when the
     first model explains less than 60 % of it, the rest gets a model of its own, and the
     departures from each are returned. Models are fitted on every `step`-th pixel of the plane
-    (six coefficients need no more) and tested once on the whole image."""
+    (six coefficients need no more) and tested once on the whole image. Its inliers are the
+    pixels within `fit` of it (default `threshold`): a tighter `fit` keeps a large faint region
+    out of the model it is to depart from."""
+    fit = threshold if fit is None else fit
     idx = np.flatnonzero(mask)
     if len(idx) < 50:
         return []
@@ -543,7 +555,7 @@ def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float, step
                 return out
             Ai = _rows(A, inlier)
             coef = np.linalg.solve(Ai.T @ Ai + 1e-6 * np.eye(6), Ai.T @ _rows(target, inlier))
-            inlier = _distance(target, A @ coef) < threshold
+            inlier = _distance(target, A @ coef) < fit
         far = sum((col[..., k] - _quadratic_grid(coef[:, k], h, w)) ** 2 for k in range(3))
         departs = mask & (far >= threshold**2)
         # close first: a texture (wood grain, print) crosses the plane's colour and would split a region

@@ -285,3 +285,18 @@ def test_a_woven_screen_of_the_walls_colour_is_proposed_and_a_bare_wall_is_not()
     boxes, _ = depth_proposals(*_woven_screen_on_a_wall(True), Detect().config)
     assert len(boxes) >= 1
     assert max(_iou(tuple(b), (220, 100, 420, 240)) for b in boxes) >= 0.8, boxes
+
+
+def test_a_white_board_faintly_off_the_walls_colour_is_proposed():
+    """A neutral grey board on a beige wall, 0.1 apart in RGB (under colour_threshold 0.12; swarm
+    seed 701's white board, never boxed by v6), covering a fifth of the wall: one box on it."""
+    h, w, f = 480, 640, 525.0
+    rng = np.random.default_rng(3)
+    rgb = np.empty((h, w, 3))
+    rgb[:] = (117, 116, 110)
+    rgb[60:260, 120:400] = (127, 128, 129)
+    rgb = np.clip(rgb + rng.normal(0, 3, (h, w, 3)), 0, 255).astype(np.uint8)
+    z = 2.5 + rng.normal(0, 0.0015 * 2.5 * 2.5, (h, w))
+    K = np.array([f, 0, w / 2, 0, f, h / 2, 0, 0, 1.0])
+    boxes, _ = depth_proposals(rgb, np.round(z * 1000).astype(np.uint16), K, Detect().config)
+    assert max((_iou(tuple(b), (120, 60, 400, 260)) for b in boxes), default=0.0) >= 0.8, boxes

@@ -8,7 +8,8 @@ have no depth of their own, so each plane's colour is modelled (a quadratic in t
 coordinates absorbs shading and vignetting) and regions that depart from it become proposals
 too, as do regions of a plane whose grain (local contrast once shading is taken off) is well above
 the plane's own (a woven screen of the wall's colour) and large regions of a wall whose colour
-departs only faintly (a white board on a beige wall); and closed holes in the depth (glass returns nothing) are proposals. Class `object`.
+departs only faintly (a white board on a beige wall); and closed holes in the depth (glass
+returns nothing) are proposals. Class `object`.
 
 Tuned on real frames (`matlens eval detect tests/data/real`) as well as on renders: a plane's
 band follows its own residuals on the z^2 law (real desks are not flat to the millimetre, a
@@ -22,7 +23,8 @@ their speckle closed (a black screen), boxes that reach the sensor's dead border
 image edge, touching objects are split by an opening, and at most `max_boxes` proposals are
 kept, by score.
 
-Speed (about 20 ms per 640x480 frame on one core, 3x v2's; bench/detect.py): OpenCV does the
+Speed (v5 about 20 ms per 640x480 frame on one core, 3x v2's; v7's grain and faint-colour looks
+about 6 ms more on renders, where walls fill the view; bench/detect.py): OpenCV does the
 morphology, filtering and labelling; planes are searched on a quarter of the grid and drawn once
 on all of it; colour models are fitted on a sample and tested on the whole grid at once.
 
@@ -580,7 +582,7 @@ def _texture(rgb: np.ndarray, stride: int) -> np.ndarray:
 
 def _texture_departures(texture: np.ndarray, mask: np.ndarray, coloured: list[np.ndarray],
                         ratio: float = TEXTURE_RATIO) -> np.ndarray:
-    """Plane pixels whose grain is `ratio` times the plane's commonest, away from the plane's rim
+    """Plane pixels whose grain is `ratio` times the plane's median, away from the plane's rim
     (where the window takes in what lies beside it) and from what departs in colour already (a
     board is proposed whole by its colour, and its grain would cut it into pieces)."""
     inner = _erode(mask, 2)

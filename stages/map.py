@@ -97,7 +97,7 @@ from .geometry import box_corners, pose_matrix
 from .images import image_array
 from matlens.schemas.topics import UNKNOWN
 from .voxels import NEIGHBOUR_STEPS as _NEIGHBOUR_STEPS
-from .voxels import VoxelMap, components, mscc, unpack
+from .voxels import VoxelMap, components, first_axis_run, mscc, unpack
 from matlens.schemas.rosviz import map_markers
 from matlens.schemas.topics import MAP_MARKERS
 from matlens.schemas.topics import (BOX_MATERIALS, CLASSIFIED, COLOR, COLOR_INFO, DEPTH, DETECTIONS, MAP_VOXELS, OBJECTS, SLAM_STATE,
@@ -218,15 +218,19 @@ class _PlainStructure:
             self._prepare()
         reach = int(np.ceil(self.REACH / vm.voxel_size))
         lo, hi = self.ijk[rows].min(0) - reach, self.ijk[rows].max(0) + reach
-        near = np.all((self.ijk >= lo) & (self.ijk <= hi), 1) & self.free
+        run = first_axis_run(vm.keys, int(lo[0]), int(hi[0]))  # the map's voxels in that box, from its run only
+        near = run.start + np.flatnonzero(np.all((self.ijk[run] >= lo) & (self.ijk[run] <= hi), 1) & self.free[run])
         kind = self.floorish[struct].mean() >= 0.5
-        near &= self.floorish == kind
+        near = near[self.floorish[near] == kind]
         if not kind and self.stage.walls:  # a wall: compared with the same wall only (another is lit otherwise)
-            centres = (self.ijk + 0.5) * vm.voxel_size
-            gap = np.abs(np.stack([centres @ n for n, _, _ in self.stage.walls], 1) + [o for _, o, _ in self.stage.walls])
-            mine = np.bincount(gap[struct].argmin(1), minlength=gap.shape[1]).argmax()
-            near &= gap[:, mine] < 2.5 * vm.voxel_size
-        near = np.flatnonzero(near)
+            walls = self.stage.walls
+
+            def gap(idx):
+                centres = (self.ijk[idx] + 0.5) * vm.voxel_size
+                return np.abs(np.stack([centres @ n for n, _, _ in walls], 1) + [o for _, o, _ in walls])
+
+            mine = np.bincount(gap(struct).argmin(1), minlength=len(walls)).argmax()
+            near = near[gap(near)[:, mine] < 2.5 * vm.voxel_size]
         ring = near[cKDTree(self.ijk[struct]).query(self.ijk[near], distance_upper_bound=self.RING / vm.voxel_size)[0]
                     < np.inf] if len(near) else near
         # the structure right around it first: light falls off across a wall, a poster's edge is sharp

@@ -29,6 +29,13 @@ def unpack(keys: np.ndarray) -> np.ndarray:
     return np.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK], 1) - _OFF
 
 
+def first_axis_run(keys: np.ndarray, lo: int, hi: int) -> slice:
+    """The rows of sorted `keys` whose first coordinate lies in [lo, hi]: one run, since the first
+    coordinate is the key's most significant bits (a search instead of a pass over the map)."""
+    start, stop = (np.asarray([lo, hi + 1], np.int64) + _OFF) << (2 * _BITS)
+    return slice(int(np.searchsorted(keys, start)), int(np.searchsorted(keys, stop)))
+
+
 class VoxelMap:
     def __init__(self, voxel_size: float, max_voxels: int):
         self.voxel_size = voxel_size

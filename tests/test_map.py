@@ -499,3 +499,14 @@ def test_an_object_of_an_other_class_is_other_whatever_its_views_say():
     assert stage._label_of(screen(0.9))[0] == "other"
     assert plain._label_of(screen(0.9))[0] == "wood"
     assert stage._label_of(screen(0.4))[0] == "wood"  # a screen at 0.4, a door at 0.6: no screen
+
+
+def test_a_first_axis_run_is_every_voxel_with_that_first_coordinate():
+    """The plain-structure test reads the voxels near an object from one run of the sorted keys
+    (stages/voxels.py first_axis_run): exactly those whose first coordinate is in range."""
+    from matlens.stages.voxels import first_axis_run, pack, unpack
+    keys = np.unique(pack(np.random.default_rng(0).integers(-50, 50, (5000, 3))))
+    first = unpack(keys)[:, 0]
+    for lo, hi in ((-10, 5), (-60, -40), (49, 60), (0, 0), (-50, 49)):
+        run = first_axis_run(keys, lo, hi)
+        assert np.array_equal(np.arange(run.start, run.stop), np.flatnonzero((first >= lo) & (first <= hi)))

@@ -180,6 +180,8 @@ class Codec:
 
             return enc_numeric
 
+        flat = None if f.is_string else self._flat_struct(f.type)
+
         def enc_list(out, value):
             n = len(value)
             if fixed >= 0:
@@ -188,10 +190,31 @@ class Codec:
             else:
                 out.pad(4)
                 out.add(_U32.pack(n))
+            if flat is not None and isinstance(value, np.ndarray):
+                dtype, k = flat  # N x k numbers laid out as N messages of k fields: one copy, no objects
+                arr = np.ascontiguousarray(value, dtype=dtype)
+                if arr.shape != (n, k):
+                    raise ValueError(f"field {name} needs an N x {k} array of {f.type}, got shape {arr.shape}")
+                if n:
+                    out.pad(dtype.itemsize)
+                    out.add(memoryview(arr.reshape(-1)).cast("B"))
+                return
             for item in value:
                 elem(out, item)
 
         return enc_list
+
+    def _flat_struct(self, type_name: str):
+        """(dtype, k) when `type_name` is k scalars of one numeric type and nothing else
+        (geometry_msgs/Point, std_msgs/ColorRGBA): a sequence of it is then one block of numbers,
+        encoded from an N x k array without an object per element. None otherwise."""
+        fields = self._defs[type_name].fields
+        kinds = {f.type for f in fields}
+        if (not fields or len(kinds) != 1 or any(f.array is not None or f.is_string or not f.is_primitive
+                                                  for f in fields)):
+            return None
+        (kind,) = kinds
+        return (_DTYPES[kind], len(fields)) if kind != "bool" else None
 
     def _element_encoder(self, f: Field) -> Encoder:
         if f.is_string:

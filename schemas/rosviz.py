@@ -45,14 +45,16 @@ def _marker(hdr, ns: str, mid: int, kind: int, **fields):
 
 
 def _cubes(hdr, ns: str, centres: np.ndarray, colours: np.ndarray, size: float):
-    """One CUBE_LIST: a cube per centre, a colour per cube (0-255 RGB rows)."""
+    """One CUBE_LIST: a cube per centre, a colour per cube (0-255 RGB rows). The points and colours
+    are N x 3 and N x 4 arrays, which CDR writes as one block each (a snapshot of 200,000 voxels
+    as Point and ColorRGBA objects took a second to build and encode)."""
     Marker = REGISTRY.cls("visualization_msgs/msg/Marker")
-    cols = colours.astype(np.float64) / 255
+    cols = np.ones((len(colours), 4), np.float32)
+    cols[:, :3] = colours.astype(np.float64) / 255
     return _marker(hdr, ns, 0, Marker.CUBE_LIST,
                    scale=REGISTRY.new("geometry_msgs/msg/Vector3", x=size, y=size, z=size),
                    color=rgba((255, 255, 255)),
-                   points=[point(c) for c in centres],
-                   colors=[REGISTRY.new("std_msgs/msg/ColorRGBA", r=c[0], g=c[1], b=c[2], a=1.0) for c in cols])
+                   points=np.asarray(centres, np.float64).reshape(-1, 3), colors=cols)
 
 
 def object_label(obj, classes) -> tuple[str, float]:

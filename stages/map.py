@@ -97,7 +97,7 @@ from .geometry import box_corners, pose_matrix
 from .images import image_array
 from matlens.schemas.topics import UNKNOWN
 from .voxels import NEIGHBOUR_STEPS as _NEIGHBOUR_STEPS
-from .voxels import VoxelMap, components, first_axis_run, mscc, unpack
+from .voxels import VoxelMap, components, dilated_rows, first_axis_run, mscc, unpack
 from matlens.schemas.rosviz import map_markers
 from matlens.schemas.topics import MAP_MARKERS
 from matlens.schemas.topics import (BOX_MATERIALS, CLASSIFIED, COLOR, COLOR_INFO, DEPTH, DETECTIONS, MAP_VOXELS, OBJECTS, SLAM_STATE,
@@ -186,12 +186,9 @@ class _PlainStructure:
         """The whole map's voxel positions, kinds, colours and free structure (the costly part)."""
         vm = self.vm
         hit = [o.keys for o in self.stage.objects]
-        claimed = np.isin(vm.keys, np.concatenate(hit)) if hit else np.zeros(len(vm.keys), bool)
-        # the structure to compare with: what no object ever took (a door's voxels are structure too)
-        self.free = self.structure & ~claimed
-        if hit:  # nor touches it: a door's edge voxel mixes the door's colour into the wall's
-            edge = np.unique((np.concatenate(hit)[:, None] + _NEIGHBOUR_STEPS[None]).reshape(-1))
-            self.free &= ~np.isin(vm.keys, edge)
+        # the structure to compare with: what no object ever took (a door's voxels are structure too),
+        # nor touches: a door's edge voxel mixes the door's colour into the wall's
+        self.free = self.structure & ~dilated_rows(vm.keys, np.concatenate(hit)) if hit else self.structure
         self.ijk = unpack(vm.keys)
         floor = self.stage.floor_height() if self.stage.up is not None else None
         height = ((self.ijk + 0.5) * vm.voxel_size) @ self.stage.up if floor is not None else None

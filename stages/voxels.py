@@ -36,6 +36,26 @@ def first_axis_run(keys: np.ndarray, lo: int, hi: int) -> slice:
     return slice(int(np.searchsorted(keys, start)), int(np.searchsorted(keys, stop)))
 
 
+def rows_in(keys: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """The rows of sorted `keys` that hold one of `query`'s keys (those it lacks left out; a
+    key asked twice gives its row twice): a binary search per query, no sort of the map."""
+    if not len(keys):
+        return np.zeros(0, np.int64)
+    rows = np.minimum(np.searchsorted(keys, query), len(keys) - 1)
+    return rows[keys[rows] == query]
+
+
+def dilated_rows(keys: np.ndarray, members: np.ndarray) -> np.ndarray:
+    """A mask over sorted `keys`: the voxels that are one of `members` or one of their 26
+    neighbours. Each neighbour offset is looked up as a whole (sorted members plus a constant
+    stay sorted), not as one 27-fold array sorted again."""
+    mask = np.zeros(len(keys), bool)
+    members = np.unique(members)
+    for step in NEIGHBOUR_STEPS:
+        mask[rows_in(keys, members + step)] = True
+    return mask
+
+
 class VoxelMap:
     def __init__(self, voxel_size: float, max_voxels: int):
         self.voxel_size = voxel_size

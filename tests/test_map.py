@@ -510,3 +510,18 @@ def test_a_first_axis_run_is_every_voxel_with_that_first_coordinate():
     for lo, hi in ((-10, 5), (-60, -40), (49, 60), (0, 0), (-50, 49)):
         run = first_axis_run(keys, lo, hi)
         assert np.array_equal(np.arange(run.start, run.stop), np.flatnonzero((first >= lo) & (first <= hi)))
+
+
+def test_dilated_rows_are_the_members_and_their_26_neighbours():
+    """The plain-structure test's free structure leaves out what objects hold or touch
+    (stages/voxels.py dilated_rows): checked against a dense 3 x 3 x 3 dilation."""
+    from scipy import ndimage
+    from matlens.stages.voxels import dilated_rows, pack, rows_in, unpack
+    rng = np.random.default_rng(1)
+    keys = np.unique(pack(rng.integers(-20, 20, (20000, 3))))
+    members = np.concatenate([keys[rng.integers(0, len(keys), 300)], pack(rng.integers(-25, 25, (50, 3)))])
+    grid = np.zeros((52, 52, 52), bool)
+    grid[tuple((unpack(members) + 26).T)] = True
+    dense = ndimage.binary_dilation(grid, np.ones((3, 3, 3), bool))
+    assert np.array_equal(dilated_rows(keys, members), dense[tuple((unpack(keys) + 26).T)])
+    assert np.array_equal(rows_in(keys, members), np.searchsorted(keys, members[np.isin(members, keys)]))

@@ -162,6 +162,24 @@ def test_images_decode_without_copy():
     assert np.array_equal(back.data, data)
 
 
+def test_a_sequence_of_flat_messages_encodes_from_an_array_as_from_objects(rng):
+    """A CUBE_LIST's points and colours given as N x 3 and N x 4 arrays (schemas/cdr.py's block
+    path) make the same bytes as Point and ColorRGBA objects, which mcap_ros2 decodes back."""
+    centres, colours = rng.normal(size=(257, 3)), rng.random((257, 4)).astype(np.float32)
+    as_objects = REGISTRY.new("visualization_msgs/msg/Marker", ns="v", type=6, points=[
+        REGISTRY.new("geometry_msgs/msg/Point", x=x, y=y, z=z) for x, y, z in centres], colors=[
+        REGISTRY.new("std_msgs/msg/ColorRGBA", r=r, g=g, b=b, a=a) for r, g, b, a in colours])
+    as_arrays = REGISTRY.new("visualization_msgs/msg/Marker", ns="v", type=6, points=centres, colors=colours)
+    raw = REGISTRY.encode("visualization_msgs/msg/Marker", as_arrays)
+    assert raw == REGISTRY.encode("visualization_msgs/msg/Marker", as_objects)
+    empty = REGISTRY.new("visualization_msgs/msg/Marker", points=np.zeros((0, 3)), colors=np.zeros((0, 4)))
+    assert REGISTRY.encode("visualization_msgs/msg/Marker", empty) == REGISTRY.encode(
+        "visualization_msgs/msg/Marker", REGISTRY.new("visualization_msgs/msg/Marker"))
+    with pytest.raises(CdrError, match="N x 3"):
+        REGISTRY.encode("visualization_msgs/msg/Marker", REGISTRY.new("visualization_msgs/msg/Marker",
+                                                                       points=centres[:, :2]))
+
+
 @pytest.mark.parametrize("cut", [0, 3, 4, 10, 40])
 def test_malformed_messages_raise_cdr_error(cut, rng):
     raw = REGISTRY.encode("vision_msgs/msg/Detection2DArray", fill("vision_msgs/msg/Detection2DArray", rng))

@@ -349,12 +349,25 @@ def _quadratic_basis(u, v, w, h):
     return np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], 1)
 
 
-def _quadratic_grid(coef, h, w) -> np.ndarray:
-    """The quadratic of `_quadratic_basis` (6 coefficients) on the whole h x w grid, by rows and columns."""
+def _quadratic_grid(coef, h, w, window=(slice(None), slice(None))) -> np.ndarray:
+    """The quadratic of `_quadratic_basis` (6 coefficients) on the h x w grid, by rows and
+    columns; only on its (rows, columns) `window` if given (the same values there)."""
     c = coef.astype(np.float32)
-    x = np.arange(w, dtype=np.float32) / w - 0.5
-    y = (np.arange(h, dtype=np.float32) / h - 0.5)[:, None]
+    x = (np.arange(w, dtype=np.float32) / w - 0.5)[window[1]]
+    y = (np.arange(h, dtype=np.float32) / h - 0.5)[window[0], None]
     return (c[0] + c[1] * x + c[3] * x * x) + (c[2] * y + c[4] * y * y) + c[5] * y * x
+
+
+def _window(mask: np.ndarray, pad: int):
+    """(rows, columns) slices of `mask`'s bounding box grown by `pad` pixels, clipped to the image
+    and started on an even row and column (so OpenCV scans it as it scans the whole image); None
+    when the mask is empty. Morphology of up to `pad` steps and labelling inside the window give
+    the pixels they give on the whole image: outside it the mask is empty."""
+    x, y, bw, bh = cv2.boundingRect(mask.view(np.uint8))
+    if bw == 0:
+        return None
+    h, w = mask.shape
+    return (slice(max(0, y - pad) & ~1, min(h, y + bh + pad)), slice(max(0, x - pad) & ~1, min(w, x + bw + pad)))
 
 
 def _warp(res, remaining, tol, A):
@@ -544,6 +557,7 @@ def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float, step
     v, u = np.divmod(sub, w)
     A = _quadratic_basis(u.astype(np.float32), v.astype(np.float32), w, h)
     target = col.reshape(-1, 3).take(sub, axis=0)
+    win = _window(mask, 3)
     todo = mask
     out = []
     for _ in range(2):
@@ -558,13 +572,17 @@ def _colour_departures(col: np.ndarray, mask: np.ndarray, threshold: float, step
             Ai = _rows(A, inlier)
             coef = np.linalg.solve(Ai.T @ Ai + 1e-6 * np.eye(6), Ai.T @ _rows(target, inlier))
             inlier = _distance(target, A @ coef) < fit
-        far = sum((col[..., k] - _quadratic_grid(coef[:, k], h, w)) ** 2 for k in range(3))
-        departs = mask & (far >= threshold**2)
+        # tested on the plane's window only (the plane is all that can depart)
+        far = sum((col[win][..., k] - _quadratic_grid(coef[:, k], h, w, win)) ** 2 for k in range(3))
+        departs = mask[win] & (far >= threshold**2)
         # close first: a texture (wood grain, print) crosses the plane's colour and would split a region
-        out.append(_open(_close(departs, 3) & mask, 1))
+        found = np.zeros_like(mask)
+        found[win] = _open(_close(departs, 3) & mask[win], 1)
+        out.append(found)
         if departs.sum() <= 0.4 * len(idx):
             break
-        todo = departs
+        todo = np.zeros_like(mask)
+        todo[win] = departs
     return out
 
 
@@ -585,14 +603,20 @@ def _texture_departures(texture: np.ndarray, mask: np.ndarray, coloured: list[np
     """Plane pixels whose grain is `ratio` times the plane's median, away from the plane's rim
     (where the window takes in what lies beside it) and from what departs in colour already (a
     board is proposed whole by its colour, and its grain would cut it into pieces)."""
-    inner = _erode(mask, 2)
+    out = np.zeros_like(mask)
+    win = _window(mask, 3)  # (the plane's window holds all of it: the steps below reach 3 pixels)
+    if win is None:
+        return out
+    inner = _erode(mask[win], 2)
     for c in coloured:
-        inner &= ~_dilate(c, 3)
+        inner &= ~_dilate(c[win], 3)
     if inner.sum() < 50:
-        return np.zeros_like(mask)
-    level = float(np.median(texture[inner]))
-    busy = inner & (texture > ratio * level + 0.5 / 255)
-    return _open(_close(busy, 3) & mask, 3)
+        return out
+    grain = texture[win]
+    level = float(np.median(grain[inner]))
+    busy = inner & (grain > ratio * level + 0.5 / 255)
+    out[win] = _open(_close(busy, 3) & mask[win], 3)
+    return out
 
 
 def _distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -610,8 +634,13 @@ def _components(mask: np.ndarray, min_area: int, base_score: float, pts=None, fl
     component within 15 cm of the floor is extended down to its footprint there, since the
     bottom of things standing on the floor is lost in the floor's noise band. Boxes, areas and
     fills come from OpenCV's labelling with statistics, at once for all components."""
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=4)
+    win = _window(mask, 0)
+    if win is None:
+        return []
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask[win].view(np.uint8), connectivity=4)
     x0, y0, bw, bh, area = stats[1:].T.astype(np.int64)
+    top, left = win[0].start, win[1].start  # labels are the window's, boxes the image's
+    x0, y0 = x0 + left, y0 + top
     score = np.clip(base_score * (0.4 + 0.6 * area / (bw * bh)) * (1 - np.exp(-area / (4 * min_area))), 0.01, 1.0)
     keep = area >= min_area
     if pts is None:  # without depth, a thin sliver is a crease or a shading edge, not a thing
@@ -625,7 +654,8 @@ def _components(mask: np.ndarray, min_area: int, base_score: float, pts=None, fl
         sl = slice(y0[k], y0[k] + bh[k]), slice(x0[k], x0[k] + bw[k])
         y1 = int(y0[k] + bh[k])
         every = max(1, int(np.sqrt(area[k] / 2000)))  # (its statistics need no more than ~2000 points)
-        comp = _rows(pts[sl][::every, ::every].reshape(-1, 3), (labels[sl][::every, ::every] == k + 1).reshape(-1))
+        mine = labels[y0[k] - top:y0[k] - top + bh[k], x0[k] - left:x0[k] - left + bw[k]]
+        comp = _rows(pts[sl][::every, ::every].reshape(-1, 3), (mine[::every, ::every] == k + 1).reshape(-1))
         tol = 1.3 * plane_tolerance(comp[:, 2])
         if any(np.mean(np.abs(comp @ n + d) < tol) > 0.7 for n, d in planes):
             continue

@@ -300,3 +300,28 @@ def test_a_white_board_faintly_off_the_walls_colour_is_proposed():
     K = np.array([f, 0, w / 2, 0, f, h / 2, 0, 0, 1.0])
     boxes, _ = depth_proposals(rgb, np.round(z * 1000).astype(np.uint16), K, Detect().config)
     assert max((_iou(tuple(b), (120, 60, 400, 260)) for b in boxes), default=0.0) >= 0.8, boxes
+
+
+def test_morphology_and_labelling_in_a_masks_window_match_the_whole_image():
+    """The departures and the labelling run on the plane's window (stages/detect.py _window):
+    closing, opening and connected components there give the whole image's pixels and boxes."""
+    import cv2
+    from matlens.stages.detect import _close, _open, _window
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        mask = np.zeros((120, 160), bool)
+        y, x = rng.integers(0, 110), rng.integers(0, 150)
+        mask[y:y + rng.integers(3, 60), x:x + rng.integers(3, 80)] = True
+        mask &= rng.random(mask.shape) > 0.3
+        win = _window(mask, 3)
+        assert win[0].start % 2 == 0 and win[1].start % 2 == 0
+        whole = _open(_close(mask, 3) & mask, 1)
+        part = np.zeros_like(mask)
+        part[win] = _open(_close(mask[win], 3) & mask[win], 1)
+        assert np.array_equal(part, whole)
+        n, _, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=4)
+        m, _, wstats, _ = cv2.connectedComponentsWithStats(mask[win].view(np.uint8), connectivity=4)
+        wstats[1:, 0] += win[1].start
+        wstats[1:, 1] += win[0].start
+        assert n == m and np.array_equal(stats[1:], wstats[1:])
+    assert _window(np.zeros((8, 8), bool), 3) is None

@@ -47,6 +47,25 @@ def test_log_merges_files_in_time_order(tmp_path):
     assert [m.topic for m in msgs[:3]] == ["/frames", "/matlens/detect/timing", "/matlens/material/timing"]
 
 
+def test_chunks_that_touch_at_one_log_time_are_read_ahead_in_the_merged_order(tmp_path):
+    """A frame's colour in one chunk and its depth in the next (as `simulate` writes them) still
+    reads one chunk after another (flows/log/reader.py _in_time_order), in the order mcap's own
+    reader gives in log-time order."""
+    from mcap.reader import make_reader
+    from matlens.flows.log import reader as log_reader
+    path = tmp_path / "touching.mcap"
+    with LogWriter(path, chunk_size=600) as w:
+        for i in range(40):
+            for topic in ("/a", "/b", "/c"):
+                w.write(topic, "matlens_msgs/msg/StageTiming", _timing(topic + "x" * 50, i), T0 + i * FRAME)
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+        theirs = [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages(log_time_order=True)]
+    touching = sum(a.message_end_time == b.message_start_time for a, b in zip(chunks, chunks[1:]))
+    assert len(chunks) > 10 and touching > 5 and log_reader._in_time_order(chunks)
+    assert [(m.topic, m.log_time, m.data) for m in LogReader([path]).messages()] == theirs
+
+
 def test_log_filters_topics_and_time_range(tmp_path):
     s = _make_session(tmp_path)
     reader = LogReader(s.log("a"))

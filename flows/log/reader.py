@@ -412,9 +412,11 @@ _MESSAGE = struct.Struct("<HIQQ")
 
 
 def _in_time_order(chunks) -> bool:
-    """Chunks in file order whose time ranges do not overlap: read one after another."""
+    """Chunks in file order whose time ranges do not overlap: read one after another. One may
+    end at the log time the next begins (a frame's colour in one, its depth in the next): its
+    messages come first in file order, as in the merged read."""
     ordered = sorted(chunks, key=lambda c: c.chunk_start_offset)
-    return all(a.message_end_time < b.message_start_time for a, b in zip(ordered, ordered[1:])) and ordered == \
+    return all(a.message_end_time <= b.message_start_time for a, b in zip(ordered, ordered[1:])) and ordered == \
         sorted(chunks, key=lambda c: c.message_start_time)
 
 

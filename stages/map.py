@@ -96,7 +96,6 @@ from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import box_corners, pose_matrix
 from .images import image_array
 from matlens.schemas.topics import UNKNOWN
-from .voxels import NEIGHBOUR_STEPS as _NEIGHBOUR_STEPS
 from .voxels import VoxelMap, components, dilated_rows, first_axis_run, mscc, unpack
 from matlens.schemas.rosviz import map_markers
 from matlens.schemas.topics import MAP_MARKERS
@@ -694,8 +693,8 @@ class Map(Stage):
         idx = idx[piece == np.bincount(piece).argmax()]
         # wall or floor points in voxels touching the object's are its contact (its foot, its
         # back against the wall): the voxel holds both surfaces, and the object's claim wins
-        near = np.unique((pkeys[idx][:, None] + _NEIGHBOUR_STEPS[None]).reshape(-1))
-        return np.concatenate([idx, contact[np.isin(pkeys[contact], near)]])
+        touching, which = np.unique(pkeys[contact], return_inverse=True)
+        return np.concatenate([idx, contact[dilated_rows(touching, pkeys[idx])[which]]])
 
     def _objects_from(self, dets, mats, pts, z, pu, pv, rgb, walls, on_floor, frame_keys, inverse,
                       classified=None) -> None:

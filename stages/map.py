@@ -161,6 +161,19 @@ def _stands_out(rgb: np.ndarray, patch: np.ndarray, rest: np.ndarray, brighter: 
     return bool(apart > hue or abs(np.log(a.sum() / b.sum())) > np.log(brighter))
 
 
+def _nearer(rgb: np.ndarray, points: np.ndarray, patch: np.ndarray, rest: np.ndarray, brighter: float = 1.35,
+            hue: float = 0.004) -> np.ndarray:
+    """Per point of `points`: whether its colour is nearer the median of `patch` than that of
+    `rest`, in the units of _stands_out (`hue` of chromaticity, `brighter` times in brightness)."""
+    def features(x):
+        x = np.asarray(x, np.float64) + 1.0
+        total = x.sum(-1, keepdims=True)
+        return np.concatenate([x[..., :2] / total / hue, np.log(total) / np.log(brighter)], -1)
+    f = features(rgb[points])
+    a, b = features(np.median(rgb[patch], 0)), features(np.median(rgb[rest], 0))
+    return np.abs(f - a).sum(1) < np.abs(f - b).sum(1)
+
+
 class _PlainStructure:
     """Tells an object that is only a piece of wall or floor (a strip of wall a detection
     took for a face, a slab behind what stood in front of it) from a poster, a door or a mat:
@@ -368,7 +381,7 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "8"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "9"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
@@ -377,7 +390,8 @@ class Map(Stage):
     # `unknown` when its box is no size for it (class_size_ratio); a remembered wall holds back only planes
     # no longer than it was seen; 7: a narrow wall's colour must depart by NARROW_HUE to make it a side,
     # a wall is remembered only if it is flat within WALL_SLOPE of its width; 8: objects of `other_classes`
-    # (a screen, a person) are `other`
+    # (a screen, a person) are `other`; 9: a flush object keeps the points of its box nearer its colour
+    # than its wall's (`flush_trim`)
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
@@ -418,6 +432,8 @@ class Map(Stage):
         Param("other_classes", str, "screen,person", "object classes whose material is `other` whatever the views "
               "say (comma-separated; the thesis's polyester screens, a person)"),
         Param("snapshot_every", int, 10, "voxel snapshot every n processed frames (0: final only)", min=0),
+        Param("flush_trim", bool, True, "a flush object (a poster, a door, a mat) keeps the points of its box nearer its "
+              "colour than the rest of its wall's"),
     )
 
     def inputs(self) -> list[Input]:
@@ -670,10 +686,12 @@ class Map(Stage):
                 kind = on_floor
             else:  # the same wall (a side wall seen at a grazing angle is darker than the far one)
                 kind = walls == np.bincount(walls[idx][flush]).argmax()
-            if rgb is not None and not _stands_out(rgb, idx[flush & kind[idx]],
-                                                   np.setdiff1d(np.flatnonzero(kind), idx)):
+            rest, patch = np.setdiff1d(np.flatnonzero(kind), idx), idx[flush & kind[idx]]
+            if rgb is not None and not _stands_out(rgb, patch, rest):
                 return None
             idx, contact = idx[flush], idx[:0]
+            if rgb is not None and c["flush_trim"]:  # the box's margin of wall is the wall's colour, not the door's
+                idx = idx[_nearer(rgb, idx, patch, rest)]
         else:
             idx, contact = idx[~flush], idx[flush]
         if len(idx) < 8:

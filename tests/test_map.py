@@ -525,3 +525,30 @@ def test_dilated_rows_are_the_members_and_their_26_neighbours():
     dense = ndimage.binary_dilation(grid, np.ones((3, 3, 3), bool))
     assert np.array_equal(dilated_rows(keys, members), dense[tuple((unpack(keys) + 26).T)])
     assert np.array_equal(rows_in(keys, members), np.searchsorted(keys, members[np.isin(members, keys)]))
+
+
+def test_a_door_is_lifted_without_the_wall_its_box_takes_in():
+    """A box drawn around a brown door on a grey wall, with a margin of wall on each side: the
+    flush object lifted from it is the door's pixels (stages/map.py, `flush_trim`), not the box's;
+    without the trim it is the whole box."""
+    from matlens.schemas import REGISTRY
+    from matlens.stages.map import _nearer
+    from matlens.stages.voxels import pack
+    rng = np.random.default_rng(4)
+    pv, pu = (a.reshape(-1) for a in np.mgrid[0:60, 0:80])
+    door = (pu >= 25) & (pu < 45) & (pv >= 6) & (pv < 56)
+    rgb = np.where(door[:, None], [52.0, 30.0, 18.0], [95.0, 94.0, 90.0]) + rng.normal(0, 3, (len(pu), 3))
+    z = np.full(len(pu), 2.0)
+    pkeys = pack(np.floor(np.stack([(pu - 40) * 0.01, (pv - 30) * 0.01, z], 1) / 0.04))
+    walls, on_floor = np.ones(len(pu), np.int64), np.zeros(len(pu), bool)
+    box = REGISTRY.new("vision_msgs/msg/BoundingBox2D", size_x=32.0, size_y=60.0)
+    box.center.position.x, box.center.position.y = 35.0, 30.0     # pixels 19-51: 6 of wall each side
+    inside = (pu >= 19) & (pu < 51)
+    trimmed, whole = Map(), Map(flush_trim=False)
+    for stage in (trimmed, whole):
+        stage.setup()
+    lifted = trimmed._lift(box, z, pu, pv, walls, on_floor, pkeys, rgb)
+    assert door[lifted].all() and len(lifted) >= 0.99 * door.sum()  # (a noisy pixel or two may go)
+    assert set(whole._lift(box, z, pu, pv, walls, on_floor, pkeys, rgb)) == set(np.flatnonzero(inside))
+    near = _nearer(rgb, np.flatnonzero(inside), np.flatnonzero(inside), np.flatnonzero(~inside))
+    assert (near == door[inside]).mean() > 0.99

@@ -187,6 +187,9 @@ class _PlainStructure:
 
     REACH, RING = 1.0, 0.3
     BRIGHTER = 1.6  # a voxel's colour is the mean of its views: a wall seen only at a grazing angle is darker
+    # an object the class head names (a door, a screen) stands out by a hue of 0.004 (a woven screen is
+    # no more); an unnamed one by 0.005 (the light's hue moves across a wall: swarm 701's strip, 0.0040)
+    HUE, HUE_UNNAMED = 0.004, 0.005
 
     def __init__(self, stage: "Map"):
         self.stage = stage
@@ -208,7 +211,7 @@ class _PlainStructure:
         self.floorish = height < floor + 0.15 if floor is not None else np.zeros(len(vm.keys), bool)
         self.colours = vm.colours().astype(np.float64)
 
-    def __call__(self, keys: np.ndarray, views: int = 2) -> bool:
+    def __call__(self, keys: np.ndarray, views: int = 2, named: bool = True) -> bool:
         vm = self.vm
         if len(vm.keys) == 0:
             return False
@@ -243,7 +246,8 @@ class _PlainStructure:
         ring = near[cKDTree(self.ijk[struct]).query(self.ijk[near], distance_upper_bound=self.RING / vm.voxel_size)[0]
                     < np.inf] if len(near) else near
         # the structure right around it first: light falls off across a wall, a poster's edge is sharp
-        return not _stands_out(self.colours, struct, ring if len(ring) >= 50 else near, self.BRIGHTER)
+        return not _stands_out(self.colours, struct, ring if len(ring) >= 50 else near, self.BRIGHTER,
+                                self.HUE if named else self.HUE_UNNAMED)
 
 
 class MapObject:
@@ -391,7 +395,8 @@ class Map(Stage):
     # no longer than it was seen; 7: a narrow wall's colour must depart by NARROW_HUE to make it a side,
     # a wall is remembered only if it is flat within WALL_SLOPE of its width; 8: objects of `other_classes`
     # (a screen, a person) are `other`; 9: a flush object keeps the points of its box nearer its colour
-    # than its wall's (`flush_trim`)
+    # than its wall's (`flush_trim`); an object the class head names nothing must stand out of the
+    # structure around it by a hue of 0.005, not 0.004 (_PlainStructure.HUE_UNNAMED)
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
@@ -822,8 +827,10 @@ class Map(Stage):
         kept: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         plain = _PlainStructure(self)
         for o in sorted(range(len(self.objects)), key=lambda i: -self.objects[i].observations):
-            mk, ms = self.objects[o].members(c["member_ratio"], c["min_hits"])
-            if not len(mk) or plain(mk, self.objects[o].observations):
+            obj = self.objects[o]
+            mk, ms = obj.members(c["member_ratio"], c["min_hits"])
+            named = obj.class_weight > 0 and obj.object_class(c["class_threshold"], c["class_min_objectness"])[0] != UNKNOWN
+            if not len(mk) or plain(mk, obj.observations, named):
                 continue
             if any(self.objects[k].cls == self.objects[o].cls and np.isin(mk, km, assume_unique=True).mean() >= 0.4
                    for k, (km, _) in kept.items()):

@@ -552,3 +552,27 @@ def test_a_door_is_lifted_without_the_wall_its_box_takes_in():
     assert set(whole._lift(box, z, pu, pv, walls, on_floor, pkeys, rgb)) == set(np.flatnonzero(inside))
     near = _nearer(rgb, np.flatnonzero(inside), np.flatnonzero(inside), np.flatnonzero(~inside))
     assert (near == door[inside]).mean() > 0.99
+
+
+def test_an_unnamed_strip_of_wall_must_stand_out_more_than_a_named_door():
+    """Two patches of one wall, 0.0047 apart in hue from it (the light's hue moves across a wall):
+    shown when the class head names it (a door), left out when it names nothing (stages/map.py
+    _PlainStructure: HUE, HUE_UNNAMED)."""
+    from matlens.stages.map import MapObject
+    from matlens.stages.voxels import pack
+    stage = Map()
+    stage.setup()
+    vs = stage.vmap.voxel_size
+    wall = np.array([(x, 0, z) for x in range(60) for z in range(30)])
+    strip = (wall[:, 0] >= 20) & (wall[:, 0] < 35) & (wall[:, 2] >= 5) & (wall[:, 2] < 25)
+    rgb = np.where(strip[:, None], [122.0, 120.0, 114.0], [120.0, 120.0, 115.0])
+    keys = pack(wall)
+    for frame in range(3):
+        stage.vmap.integrate((wall + 0.5) * vs, rgb, frame, np.ones(len(wall), bool))
+    for named in (True, False):
+        obj = MapObject(1, "object")
+        for _ in range(3):
+            obj.add(np.sort(keys[strip]), np.sort(keys), np.zeros(3))
+            obj.vote({"door": 0.9} if named else {}, 1.0, 1.0)
+        stage.objects = [obj]
+        assert (0 in stage.confirmed()) == named

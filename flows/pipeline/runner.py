@@ -208,7 +208,7 @@ def run_flow(session: Session, flow: Flow, run: str, force: bool = False, worker
         file_digests(node.spec)  # a bad flow fails here, before the run folder is touched
     # One BLAS thread: the stages' matrix products are small (3 x 3 covariances, N x 6 normal
     # equations), and a second BLAS thread spinning beside the pass's own threads cost the demo's
-    # pass 7 s of its 35 s of CPU (20.2 -> 17.7 s of wall time on two cores).
+    # pass 7 s of its 35 s of CPU (20.2 -> 18.4 s of wall time on two cores).
     with locked(run_dir, f"run {run} of session {session.name}"), threadpool_limits(limits=1, user_api="blas"):
         # Not finished from here on: a run killed below never leaves an old report beside new sidecars.
         (run_dir / REPORT).unlink(missing_ok=True)

@@ -186,7 +186,8 @@ class _PlainStructure:
     `confirmed`, and only when some object is mostly structure."""
 
     REACH, RING = 1.0, 0.3
-    BRIGHTER = 1.6  # a voxel's colour is the mean of its views: a wall seen only at a grazing angle is darker
+    BRIGHTER = 1.7  # a voxel's colour is the mean of its views: a wall seen only at a grazing angle, or in a
+    # corner's shade, is darker (random 701: 1.67 times)
     # an object the class head names (a door, a screen) stands out by a hue of 0.004 (a woven screen is
     # no more); an unnamed one by 0.005 (the light's hue moves across a wall: swarm 701's strip, 0.0040)
     HUE, HUE_UNNAMED = 0.004, 0.005
@@ -396,7 +397,8 @@ class Map(Stage):
     # a wall is remembered only if it is flat within WALL_SLOPE of its width; 8: objects of `other_classes`
     # (a screen, a person) are `other`; 9: a flush object keeps the points of its box nearer its colour
     # than its wall's (`flush_trim`); an object the class head names nothing must stand out of the
-    # structure around it by a hue of 0.005, not 0.004 (_PlainStructure.HUE_UNNAMED)
+    # structure around it by a hue of 0.005, not 0.004 (_PlainStructure.HUE_UNNAMED); any object by 1.7
+    # times in brightness, not 1.6
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),

@@ -576,3 +576,26 @@ def test_an_unnamed_strip_of_wall_must_stand_out_more_than_a_named_door():
             obj.vote({"door": 0.9} if named else {}, 1.0, 1.0)
         stage.objects = [obj]
         assert (0 in stage.confirmed()) == named
+
+
+def test_a_wall_in_shade_is_no_object_but_a_dark_poster_is():
+    """A patch of wall 1.67 times darker than the lit wall around it (random 701's corner) is
+    plain wall, named a cupboard or not; one twice as dark (a dark poster) is an object
+    (stages/map.py _PlainStructure.BRIGHTER)."""
+    from matlens.stages.map import MapObject
+    from matlens.stages.voxels import pack
+    wall = np.array([(x, 0, z) for x in range(60) for z in range(30)])
+    patch = (wall[:, 0] >= 20) & (wall[:, 0] < 35) & (wall[:, 2] >= 5) & (wall[:, 2] < 25)
+    keys = pack(wall)
+    for darker, shown in ((1.67, False), (2.0, True)):
+        stage = Map()
+        stage.setup()
+        rgb = np.where(patch[:, None], np.array([155.0, 155.0, 147.0]) / darker, [155.0, 155.0, 147.0])
+        for frame in range(3):
+            stage.vmap.integrate((wall + 0.5) * stage.vmap.voxel_size, rgb, frame, np.ones(len(wall), bool))
+        obj = MapObject(1, "object")
+        for _ in range(3):
+            obj.add(np.sort(keys[patch]), np.sort(keys), np.zeros(3))
+            obj.vote({"cupboard": 0.9}, 1.0, 1.0)
+        stage.objects = [obj]
+        assert (0 in stage.confirmed()) == shown

@@ -96,7 +96,7 @@ from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import box_corners, pose_matrix
 from .images import image_array
 from matlens.schemas.topics import UNKNOWN
-from .voxels import VoxelMap, components, dilated_rows, first_axis_run, mscc, unpack
+from .voxels import VoxelMap, components, dilated_rows, first_axis_run, mscc, rows_in, unpack
 from matlens.schemas.rosviz import map_markers
 from matlens.schemas.topics import MAP_MARKERS
 from matlens.schemas.topics import (BOX_MATERIALS, CLASSIFIED, COLOR, COLOR_INFO, DEPTH, DETECTIONS, MAP_VOXELS, OBJECTS, SLAM_STATE,
@@ -216,8 +216,7 @@ class _PlainStructure:
         vm = self.vm
         if len(vm.keys) == 0:
             return False
-        rows = np.minimum(np.searchsorted(vm.keys, keys), len(vm.keys) - 1)
-        rows = rows[vm.keys[rows] == keys]  # an object's voxel may have left the bounded map
+        rows = rows_in(vm.keys, keys)  # an object's voxel may have left the bounded map
         if len(rows) < 10:
             return False
         if self.structure is None:

@@ -56,6 +56,8 @@ class Material(Stage):
     params = (
         Param("model", str, DEFAULT_MODEL, "material model (.npz from `matlens train material`)", file=True),
         Param("threshold", float, 0.5, "below this top probability the label is `other`", min=0.0, max=1.0),
+        Param("min_score", float, 0.0, "boxes the detector scored below this are not examined: uniform "
+              "material probabilities (`other`), class `unknown`", min=0.0, max=1.0),
         Param("batch", int, 8, "frames whose crops go through the network together", min=1),
         Param("threads", int, 1, "threads of the network (0: the runtime's default, every core; more than 1 is "
               "slower on a busy CPU)", min=0),
@@ -100,7 +102,7 @@ class Material(Stage):
 
     def process_batch(self, frames: list[Frame]) -> list[list[Output]]:
         c, m = self.config, self.model
-        rgbs, depths, geoms, counts = [], [], [], []
+        rgbs, depths, geoms, chosen = [], [], [], []
         for f in frames:
             dets = f.messages[c["detections_topic"]].detections
             rgb = image_array(f.messages[c["rgb_topic"]])
@@ -113,30 +115,43 @@ class Material(Stage):
                 raise StageError(f"material needs the colour camera info on {c['info_topic']}")
             k = np.asarray(info.k, dtype=np.float64)
             K = (k[0], k[4], k[2], k[5])
-            for d in dets:
+            chosen.append([detection_score(d) >= c["min_score"] for d in dets])
+            for d, examined in zip(dets, chosen[-1]):
+                if not examined:
+                    continue
                 box = box_corners(d.bbox)
                 r, dd = m.encode(rgb, depth, K, box)
                 rgbs.append(r)
-                depths.append(dd)
+                if m.reads_depth:  # an RGB network's depth crop only gives the box's geometry
+                    depths.append(dd)
                 geoms.append(box_geometry(box, K, rgb.shape, dd))
-            counts.append(len(dets))
         logits, class_logits, novel = m.predict(np.stack(rgbs) if rgbs else np.zeros((0,)),
-                                                np.stack(depths) if depths else np.zeros((0,)), np.array(geoms))
+                                                np.stack(depths) if depths else None, np.array(geoms))
+        unexamined = np.zeros(len(m.classes), np.float32)  # uniform: nothing known, so `other`
         out, start = [], 0
-        for f, n in zip(frames, counts):
+        for f, examined in zip(frames, chosen):
             dets = f.messages[c["detections_topic"]]
-            mats = [material_msg(d.id, logits[start + i], c["threshold"], m.classes) for i, d in enumerate(dets.detections)]
-            classified = [d if class_logits is None else
-                          classified_detection(d, class_logits[start + i], m.class_threshold, m.object_classes,
-                                               bool(novel[start + i]))
-                          for i, d in enumerate(dets.detections)]
-            start += n
+            mats, classified = [], []
+            for d, seen in zip(dets.detections, examined):
+                if not seen:
+                    mats.append(material_msg(d.id, unexamined, c["threshold"], m.classes))
+                    classified.append(d if class_logits is None else classified_detection(d, None, 1.0, [], True))
+                    continue
+                mats.append(material_msg(d.id, logits[start], c["threshold"], m.classes))
+                classified.append(d if class_logits is None else classified_detection(
+                    d, class_logits[start], m.class_threshold, m.object_classes, bool(novel[start])))
+                start += 1
             msg = REGISTRY.new("matlens_msgs/msg/MaterialArray", header=dets.header, classes=list(m.classes),
                                materials=mats)
             cls_msg = REGISTRY.new("vision_msgs/msg/Detection2DArray", header=dets.header, detections=classified)
             out.append([Output(BOX_MATERIALS, msg), Output(CLASSIFIED, cls_msg),
                         Output(DETECTION_ANNOTATIONS, image_annotations(cls_msg, msg))])
         return out
+
+
+def detection_score(det) -> float:
+    """The detector's score of a box (1 for a detector that gives none)."""
+    return float(det.results[0].hypothesis.score) if det.results else 1.0
 
 
 def material_msg(detection_id: str, logits: np.ndarray, threshold: float, classes: list[str]):
@@ -154,7 +169,7 @@ def classified_detection(det, logits: np.ndarray, threshold: float, classes: lis
     a `novel` box (unlike anything the head was trained on) gets `unknown` alone."""
     if det.results and det.results[0].hypothesis.class_id not in AGNOSTIC:
         return det  # a detector with classes of its own (YOLO): its classes stay
-    score = float(det.results[0].hypothesis.score) if det.results else 1.0
+    score = detection_score(det)
     if novel:
         hyp = REGISTRY.new("vision_msgs/msg/ObjectHypothesisWithPose", hypothesis=REGISTRY.new(
             "vision_msgs/msg/ObjectHypothesis", class_id=UNKNOWN, score=score))

@@ -581,6 +581,8 @@ class Model:
         self.max_distance = float(head.get("max_distance", math.inf)) if head else math.inf
         self.device = "cpu"
         self.onnx = None  # an OnnxNetwork of _Heads once `use_onnxruntime` is called
+        # an RGB-only network never reads its depth input: callers may pass None for it
+        self.reads_depth = meta["arch"] != "rgb"
 
     def use_onnxruntime(self, threads: int = 1) -> "Model":
         """Run `logits` and `predict` through onnxruntime on the CPU (stages/onnxgraph.py)."""
@@ -603,19 +605,20 @@ class Model:
             self.class_head.to(device)
         return self
 
-    def _tensor(self, a: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.asarray(a, np.float32)).to(self.device)
+    def _tensor(self, a: np.ndarray | None) -> torch.Tensor | None:
+        return None if a is None else torch.from_numpy(np.asarray(a, np.float32)).to(self.device)
 
     def encode(self, rgb: np.ndarray, depth_mm: np.ndarray, K, box):
         """Both inputs of one box, cut as this model was trained (see `encode`); an RGB-only
         network's depth holds only what `box_geometry` reads."""
         return encode(rgb, depth_mm, K, box, self.size, self.margin, self.square, self.norm,
-                      normals=self.meta["arch"] != "rgb")
+                      normals=self.reads_depth)
 
     @torch.no_grad()
     def logits(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """N x classes logits of N encoded crops (N x 3 x S x S, N x 6 x S x S), divided by the
-        model's calibrated temperature (so their softmax is the calibrated probability)."""
+        """N x classes logits of N encoded crops (N x 3 x S x S, N x 6 x S x S, or None where the
+        network does not read depth), divided by the model's calibrated temperature (so their
+        softmax is the calibrated probability)."""
         if len(rgb) == 0:
             return np.zeros((0, len(self.classes)), np.float32)
         if self.onnx is not None:
@@ -637,7 +640,8 @@ class Model:
     @torch.no_grad()
     def predict(self, rgb: np.ndarray, depth: np.ndarray, geometry: np.ndarray):
         """(material logits, object-class logits, novel) of N encoded crops and their
-        `box_geometry` rows, the logits divided by their calibrated temperatures; one pass
+        `box_geometry` rows (depth None where not `reads_depth`), the logits divided by their
+        calibrated temperatures; one pass
         through the backbone feeds both heads. `novel` marks the boxes farther from the
         training crops than the head's `max_distance` (their class is `unknown`). Without a
         class head the last two are None."""

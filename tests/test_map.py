@@ -15,7 +15,7 @@ from matlens.flows.sim.simulate import simulate
 from matlens.schemas import REGISTRY
 from matlens.schemas.topics import MATERIALS
 from matlens.stages.base import Frame, StageError
-from matlens.stages.map import UNLABELLED, Map
+from matlens.stages.map import UNLABELLED, Map, smooth_depth
 from matlens.stages.oracle import Oracle, material_of
 from matlens.stages.voxels import VoxelMap, components, mscc
 from tests.conftest import run_cli
@@ -599,3 +599,30 @@ def test_a_wall_in_shade_is_no_object_but_a_dark_poster_is():
             obj.vote({"cupboard": 0.9}, 1.0, 1.0)
         stage.objects = [obj]
         assert (0 in stage.confirmed()) == shown
+
+
+def test_smoothed_depth_is_the_windowed_inverse_depth_mean():
+    """smooth_depth against scipy's uniform filter (the oracle): the inverse-depth mean of the
+    valid pixels of each 5 x 5 window, mirrored at the border, a pixel 4 sigma off its mean or
+    with under half its window valid dropped. A slanted plane keeps its depth; a step is cut."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(3)
+    v, u = np.mgrid[0:120, 0:160]
+    z = (1.0 / (0.5 + 0.001 * u + 0.0005 * v)).astype(np.float32)  # a plane: linear in inverse depth
+    z[:, 100:] = 3.0                                                   # a step to a far wall
+    z[rng.random(z.shape) < 0.2] = 0.0                                 # holes
+    z[:30, :30] = 0.0                                                  # a corner without depth
+    sigma = 0.002
+    valid = z > 0
+    inv = np.where(valid, 1.0 / np.where(valid, z, 1.0), 0.0)
+    weight = ndimage.uniform_filter(valid.astype(np.float64), 5, mode="reflect")
+    mean = ndimage.uniform_filter(inv, 5, mode="reflect") / np.maximum(weight, 1e-6)
+    margin = np.abs(np.abs(inv - mean) - 4 * sigma) < 1e-5  # a pixel this near the cut may go either way
+    keep = valid & (weight >= 0.5) & (np.abs(inv - mean) < 4 * sigma)
+    out = smooth_depth(z, 5, sigma)
+    assert np.array_equal(out > 0, keep) or np.array_equal((out > 0)[~margin], keep[~margin])
+    np.testing.assert_allclose(out[keep], 1.0 / mean[keep], rtol=1e-5)
+    plane = keep & (u < 95) & (u > 2) & (v > 2) & (v < 117)
+    np.testing.assert_allclose(out[plane], z[plane], rtol=5e-3)  # holes make a window lopsided
+    assert not (out[:, 98:102] > 0).any() and keep[:, 103:].mean() > 0.5  # the step is cut, the wall kept

@@ -397,3 +397,36 @@ def test_the_networks_give_the_same_outputs_on_a_gpu():
                          for d in depth])
     assert np.allclose(cpu.logits(rgb, depth), gpu.logits(rgb, depth), atol=1e-3)
     assert np.allclose(cpu.predict(rgb, depth, geometry)[1], gpu.predict(rgb, depth, geometry)[1], atol=1e-3)
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped model yet")
+def test_boxes_below_min_score_are_not_examined(data):
+    """material.min_score: a box the detector scored below it gets uniform probabilities
+    (`other`) and the class `unknown`; every other box gets what it gets with min_score 0
+    (within float rounding: it goes through the network in a smaller batch)."""
+    session = Session.open(data[0] / "kitchen")
+    flows = {}
+    for run, score in (("all", 0.0), ("sure", 0.3)):
+        run_flow(session, load_flow("default", [f"material.min_score={score}", "map.every=0"]), run, quiet=True)
+        flows[run] = session.run_dir(run)
+
+    def read(run, topic):
+        return [msg for _, msg in LogReader([flows[run] / "material.mcap"]).decoded([topic])]
+
+    dets = [msg for _, msg in LogReader([flows["all"] / "detect.mcap"]).decoded(["/matlens/detections"])]
+    scores = np.array([d.results[0].hypothesis.score for arr in dets for d in arr.detections])
+    assert (scores < 0.3).sum() >= 3 and (scores >= 0.3).sum() >= 3, scores
+    pairs = list(zip(*(sum((list(a.materials) for a in read(r, "/matlens/materials")), []) for r in flows)))
+    classes = list(zip(*(sum((list(a.detections) for a in read(r, "/matlens/detections/classified")), [])
+                         for r in flows)))
+    assert len(pairs) == len(classes) == len(scores)
+    for score, (full, fast), (cfull, cfast) in zip(scores, pairs, classes):
+        assert full.detection_id == fast.detection_id == cfast.id
+        if score >= 0.3:
+            np.testing.assert_allclose(full.logits, fast.logits, atol=1e-5)  # batched otherwise: rounding
+            assert full.label == fast.label and [h.hypothesis.class_id for h in cfull.results] == \
+                [h.hypothesis.class_id for h in cfast.results]
+        else:
+            np.testing.assert_allclose(fast.probabilities, 0.1, rtol=1e-6)
+            assert fast.label == OTHER and [h.hypothesis.class_id for h in cfast.results] == ["unknown"]
+            assert cfast.results[0].hypothesis.score == pytest.approx(score)

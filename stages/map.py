@@ -391,7 +391,7 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "9"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "10"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
@@ -403,7 +403,7 @@ class Map(Stage):
     # (a screen, a person) are `other`; 9: a flush object keeps the points of its box nearer its colour
     # than its wall's (`flush_trim`); an object the class head names nothing must stand out of the
     # structure around it by a hue of 0.005, not 0.004 (_PlainStructure.HUE_UNNAMED); any object by 1.7
-    # times in brightness, not 1.6
+    # times in brightness, not 1.6; 10: depth smoothed by OpenCV's box filter (scipy's within float rounding)
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),

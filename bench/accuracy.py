@@ -4,7 +4,9 @@ and a random room, at seeds no training command and not the demo use (training t
 
 Per session and flow: the map's label precision (labelled voxels within one cell of a
 ground-truth object voxel), label accuracy on objects, `eval`'s voxel accuracy and mean
-object IoU, material accuracy per object, and the ATE; then the mean and the worst session.
+object IoU, material accuracy per object, how many objects whose truth is `other` (fibre,
+polyester: no material of the ten) the map gave a material (target 0; the mean row gives
+the total), and the ATE; then the mean and the worst session.
 The anchor is the thesis (table 4.17: mean IoU 0.78-0.81 per room); figures are not asserted.
 
 Sessions are kept under --out (default recordings/accuracy), so a second run only re-runs
@@ -35,7 +37,7 @@ from matlens.flows.sim.simulate import simulate  # noqa: E402
 
 ROOMS = ("conference", "kitchen", "office", "experiments", "swarm", "random")
 HELD_OUT_SEED = 701  # used by no training command (README) nor by the demo
-COLUMNS = ("precision", "acc_on_objects", "voxel_acc", "mean_iou", "material", "ate_m")
+COLUMNS = ("precision", "acc_on_objects", "voxel_acc", "mean_iou", "material", "other_as_material", "ate_m")
 
 
 def figures(report: dict) -> dict:
@@ -44,6 +46,7 @@ def figures(report: dict) -> dict:
     return {"precision": lab.get("precision"), "acc_on_objects": lab.get("accuracy_on_objects"),
             "voxel_acc": m.get("voxels", {}).get("accuracy"), "mean_iou": m.get("mean_iou"),
             "material": mat.get("object_accuracy"), "ate_m": report["poses"].get("ate_m", {}).get("rmse"),
+            "other_as_material": m.get("other_given_a_material"),  # objects of no material given one: target 0
             "false": lab.get("false", {})}
 
 
@@ -81,6 +84,8 @@ def main() -> None:
                 xs = [f[c] for f in fs if f[c] is not None]
                 if not xs:
                     vals.append("-")
+                elif c == "other_as_material":  # a count: the total, and the most in one session
+                    vals.append(_fmt(sum(xs) if pick is np.mean else max(xs)))
                 elif pick is np.mean:
                     vals.append(_fmt(float(np.mean(xs))))
                 else:  # the worst: lowest score, highest error
@@ -90,7 +95,7 @@ def main() -> None:
 
 
 def _fmt(x) -> str:
-    return "-" if x is None else f"{x:.3f}"
+    return "-" if x is None else str(x) if isinstance(x, int) else f"{x:.3f}"
 
 
 if __name__ == "__main__":

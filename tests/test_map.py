@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -258,6 +260,25 @@ def test_metrics_score_ground_truth_as_perfect_under_a_transform(run):
                          rgb=gt_vox.rgb, final=True)
     acc = mapmetrics.voxel_accuracy(wrong, gt_vox)["accuracy"]
     assert acc == pytest.approx(1 - (oid == first).sum() / (oid > 0).sum())
+
+
+def test_an_object_of_no_material_given_one_is_counted(run):
+    """other_given_a_material: ground-truth objects whose truth is `other` that the map labels
+    one of the ten materials. The oracle's map labels each object its true material: made
+    `other` in the truth, the largest object counts; labelled `other` in the map too, it does not."""
+    gt_vox, gt_obj = _last(run, GT[0]), _last(run, GT[1])
+    pred_vox, pred_obj = _last(run, "/matlens/map/voxels"), _last(run, "/matlens/objects")
+    base = mapmetrics.object_scores(pred_vox, pred_obj, gt_vox, gt_obj)
+    assert base["other_objects"] == base["other_given_a_material"] == 0
+    best = max((o for o in base["objects"] if o["matched"]), key=lambda o: o["iou"])
+    assert best["material_probability"] > 0.5 and best["predicted_material"] == best["material"]
+    truth = copy.deepcopy(gt_obj)
+    next(o for o in truth.objects if o.id == best["id"]).material = "other"
+    res = mapmetrics.object_scores(pred_vox, pred_obj, gt_vox, truth)
+    assert res["other_objects"] == 1 and res["other_given_a_material"] == 1
+    pred = copy.deepcopy(pred_obj)
+    next(o for o in pred.objects if o.id == best["matched"]).material = "other"
+    assert mapmetrics.object_scores(pred_vox, pred, gt_vox, truth)["other_given_a_material"] == 0
 
 
 def test_label_precision_sees_labelled_walls_and_floor(run):

@@ -25,6 +25,9 @@ otherwise) and falls into one ground-truth cell. Labels are compared by class na
   structure voxels, object id 0, by height), or nothing in the ground truth (`free`: flying depth).
   Apart from those, `other_object` counts the voxels of a map object that lie on a
   ground-truth object other than the one it was matched to (two objects merged into one).
+- Objects whose truth is `other` (fibre, polyester, a person): `other_given_a_material` counts
+  the observed ones the map labels one of the ten materials (the target is none: `other` or
+  unlabelled); each object's `material_probability` is its fused top probability.
 - Box IoU, as the thesis reports it, is given too: the predicted object's axis-aligned box
   in the world frame against the true oriented box, by sampling (it penalises the unseen
   backs of things, so it reads lower than the voxel IoU on a surface map).
@@ -35,6 +38,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from matlens.schemas.topics import OTHER
 from matlens.stages.geometry import pose_matrix
 from matlens.stages.voxels import pack
 
@@ -135,13 +139,16 @@ def object_scores(pred, pred_objects, gt, gt_objects, T_world_map=None, min_obse
         observed = len(gt_seen[g]) >= min_observed
         entry = {"id": g, "class": gobj.class_id, "material": gobj.material, "observed": observed,
                  "matched": p, "iou": float(iou[a, pred_ids.index(p)]) if p else 0.0, "box_iou": 0.0,
-                 "predicted_material": None, "material_correct": False, "predicted_class": None, "class_correct": False}
+                 "predicted_material": None, "material_correct": False, "material_probability": None,
+                 "predicted_class": None, "class_correct": False}
         if p:
             pmat = _voxel_material(pred, pids == p)
             if p in by_id:
                 pmat = by_id[p].material
                 entry["predicted_class"] = by_id[p].class_id
                 entry["class_correct"] = by_id[p].class_id == gobj.class_id
+                probs = np.asarray(by_id[p].probabilities, np.float64)
+                entry["material_probability"] = float(probs.max()) if len(probs) else None
             entry["predicted_material"] = pmat
             entry["material_correct"] = pmat == gobj.material
             entry["box_iou"] = box_iou(pred_cells[p], gs, gobj)
@@ -151,8 +158,11 @@ def object_scores(pred, pred_objects, gt, gt_objects, T_world_map=None, min_obse
     def mean(k: str) -> float:
         return float(np.mean([e[k] for e in scored])) if scored else 0.0
     matched = [e for e in scored if e["predicted_class"] is not None]
+    others = [e for e in scored if e["material"] == OTHER]  # fibre, polyester, a person: no material of the ten
     return {"objects": per, "observed_objects": len(scored), "mean_iou": mean("iou"), "mean_box_iou": mean("box_iou"),
             "material_accuracy": mean("material_correct"),
+            "other_objects": len(others),
+            "other_given_a_material": sum(e["predicted_material"] not in (None, OTHER) for e in others),
             "class_accuracy": float(np.mean([e["class_correct"] for e in matched])) if matched else None,
             "class_objects": len(matched),
             "unmatched_predictions": len(pred_ids) - len(partner)}

@@ -5,7 +5,9 @@ For each session length (300 and 1800 frames of the conference room at 640x480 @
 first as the flow was before detect ran on every third frame and material in onnxruntime
 (`before`: one pass, every frame detected, torch), then stage by stage (each stage reads
 the log itself), in one pass, and in one pass with the map on slam's streamed poses (`streamed-map`:
-the map then runs in the first pass); then `matlens view` of the one-pass run. Prints per run the wall time over the recorded
+the map then runs in the first pass), and in one pass with the material network on every box
+(`every-box`: the default flow puts only those the map maps through it, material.min_score = 0.3);
+then `matlens view` of the one-pass run. Prints per run the wall time over the recorded
 duration (the real-time ratio; target <= 1.5), the ratio of one pass to the anchor, each
 stage's ms/frame (p50), the peak memory (RSS of the run and of its largest worker), and the
 bytes per second of drive of the session and of the `.rrd`.
@@ -32,7 +34,10 @@ FPS = 30
 BEFORE = ["--set", "detect.every=1", "--set", "map.every=3", "--set", "material.runtime=torch"]
 # The map on slam's streamed poses instead of its optimised trajectory: it then joins the first pass.
 STREAMED = ["--set", "map.pose_topic=/matlens/slam/pose"]
-MODES = {"before": BEFORE, "stage-by-stage": ["--stage-by-stage"], "one-pass": [], "streamed-map": STREAMED}
+# The material network on every box, as before the default flow left out those the map never maps.
+EVERY_BOX = ["--set", "material.min_score=0"]
+MODES = {"before": BEFORE, "stage-by-stage": ["--stage-by-stage"], "one-pass": [], "streamed-map": STREAMED,
+         "every-box": EVERY_BOX}
 # Runs the CLI in this process and prints its peak RSS (own, largest child) as the last line.
 PEAK = ("import resource, sys; from matlens.flows.cli import main; rc = main(sys.argv[1:]) or 0; "
         "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, "
@@ -82,7 +87,8 @@ def main() -> None:
                 stages = "  ".join(f"{k} {v:.0f}" for k, v in stage_ms(session, mode).items())
                 print(f"  {mode:<15} {wall:7.1f} s  {wall / seconds:5.2f}x real time (target <= 1.5)  "
                       f"peak RSS {own} MiB (largest worker {child} MiB)  ms/frame p50: {stages}")
-            for a, b in (("one-pass", "stage-by-stage"), ("one-pass", "before"), ("streamed-map", "one-pass")):
+            for a, b in (("one-pass", "stage-by-stage"), ("one-pass", "before"), ("streamed-map", "one-pass"),
+                         ("one-pass", "every-box")):
                 if a in walls and b in walls:
                     print(f"  {a} / {b}: {walls[a] / walls[b]:.2f}")
             rrd = session / "view.rrd"

@@ -4,7 +4,9 @@ One frame happens at each /matlens/detections message (the colour and depth with
 time are required, the colour camera info is latched). Every detection gets one Material
 (even a degenerate box, so the map can join by detection id): logits and softmax
 probabilities over the model's classes, the top class as label, or `other` when the top
-probability is below `threshold`, and that probability as confidence.
+probability is below `threshold`, and that probability as confidence. A box the detector
+scored below `min_score` is not put through the network: uniform probabilities (so `other`)
+and the class `unknown` (the shipped flows skip what the map never maps, map.min_score).
 
 Object classes: /matlens/detections/classified is the detections again (same ids and boxes)
 with `results` (vision_msgs ObjectHypothesisWithPose) from the model's class head, best

@@ -137,7 +137,8 @@ class Material(Stage):
             for d, seen in zip(dets.detections, examined):
                 if not seen:
                     mats.append(material_msg(d.id, unexamined, c["threshold"], m.classes))
-                    classified.append(d if class_logits is None else classified_detection(d, None, 1.0, [], True))
+                    classified.append(d if class_logits is None else
+                                      classified_detection(d, None, m.class_threshold, m.object_classes))
                     continue
                 mats.append(material_msg(d.id, logits[start], c["threshold"], m.classes))
                 classified.append(d if class_logits is None else classified_detection(
@@ -166,13 +167,14 @@ def material_msg(detection_id: str, logits: np.ndarray, threshold: float, classe
                         probabilities=p.astype(np.float32), label=label, confidence=float(p[top]))
 
 
-def classified_detection(det, logits: np.ndarray, threshold: float, classes: list[str], novel: bool = False):
+def classified_detection(det, logits: np.ndarray | None, threshold: float, classes: list[str], novel: bool = False):
     """A detection with the class head's hypotheses as its results (see the module docstring);
-    a `novel` box (unlike anything the head was trained on) gets `unknown` alone."""
+    a `novel` box (unlike anything the head was trained on) or one not examined (`logits`
+    None: under `min_score`) gets `unknown` alone."""
     if det.results and det.results[0].hypothesis.class_id not in AGNOSTIC:
         return det  # a detector with classes of its own (YOLO): its classes stay
     score = detection_score(det)
-    if novel:
+    if novel or logits is None:
         hyp = REGISTRY.new("vision_msgs/msg/ObjectHypothesisWithPose", hypothesis=REGISTRY.new(
             "vision_msgs/msg/ObjectHypothesis", class_id=UNKNOWN, score=score))
         return REGISTRY.new("vision_msgs/msg/Detection2D", header=det.header, results=[hyp], bbox=det.bbox, id=det.id)

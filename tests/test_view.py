@@ -550,3 +550,27 @@ def test_false_labels_under_the_ground_truth(session, tmp_path):
     alone = tmp_path / "map.rrd"  # the run's map without the session's ground truth: none
     view(str(session.run_dir("a") / "map.mcap"), [], alone)
     assert not any(e.startswith("/groundtruth") for e in _read_rrd(alone)[0])
+
+
+def test_the_live_view_and_the_recorder_stamp_camera_info_copies_of_their_own(tmp_path):
+    """The recorder's writer and the live view each stamp a CameraInfo with the frame they are
+    at, on threads of their own. They shared one object: a recorded camera_info could carry the
+    stamp of the frame the view was showing. Now neither touches the one it is given."""
+    from matlens.flows.report.live import LiveView
+    from matlens.flows.sources.record import _Writer
+    from matlens.schemas import REGISTRY, messages
+    from matlens.schemas.topics import OPTICAL
+
+    info = REGISTRY.new("sensor_msgs/msg/CameraInfo", header=messages.header(0, OPTICAL), width=64, height=48,
+                        k=[50.0, 0.0, 32.0, 0.0, 50.0, 24.0, 0.0, 0.0, 1.0])
+    flow = tmp_path / "detect.toml"
+    flow.write_text('[stages.detect]\nbackend = "depth"\n')
+    rgb, depth = np.full((48, 64, 3), 90, np.uint8), np.full((48, 64), 1500, np.uint16)
+    live = LiveView(str(tmp_path / "live.rrd"), info, str(flow), "t")
+    live.offer((7 * 10**9, rgb, depth, 0.0))
+    assert live.close()["shown"] == 1 and live.info.header.stamp.sec == 7
+    writer = _Writer(tmp_path / "session.mcap", info, 0.001, {})
+    writer._write(9 * 10**9, rgb, depth, 0.0)
+    assert writer.info.header.stamp.sec == 9
+    assert info.header.stamp.sec == 0  # the caller's, untouched by either
+    writer.log.abort()

@@ -15,6 +15,7 @@ stages (slam, map) need every frame in order and are left to `matlens run`.
 
 from __future__ import annotations
 
+import copy
 import queue
 import threading
 from pathlib import Path
@@ -52,7 +53,10 @@ class LiveView:
     def __init__(self, view: str, info, flow: str | None, name: str):
         import rerun as rr
 
-        self.rr, self.info = rr, info
+        # its own copy: the view stamps it with the frame it shows, while the recorder's writer
+        # stamps its own with the frame it writes (one shared object let a recorded camera_info
+        # carry the stamp of the frame the view was showing)
+        self.rr, self.info = rr, copy.deepcopy(info)
         self.stages = _stateless_stages(flow) if flow else []
         self.rec = rr.RecordingStream("matlens-record", recording_id=f"matlens-record-{name}")
         self.path = None

@@ -35,6 +35,7 @@ Decisions:
 
 from __future__ import annotations
 
+import copy
 import os
 import queue
 import signal
@@ -298,7 +299,7 @@ class _Writer:
     def __init__(self, path: Path, info, depth_scale: float, about: dict, images: tuple = ("raw", JPEG_QUALITY)):
         self.log = LogWriter(path, compression=COMPRESSION)
         self.transport, self.jpeg_quality = images
-        self.info, self.about = info, about
+        self.info, self.about = copy.deepcopy(info), about  # stamped per frame here alone (see LiveView)
         self.mm = depth_scale * 1000.0
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
         self.error: BaseException | None = None

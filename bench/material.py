@@ -28,7 +28,9 @@ from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH
 from matlens.flows.sim.simulate import simulate
 from matlens.stages.geometry import box_corners
 from matlens.stages.images import image_array
-from matlens.stages.materialnet import box_geometry, load
+from matlens.stages.crops import box_geometry
+from matlens.stages.materialnet import load
+from matlens.stages.onnxgraph import onnx_model
 
 ROOT = Path(__file__).resolve().parent.parent
 CROPS = 256
@@ -57,8 +59,8 @@ def main() -> None:
     for path in paths:
         rates = {}
         for runtime in ("torch", "onnxruntime"):
-            model = load(Path(path).read_bytes())
-            rates[runtime] = bench(model.use_onnxruntime(args.threads) if runtime == "onnxruntime" else model, jobs,
+            data = Path(path).read_bytes()
+            rates[runtime] = bench(onnx_model(data, args.threads) if runtime == "onnxruntime" else load(data), jobs,
                                    runtime)
         print("onnxruntime / torch: " + "   ".join(f"batch {b} {rates['onnxruntime'][b] / rates['torch'][b]:.2f}x"
                                                   for b in (1, 32)) + "\n")

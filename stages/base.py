@@ -97,6 +97,19 @@ class Frame:
         return self.messages.get(topic, default)
 
 
+class Derived:
+    """Where a stage keeps what it derives from its files and would derive again in every run
+    and worker otherwise (an exported network graph): `get` and `put` by a key the stage makes
+    of everything the blob is made from. This one keeps nothing; the runner gives each stage a
+    store on disk (flows/pipeline/derived.py), so the stages themselves open no files."""
+
+    def get(self, key: str) -> bytes | None:
+        return None
+
+    def put(self, key: str, blob: bytes) -> None:
+        pass
+
+
 class Stage:
     name: ClassVar[str] = ""
     version: ClassVar[str] = "1"
@@ -112,6 +125,7 @@ class Stage:
         self.config = {p.name: p.coerce(self.name, values.get(p.name, p.default)) for p in self.params}
         self.warnings: list[str] = []
         self.files: dict[str, bytes] = {}  # contents of file parameters, given by the runner
+        self.derived = Derived()  # blobs kept between runs: the runner's store on disk
 
     def file_params(self) -> list[str]:
         """Names of the file parameters that are set (their files must exist)."""

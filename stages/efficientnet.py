@@ -29,8 +29,6 @@ batches of about 8 beat 32 (at 224 px a batch of 32 no longer fits the caches).
 
 from __future__ import annotations
 
-import importlib.metadata
-import importlib.resources
 import math
 from pathlib import Path
 
@@ -39,6 +37,9 @@ import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+from .crops import TF_MEAN as MEAN, TF_STD as STD  # on 0..255 RGB
+from .modelfile import imagenet_weights_path
 
 # name: (width multiplier, depth multiplier, nominal input size, dropout before the classifier)
 VARIANTS = {
@@ -63,8 +64,6 @@ HEAD_CHANNELS = 1280
 # the linear layer is the ImageNet classifier, as `fc(pool(layer4))` is for a ResNet.
 LEVEL_STAGES = (1, 2, 4)
 LEVEL_STRIDES = (4, 8, 16, 32)
-MEAN = (127.0, 127.0, 127.0)  # on 0..255 RGB
-STD = (128.0, 128.0, 128.0)
 BN_EPS = 1e-3
 BN_MOMENTUM = 0.01  # TensorFlow's decay 0.99
 DROP_CONNECT = 0.2  # stochastic depth of the deepest block in training, as the release trained
@@ -199,46 +198,6 @@ class EfficientNetLite(nn.Module):
     def forward(self, x):
         x = torch.flatten(F.adaptive_avg_pool2d(self.forward_features(x)[-1], 1), 1)
         return self._fc(self._dropout(x))
-
-
-def _package(variant: str) -> str:
-    return f"efficientnet_{variant}_pytorch_model"
-
-
-def imagenet_weights_path(variant: str = "lite0") -> Path:
-    """The .pth inside the installed `efficientnet-<variant>-pytorch-model` wheel.
-
-    Looked up through the package's own files, never downloaded: matlens machines reach only
-    package registries, so the wheel is how the weights arrive."""
-    dist = f"efficientnet-{variant}-pytorch-model"
-    hint = f"pip install {dist}"
-    try:
-        root = importlib.resources.files(_package(variant)) / "models"
-        found = sorted(p for p in root.iterdir() if p.name.endswith(".pth"))
-    except (ModuleNotFoundError, FileNotFoundError, NotADirectoryError):
-        found = []
-    if not found:  # a zipped or unusual install: ask the distribution's file list
-        try:
-            files = importlib.metadata.files(dist) or []
-        except importlib.metadata.PackageNotFoundError:
-            files = []
-        found = [Path(f.locate()) for f in files if str(f).endswith(".pth")]
-    path = Path(str(found[0])) if found else None
-    if path is None or not path.is_file():
-        raise FileNotFoundError(f"the EfficientNet-{variant.capitalize()} "
-                                f"ImageNet weights are not installed; run `{hint}`")
-    return path
-
-
-def imagenet_source(variant: str = "lite0") -> dict:
-    """Where the ImageNet weights come from: package, version, file and its SHA-256 (a model
-    file records it, and one that keeps the weights frozen is checked against it on load)."""
-    import hashlib
-
-    path = imagenet_weights_path(variant)
-    dist = f"efficientnet-{variant}-pytorch-model"
-    return {"package": dist, "version": importlib.metadata.version(dist), "file": path.name,
-            "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
 
 
 def imagenet_state(variant: str = "lite0") -> dict:

@@ -30,7 +30,6 @@ the CPU (`runtime`, stages/onnxgraph.py: three times torch's speed there) and in
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from matlens.schemas import REGISTRY
 from matlens.schemas.topics import OTHER
@@ -39,7 +38,10 @@ from .base import Frame, Input, Output, Param, Stage, StageError
 from .geometry import box_corners
 from .devices import DEVICES, torch_device
 from .images import image_array
-from .materialnet import BACKGROUND, ModelError, box_geometry, load
+from .base import ModelError
+from .crops import box_geometry
+from .modelfile import BACKGROUND
+from .onnxgraph import onnx_model
 from matlens.schemas.topics import UNKNOWN
 from matlens.schemas.rosviz import image_annotations
 from matlens.schemas.topics import BOX_MATERIALS, CLASSIFIED, COLOR, COLOR_INFO, DEPTH, DETECTION_ANNOTATIONS, DETECTIONS
@@ -86,16 +88,21 @@ class Material(Stage):
     def setup(self) -> None:
         if not self.config["model"]:
             raise StageError("material.model must name a model file (the shipped one is models/material.npz)")
-        if self.config["threads"]:
-            torch.set_num_threads(self.config["threads"])
         device, runtime = torch_device(self.config["device"], "material"), self.config["runtime"]
         if runtime == "onnxruntime" and device != "cpu":
             raise StageError("material.runtime = \"onnxruntime\" runs on the CPU only; set material.device = "
                              "\"cpu\", or runtime = \"auto\" to use the GPU through torch")
         try:
-            self.model = load(self.files["model"]).to(device)
-            if device == "cpu" and runtime != "torch":
-                self.model.use_onnxruntime(self.config["threads"])
+            if device == "cpu" and runtime != "torch":  # no torch where the graph is kept (stages/onnxgraph.py)
+                self.model = onnx_model(self.files["model"], self.config["threads"], self.derived)
+            else:
+                import torch
+
+                from .materialnet import load
+
+                if self.config["threads"]:
+                    torch.set_num_threads(self.config["threads"])
+                self.model = load(self.files["model"]).to(device)
         except ModelError as exc:
             raise StageError(f"material.model {self.config['model']} {exc}") from None
 

@@ -34,18 +34,9 @@ trained with the stream frozen whole (`frozen: "rgb"`, the shipped default) stan
 pooled features, gives a crop beyond `max_distance` of them the prior alone (`SingleNet`), and
 keeps the stream out of its file: it is read back from the wheel, checked by SHA-256.
 
-Inputs: the box plus `margin` (a fraction of its size, each side, clipped at the image border)
-is cropped and resized to size x size without keeping the aspect (the squeeze keeps every
-pixel), or, for `crop = "square"` models (the EfficientNet ones: ImageNet photos are not
-squeezed), a square of the grown box's longer side around its centre, moved inside the image.
-`encode` is the one crop function: the stage, training and `matlens eval material` all cut
-through it (`Model.encode` with the model's own settings). Colour: RGB / 255 normalised with
-the ImageNet mean and std, or (x - 127) / 128 for EfficientNet (`rgb_norm = "tf"`). Depth ("zrel-zabs-normals-
-valid", 6 channels): the depth relative to the crop's median valid depth (metres, clipped to
-+-1), the median depth / 5 m (the crop's scale, as the resized crop has lost it), the camera-
-frame surface normal (3 channels, from the back-projected points with the intrinsics, by
-central differences on the resized grid), and a validity channel (1 where the depth sensor
-returned something). Invalid pixels (0, glass) are 0 in every other channel.
+Inputs: the crops of stages/crops.py (colour, the six-channel depth encoding, the box geometry).
+Reading a model file without torch (its checks and metadata) is stages/modelfile.py; running one
+in onnxruntime from its exported graph (`Model.onnx_graph`) is stages/onnxgraph.py.
 
 Object classes (optional, `matlens train classes`, flows/train/classes.py): a `ClassHead` on
 the same backbone, one pass feeding both heads (`Model.predict`). Its input is every level of
@@ -69,29 +60,18 @@ import importlib.metadata
 import io
 import json
 import math
-import zipfile
+import warnings
 
-import cv2
 import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
-from matlens.schemas.topics import UNKNOWN  # the class of a box whose top class probability is below the threshold
 from .base import ModelError
-from .efficientnet import MEAN as EFF_MEAN, STD as EFF_STD, EfficientNetLite
+from .crops import DEPTH_CHANNELS, GEOMETRY
+from .efficientnet import EfficientNetLite
+from .modelfile import ARCHS, BACKBONES, EFFICIENTNETS, FORMAT, LIMITS, RESNETS, ModelInfo, imagenet_source, read
 
-FORMAT = "matlens-material-1"
-ARCHS = ("rgb", "depth", "late", "ca")
-RESNETS = {"resnet18": ("basic", (2, 2, 2, 2)), "resnet34": ("basic", (3, 4, 6, 3)),
-           "resnet50": ("bottleneck", (3, 4, 6, 3))}
-EFFICIENTNETS = ("efficientnet-lite0",)
-BACKBONES = (*RESNETS, *EFFICIENTNETS)
 PRIOR_FLOOR = 1e-3  # probability mass each material keeps in the ImageNet prior
-DEPTH_ENCODING = "zrel-zabs-normals-valid"
-DEPTH_CHANNELS = 6
-NORMAL_X = 2  # index of the normal's x component among the depth channels (negated by a mirror flip)
-MEAN = (0.485, 0.456, 0.406)
-STD = (0.229, 0.224, 0.225)
 
 
 # ---- backbones ----------------------------------------------------------------------------
@@ -393,28 +373,6 @@ def load_imagenet(net: nn.Module, state: dict) -> list[str]:
 
 # ---- the object-class head ------------------------------------------------------------------
 
-BACKGROUND = "background"  # a head class for detections of no object (a piece of wall): never a box's class
-GEOMETRY = ("log_width_m", "log_height_m", "log_aspect", "top_m", "bottom_m", "depth_m", "valid_depth",
-            "cut_left", "cut_top", "cut_right", "cut_bottom")
-
-
-def box_geometry(box, K, shape, depth_enc: np.ndarray) -> np.ndarray:
-    """What a squeezed 64 px crop has lost and an object's class needs (a poster and a door,
-    a desk and a keyboard look alike at 64 x 64): the box's size in metres at the crop's
-    median depth, its aspect, its top and bottom edge in metres below the optical axis (a
-    level rover camera: how high the object stands), the median depth, the share of pixels
-    with depth, and whether the image border cuts it. `box` and K = (fx, fy, cx, cy) in the
-    frame's pixels, `shape` the frame's (height, width), `depth_enc` the box's encoded depth."""
-    x1, y1, x2, y2 = (float(v) for v in box)
-    fx, fy, cx, cy = (float(v) for v in K)
-    h, w = shape[:2]
-    z = float(depth_enc[1].max()) * 5.0  # channel 1 is the median depth / 5 m where valid
-    bw, bh = max(x2 - x1, 1.0), max(y2 - y1, 1.0)
-    return np.array([np.log(bw * z / fx + 0.02), np.log(bh * z / fy + 0.02), np.log(bw / bh),
-                     (y1 - cy) / fy * z, (y2 - cy) / fy * z, z, float(depth_enc[DEPTH_CHANNELS - 1].mean()),
-                     x1 <= 1, y1 <= 1, x2 >= w - 1, y2 >= h - 1], np.float32)
-
-
 def pooled_levels(lv: dict) -> torch.Tensor:
     """The backbone's features of a batch: every level of every stream, average-pooled, concatenated."""
     return torch.cat([_pool(f) for name in ("rgb", "depth") for f in lv.get(name, [])], 1)
@@ -439,111 +397,6 @@ class ClassHead(nn.Module):
         return (((x - self.mean) / self.std) ** 2).mean(1)
 
 
-# ---- inputs -------------------------------------------------------------------------------
-
-def crop_box(box, shape, margin: float, square: bool = False) -> tuple[int, int, int, int]:
-    """Integer crop (x1, y1, x2, y2) of a box (x1, y1, x2, y2) grown by `margin` each side.
-
-    `square`: a square of the grown box's longer side around its centre, moved inside the
-    image where it fits and clipped where it does not (the ImageNet classifier needs the
-    object's aspect kept)."""
-    x1, y1, x2, y2 = (float(v) for v in box)
-    mx, my = margin * (x2 - x1), margin * (y2 - y1)
-    h, w = shape[:2]
-    x1, y1, x2, y2 = x1 - mx, y1 - my, x2 + mx, y2 + my
-    if square:
-        side = max(x2 - x1, y2 - y1)
-        x1 = min(max(0.0, (x1 + x2 - side) / 2), max(0.0, w - side))
-        y1 = min(max(0.0, (y1 + y2 - side) / 2), max(0.0, h - side))
-        x2, y2 = x1 + side, y1 + side
-    a, b = int(max(0, np.floor(x1))), int(max(0, np.floor(y1)))
-    c, d = int(min(w, np.ceil(x2))), int(min(h, np.ceil(y2)))
-    return a, b, max(c, a + 1), max(d, b + 1)
-
-
-def encode_rgb(rgb: np.ndarray, size: int, norm: str = "imagenet") -> np.ndarray:
-    """3 x size x size float32: RGB / 255 with the ImageNet mean and std (`imagenet`), or
-    (x - 127) / 128 as the EfficientNet-Lite weights expect (`tf`)."""
-    small = norm == "tf" and min(rgb.shape[:2]) < size  # as efficientnet.encode_rgb: enlarge linearly
-    x = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_LINEAR if small else cv2.INTER_AREA).astype(np.float32)
-    mean, std = norm_constants(norm)
-    x = (x - mean) / std
-    return np.ascontiguousarray(x.transpose(2, 0, 1))
-
-
-def norm_constants(norm: str) -> tuple[np.ndarray, np.ndarray]:
-    """(mean, std) on 0..255 RGB of a normalisation name."""
-    if norm == "tf":
-        return np.array(EFF_MEAN, np.float32), np.array(EFF_STD, np.float32)
-    if norm == "imagenet":
-        return np.array(MEAN, np.float32) * 255.0, np.array(STD, np.float32) * 255.0
-    raise ModelError(f"has an unknown colour normalisation {norm!r}")
-
-
-def backbone_norm(backbone: str) -> str:
-    return "tf" if backbone in EFFICIENTNETS else "imagenet"
-
-
-def encode_depth(depth_mm: np.ndarray, K: tuple[float, float, float, float], size: int,
-                 normals: bool = True) -> np.ndarray:
-    """DEPTH_CHANNELS x size x size float32 of a depth crop (millimetres, 0 = none); K = (fx, fy, cx, cy)
-    in the crop's own pixel coordinates. `normals=False` leaves the normals and the relative
-    depth at zero: a network without a depth stream reads only the scale and validity (through
-    `box_geometry`), and the normals are a tenth of its time per crop."""
-    fx, fy, cx, cy = K
-    h, w = depth_mm.shape
-    # sample the crop on a size x size grid of pixel centres (nearest: never mixes invalid depth in)
-    us = np.minimum(((np.arange(size) + 0.5) * w / size).astype(np.int64), w - 1)
-    vs = np.minimum(((np.arange(size) + 0.5) * h / size).astype(np.int64), h - 1)
-    raw = depth_mm[vs[:, None], us[None, :]]
-    valid = raw > 0
-    out = np.zeros((DEPTH_CHANNELS, size, size), np.float32)
-    if valid.sum() < 4:
-        return out
-    mask = valid.astype(np.float32)
-    med = float(np.median(raw[valid])) / 1000.0  # on the integers: half the cost
-    out[1] = mask * (med / 5.0)
-    out[5] = valid
-    if not normals:
-        return out
-    z = raw.astype(np.float32) / 1000.0
-    out[0] = np.clip(z - med, -1.0, 1.0) * mask
-    u = (us.astype(np.float32) + 0.5 - cx) / fx
-    v = (vs.astype(np.float32) + 0.5 - cy) / fy
-    px, py = u[None, :] * z, v[:, None] * z
-    (xu, yu, zu), (xv, yv, zv) = ([_edge_difference(a, axis) for a in (px, py, z)] for axis in (1, 0))
-    n = np.stack([yu * zv - zu * yv, zu * xv - xu * zv, xu * yv - yu * xv])  # du x dv
-    norm = np.sqrt((n * n).sum(0))
-    ok = valid & (norm > 1e-9)
-    ok[:, 1:] &= valid[:, :-1]
-    ok[:, :-1] &= valid[:, 1:]
-    ok[1:] &= valid[:-1]
-    ok[:-1] &= valid[1:]
-    n *= (ok / np.maximum(norm, 1e-9) * np.where(n[2] > 0, -1.0, 1.0)).astype(np.float32)  # unit, facing the camera
-    out[2:5] = n
-    return out
-
-
-def _edge_difference(a: np.ndarray, axis: int) -> np.ndarray:
-    """Central difference along an axis, one-sided at the borders (as if the edge were repeated)."""
-    d = np.empty_like(a)
-    if axis == 1:
-        d[:, 1:-1], d[:, 0], d[:, -1] = a[:, 2:] - a[:, :-2], a[:, 1] - a[:, 0], a[:, -1] - a[:, -2]
-    else:
-        d[1:-1], d[0], d[-1] = a[2:] - a[:-2], a[1] - a[0], a[-1] - a[-2]
-    return d
-
-
-def encode(rgb: np.ndarray, depth_mm: np.ndarray, K, box, size: int, margin: float, square: bool = False,
-           norm: str = "imagenet", normals: bool = True):
-    """Both inputs of one box of a frame (K = (fx, fy, cx, cy) of the frame). The one crop
-    function: the material stage, `matlens eval material` and training all cut through here."""
-    a, b, c, d = crop_box(box, rgb.shape, margin, square)
-    fx, fy, cx, cy = K
-    return (encode_rgb(rgb[b:d, a:c], size, norm),
-            encode_depth(depth_mm[b:d, a:c], (fx, fy, cx - a, cy - b), size, normals))
-
-
 # ---- checkpoints --------------------------------------------------------------------------
 
 CLASS_PREFIX = "class_head."  # the class head's arrays in the file, beside the material network's
@@ -564,38 +417,31 @@ def to_bytes(net: nn.Module, meta: dict, class_head: nn.Module | None = None) ->
     return buf.getvalue()
 
 
-class Model:
-    """A loaded material model: metadata plus the network in eval mode."""
+class Model(ModelInfo):
+    """A loaded material model: metadata plus the networks in eval mode, run in torch."""
 
     def __init__(self, meta: dict, net: nn.Module, class_head: nn.Module | None = None):
-        self.meta, self.net, self.class_head = meta, net, class_head
-        self.classes = list(meta["classes"])
-        self.size, self.margin = int(meta["size"]), float(meta["margin"])
-        self.square = meta.get("crop", "box") == "square"
-        self.norm = meta.get("rgb_norm", "imagenet")
-        self.temperature = float(meta.get("temperature", 1.0))
-        head = meta.get("class_head") if class_head is not None else None
-        self.object_classes = list(head["classes"]) if head else []
-        self.class_threshold = float(head["threshold"]) if head else 1.0
-        self.class_temperature = float(head["temperature"]) if head else 1.0
-        self.max_distance = float(head.get("max_distance", math.inf)) if head else math.inf
+        super().__init__(meta, class_head is not None)
+        self.net, self.class_head = net, class_head
         self.device = "cpu"
-        self.onnx = None  # an OnnxNetwork of _Heads once `use_onnxruntime` is called
-        # an RGB-only network never reads its depth input: callers may pass None for it
-        self.reads_depth = meta["arch"] != "rgb"
 
-    def use_onnxruntime(self, threads: int = 1) -> "Model":
-        """Run `logits` and `predict` through onnxruntime on the CPU (stages/onnxgraph.py)."""
-        from .onnxgraph import OnnxNetwork
-
+    def onnx_graph(self) -> bytes:
+        """Both heads (one backbone pass, `_Heads`) as an ONNX graph with a dynamic batch axis:
+        inputs rgb, depth and geometry (N x ...), outputs materials and, with a class head,
+        classes and distance, before the temperatures. What stages/onnxgraph.py runs; an input
+        the graph does not read (the depth of an RGB-only network) is dropped by the exporter."""
         s, n = self.size, 2  # two example crops: a batch axis the exporter cannot mistake for a constant
         examples = (torch.zeros(n, 3, s, s), torch.zeros(n, DEPTH_CHANNELS, s, s), torch.zeros(n, len(GEOMETRY)))
+        names = ("rgb", "depth", "geometry")
         outputs = ("materials",) if self.class_head is None else ("materials", "classes", "distance")
-        self.net.to("cpu")
-        self.device = "cpu"
-        self.onnx = OnnxNetwork(_Heads(self.net, self.class_head), examples, ("rgb", "depth", "geometry"), outputs,
-                                threads)
-        return self
+        self.to("cpu")
+        buf = io.BytesIO()
+        with warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter("ignore")  # the tracer's notes on shapes fixed by the crop size
+            torch.onnx.export(_Heads(self.net, self.class_head).eval(), examples, buf, input_names=list(names),
+                              output_names=list(outputs), dynamic_axes={k: {0: "n"} for k in (*names, *outputs)},
+                              opset_version=17, dynamo=False)
+        return buf.getvalue()
 
     def to(self, device: str) -> "Model":
         """The networks on `device` ("cpu" or "cuda"); inputs and outputs stay numpy arrays."""
@@ -608,12 +454,6 @@ class Model:
     def _tensor(self, a: np.ndarray | None) -> torch.Tensor | None:
         return None if a is None else torch.from_numpy(np.asarray(a, np.float32)).to(self.device)
 
-    def encode(self, rgb: np.ndarray, depth_mm: np.ndarray, K, box):
-        """Both inputs of one box, cut as this model was trained (see `encode`); an RGB-only
-        network's depth holds only what `box_geometry` reads."""
-        return encode(rgb, depth_mm, K, box, self.size, self.margin, self.square, self.norm,
-                      normals=self.reads_depth)
-
     @torch.no_grad()
     def logits(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """N x classes logits of N encoded crops (N x 3 x S x S, N x 6 x S x S, or None where the
@@ -621,9 +461,6 @@ class Model:
         softmax is the calibrated probability)."""
         if len(rgb) == 0:
             return np.zeros((0, len(self.classes)), np.float32)
-        if self.onnx is not None:
-            return self.onnx.run(rgb=rgb, depth=depth, geometry=np.zeros((len(rgb), len(GEOMETRY))))[0] \
-                / np.float32(self.temperature)
         z = self.net(self._tensor(rgb), self._tensor(depth))[0]
         return z.cpu().numpy() / np.float32(self.temperature)
 
@@ -649,11 +486,8 @@ class Model:
             return self.logits(rgb, depth), None, None
         if len(rgb) == 0:
             return self.logits(rgb, depth), np.zeros((0, len(self.object_classes)), np.float32), np.zeros(0, bool)
-        if self.onnx is not None:
-            z, zc, distance = self.onnx.run(rgb=rgb, depth=depth, geometry=geometry)
-        else:
-            z, zc, distance = (t.cpu().numpy() for t in _Heads(self.net, self.class_head)(
-                self._tensor(rgb), self._tensor(depth), self._tensor(geometry)))
+        z, zc, distance = (t.cpu().numpy() for t in _Heads(self.net, self.class_head)(
+            self._tensor(rgb), self._tensor(depth), self._tensor(geometry)))
         return (z / np.float32(self.temperature), zc / np.float32(self.class_temperature),
                 distance > self.max_distance)
 
@@ -675,80 +509,13 @@ class _Heads(nn.Module):
         return z, self.class_head(x), self.class_head.distance(x)
 
 
-MAX_MODEL_BYTES = 1 << 30   # all arrays together, uncompressed
-MAX_META_BYTES = 1 << 20
-LIMITS = {"width": (1 / 64, 1.0), "size": (16, 512), "margin": (0.0, 1.0), "classes": (1, 256)}
-
-
-def check_archive(data: bytes) -> None:
-    """Bound every member of the .npz from the zip directory and the .npy headers alone, before
-    anything is decompressed or allocated (a zip bomb or an 8 TiB array declared in 256 bytes)."""
-    try:
-        with zipfile.ZipFile(io.BytesIO(data)) as zf:
-            infos = zf.infolist()
-            total = sum(i.file_size for i in infos)
-            if total > MAX_MODEL_BYTES:
-                raise ModelError(f"declares {total} bytes of arrays, more than the {MAX_MODEL_BYTES} a material model may hold")
-            for info in infos:
-                if info.filename == "__meta__.npy" and info.file_size > MAX_META_BYTES:
-                    raise ModelError(f"has {info.file_size} bytes of metadata, more than {MAX_META_BYTES}")
-                with zf.open(info) as f:
-                    version = np.lib.format.read_magic(f)
-                    header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-                    shape, _, dtype = header(f)
-                if dtype.hasobject:
-                    raise ModelError(f"holds an object array ({info.filename}); weights are numbers, never pickles")
-                declared = math.prod(shape) * dtype.itemsize
-                if declared > info.file_size:
-                    raise ModelError(f"declares an array {info.filename} of {declared} bytes in {info.file_size}; the file is corrupt")
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, RuntimeError) as exc:
-        raise ModelError(f"is not a matlens material model (an .npz written by `matlens train material`): {exc}") from None
-
-
-def check_meta(meta: dict) -> None:
-    """Metadata numbers finite and within LIMITS, names known: before the network is built."""
-    for name in ("width", "margin", "size"):
-        v, (lo, hi) = meta.get(name), LIMITS[name]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
-            raise ModelError(f"has metadata {name} = {v!r}, outside [{lo:g}, {hi:g}]; the file is corrupt or from another tool")
-    if meta["size"] != int(meta["size"]):
-        raise ModelError(f"has metadata size = {meta['size']!r}, not a whole number of pixels")
-    classes, (lo, hi) = meta.get("classes"), LIMITS["classes"]
-    if not isinstance(classes, list) or not lo <= len(classes) <= hi or not all(isinstance(c, str) for c in classes):
-        raise ModelError(f"has metadata classes that are not {lo} to {hi} names; the file is corrupt or from another tool")
-    if meta.get("frozen") not in (None, "rgb"):
-        raise ModelError(f"has frozen = {meta.get('frozen')!r}; this matlens knows only a frozen \"rgb\" stream")
-    if meta.get("arch") not in ARCHS or meta.get("backbone") not in BACKBONES:
-        raise ModelError(f"has arch {meta.get('arch')!r} / backbone {meta.get('backbone')!r}; known: "
-                         f"{', '.join(ARCHS)} / {', '.join(BACKBONES)}")
 
 
 def load(data: bytes) -> Model:
     """A model from checkpoint bytes; anything wrong raises ModelError with one sentence."""
-    check_archive(data)
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
-        raise ModelError(f"is not a matlens material model (an .npz written by `matlens train material`): {exc}") from None
-    if "__meta__" not in arrays:
-        raise ModelError("is an .npz without matlens metadata, not a material model from `matlens train material`")
-    try:
-        meta = json.loads(arrays.pop("__meta__").tobytes().decode())
-    except (ValueError, UnicodeDecodeError):
-        raise ModelError("has unreadable metadata; the file is corrupt, retrain or re-download it") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise ModelError(f"has format {meta.get('format') if isinstance(meta, dict) else None!r}, not {FORMAT}")
-    check_meta(meta)
+    meta, arrays = read(data)
     try:
         net = build(meta["arch"], meta["backbone"], float(meta["width"]), len(meta["classes"]))
-        norm_constants(meta.get("rgb_norm", "imagenet"))
-        if not float(meta.get("temperature", 1.0)) > 0:
-            raise ModelError("has a temperature that is not positive; the file is corrupt")
-        if meta.get("depth_encoding") != DEPTH_ENCODING:
-            raise ModelError(f"uses depth encoding {meta.get('depth_encoding')!r}; this matlens reads {DEPTH_ENCODING}")
-        if not all(isinstance(v, np.ndarray) and v.dtype.kind in "fiub" for v in arrays.values()):
-            raise ModelError("holds arrays that are not numeric weights; the file is corrupt or from another tool")
         head_arrays = {k[len(CLASS_PREFIX):]: arrays.pop(k) for k in list(arrays) if k.startswith(CLASS_PREFIX)}
         if getattr(net, "max_distance", None) is not None:
             _check_novelty_arrays(arrays)
@@ -792,7 +559,7 @@ def _check_novelty_arrays(arrays: dict) -> None:
 def _load_frozen_stream(net: nn.Module, meta: dict) -> None:
     """The ImageNet stream of a model trained with it frozen, from the installed wheel; a
     different wheel (other weights than the head was trained on) is refused."""
-    from .efficientnet import imagenet_source, imagenet_state
+    from .efficientnet import imagenet_state
 
     want = meta.get("initial_weights")
     if meta.get("arch") != "rgb" or meta.get("backbone") not in EFFICIENTNETS or not isinstance(want, dict) \

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import string
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -16,6 +18,9 @@ from matlens.schemas.cdr import _DTYPES
 from matlens.schemas.msgdef import PRIMITIVES
 
 ROOT = Path(__file__).resolve().parent.parent
+# The stages' derived blobs (an exported network graph, flows/pipeline/derived.py) go to a folder
+# of this test session, never the user's cache: the tests and the CLIs they start share it.
+os.environ["MATLENS_CACHE"] = tempfile.mkdtemp(prefix="matlens-test-cache-")
 SHARED_DATA = ROOT.parent / "shared" / "data"  # the larger originals, for the few tests that need more
 DATA = ROOT / "tests" / "data"  # small real fixtures shipped with the code (tests/data/README.md)
 TUM_SAMPLE = DATA / "tum_fr1_rpy_10"  # 10 TUM fr1/rpy frames with ground truth

@@ -20,7 +20,8 @@ from matlens.flows.sim.room import ROOMS, build_room
 from matlens.schemas.classes import CLASS_SIZES, largest_dimension
 from matlens.stages.map import Map, MapObject, class_votes, plausible_size
 from matlens.stages.material import CLASS_HYPOTHESES, classified_detection
-from matlens.stages.materialnet import box_geometry, load, to_bytes
+from matlens.stages.crops import box_geometry
+from matlens.stages.materialnet import load, to_bytes
 from tests.conftest import ROOT, run_cli
 
 SHIPPED = ROOT / "flows" / "models" / "material.npz"

@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from matlens.schemas.topics import MATERIALS
-from matlens.stages.efficientnet import (EfficientNetLite, encode_rgb, imagenet_classes, imagenet_model,
-                                         imagenet_weights_path, shipped_model_file)
+from matlens.stages.efficientnet import EfficientNetLite, encode_rgb, imagenet_classes, imagenet_model, shipped_model_file
+from matlens.stages.modelfile import imagenet_weights_path
 from tests.conftest import TUM_SAMPLE
 
 TUM_RGB = TUM_SAMPLE / "rgb"

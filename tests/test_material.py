@@ -23,8 +23,12 @@ from matlens.schemas.topics import MATERIALS, OTHER
 from matlens.stages.base import StageError
 from matlens.flows.train.material import save
 from matlens.stages.material import Material
-from matlens.stages.materialnet import (ARCHS, ModelError, box_geometry, build, encode_depth, load, load_imagenet,
-                                        loss)
+from matlens.stages.crops import box_geometry, encode_depth
+from matlens.flows.pipeline.derived import DiskDerived
+from matlens.stages.devices import no_gpu_here
+from matlens.stages.materialnet import Model, ModelError, build, load, load_imagenet, loss
+from matlens.stages.modelfile import ARCHS, read
+from matlens.stages.onnxgraph import OnnxModel, graph_key, onnx_model
 from tests.conftest import ROOT
 
 SHIPPED = ROOT / "flows" / "models" / "material.npz"
@@ -263,8 +267,9 @@ def test_frozen_efficientnet_trains_on_cached_features_and_names_its_wheel(data,
     stream byte for byte, stores only the head (the stream is read back from the wheel it names,
     checked by SHA-256), and gives a crop unlike every training crop the prior alone."""
     from matlens.flows.analysis.realset import read_labelled_set
-    from matlens.stages.efficientnet import imagenet_source, imagenet_state
-    from matlens.stages.materialnet import encode
+    from matlens.stages.efficientnet import imagenet_state
+    from matlens.stages.modelfile import imagenet_source
+    from matlens.stages.crops import encode
 
     s = load_samples([data[0] / "crops"], size=64, square=True, norm="tf", quiet=True)
     train_set, val = s.subset(np.arange(0, len(s), 2)), s.subset(np.arange(1, len(s), 2))
@@ -359,7 +364,7 @@ def test_onnxruntime_gives_the_outputs_of_torch(name):
     from matlens.flows.analysis.realset import read_labelled_set
 
     path = ROOT / "flows" / "models" / name
-    torch_model, ort_model = load(path.read_bytes()), load(path.read_bytes()).use_onnxruntime(1)
+    torch_model, ort_model = load(path.read_bytes()), onnx_model(path.read_bytes(), 1)
     enc, geometry = [], []
     for frame in read_labelled_set(REAL).frames:
         for b in frame.boxes:
@@ -381,8 +386,59 @@ def test_the_stage_runs_onnxruntime_on_the_cpu_unless_told_torch():
     for stage in stages.values():
         stage.files["model"] = SHIPPED.read_bytes()
         stage.setup()
-    assert (stages["auto"].model.onnx is not None) == (not torch.cuda.is_available())
-    assert stages["torch"].model.onnx is None
+    assert isinstance(stages["auto"].model, OnnxModel) == (not torch.cuda.is_available())
+    assert isinstance(stages["torch"].model, Model)
+
+
+# The material stage set up in a process of its own on a graph store at argv[1]; prints whether it
+# imported torch and the logits of a fixed batch.
+_STAGE_IN_A_PROCESS = """
+import json, sys
+from pathlib import Path
+import numpy as np
+from matlens.flows.pipeline.derived import DiskDerived
+from matlens.stages.material import Material
+stage = Material()
+stage.files["model"] = Path(sys.argv[2]).read_bytes()
+stage.derived = DiskDerived(Path(sys.argv[1]))
+stage.setup()
+rgb = np.random.default_rng(0).normal(size=(4, 3, stage.model.size, stage.model.size)).astype(np.float32)
+print(json.dumps({"torch": "torch" in sys.modules, "logits": stage.model.logits(rgb, None).tolist()}))
+"""
+
+
+def test_a_kept_graph_runs_the_stage_without_torch(tmp_path):
+    """The first process exports the graph (torch) and keeps it; the second finds it, never
+    imports torch, and gives the same logits, equal to torch's within float rounding."""
+    if not no_gpu_here():
+        pytest.skip("a GPU is visible here: `auto` runs the network in torch, so torch is imported")
+    runs = [json.loads(subprocess.run([sys.executable, "-c", _STAGE_IN_A_PROCESS, str(tmp_path), str(SHIPPED)],
+                                      capture_output=True, text=True, check=True, cwd=ROOT).stdout)
+            for _ in range(2)]
+    assert runs[0]["torch"] and not runs[1]["torch"]
+    assert runs[0]["logits"] == runs[1]["logits"]
+    assert len(list(tmp_path.glob("material-onnx-*.blob"))) == 1
+    model = load(SHIPPED.read_bytes())
+    rgb = np.random.default_rng(0).normal(size=(4, 3, model.size, model.size)).astype(np.float32)
+    np.testing.assert_allclose(runs[1]["logits"], model.logits(rgb, None), atol=1e-4)
+
+
+def test_a_damaged_or_stale_graph_is_exported_again(tmp_path):
+    """A kept graph whose bytes no longer match their name is never used; one that matches but
+    is no graph is replaced by a fresh export; another model file has another key."""
+    data = SHIPPED.read_bytes()
+    store = DiskDerived(tmp_path)
+    want = onnx_model(data, 1, store).logits(np.zeros((2, 3, 160, 160), np.float32), None)
+    (kept,) = tmp_path.glob("*.blob")
+    key = kept.name.split(".")[0]
+    kept.write_bytes(kept.read_bytes()[:-1] + b"x")  # damaged: the SHA-256 in its name fails
+    assert store.get(key) is None
+    store.put(key, b"not an onnx graph")  # whole, but nothing onnxruntime loads
+    got = onnx_model(data, 1, store).logits(np.zeros((2, 3, 160, 160), np.float32), None)
+    np.testing.assert_array_equal(got, want)
+    assert store.get(key) not in (None, b"not an onnx graph")
+    other = (ROOT / "flows" / "models" / "material-ca.npz").read_bytes()
+    assert graph_key(other, read(other)[0]) != key == graph_key(data, read(data)[0])
 
 
 def test_the_networks_give_the_same_outputs_on_a_gpu():

@@ -39,7 +39,7 @@ from matlens.flows.pipeline.flowdef import load_flow
 from matlens.flows.pipeline.runner import run_flow
 from matlens.flows.sim.simulate import simulate
 from matlens.schemas import REGISTRY
-from matlens.stages import materialnet
+from matlens.stages import crops, materialnet
 from matlens.stages.base import ModelError
 from tests.conftest import ROOT, TUM_SAMPLE, fill
 from tests.rsbag import REAL_BAG, repeated_bag
@@ -334,7 +334,7 @@ def test_view_of_a_cut_or_damaged_mcap_is_one_sentence(tmp_path):
 def _model_bytes(**meta_changes) -> bytes:
     net = materialnet.build("rgb", "resnet18", 0.0625, 3)
     meta = {"format": materialnet.FORMAT, "arch": "rgb", "backbone": "resnet18", "width": 0.0625,
-            "classes": ["a", "b", "c"], "size": 32, "margin": 0.15, "depth_encoding": materialnet.DEPTH_ENCODING}
+            "classes": ["a", "b", "c"], "size": 32, "margin": 0.15, "depth_encoding": crops.DEPTH_ENCODING}
     meta.update(meta_changes)
     arrays = {k: v.numpy() for k, v in net.state_dict().items()}
     arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)

@@ -40,6 +40,7 @@ from matlens.flows.log.reader import LogReader, chunk_problem
 from matlens.flows.log.writer import LogWriter
 from matlens.flows.log.summary import channel_counts, read_provenance
 from matlens.flows.pipeline import onepass
+from matlens.flows.pipeline.derived import DiskDerived
 from matlens.flows.pipeline.parallel import ordered_map
 from matlens.flows.progress import Progress, note, side_by_side
 from matlens.flows.log.session import (REPORT, Session, code_version, content_digest, file_digest, locked,
@@ -482,6 +483,7 @@ def _frames(messages, declared: list[Input], trigger: Input, stage: Stage, lates
 
 def _setup(stage: Stage) -> None:
     load_files(stage)
+    stage.derived = DiskDerived()
     try:
         stage.setup()
     except StageError as exc:

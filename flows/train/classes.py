@@ -31,7 +31,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from matlens.stages.materialnet import BACKGROUND, GEOMETRY, UNKNOWN, ClassHead, box_geometry, pooled_levels, to_bytes
+from matlens.schemas.topics import UNKNOWN
+from matlens.stages.crops import GEOMETRY, box_geometry
+from matlens.stages.materialnet import ClassHead, pooled_levels, to_bytes
+from matlens.stages.modelfile import BACKGROUND
 
 from matlens.flows.errors import TrainError
 from matlens.flows.log.session import write_atomic

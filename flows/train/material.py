@@ -48,8 +48,9 @@ import tomllib
 
 from matlens.schemas.topics import MATERIALS
 from matlens.stages.geometry import box_corners
-from matlens.stages.materialnet import (ARCHS, DEPTH_ENCODING, EFFICIENTNETS, NORMAL_X, ModelError, backbone_norm, build,
-                                        crop_box, encode, load, load_imagenet, loss, norm_constants, to_bytes)
+from matlens.stages.crops import DEPTH_ENCODING, NORMAL_X, crop_box, encode, norm_constants
+from matlens.stages.materialnet import ModelError, build, load, load_imagenet, loss, to_bytes
+from matlens.stages.modelfile import ARCHS, EFFICIENTNETS, backbone_norm
 
 from matlens.flows.analysis.realset import LABELS_FILE, read_labelled_set
 from matlens.flows.errors import TrainError
@@ -861,7 +862,7 @@ def train_material_main(args) -> int:
         meta["max_distance_quantile"] = NOVEL_QUANTILE
         meta["head_temperature"] = float(net.head_temperature)
     if effnet:
-        from matlens.stages.efficientnet import imagenet_source
+        from matlens.stages.modelfile import imagenet_source
 
         meta["initial_weights"] = imagenet_source(args.backbone.split("-")[1])
         meta["prior"] = ("ImageNet classifier probabilities summed per material through models/imagenet_materials.toml "

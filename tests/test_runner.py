@@ -212,8 +212,11 @@ def test_an_upstream_that_never_fills_its_batch_stops_the_pass_in_one_sentence(l
 
 
 def test_a_reader_of_what_a_stage_writes_at_its_end_runs_in_the_next_pass(session):
-    default = plan(load_flow("default"), set(channel_counts(session.mcap)))
-    assert [[n.spec.name for n in p] for p in passes(default)] == [["detect", "material", "slam"], ["map"]]
+    topics = set(channel_counts(session.mcap))
+    optimised = plan(load_flow("default", ["map.pose_topic=/matlens/slam/trajectory"]), topics)
+    assert [[n.spec.name for n in p] for p in passes(optimised)] == [["detect", "material", "slam"], ["map"]]
+    default = plan(load_flow("default"), topics)  # the streamed poses: the map joins the pass
+    assert [[n.spec.name for n in p] for p in passes(default)] == [["detect", "material", "slam", "map"]]
     assert [[n.spec.name for n in p] for p in passes(default, together=False)] == [[n.spec.name] for n in default]
 
 

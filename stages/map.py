@@ -78,8 +78,11 @@ frame, within 30 degrees of +z, as for ground truth and SLAM maps anchored at ba
 points more than 15 cm below the cameras' mean height, when that bin holds at least 5 times the
 median bin (a level plane, not a wall's even spread of heights); without one, no floor handling.
 
-Outputs: /matlens/objects at each processed frame; /matlens/map/voxels every `snapshot_every`
-processed frames and a final map from finish() at the last frame's log time.
+Outputs: every `snapshot_every` processed frames a snapshot, /matlens/objects and
+/matlens/map/voxels (with its markers), and the final map from finish() at the last frame's
+log time. The objects come with the voxels, not at every processed frame: judging which
+objects the map shows (`confirmed`) weighs each against the whole map, and at every frame
+that work grew with the map to half the map's time on a 60-s drive (40 of 82 s).
 """
 
 from __future__ import annotations
@@ -391,7 +394,7 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "10"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "11"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
@@ -403,7 +406,8 @@ class Map(Stage):
     # (a screen, a person) are `other`; 9: a flush object keeps the points of its box nearer its colour
     # than its wall's (`flush_trim`); an object the class head names nothing must stand out of the
     # structure around it by a hue of 0.005, not 0.004 (_PlainStructure.HUE_UNNAMED); any object by 1.7
-    # times in brightness, not 1.6; 10: depth smoothed by OpenCV's box filter (scipy's within float rounding)
+    # times in brightness, not 1.6; 10: depth smoothed by OpenCV's box filter (scipy's within float rounding);
+    # 11: /matlens/objects with each voxel snapshot, not at every processed frame (the same final map)
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
@@ -443,7 +447,8 @@ class Map(Stage):
         Param("other_threshold", float, 0.5, "fused probability below which an object is `other`", min=0.0, max=1.0),
         Param("other_classes", str, "screen,person", "object classes whose material is `other` whatever the views "
               "say (comma-separated; the thesis's polyester screens, a person)"),
-        Param("snapshot_every", int, 10, "voxel snapshot every n processed frames (0: final only)", min=0),
+        Param("snapshot_every", int, 10, "objects and voxels every n processed frames (0: the final map only)",
+              min=0),
         Param("flush_trim", bool, True, "a flush object (a poster, a door, a mat) keeps the points of its box nearer its "
               "colour than the rest of its wall's"),
     )
@@ -513,11 +518,11 @@ class Map(Stage):
             self._objects_from(dets, mats, pts, z, pu, pv, rgb, walls, on_floor, frame_keys, inverse,
                                frame.get(c["classes_topic"]))
         self.processed += 1
+        if not c["snapshot_every"] or self.processed % c["snapshot_every"]:
+            return []
         kept = self.confirmed()
-        out = [Output(OBJECTS, self._object_array(self.last_header, kept))]
-        if c["snapshot_every"] and self.processed % c["snapshot_every"] == 0:
-            out.append(Output(MAP_VOXELS, self.voxel_labels(self.last_header, kept, final=False)))
-        return drawn(out)
+        return drawn([Output(OBJECTS, self._object_array(self.last_header, kept)),
+                      Output(MAP_VOXELS, self.voxel_labels(self.last_header, kept, final=False))])
 
     def finish(self) -> list[Output]:
         if self.config["every"] == 0 and self.frame_index >= 0 and not self.processed:

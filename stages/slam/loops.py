@@ -34,8 +34,12 @@ class LoopCloser:
     def edges(self, kf: Keyframe, keyframes: list[Keyframe], locked: bool) -> list[tuple[Keyframe, np.ndarray]]:
         """Verified loop edges (old keyframe, T_old_new) of a new keyframe: candidates by ORB
         matches (PnP seed) and by the estimated pose (within 2 m and 60 degrees, seeded there,
-        15 cm around it and by `global_seed`), the four nearest tried, the first seed that
-        verifies (overlap `loop_fitness`, two-seed consistency, `within_drift`) kept."""
+        15 cm around it and, without the rover locks, by `global_seed`), the four nearest tried,
+        the first seed that verifies (overlap `loop_fitness`, two-seed consistency,
+        `within_drift`) kept. With the locks an edge is kept only within `loop_reach` and
+        `loop_turn` of the estimate, which the estimate and its SHIFTS seed already; the global
+        seed (RANSAC over FPFH, 0.4 s a try on two cores) is for a free camera, whose drift has
+        no such bound (the 60-s rover drive: 19 tries, 8 of slam's 46 s, none kept)."""
         c = self.config
         old = [k for k in keyframes if kf.id - k.id >= c["loop_gap"]]
         if not old:
@@ -44,7 +48,8 @@ class LoopCloser:
         for k in old:
             rel = np.linalg.inv(k.pose) @ kf.pose
             if k.id not in seeds and np.linalg.norm(rel[:3, 3]) < 2.0 and rotation_deg(rel[:3, :3]) < 60:
-                seeds[k.id] = (k, [rel] + [shifted(rel, d) for d in SHIFTS] + [lambda k=k: self.global_seed(kf, k)])
+                free = [] if locked else [lambda k=k: self.global_seed(kf, k)]
+                seeds[k.id] = (k, [rel] + [shifted(rel, d) for d in SHIFTS] + free)
         best = sorted(seeds.values(), key=lambda ks: np.linalg.norm((np.linalg.inv(ks[0].pose) @ kf.pose)[:3, 3]))
         found = []
         for k, tries in best[:4]:

@@ -71,8 +71,8 @@ class Passthrough:
 
 class Slam(Stage):
     name = "slam"
-    version = "6"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
-    # 6: the rover motion model corrects translation only
+    version = "7"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
+    # 6: the rover motion model corrects translation only; 7: no global (RANSAC) loop seed under the rover locks
     stateless = False
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",

@@ -165,21 +165,26 @@ def _stands_out(rgb: np.ndarray, patch: np.ndarray, rest: np.ndarray, brighter: 
     Without enough of the rest to compare with, it cannot be told apart: no."""
     if len(rest) < 50 or not len(patch):
         return False
-    a, b = np.median(rgb[patch], 0) + 1.0, np.median(rgb[rest], 0) + 1.0
+    return _apart(np.median(rgb[patch], 0), np.median(rgb[rest], 0), brighter, hue)
+
+
+def _apart(a: np.ndarray, b: np.ndarray, brighter: float = 1.35, hue: float = 0.004) -> bool:
+    """Whether two (median) colours differ as _stands_out says."""
+    a, b = a + 1.0, b + 1.0
     apart = np.linalg.norm(a[:2] / a.sum() - b[:2] / b.sum())
     return bool(apart > hue or abs(np.log(a.sum() / b.sum())) > np.log(brighter))
 
 
-def _nearer(rgb: np.ndarray, points: np.ndarray, patch: np.ndarray, rest: np.ndarray, brighter: float = 1.35,
-            hue: float = 0.004) -> np.ndarray:
-    """Per point of `points`: whether its colour is nearer the median of `patch` than that of
-    `rest`, in the units of _stands_out (`hue` of chromaticity, `brighter` times in brightness)."""
+def _nearer(rgb: np.ndarray, points: np.ndarray, patch_colour: np.ndarray, rest_colour: np.ndarray,
+            brighter: float = 1.35, hue: float = 0.004) -> np.ndarray:
+    """Per point of `points`: whether its colour is nearer the median colour of the patch than
+    that of the rest, in the units of _stands_out (`hue` of chromaticity, `brighter` times in brightness)."""
     def features(x):
         x = np.asarray(x, np.float64) + 1.0
         total = x.sum(-1, keepdims=True)
         return np.concatenate([x[..., :2] / total / hue, np.log(total) / np.log(brighter)], -1)
     f = features(rgb[points])
-    a, b = features(np.median(rgb[patch], 0)), features(np.median(rgb[rest], 0))
+    a, b = features(patch_colour), features(rest_colour)
     return np.abs(f - a).sum(1) < np.abs(f - b).sum(1)
 
 
@@ -603,7 +608,8 @@ class Map(Stage):
         e2 = np.cross(up, e1)
         flat = np.stack([pts @ e1, pts @ e2], 1)
         height = pts @ up
-        dist_cam = np.linalg.norm(pts - cam, axis=1)
+        d = pts - cam
+        dist_cam = np.sqrt(np.add.reduce(d * d, axis=1))  # np.linalg.norm's sum, without its copy
         tol = 0.02 + 0.004 * dist_cam**2
         rng = np.random.default_rng(self.processed)
         view = rng.integers(0, len(pts), min(len(pts), 2000))  # the whole view, for what lies beyond a plane
@@ -703,12 +709,18 @@ class Map(Stage):
                 kind = on_floor
             else:  # the same wall (a side wall seen at a grazing angle is darker than the far one)
                 kind = walls == np.bincount(walls[idx][flush]).argmax()
-            rest, patch = np.setdiff1d(np.flatnonzero(kind), idx), idx[flush & kind[idx]]
-            if rgb is not None and not _stands_out(rgb, patch, rest):
-                return None
+            elsewhere = kind.copy()
+            elsewhere[idx] = False  # the same structure outside the box
+            rest, patch = np.flatnonzero(elsewhere), idx[flush & kind[idx]]
+            if rgb is not None:
+                if len(rest) < 50 or not len(patch):
+                    return None  # too little of the rest to tell the patch from (_stands_out)
+                colours = np.median(rgb[patch], 0), np.median(rgb[rest], 0)
+                if not _apart(*colours):
+                    return None
             idx, contact = idx[flush], idx[:0]
             if rgb is not None and c["flush_trim"]:  # the box's margin of wall is the wall's colour, not the door's
-                idx = idx[_nearer(rgb, idx, patch, rest)]
+                idx = idx[_nearer(rgb, idx, *colours)]
         else:
             idx, contact = idx[~flush], idx[flush]
         if len(idx) < 8:

@@ -571,7 +571,7 @@ def test_a_door_is_lifted_without_the_wall_its_box_takes_in():
     lifted = trimmed._lift(box, z, pu, pv, walls, on_floor, pkeys, rgb)
     assert door[lifted].all() and len(lifted) >= 0.99 * door.sum()  # (a noisy pixel or two may go)
     assert set(whole._lift(box, z, pu, pv, walls, on_floor, pkeys, rgb)) == set(np.flatnonzero(inside))
-    near = _nearer(rgb, np.flatnonzero(inside), np.flatnonzero(inside), np.flatnonzero(~inside))
+    near = _nearer(rgb, np.flatnonzero(inside), np.median(rgb[inside], 0), np.median(rgb[~inside], 0))
     assert (near == door[inside]).mean() > 0.99
 
 

@@ -26,8 +26,8 @@ from .base import Derived, ModelError
 from .crops import GEOMETRY
 from .modelfile import ModelInfo, imagenet_source, read
 
-# The code a graph is made from: the networks and the crops' shapes they are traced with.
-GRAPH_CODE = ("materialnet.py", "efficientnet.py", "crops.py", "onnxgraph.py")
+# The code a graph is made from: the networks and their export (Model.onnx_graph).
+GRAPH_CODE = ("materialnet.py", "efficientnet.py")
 
 
 class OnnxModel(ModelInfo):
@@ -42,6 +42,9 @@ class OnnxModel(ModelInfo):
         options.intra_op_num_threads = threads  # 0: onnxruntime's default (every core)
         options.inter_op_num_threads = 1
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # a shared machine
+        # no arena: it keeps what the largest batch needed and grows with the batches seen (the 60-s
+        # drive's run held 1.8 GB at its peak with it, 1.2 GB without: bench/e2e.py)
+        options.enable_cpu_mem_arena = False
         self.session = ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
         self.inputs = [i.name for i in self.session.get_inputs()]  # an RGB network's graph reads no depth
         self.outputs = [o.name for o in self.session.get_outputs()]

@@ -26,6 +26,11 @@ from .base import Derived, ModelError
 from .crops import GEOMETRY
 from .modelfile import ModelInfo, imagenet_source, read
 
+# Crops per onnxruntime call. Its arena keeps what the largest call needed: a frame batch's 40-60
+# crops at once held 970 MB and took 11.2 ms a crop, 8 at a time 370 MB and 8.4 ms (one thread;
+# smaller batches stay in the caches). Without the arena each call faults its memory in afresh:
+# 16 ms a crop.
+CHUNK = 8
 # The code a graph is made from: the networks and their export (Model.onnx_graph).
 GRAPH_CODE = ("materialnet.py", "efficientnet.py")
 
@@ -42,15 +47,16 @@ class OnnxModel(ModelInfo):
         options.intra_op_num_threads = threads  # 0: onnxruntime's default (every core)
         options.inter_op_num_threads = 1
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # a shared machine
-        # no arena: it keeps what the largest batch needed and grows with the batches seen (the 60-s
-        # drive's run held 1.8 GB at its peak with it, 1.2 GB without: bench/e2e.py)
-        options.enable_cpu_mem_arena = False
         self.session = ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
         self.inputs = [i.name for i in self.session.get_inputs()]  # an RGB network's graph reads no depth
         self.outputs = [o.name for o in self.session.get_outputs()]
 
     def _run(self, **arrays: np.ndarray) -> list[np.ndarray]:
-        return self.session.run(None, {n: np.ascontiguousarray(arrays[n], np.float32) for n in self.inputs})
+        """The graph's outputs for N crops (N >= 1), CHUNK at a time."""
+        feeds = {k: np.ascontiguousarray(arrays[k], np.float32) for k in self.inputs}
+        n = len(feeds[self.inputs[0]])
+        parts = [self.session.run(None, {k: v[i:i + CHUNK] for k, v in feeds.items()}) for i in range(0, n, CHUNK)]
+        return [np.concatenate([p[j] for p in parts]) for j in range(len(self.outputs))]
 
     def logits(self, rgb: np.ndarray, depth: np.ndarray | None) -> np.ndarray:
         """N x classes material logits of N encoded crops, divided by the calibrated temperature."""

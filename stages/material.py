@@ -20,11 +20,12 @@ farther from the training crops than the head's `max_distance` (mean squared sta
 input; real frames against renders) is `unknown` alone: its class would be a guess. A detection that already has a class
 of its own (a YOLO model's; anything but `object`) keeps its results as they are, and so does
 every detection when the model has no class head. The material stays on /matlens/materials.
-The networks, the
-crop and depth encoding and the model file are in stages/materialnet.py; the crops of all
-frames of a runner batch go through the network together, on one thread by default (at batch
-1 two threads on a shared two-core machine ran ten times slower than one), in onnxruntime on
-the CPU (`runtime`, stages/onnxgraph.py: three times torch's speed there) and in torch on a GPU.
+The networks and
+the model file are in stages/materialnet.py, the crop and depth encoding in stages/crops.py;
+the crops of all frames of a runner batch go through the network together, on one thread by
+default (at batch 1 two threads on a shared two-core machine ran ten times slower than one),
+in onnxruntime on the CPU (`runtime`, stages/onnxgraph.py: three times torch's speed there,
+from the graph kept between runs, without torch) and in torch on a GPU.
 """
 
 from __future__ import annotations
@@ -34,11 +35,10 @@ import numpy as np
 from matlens.schemas import REGISTRY
 from matlens.schemas.topics import OTHER
 
-from .base import Frame, Input, Output, Param, Stage, StageError
+from .base import Frame, Input, ModelError, Output, Param, Stage, StageError
 from .geometry import box_corners
 from .devices import DEVICES, torch_device
 from .images import image_array
-from .base import ModelError
 from .crops import box_geometry
 from .modelfile import BACKGROUND
 from .onnxgraph import onnx_model

@@ -380,3 +380,42 @@ def test_a_handheld_camera_is_tracked_without_the_rover_model(tmp_path):
     gs, gT = from_pose_messages([o for _, o in _truth(tmp_path / "h")])
     ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
     assert len(gs) == 600 and ate(gs, gT, ps, pT)["rmse"] < 0.02
+
+
+def test_under_the_rover_locks_no_loop_edge_is_sought_by_global_registration():
+    """A loop edge under the floor and wall locks must lie within loop_reach of the estimate,
+    which the estimate and its four shifts seed already: the RANSAC seed (0.4 s a try) is
+    tried only for a free camera. Here no seed verifies, so every seed of the near old
+    keyframe is tried: the global one once without the locks and never with them."""
+    from matlens.stages.slam.keyframes import Keyframe
+    from matlens.stages.slam.loops import SHIFTS, LoopCloser
+
+    class NeverVerifies:  # the tracker's answer when an old keyframe's view does not overlap
+        def __init__(self):
+            self.seeds = []
+
+        def verified(self, image, kf, seed, **kw):
+            self.seeds.append(seed)
+            return None
+
+    class NoOrbMatches:
+        def matches(self, *args, **kw):
+            return []
+
+    class Counting(LoopCloser):
+        global_tries = 0
+
+        def global_seed(self, src, dst):
+            Counting.global_tries += 1
+            return np.eye(4)
+
+    config = dict(Slam().config)
+    near = np.eye(4)
+    near[:3, 3] = (0.3, 0.0, 0.2)  # the new keyframe 36 cm from an old one, the same heading
+    old, new = (Keyframe(k, 10 * k, None, pose, None, None, None) for k, pose in ((0, np.eye(4)), (40, near)))
+    for locked, tries in ((True, 0), (False, 1)):
+        Counting.global_tries = 0
+        tracker = NeverVerifies()
+        assert Counting(config, None, tracker, NoOrbMatches()).edges(new, [old, new], locked) == []
+        assert Counting.global_tries == tries
+        assert len(tracker.seeds) == 1 + len(SHIFTS) + tries  # the estimate, its shifts, the global seed

@@ -78,6 +78,8 @@ def test_map_with_ground_truth_boxes_and_poses_matches_ground_truth(run):
     depth_times = [t for t, _ in run[DEPTH]] if DEPTH in run else None
     voxels = [(t, m.decode()) for t, m in run["/matlens/map/voxels"]]
     assert [v.final for _, v in voxels] == [False] * (len(voxels) - 1) + [True] and len(voxels) >= 3
+    # the objects come with each snapshot and the final map, not at every processed frame (map v11)
+    assert [t for t, _ in run["/matlens/objects"]] == [t for t, _ in voxels]
     final_time, final = voxels[-1]
     if depth_times:
         assert final_time == max(depth_times)

@@ -98,14 +98,13 @@ def read(data: bytes) -> tuple[dict, dict[str, np.ndarray]]:
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ModelError(f"has format {meta.get('format') if isinstance(meta, dict) else None!r}, not {FORMAT}")
     check_meta(meta)
+    norm_constants(meta.get("rgb_norm", "imagenet"))  # an unknown normalisation: ModelError
     try:
-        norm_constants(meta.get("rgb_norm", "imagenet"))
-        if not float(meta.get("temperature", 1.0)) > 0:
-            raise ModelError("has a temperature that is not positive; the file is corrupt")
+        temperature = float(meta.get("temperature", 1.0))
     except (TypeError, ValueError) as exc:
-        if isinstance(exc, ModelError):
-            raise
         raise ModelError(f"has metadata of the wrong kind ({exc}); the file is corrupt or from another tool") from None
+    if not temperature > 0:
+        raise ModelError("has a temperature that is not positive; the file is corrupt")
     if meta.get("depth_encoding") != DEPTH_ENCODING:
         raise ModelError(f"uses depth encoding {meta.get('depth_encoding')!r}; this matlens reads {DEPTH_ENCODING}")
     if not all(isinstance(v, np.ndarray) and v.dtype.kind in "fiub" for v in arrays.values()):

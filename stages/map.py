@@ -194,12 +194,16 @@ class _PlainStructure:
     most (60 %) of its voxels are structure in most of their frames, and it was seen once
     only, or their median colour does not stand out from the structure voxels of the same
     kind (floor, up to 15 cm above it, or the same remembered wall) that no object took or
-    touches,
-    within `RING` metres of it if there are enough of those, else within `REACH` metres,
-    by `BRIGHTER` times in brightness. The map's voxels are read once per call of
-    `confirmed`, and only when some object is mostly structure."""
+    touches: all of those within `RING` metres of it, or, where the ring holds fewer than
+    `NEAREST`, the `NEAREST` nearest within `REACH` metres (a count that grows with the
+    distance, so no pose change of a millimetre switches between two sets), by `BRIGHTER`
+    times in brightness. Fewer than 50 within `REACH`: it cannot be told from the wall. The
+    map's voxels are read once per call of `confirmed`, and only when some object is mostly
+    structure."""
 
-    REACH, RING = 1.0, 0.3
+    # an object may cover most of a short wall (random 701: 1.4 m wide, in a corner's shade; 15 free voxels
+    # of it within 1 m of the object, 240 within 2 m): its wall is then compared from farther
+    REACH, RING, NEAREST = 2.0, 0.3, 200
     BRIGHTER = 1.7  # a voxel's colour is the mean of its views: a wall seen only at a grazing angle, or in a
     # corner's shade, is darker (random 701: 1.67 times)
     # an object the class head names (a door, a screen) stands out by a hue of 0.004 (a woven screen is
@@ -257,10 +261,13 @@ class _PlainStructure:
 
             mine = np.bincount(gap(struct).argmin(1), minlength=len(walls)).argmax()
             near = near[gap(near)[:, mine] < 2.5 * vm.voxel_size]
-        ring = near[cKDTree(self.ijk[struct]).query(self.ijk[near], distance_upper_bound=self.RING / vm.voxel_size)[0]
-                    < np.inf] if len(near) else near
         # the structure right around it first: light falls off across a wall, a poster's edge is sharp
-        return not _stands_out(self.colours, struct, ring if len(ring) >= 50 else near, self.BRIGHTER,
+        dist = cKDTree(self.ijk[struct]).query(self.ijk[near], distance_upper_bound=self.REACH / vm.voxel_size)[0] \
+            if len(near) else np.zeros(0)
+        near, dist = near[dist < np.inf], dist[dist < np.inf]
+        order = np.argsort(dist, kind="stable")
+        near, ring = near[order], int(np.searchsorted(dist[order], self.RING / vm.voxel_size, side="right"))
+        return not _stands_out(self.colours, struct, near[:max(ring, self.NEAREST)], self.BRIGHTER,
                                 self.HUE if named else self.HUE_UNNAMED)
 
 
@@ -399,7 +406,7 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "11"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "12"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
@@ -413,6 +420,7 @@ class Map(Stage):
     # structure around it by a hue of 0.005, not 0.004 (_PlainStructure.HUE_UNNAMED); any object by 1.7
     # times in brightness, not 1.6; 10: depth smoothed by OpenCV's box filter (scipy's within float rounding);
     # 11: /matlens/objects with each voxel snapshot, not at every processed frame (the same final map)
+    # 12: a flush object compared with the nearest NEAREST free voxels of its wall where its ring holds fewer
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),

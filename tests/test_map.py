@@ -624,6 +624,31 @@ def test_a_wall_in_shade_is_no_object_but_a_dark_poster_is():
         assert (0 in stage.confirmed()) == shown
 
 
+def test_a_patch_whose_wall_is_free_only_beyond_a_metre_is_judged_against_that_wall():
+    """Another object takes the wall for 1.7 m beside a dark poster: the poster is compared
+    with the free wall beyond (within _PlainStructure.REACH, 2 m), not taken for plain wall for
+    want of any near it; the same patch in the wall's own colour is plain wall (map v12)."""
+    from matlens.stages.map import MapObject
+    from matlens.stages.voxels import pack
+    wall = np.array([(x, 0, z) for x in range(110) for z in range(30)])
+    poster, beside = wall[:, 0] < 30, (wall[:, 0] >= 30) & (wall[:, 0] < 73)
+    keys = pack(wall)
+    for darker, shown in ((2.0, True), (1.0, False)):
+        stage = Map()
+        stage.setup()
+        rgb = np.where(poster[:, None], np.array([155.0, 155.0, 147.0]) / darker, [155.0, 155.0, 147.0])
+        for frame in range(3):
+            stage.vmap.integrate((wall + 0.5) * stage.vmap.voxel_size, rgb, frame, np.ones(len(wall), bool))
+        stage.objects = []
+        for oid, part in ((1, poster), (2, beside)):
+            obj = MapObject(oid, "object")
+            for _ in range(3):
+                obj.add(np.sort(keys[part]), np.sort(keys), np.zeros(3))
+                obj.vote({"poster": 0.9}, 1.0, 1.0)
+            stage.objects.append(obj)
+        assert (0 in stage.confirmed()) == shown
+
+
 def test_smoothed_depth_is_the_windowed_inverse_depth_mean():
     """smooth_depth against scipy's uniform filter (the oracle): the inverse-depth mean of the
     valid pixels of each 5 x 5 window, mirrored at the border, a pixel 4 sigma off its mean or

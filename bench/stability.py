@@ -73,7 +73,9 @@ def main() -> None:
         for i in range(1, args.runs + 1):
             run, t0 = f"stable-{i}", time.perf_counter()
             fresh = not (session.run_dir(run) / "slam.mcap").is_file()
-            run_flow(session, load_flow("default"), run, force=fresh, quiet=True)
+            # each run's map its own cache key (a bound on voxels no drive reaches), so that the cache,
+            # keyed by configuration, never hands one run's map (made from its poses) to another run
+            run_flow(session, load_flow("default", [f"map.max_voxels={3_000_000 - i}"]), run, force=fresh, quiet=True)
             fs.append(figures(evaluate(path, run)))
             tracks.append(positions(session, run))
             print(f"{path.name} {run}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)

@@ -41,3 +41,9 @@ def largest_dimension(cls: str) -> tuple[float, float] | None:
         return None
     size, jitter = CLASS_SIZES[cls]
     return max(size) * (1 - jitter), max(size) * (1 + jitter)
+
+
+def thinnest_side(cls: str) -> float | None:
+    """The nominal thinnest side of class `cls`, metres (None for a class of unknown size): a
+    door's or a poster's is a few centimetres, a cupboard's tens."""
+    return min(CLASS_SIZES[cls][0]) if cls in CLASS_SIZES else None

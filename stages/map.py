@@ -92,7 +92,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from matlens.schemas import REGISTRY
-from matlens.schemas.classes import largest_dimension
+from matlens.schemas.classes import largest_dimension, thinnest_side
 from matlens.schemas.topics import MATERIALS, OTHER
 
 from .base import Frame, Input, Output, Param, Stage, StageError
@@ -207,8 +207,12 @@ class _PlainStructure:
     BRIGHTER = 1.7  # a voxel's colour is the mean of its views: a wall seen only at a grazing angle, or in a
     # corner's shade, is darker (random 701: 1.67 times)
     # an object the class head names (a door, a screen) stands out by a hue of 0.004 (a woven screen is
-    # no more); an unnamed one by 0.005 (the light's hue moves across a wall: swarm 701's strip, 0.0040)
-    HUE, HUE_UNNAMED = 0.004, 0.005
+    # no more); an unnamed one by 0.005 (the light's hue moves across a wall: swarm 701's strip, 0.0040);
+    # one named a thing that stands out of walls (a cupboard, a desk: thicker than FLAT), which lies flush
+    # with one, by 0.01: its name does not fit (random 701's corner in shade, called a cupboard, is 0.002-0.005
+    # from its wall as the poses move by a millimetre; the suite's flush cupboard faces and desks 0.02 or more)
+    HUE, HUE_UNNAMED, HUE_SOLID = 0.004, 0.005, 0.01
+    FLAT = 0.05  # metres: the thinnest side of a flat class (a door 4 cm, a mat 1 cm; a cupboard 45 cm)
 
     def __init__(self, stage: "Map"):
         self.stage = stage
@@ -230,7 +234,10 @@ class _PlainStructure:
         self.floorish = height < floor + 0.15 if floor is not None else np.zeros(len(vm.keys), bool)
         self.colours = vm.colours().astype(np.float64)
 
-    def __call__(self, keys: np.ndarray, views: int = 2, named: bool = True) -> bool:
+    def __call__(self, keys: np.ndarray, views: int = 2, named: bool | str = True) -> bool:
+        """Whether the object of member `keys`, seen in `views` frames, is plain structure;
+        `named`: the class the class head names it (a YOLO model's own, of no known size, counts
+        as flat), or False for none."""
         vm = self.vm
         if len(vm.keys) == 0:
             return False
@@ -268,7 +275,14 @@ class _PlainStructure:
         order = np.argsort(dist, kind="stable")
         near, ring = near[order], int(np.searchsorted(dist[order], self.RING / vm.voxel_size, side="right"))
         return not _stands_out(self.colours, struct, near[:max(ring, self.NEAREST)], self.BRIGHTER,
-                                self.HUE if named else self.HUE_UNNAMED)
+                                self._hue(named))
+
+    def _hue(self, named: bool | str) -> float:
+        """How far in hue an object named so must stand out (HUE, HUE_UNNAMED, HUE_SOLID)."""
+        if not named:
+            return self.HUE_UNNAMED
+        thinnest = thinnest_side(named) if isinstance(named, str) else None
+        return self.HUE_SOLID if thinnest is not None and thinnest > self.FLAT else self.HUE
 
 
 class MapObject:
@@ -406,7 +420,7 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "12"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "13"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
@@ -420,7 +434,8 @@ class Map(Stage):
     # structure around it by a hue of 0.005, not 0.004 (_PlainStructure.HUE_UNNAMED); any object by 1.7
     # times in brightness, not 1.6; 10: depth smoothed by OpenCV's box filter (scipy's within float rounding);
     # 11: /matlens/objects with each voxel snapshot, not at every processed frame (the same final map)
-    # 12: a flush object compared with the nearest NEAREST free voxels of its wall where its ring holds fewer
+    # 12: a flush object compared with the nearest NEAREST free voxels of its wall where its ring holds fewer;
+    # 13: one the class head names a solid thing (a cupboard) must stand out by a hue of 0.01 (HUE_SOLID)
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
@@ -861,7 +876,8 @@ class Map(Stage):
         for o in sorted(range(len(self.objects)), key=lambda i: -self.objects[i].observations):
             obj = self.objects[o]
             mk, ms = obj.members(c["member_ratio"], c["min_hits"])
-            named = obj.class_weight > 0 and obj.object_class(c["class_threshold"], c["class_min_objectness"])[0] != UNKNOWN
+            cls = obj.object_class(c["class_threshold"], c["class_min_objectness"])[0] if obj.class_weight > 0 else UNKNOWN
+            named = cls if cls != UNKNOWN else False
             if not len(mk) or plain(mk, obj.observations, named):
                 continue
             if any(self.objects[k].cls == self.objects[o].cls and np.isin(mk, km, assume_unique=True).mean() >= 0.4

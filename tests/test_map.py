@@ -649,6 +649,31 @@ def test_a_patch_whose_wall_is_free_only_beyond_a_metre_is_judged_against_that_w
         assert (0 in stage.confirmed()) == shown
 
 
+def test_a_patch_of_wall_named_a_solid_thing_must_stand_out_more_than_one_named_a_flat_thing():
+    """A patch of wall 0.006 apart in hue from it (random 701's corner came 0.002-0.005): an
+    object when the class head calls it a door (a flat thing may lie flush with a wall), plain
+    wall when it calls it a cupboard, which would stand out of the wall (map v13: HUE_SOLID)."""
+    from matlens.stages.map import MapObject
+    from matlens.stages.voxels import pack
+    wall = np.array([(x, 0, z) for x in range(60) for z in range(30)])
+    patch = (wall[:, 0] >= 20) & (wall[:, 0] < 35) & (wall[:, 2] >= 5) & (wall[:, 2] < 25)
+    base = np.array([155.0, 155.0, 147.0])
+    step = 0.006 * (base.sum() + 3) / np.sqrt(2)  # red up, green down: this far apart in rg-chromaticity
+    rgb = np.where(patch[:, None], base + [step, -step, 0.0], base)
+    keys = pack(wall)
+    for cls, shown in (("door", True), ("cupboard", False)):
+        stage = Map()
+        stage.setup()
+        for frame in range(3):
+            stage.vmap.integrate((wall + 0.5) * stage.vmap.voxel_size, rgb, frame, np.ones(len(wall), bool))
+        obj = MapObject(1, "object")
+        for _ in range(3):
+            obj.add(np.sort(keys[patch]), np.sort(keys), np.zeros(3))
+            obj.vote({cls: 0.9}, 1.0, 1.0)
+        stage.objects = [obj]
+        assert (0 in stage.confirmed()) == shown
+
+
 def test_smoothed_depth_is_the_windowed_inverse_depth_mean():
     """smooth_depth against scipy's uniform filter (the oracle): the inverse-depth mean of the
     valid pixels of each 5 x 5 window, mirrored at the border, a pixel 4 sigma off its mean or

@@ -601,77 +601,61 @@ def test_an_unnamed_strip_of_wall_must_stand_out_more_than_a_named_door():
         assert (0 in stage.confirmed()) == named
 
 
+def _first_shown(wall: np.ndarray, rgb: np.ndarray, parts: list[tuple[np.ndarray, str]]) -> bool:
+    """Whether the map shows the first of `parts` (masks of the voxels `wall`, each an object
+    that class `name` was voted for, over three views) once the wall is seen in colours `rgb`."""
+    from matlens.stages.map import MapObject
+    from matlens.stages.voxels import pack
+    stage = Map()
+    stage.setup()
+    for frame in range(3):
+        stage.vmap.integrate((wall + 0.5) * stage.vmap.voxel_size, rgb, frame, np.ones(len(wall), bool))
+    keys = pack(wall)
+    stage.objects = []
+    for oid, (part, name) in enumerate(parts, 1):
+        obj = MapObject(oid, "object")
+        for _ in range(3):
+            obj.add(np.sort(keys[part]), np.sort(keys), np.zeros(3))
+            obj.vote({name: 0.9}, 1.0, 1.0)
+        stage.objects.append(obj)
+    return 0 in stage.confirmed()
+
+
+WALL_GREY = np.array([155.0, 155.0, 147.0])
+
+
 def test_a_wall_in_shade_is_no_object_but_a_dark_poster_is():
     """A patch of wall 1.67 times darker than the lit wall around it (random 701's corner) is
     plain wall, named a cupboard or not; one twice as dark (a dark poster) is an object
     (stages/map.py _PlainStructure.BRIGHTER)."""
-    from matlens.stages.map import MapObject
-    from matlens.stages.voxels import pack
     wall = np.array([(x, 0, z) for x in range(60) for z in range(30)])
     patch = (wall[:, 0] >= 20) & (wall[:, 0] < 35) & (wall[:, 2] >= 5) & (wall[:, 2] < 25)
-    keys = pack(wall)
     for darker, shown in ((1.67, False), (2.0, True)):
-        stage = Map()
-        stage.setup()
-        rgb = np.where(patch[:, None], np.array([155.0, 155.0, 147.0]) / darker, [155.0, 155.0, 147.0])
-        for frame in range(3):
-            stage.vmap.integrate((wall + 0.5) * stage.vmap.voxel_size, rgb, frame, np.ones(len(wall), bool))
-        obj = MapObject(1, "object")
-        for _ in range(3):
-            obj.add(np.sort(keys[patch]), np.sort(keys), np.zeros(3))
-            obj.vote({"cupboard": 0.9}, 1.0, 1.0)
-        stage.objects = [obj]
-        assert (0 in stage.confirmed()) == shown
+        rgb = np.where(patch[:, None], WALL_GREY / darker, WALL_GREY)
+        assert _first_shown(wall, rgb, [(patch, "cupboard")]) == shown
 
 
 def test_a_patch_whose_wall_is_free_only_beyond_a_metre_is_judged_against_that_wall():
     """Another object takes the wall for 1.7 m beside a dark poster: the poster is compared
     with the free wall beyond (within _PlainStructure.REACH, 2 m), not taken for plain wall for
     want of any near it; the same patch in the wall's own colour is plain wall (map v12)."""
-    from matlens.stages.map import MapObject
-    from matlens.stages.voxels import pack
     wall = np.array([(x, 0, z) for x in range(110) for z in range(30)])
     poster, beside = wall[:, 0] < 30, (wall[:, 0] >= 30) & (wall[:, 0] < 73)
-    keys = pack(wall)
     for darker, shown in ((2.0, True), (1.0, False)):
-        stage = Map()
-        stage.setup()
-        rgb = np.where(poster[:, None], np.array([155.0, 155.0, 147.0]) / darker, [155.0, 155.0, 147.0])
-        for frame in range(3):
-            stage.vmap.integrate((wall + 0.5) * stage.vmap.voxel_size, rgb, frame, np.ones(len(wall), bool))
-        stage.objects = []
-        for oid, part in ((1, poster), (2, beside)):
-            obj = MapObject(oid, "object")
-            for _ in range(3):
-                obj.add(np.sort(keys[part]), np.sort(keys), np.zeros(3))
-                obj.vote({"poster": 0.9}, 1.0, 1.0)
-            stage.objects.append(obj)
-        assert (0 in stage.confirmed()) == shown
+        rgb = np.where(poster[:, None], WALL_GREY / darker, WALL_GREY)
+        assert _first_shown(wall, rgb, [(poster, "poster"), (beside, "poster")]) == shown
 
 
 def test_a_patch_of_wall_named_a_solid_thing_must_stand_out_more_than_one_named_a_flat_thing():
     """A patch of wall 0.006 apart in hue from it (random 701's corner came 0.002-0.005): an
     object when the class head calls it a door (a flat thing may lie flush with a wall), plain
     wall when it calls it a cupboard, which would stand out of the wall (map v13: HUE_SOLID)."""
-    from matlens.stages.map import MapObject
-    from matlens.stages.voxels import pack
     wall = np.array([(x, 0, z) for x in range(60) for z in range(30)])
     patch = (wall[:, 0] >= 20) & (wall[:, 0] < 35) & (wall[:, 2] >= 5) & (wall[:, 2] < 25)
-    base = np.array([155.0, 155.0, 147.0])
-    step = 0.006 * (base.sum() + 3) / np.sqrt(2)  # red up, green down: this far apart in rg-chromaticity
-    rgb = np.where(patch[:, None], base + [step, -step, 0.0], base)
-    keys = pack(wall)
+    step = 0.006 * (WALL_GREY.sum() + 3) / np.sqrt(2)  # red up, green down: this far apart in rg-chromaticity
+    rgb = np.where(patch[:, None], WALL_GREY + [step, -step, 0.0], WALL_GREY)
     for cls, shown in (("door", True), ("cupboard", False)):
-        stage = Map()
-        stage.setup()
-        for frame in range(3):
-            stage.vmap.integrate((wall + 0.5) * stage.vmap.voxel_size, rgb, frame, np.ones(len(wall), bool))
-        obj = MapObject(1, "object")
-        for _ in range(3):
-            obj.add(np.sort(keys[patch]), np.sort(keys), np.zeros(3))
-            obj.vote({cls: 0.9}, 1.0, 1.0)
-        stage.objects = [obj]
-        assert (0 in stage.confirmed()) == shown
+        assert _first_shown(wall, rgb, [(patch, cls)]) == shown
 
 
 def test_smoothed_depth_is_the_windowed_inverse_depth_mean():

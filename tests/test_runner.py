@@ -121,6 +121,24 @@ def test_changing_a_parameter_reruns_that_stage_and_downstream_only(session, flo
     assert _statuses(forced) == {"stats": "run", "total": "run"}
 
 
+def test_a_stage_whose_input_is_made_again_runs_again(session, flow_file):
+    """Run a's `stats` sidecar is damaged, so run b makes it again; b's `total` then reads b's
+    new `stats`, not a's `total` of the same key (made from a's input: a stage that is not
+    bitwise repeatable, slam, would make it differ)."""
+    from mcap.reader import make_reader
+
+    run_flow(session, load_flow(str(flow_file)), "a", quiet=True)
+    path = session.run_dir("a") / "stats.mcap"
+    with open(path, "rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[0]
+    data = bytearray(path.read_bytes())
+    data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    report = run_flow(session, load_flow(str(flow_file)), "b", quiet=True)
+    assert _statuses(report) == {"stats": "run", "total": "run"}
+    assert _content(session.run_dir("b") / "total.mcap") == _content(session.run_dir("a") / "total.mcap")
+
+
 def test_parallel_and_serial_runs_give_identical_sidecars(session, flow_file):
     run_flow(session, load_flow(str(flow_file)), "serial", quiet=True)
     report = run_flow(session, load_flow(str(flow_file)), "parallel", force=True, workers=2, quiet=True)

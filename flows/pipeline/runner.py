@@ -232,14 +232,18 @@ def _run_locked(session: Session, flow: Flow, run: str, run_dir: Path, topic_cou
     write_atomic(run_dir / "flow.toml", flow.to_toml({"code_version": code_version(), "session": session.name}))
     started = time.time()
     frames_of: dict[str, int] = {name: max(x["topics"].values(), default=0) for name, x in external.items()}
-    to_run = []
+    to_run, making = [], set()
     for node in nodes:
         name = node.spec.name
         target = run_dir / f"{name}.mcap"
-        cached = None if force else _find_cached(session, name, node.key, target)
+        # a stage whose input is made again here reads the new input: keys are configurations, and
+        # slam is not bitwise repeatable, so another run's map of the same key came from other poses
+        remade = any(provider in making for provider in node.providers.values())
+        cached = None if force or remade else _find_cached(session, name, node.key, target)
         if cached is None:
             node.status = "run"
             to_run.append(node)
+            making.add(name)
             continue
         if cached != target:
             _link(cached, target)

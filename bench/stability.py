@@ -9,7 +9,7 @@ run again the first time; later invocations reuse those poses, so new map code i
 the same ones), and prints per session the poses' spread (the largest distance between two
 runs' positions of one frame) and each figure's spread (the largest minus the least).
 The anchor is the gt-poses flow (deterministic: spread 0) and issue 18's allowance
-between the flows (0.05): the ratio column is the worst figure's spread over 0.05.
+between the flows (0.05): the last line gives the worst figure's spread over 0.05.
 
     python bench/stability.py [--runs 3] [--frames 600] [--rooms conference ...] [--out DIR]
 """

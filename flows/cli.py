@@ -633,6 +633,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "and the temperature, instead of --val-fraction")
     p.add_argument("--classifier-lr", type=float, default=0.1,
                    help="EfficientNet: the ImageNet classifier layer's learning rate, times --lr (0 freezes it)")
+    p.add_argument("--other-weight", type=float, default=0.0, help="a frozen head: also learn to be unsure on crops "
+                   "whose truth is `other` (outlier exposure), with this weight (0: skip them)")
+    p.add_argument("--class-head", metavar="MODEL", help="a frozen model of the same backbone whose class head the "
+                   "new model carries (it reads only the frozen stream)")
     p.set_defaults(func=cmd_train)
     p = what.add_parser("classes", help="an object-class head on a material model's frozen backbone")
     p.add_argument("data", nargs="*", help="crop folders from `matlens dataset crops` (sessions with ground truth)")

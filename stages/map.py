@@ -46,6 +46,10 @@ networks spend nothing on frames the map would skip).
   confident wrong frame cannot outvote many right ones), w the share of the box's points that
   are the object (the material stage judged the whole crop: a box mostly wall is mostly the
   wall's material); the label is the fused argmax, or `other` below `other_threshold`, or
+  `other` when the views' mean probability of that material (weighted by w) is below
+  `other_threshold` too (the thesis's cut of one prediction, applied to the typical view: views
+  of one object are not independent, so the product grows sure of whatever a series of unsure
+  views leans to, a fibre chair's metal legs), or
   `other` when the object's fused class is one of `other_classes` (a person; the thesis's
   screens, polyester, which the ten materials do not hold and the renders weave like cloth).
   Objects without any material message stay `other`.
@@ -294,6 +298,8 @@ class MapObject:
         self.hits = np.zeros(0, np.uint32)
         self.seen = np.zeros(0, np.uint32)
         self.logp = np.zeros(len(MATERIALS))
+        self.view_p = np.zeros(len(MATERIALS))  # the views' probabilities, summed with their weights
+        self.view_weight = 0.0
         self.materials = 0
         self.class_votes: dict[str, float] = {}  # object class -> summed probability x detection score
         self.class_weight = 0.0                  # summed detection scores of the classified observations
@@ -327,6 +333,8 @@ class MapObject:
         that is the object: the material stage saw the whole crop, mostly wall if the box was)."""
         p = (1 - ALPHA) * probabilities + ALPHA / len(MATERIALS)
         self.logp += weight * np.log(p)
+        self.view_p += weight * probabilities
+        self.view_weight += weight
         self.materials += 1
 
     def vote(self, probabilities: dict[str, float], weight: float, objectness: float) -> None:
@@ -351,6 +359,12 @@ class MapObject:
         sure = p >= threshold and self.objectness >= min_objectness * self.class_weight
         sure = sure and (largest is None or plausible_size(name, largest, size_ratio))
         return (name if sure else UNKNOWN), float(p)
+
+    def view_mean(self) -> np.ndarray:
+        """The views' mean material probabilities (weighted as fused): what a typical view says."""
+        if self.view_weight <= 0:
+            return np.full(len(MATERIALS), 1.0 / len(MATERIALS))
+        return self.view_p / self.view_weight
 
     def distribution(self) -> np.ndarray:
         if not self.materials:
@@ -420,7 +434,7 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "13"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "14"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
@@ -436,6 +450,8 @@ class Map(Stage):
     # 11: /matlens/objects with each voxel snapshot, not at every processed frame (the same final map)
     # 12: a flush object compared with the nearest NEAREST free voxels of its wall where its ring holds fewer;
     # 13: one the class head names a solid thing (a cupboard) must stand out by a hue of 0.01 (HUE_SOLID)
+    # 14: an object is `other` unless its views' mean probability of the fused material passes
+    # other_threshold too (MapObject.view_mean)
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
@@ -472,7 +488,8 @@ class Map(Stage):
         Param("scales", str, "4,2,1", "MSCC cell sizes in voxels, coarse to fine"),
         Param("min_segment", int, 20, "voxels of a piece for MSCC to split a segment", min=1),
         Param("fill_ratio", float, 0.5, "claimed share for a segment to become its object", min=0.0, max=1.0),
-        Param("other_threshold", float, 0.5, "fused probability below which an object is `other`", min=0.0, max=1.0),
+        Param("other_threshold", float, 0.5, "fused probability, or the views' mean one, below which an object is "
+              "`other`", min=0.0, max=1.0),
         Param("other_classes", str, "screen,person", "object classes whose material is `other` whatever the views "
               "say (comma-separated; the thesis's polyester screens, a person)"),
         Param("snapshot_every", int, 10, "objects and voxels every n processed frames (0: the final map only)",
@@ -830,7 +847,8 @@ class Map(Stage):
         top = int(p.argmax())
         if obj.object_class(c["class_threshold"], c["class_min_objectness"])[0] in self.other_classes:
             return OTHER, p
-        return (MATERIALS[top] if p[top] >= c["other_threshold"] else OTHER), p
+        sure = p[top] >= c["other_threshold"] and obj.view_mean()[top] >= c["other_threshold"]
+        return (MATERIALS[top] if sure else OTHER), p
 
     def labelled(self, kept: dict):
         """Voxels of the map with (label, segment, object id) each, `kept` the `confirmed()`

@@ -217,11 +217,13 @@ class SingleNet(nn.Module):
             return [stream.fc(_pool(f))]
         return [self.from_pooled(_pool(f), stream._fc(_pool(f)))]
 
-    def from_pooled(self, pooled, imagenet_logits):
+    def from_pooled(self, pooled, imagenet_logits, prior_grad: bool = True):
         """The material logits from the classifier's pooled features and its logits (what a
-        frozen backbone's training caches)."""
+        frozen backbone's training caches); without `prior_grad` no gradient reaches the prior's
+        scale (which alone answers novel crops)."""
         z = (pooled - self.feature_mean) / self.feature_std
         prior = self.prior(imagenet_logits)
+        prior = prior if prior_grad else prior.detach()
         both = (self.head(z) + prior) / self.head_temperature
         return torch.where(self.novelty(pooled)[:, None] > self.max_distance, prior, both)
 

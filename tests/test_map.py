@@ -524,6 +524,35 @@ def test_an_object_of_an_other_class_is_other_whatever_its_views_say():
     assert stage._label_of(screen(0.4))[0] == "wood"  # a screen at 0.4, a door at 0.6: no screen
 
 
+def test_an_object_whose_views_are_all_unsure_is_other_however_many_there_are():
+    """Thirty views that each lean to metal at 0.35 (what a material head taught to be unsure of
+    a fibre chair says) multiply to a fused metal near 1; no view was sure, so the object is
+    `other` (map v13 called it metal). Views sure of wood, and views split 3 to 1 between sure
+    wood and sure metal, keep wood."""
+    from matlens.stages.map import MapObject
+
+    def view(lean: dict) -> np.ndarray:
+        p = np.full(len(MATERIALS), (1 - sum(lean.values())) / (len(MATERIALS) - len(lean)))
+        for name, v in lean.items():
+            p[MATERIALS.index(name)] = v
+        return p
+
+    def label(views: list[np.ndarray]) -> tuple[str, float]:
+        obj = MapObject(1, "object")
+        for v in views:
+            obj.fuse(v)
+        name, p = stage._label_of(obj)
+        return name, float(p.max())
+
+    stage = Map()
+    stage.setup()
+    unsure = label([view({"metal": 0.35})] * 30)
+    assert unsure[0] == "other" and unsure[1] > 0.99
+    assert label([view({"wood": 0.9})] * 30)[0] == "wood"
+    split = [view({"wood": 0.9}), view({"wood": 0.9}), view({"wood": 0.9}), view({"metal": 0.9})] * 8
+    assert label(split)[0] == "wood"
+
+
 def test_a_first_axis_run_is_every_voxel_with_that_first_coordinate():
     """The plain-structure test reads the voxels near an object from one run of the sorted keys
     (stages/voxels.py first_axis_run): exactly those whose first coordinate is in range."""

@@ -17,8 +17,9 @@ from matlens.flows.log.reader import LogReader
 from matlens.flows.pipeline.runner import run_flow
 from matlens.flows.log.session import Session
 from matlens.flows.sim.simulate import simulate
-from matlens.flows.train.material import (Samples, TrainConfig, cross_validate, evaluate_model, evaluate_real, export_crops,
-                                          fit_temperature, format_table, instance_folds, load_samples, predict, train)
+from matlens.flows.train.material import (OTHER_LABEL, Samples, TrainConfig, cross_validate, evaluate_model, evaluate_real,
+                                          export_crops, fit_temperature, format_table, instance_folds, load_samples,
+                                          predict, train)
 from matlens.schemas.topics import MATERIALS, OTHER
 from matlens.stages.base import StageError
 from matlens.flows.train.material import save
@@ -314,6 +315,51 @@ def test_frozen_efficientnet_trains_on_cached_features_and_names_its_wheel(data,
     np.savez(tmp_path / "nan.npz", **{**z, "max_distance": np.array(np.nan, np.float32)})
     with pytest.raises(ModelError, match="novelty limit"):
         load((tmp_path / "nan.npz").read_bytes())
+
+
+def test_a_frozen_head_learns_to_be_unsure_where_the_truth_is_other(data, tmp_path):
+    """Outlier exposure (`--other-weight`): crops whose truth is `other` (here every wood crop,
+    relabelled) teach the head to spread its probability there instead of naming the nearest
+    material, and the crops that have a material keep theirs; without it those crops are skipped.
+    Judged on the features the head was trained on (the same seeded augmentation): ten crops
+    cannot show that it carries over to unseen views, which the held-out rooms do (README)."""
+    from matlens.flows.train.material import _imagenet_features
+
+    root, _ = data
+    crops = tmp_path / "crops"
+    rows = [json.loads(line) for line in (root / "crops" / "manifest.jsonl").read_text().splitlines()]
+    assert sum(r["material"] == "wood" for r in rows) >= 6
+    for r in rows:
+        for key in ("rgb", "depth"):
+            (crops / r[key]).parent.mkdir(parents=True, exist_ok=True)
+            (crops / r[key]).write_bytes((root / "crops" / r[key]).read_bytes())
+    (crops / "manifest.jsonl").write_text("".join(json.dumps({**r, "material": OTHER if r["material"] == "wood"
+                                                              else r["material"]}) + "\n" for r in rows))
+    kept = load_samples([crops], size=64, square=True, norm="tf", quiet=True)
+    s = load_samples([crops], size=64, square=True, norm="tf", quiet=True, other=True)
+    assert (s.label == OTHER_LABEL).sum() == len(s) - len(kept) >= 6 and OTHER_LABEL not in kept.label
+    known = s.label >= 0
+
+    def top(other_weight):
+        cfg = TrainConfig(arch="rgb", backbone="efficientnet-lite0", epochs=40, batch=8, lr=1e-2, classifier_lr=0,
+                          other_weight=other_weight)
+        net, _ = train(s, cfg, quiet=True)
+        with torch.no_grad():
+            pooled, logits = _imagenet_features(net, s, np.random.default_rng(cfg.seed), True, "")
+            p = torch.softmax(net.from_pooled(pooled, logits), 1).numpy()
+        return p[~known].max(1), float((p[known].argmax(1) == s.label[known]).mean())
+
+    plain, plain_right = top(0.0)
+    exposed, exposed_right = top(1.0)
+    assert np.median(plain) > 0.6 and np.median(exposed) < 0.4 and exposed.mean() < plain.mean() - 0.2
+    assert exposed_right >= plain_right - 0.05 and exposed_right >= 0.9
+    proc = subprocess.run([sys.executable, "-m", "matlens.flows.cli", "train", "material", str(crops), "--arch", "ca",
+                           "--other-weight", "0.5", "--out", str(tmp_path / "x.npz")],
+                          check=False, capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "frozen head only" in proc.stderr
+    scores = evaluate_model(SHIPPED, [crops], quiet=True)  # `eval material` scores the rest and counts these apart
+    assert scores["crops"]["n"] == len(kept) and scores["other"]["crops"] == len(s) - len(kept)
+    assert scores["other"]["objects"] == len({r["instance"] for r in rows if r["material"] == "wood"})
 
 
 def test_temperature_fit():

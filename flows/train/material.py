@@ -6,9 +6,10 @@ Data sets:
   with a 25 % context margin at full resolution: colour PNG, depth PNG (16-bit millimetres)
   and a line of manifest.jsonl holding the material, the object instance (`session/object
   id`), session, frame, log time, object class, the box inside the crop, the intrinsics in
-  crop pixels, the crop's offset in the frame and the frame's size (`frame_size`). Material training skips
-  objects labelled `other` (fibre chairs: no material to learn); the class head
-  (flows/train/classes.py) learns their class. Training re-crops with its own margin (<= the
+  crop pixels, the crop's offset in the frame and the frame's size (`frame_size`). Objects labelled
+  `other` (fibre chairs, polyester screens) have no material to learn: training skips them, except a
+  frozen head's with `--other-weight`, which teaches it to be unsure there (outlier exposure); the
+  class head (flows/train/classes.py) learns their class. Training re-crops with its own margin (<= the
   export's).
 - The Washington RGB-D Object layout (`category/instance/*_crop.png` + `*_depthcrop.png`,
   `*_loc.txt` for the crop's place in the 640 x 480 frame), grouped into materials by a TOML
@@ -46,7 +47,7 @@ import cv2
 import numpy as np
 import tomllib
 
-from matlens.schemas.topics import MATERIALS
+from matlens.schemas.topics import MATERIALS, OTHER
 from matlens.stages.geometry import box_corners
 from matlens.stages.crops import DEPTH_ENCODING, NORMAL_X, crop_box, encode, norm_constants
 from matlens.stages.materialnet import ModelError, build, load, load_imagenet, loss, to_bytes
@@ -63,6 +64,7 @@ CAMERA_IMAGES = {COLOR: COLOR, DEPTH: DEPTH, COLOR_COMPRESSED: COLOR, DEPTH_COMP
 MANIFEST = "manifest.jsonl"
 WASHINGTON_MAP = shipped_file("models/washington_materials.toml")
 KINECT = (570.3, 570.3, 320.0, 240.0)
+OTHER_LABEL = -1  # a crop whose truth is `other`: no material, loaded only where asked for
 
 
 def save(path, net, meta: dict, class_head=None) -> None:
@@ -220,7 +222,7 @@ class Samples:
 
     rgb: np.ndarray       # N x 3 x S x S
     depth: np.ndarray     # N x 6 x S x S
-    label: np.ndarray     # N, index into MATERIALS
+    label: np.ndarray     # N, index into MATERIALS, or OTHER_LABEL
     instance: np.ndarray  # N object instance names
     size: int
     margin: float
@@ -243,8 +245,9 @@ class Samples:
 
 def load_samples(paths: list[str | Path], size: int = 64, margin: float = 0.15, materials_map: str | Path | None = None,
                  every: int = 5, quiet: bool = False, jitter: int = 0, seed: int = 0, square: bool = False,
-                 norm: str = "imagenet", context: float = 0.0) -> Samples:
-    """Crops from exported crop folders and Washington RGB-D Object folders, encoded.
+                 norm: str = "imagenet", context: float = 0.0, other: bool = False) -> Samples:
+    """Crops from exported crop folders and Washington RGB-D Object folders, encoded; with
+    `other`, the crops whose truth is `other` too (label OTHER_LABEL).
 
     `jitter` adds that many more encodings of each exported crop with its box's sides moved by
     up to 10 % of its size (a detector's boxes are not the ground truth's) and, with `context`,
@@ -253,7 +256,7 @@ def load_samples(paths: list[str | Path], size: int = 64, margin: float = 0.15, 
     for p in paths:
         p = Path(p)
         if (p / MANIFEST).is_file():
-            records += _manifest_records(p)
+            records += _manifest_records(p, other)
         elif p.is_dir() and any(p.glob("*/*/*_crop.png")):
             records += _washington(p, materials_map or WASHINGTON_MAP, every)
         else:
@@ -283,21 +286,26 @@ def load_samples(paths: list[str | Path], size: int = 64, margin: float = 0.15, 
             progress.update()
     if progress:
         progress.close()
-    label = np.repeat(np.array([MATERIALS.index(r[4]) for r in records], np.int64), copies)
+    label = np.repeat(np.array([OTHER_LABEL if r[4] == OTHER else MATERIALS.index(r[4]) for r in records], np.int64),
+                      copies)
     inst = np.repeat(np.array([r[5] for r in records]), copies)
     return Samples(rgb, depth, label, inst, size, margin, square, norm)
 
 
-def _manifest_records(root: Path) -> list:
+def _manifest_records(root: Path, other: bool = False) -> list:
     """Records of an exported crop folder. A crop the manifest leaves unlabelled (material "",
     from `dataset crops --run`) takes the material of the OUT/<material>/ folder it was moved to,
-    and is skipped while it is still in unsorted/ (or was moved to other/, or deleted)."""
-    sorted_into = {f.name: m for m in MATERIALS if (root / m).is_dir() for f in (root / m).glob("*_rgb.png")}
+    and is skipped while it is still in unsorted/ (or deleted). Crops whose truth is `other`
+    (labelled so, or moved to other/) are kept only with `other`."""
+    kinds = MATERIALS + ((OTHER,) if other else ())
+    sorted_into = {f.name: m for m in kinds if (root / m).is_dir() for f in (root / m).glob("*_rgb.png")}
     out = []
     for line in (root / MANIFEST).read_text().splitlines():
         r = json.loads(line)
         rgb, depth, material = root / r["rgb"], root / r["depth"], r["material"]
-        if material not in MATERIALS:
+        if material == OTHER and not other:
+            continue
+        if material not in kinds:
             material = sorted_into.get(rgb.name)
             if material is None:
                 continue
@@ -390,6 +398,7 @@ class TrainConfig:
     init: str | None = None       # a model file to fine-tune (its arch, backbone and width win)
     max_steps: int | None = None  # stop after this many steps (tests)
     classifier_lr: float = 0.1  # EfficientNet backbones: the ImageNet classifier layer's lr, times lr (0 freezes it)
+    other_weight: float = 0.0  # a frozen head: weight of the outlier-exposure term on `other` crops (head_loss)
 
 
 def _batch(samples: Samples, idx, rng: np.random.Generator | None):
@@ -494,6 +503,25 @@ def _imagenet_features(net, samples: Samples, rng, quiet: bool, label: str):
     return torch.cat(pooled), torch.cat(logits)
 
 
+def head_loss(logits, unsure_logits, label, weight, other_weight: float):
+    """Class-weighted cross-entropy of `logits` over the crops that have a material, plus
+    `other_weight` times the divergence of `unsure_logits` from the uniform distribution over
+    those whose truth is `other` (outlier exposure, Hendrycks et al., ICLR 2019): a fibre chair
+    has none of the ten materials, and the head must say so by being unsure, not learn the
+    nearest material. `unsure_logits` carry no gradient to the prior's scale: novel crops get
+    the prior alone, and it must stay as sure as the known crops make it."""
+    import torch
+
+    known = label >= 0
+    value = logits.sum() * 0.0
+    if bool(known.any()):
+        value = value + torch.nn.functional.cross_entropy(logits[known], label[known], weight=weight)
+    if other_weight > 0 and not bool(known.all()):
+        z = unsure_logits[~known]
+        value = value + other_weight * (torch.logsumexp(z, 1) - z.mean(1) - math.log(z.shape[1])).mean()
+    return value
+
+
 def train_frozen(samples: Samples, cfg: TrainConfig, val: Samples | None = None, quiet: bool = False, label: str = ""):
     """Train the head of a frozen EfficientNet `rgb` model on its cached features (each crop's
     `--jitter` copies augmented once): minutes where end-to-end training takes hours. The
@@ -528,10 +556,11 @@ def train_frozen(samples: Samples, cfg: TrainConfig, val: Samples | None = None,
     trainable = list(net.head.parameters()) + [net.prior.scale]
     for v in trainable:
         v.requires_grad_(True)
-    counts = np.bincount(samples.label, minlength=len(MATERIALS)).astype(np.float64)
+    counts = np.bincount(samples.label[samples.label >= 0], minlength=len(MATERIALS)).astype(np.float64)
     weight = torch.tensor(np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / max(1, (counts > 0).sum()), 0.0),
                           dtype=torch.float32)
     y_tr = torch.from_numpy(samples.label)
+    known = val is not None and val.label >= 0  # the held-out crops scored: those that have a material
     opt = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     history, best, best_state, step = [], -1.0, None, 0
     for epoch in range(cfg.epochs):
@@ -541,7 +570,8 @@ def train_frozen(samples: Samples, cfg: TrainConfig, val: Samples | None = None,
             if cfg.max_steps is not None and step >= cfg.max_steps:
                 break
             b = order[s:s + cfg.batch]
-            value = torch.nn.functional.cross_entropy(net.from_pooled(f_tr[b], z_tr[b]), y_tr[b], weight=weight)
+            value = head_loss(net.from_pooled(f_tr[b], z_tr[b]), net.from_pooled(f_tr[b], z_tr[b], prior_grad=False),
+                              y_tr[b], weight, cfg.other_weight)
             opt.zero_grad()
             value.backward()
             opt.step()
@@ -550,7 +580,7 @@ def train_frozen(samples: Samples, cfg: TrainConfig, val: Samples | None = None,
         entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else None, "steps": step}
         if f_va is not None:
             with torch.no_grad():
-                scores = accuracy(val.label, net.from_pooled(f_va, z_va).argmax(1).numpy())
+                scores = accuracy(val.label[known], net.from_pooled(f_va[known], z_va[known]).argmax(1).numpy())
             entry["val_accuracy"], entry["val_mean_class"] = scores["accuracy"], scores["mean_class"]
             if entry["val_mean_class"] > best:
                 best, entry["best"] = entry["val_mean_class"], True
@@ -792,12 +822,28 @@ def read_model(model_path: str | Path):
         raise TrainError(f"model {model_path} {exc}.") from None
 
 
-def evaluate_model(model_path: str | Path, data, quiet: bool = False) -> dict:
-    """Per-crop and per-object scores of a model file on data folders."""
+def evaluate_model(model_path: str | Path, data, quiet: bool = False, threshold: float = 0.5) -> dict:
+    """Per-crop and per-object scores of a model file on data folders, and how often it gives a
+    material to what has none (`other_given_a_material`)."""
     model = read_model(model_path)
-    samples = load_samples(data, model.size, model.margin, quiet=quiet, square=model.square, norm=model.norm)
+    samples = load_samples(data, model.size, model.margin, quiet=quiet, square=model.square, norm=model.norm, other=True)
     logits = predict(model.net, samples) / model.temperature
-    return {"crops": accuracy(samples.label, logits.argmax(1)), "objects": per_object(samples, logits)}
+    known = samples.label >= 0
+    mine = samples.subset(np.flatnonzero(known))
+    return {"crops": accuracy(mine.label, logits[known].argmax(1)), "objects": per_object(mine, logits[known]),
+            "other": other_given_a_material(samples.subset(np.flatnonzero(~known)), logits[~known], threshold)}
+
+
+def other_given_a_material(samples: Samples, logits: np.ndarray, threshold: float) -> dict:
+    """Of the crops (and objects: their crops' mean probability) whose truth is `other`, how many
+    the model gives a material: top probability at or over `threshold`, the stage's cut."""
+    p = np.exp(logits - logits.max(1, keepdims=True))
+    p /= np.maximum(p.sum(1, keepdims=True), 1e-12)
+    names = sorted(set(samples.instance))
+    means = [p[samples.instance == n].mean(0) for n in names]
+    given = [f"{n}: {MATERIALS[int(m.argmax())]} {m.max():.2f}" for n, m in zip(names, means) if m.max() >= threshold]
+    return {"crops": len(samples), "crops_given": int((p.max(1) >= threshold).sum()) if len(p) else 0,
+            "objects": len(names), "objects_given": len(given), "given": given}
 
 
 # ---- command line -----------------------------------------------------------------------
@@ -814,30 +860,37 @@ def train_material_main(args) -> int:
                                                                         init.size, init.margin)
     if args.lr is None:  # a tenth of the from-scratch rate keeps what the model knew
         args.lr = 3e-4 if init is not None else 3e-3
-    finite = all(math.isfinite(v) for v in (args.width, args.margin, args.lr, args.val_fraction))
+    finite = all(math.isfinite(v) for v in (args.width, args.margin, args.lr, args.val_fraction, args.other_weight))
     if (not finite or not 1 <= args.epochs <= 10_000 or not 32 <= args.size <= 512 or not 1 / 64 <= args.width <= 1
             or not 0 <= args.val_fraction < 1 or not 0 <= args.margin <= 1 or not 0 < args.lr <= 10
-            or not 0 <= args.jitter <= 100):
+            or not 0 <= args.jitter <= 100 or not 0 <= args.other_weight <= 100):
         raise TrainError("--epochs must be within [1, 10000], --size [32, 512], --width [1/64, 1], --margin [0, 1], "
-                         "--lr (0, 10], --jitter [0, 100] and --val-fraction [0, 1), all finite.")
+                         "--lr (0, 10], --jitter [0, 100], --val-fraction [0, 1) and --other-weight [0, 100], "
+                         "all finite.")
     effnet = args.backbone in EFFICIENTNETS
     square = args.crop == "square" if args.crop else effnet
     norm = backbone_norm(args.backbone)
     load = dict(size=args.size, margin=args.margin, square=square, norm=norm)
-    samples = load_samples(args.data, materials_map=args.materials_map, jitter=args.jitter, seed=args.seed,
-                           context=args.context, **load)
-    if args.val:  # held-out rooms: early stopping and the temperature
-        tr, val = np.arange(len(samples)), load_samples(args.val, materials_map=args.materials_map, **load)
-    else:
-        tr, va = validation_split(samples, args.val_fraction, args.seed)
-        val = samples.subset(va) if len(va) else None
     cfg = TrainConfig(arch=args.arch, backbone=args.backbone, width=args.width, epochs=args.epochs, batch=args.batch,
                       lr=args.lr, seed=args.seed, threads=args.threads, val_fraction=args.val_fraction,
                       imagenet=args.imagenet, classifier_lr=args.classifier_lr,
-                      init=args.init if init is not None else None)
+                      init=args.init if init is not None else None, other_weight=args.other_weight)
+    other = args.other_weight > 0
+    if other and not frozen_backbone(cfg):
+        raise TrainError("--other-weight trains a frozen head only (--arch rgb --backbone efficientnet-lite0 "
+                         "--classifier-lr 0, or --init on such a model); leave it out for this network.")
+    samples = load_samples(args.data, materials_map=args.materials_map, jitter=args.jitter, seed=args.seed,
+                           context=args.context, other=other, **load)
+    if args.val:  # held-out rooms: early stopping and the temperature
+        tr, val = np.arange(len(samples)), load_samples(args.val, materials_map=args.materials_map, other=other, **load)
+    else:
+        tr, va = validation_split(samples, args.val_fraction, args.seed)
+        val = samples.subset(va) if len(va) else None
     started = time.time()
     net, history = train(samples.subset(tr), cfg, val)
     temperature = 1.0
+    if val is not None and len(val):
+        val = val.subset(np.flatnonzero(val.label >= 0))  # calibrated on the crops that have a material
     if val is not None and len(val):
         if frozen_backbone(cfg):  # it calibrates the head's answers; novel crops keep the prior's own
             limit = float(net.max_distance)
@@ -855,7 +908,9 @@ def train_material_main(args) -> int:
             "data": [str(d) for d in args.data], "val": [str(d) for d in args.val or []],
             "data_digest": samples.digest(), "samples": len(samples),
             "instances": len(set(samples.instance)), "seed": args.seed, "jitter": args.jitter,
-            "context": args.context, "seconds": round(time.time() - started, 1), "history": history}
+            "context": args.context, "other_weight": args.other_weight,
+            "other_crops": int((samples.label == OTHER_LABEL).sum()),
+            "seconds": round(time.time() - started, 1), "history": history}
     if frozen_backbone(cfg):
         meta["frozen"] = "rgb"
         meta["max_distance"] = float(net.max_distance)
@@ -874,8 +929,13 @@ def train_material_main(args) -> int:
         meta["init"] = {"model": str(args.init), "digest": file_digest(args.init), "command": init.meta.get("command"),
                         "data": init.meta.get("data")}
     class_head = None
-    if init is not None and frozen_backbone(cfg) and init.class_head is not None:
-        class_head, meta["class_head"] = init.class_head, init.meta["class_head"]  # it reads only the frozen stream
+    donor = read_model(args.class_head) if args.class_head else init
+    if args.class_head and (donor.class_head is None or donor.meta.get("frozen") != "rgb"
+                            or donor.meta.get("backbone") != args.backbone or not frozen_backbone(cfg)):
+        raise TrainError(f"--class-head {args.class_head} must be a frozen {args.backbone} model with a class head, "
+                         "and this training must be frozen too.")
+    if donor is not None and frozen_backbone(cfg) and donor.class_head is not None:
+        class_head, meta["class_head"] = donor.class_head, donor.meta["class_head"]  # it reads only the frozen stream
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     save(out, net, meta, class_head)
@@ -970,9 +1030,12 @@ def eval_material_main(args) -> int:
         return 0
     if args.model:
         result = evaluate_model(args.model, data)
-        c, o = result["crops"], result["objects"]
+        c, o, x = result["crops"], result["objects"], result["other"]
         text = "\n".join([f"{args.model}: {c['accuracy'] * 100:.1f} % of {c['n']} crops, "
-                          f"{o['accuracy'] * 100:.1f} % of {o['n']} objects"] + [f"  wrong: {w}" for w in o["wrong"]])
+                          f"{o['accuracy'] * 100:.1f} % of {o['n']} objects"] + [f"  wrong: {w}" for w in o["wrong"]]
+                          + [f"  `other` given a material (p >= 0.5): {x['crops_given']} of {x['crops']} crops, "
+                             f"{x['objects_given']} of {x['objects']} objects"] * bool(x["crops"])
+                          + [f"  given: {g}" for g in x["given"]])
     else:
         archs = args.arch or list(ARCHS)
         archs = [a.strip() for item in ([archs] if isinstance(archs, str) else archs) for a in item.split(",") if a.strip()]

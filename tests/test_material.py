@@ -357,6 +357,12 @@ def test_a_frozen_head_learns_to_be_unsure_where_the_truth_is_other(data, tmp_pa
                            "--other-weight", "0.5", "--out", str(tmp_path / "x.npz")],
                           check=False, capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "frozen head only" in proc.stderr
+    ca = ROOT / "flows" / "models" / "material-ca.npz"  # no frozen stream to share a class head with
+    proc = subprocess.run([sys.executable, "-m", "matlens.flows.cli", "train", "material", str(crops), "--arch", "rgb",
+                           "--backbone", "efficientnet-lite0", "--classifier-lr", "0", "--class-head", str(ca),
+                           "--out", str(tmp_path / "x.npz")], check=False, capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "--class-head" in proc.stderr
+    assert not (tmp_path / "x.npz").exists()
     scores = evaluate_model(SHIPPED, [crops], quiet=True)  # `eval material` scores the rest and counts these apart
     assert scores["crops"]["n"] == len(kept) and scores["other"]["crops"] == len(s) - len(kept)
     assert scores["other"]["objects"] == len({r["instance"] for r in rows if r["material"] == "wood"})

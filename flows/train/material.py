@@ -879,6 +879,11 @@ def train_material_main(args) -> int:
     if other and not frozen_backbone(cfg):
         raise TrainError("--other-weight trains a frozen head only (--arch rgb --backbone efficientnet-lite0 "
                          "--classifier-lr 0, or --init on such a model); leave it out for this network.")
+    donor = read_model(args.class_head) if args.class_head else init  # checked before the minutes of training
+    if args.class_head and (donor.class_head is None or donor.meta.get("frozen") != "rgb"
+                            or donor.meta.get("backbone") != args.backbone or not frozen_backbone(cfg)):
+        raise TrainError(f"--class-head {args.class_head} must be a frozen {args.backbone} model with a class head, "
+                         "and this training must be frozen too.")
     samples = load_samples(args.data, materials_map=args.materials_map, jitter=args.jitter, seed=args.seed,
                            context=args.context, other=other, **load)
     if args.val:  # held-out rooms: early stopping and the temperature
@@ -929,11 +934,6 @@ def train_material_main(args) -> int:
         meta["init"] = {"model": str(args.init), "digest": file_digest(args.init), "command": init.meta.get("command"),
                         "data": init.meta.get("data")}
     class_head = None
-    donor = read_model(args.class_head) if args.class_head else init
-    if args.class_head and (donor.class_head is None or donor.meta.get("frozen") != "rgb"
-                            or donor.meta.get("backbone") != args.backbone or not frozen_backbone(cfg)):
-        raise TrainError(f"--class-head {args.class_head} must be a frozen {args.backbone} model with a class head, "
-                         "and this training must be frozen too.")
     if donor is not None and frozen_backbone(cfg) and donor.class_head is not None:
         class_head, meta["class_head"] = donor.class_head, donor.meta["class_head"]  # it reads only the frozen stream
     out = Path(args.out)

@@ -434,7 +434,7 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "14"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "15"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
@@ -451,7 +451,8 @@ class Map(Stage):
     # 12: a flush object compared with the nearest NEAREST free voxels of its wall where its ring holds fewer;
     # 13: one the class head names a solid thing (a cupboard) must stand out by a hue of 0.01 (HUE_SOLID)
     # 14: an object is `other` unless its views' mean probability of the fused material passes
-    # other_threshold too (MapObject.view_mean)
+    # other_threshold too (MapObject.view_mean); 15: the flush trim judges each voxel by its points' mean
+    # colour, not each point (a pale board's departure from its wall is within a pixel's noise)
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
@@ -494,8 +495,8 @@ class Map(Stage):
               "say (comma-separated; the thesis's polyester screens, a person)"),
         Param("snapshot_every", int, 10, "objects and voxels every n processed frames (0: the final map only)",
               min=0),
-        Param("flush_trim", bool, True, "a flush object (a poster, a door, a mat) keeps the points of its box nearer its "
-              "colour than the rest of its wall's"),
+        Param("flush_trim", bool, True, "a flush object (a poster, a door, a mat) keeps the voxels of its box whose points' "
+              "mean colour is nearer its colour than the rest of its wall's"),
     )
 
     def inputs(self) -> list[Input]:
@@ -760,7 +761,12 @@ class Map(Stage):
                     return None
             idx, contact = idx[flush], idx[:0]
             if rgb is not None and c["flush_trim"]:  # the box's margin of wall is the wall's colour, not the door's
-                idx = idx[_nearer(rgb, idx, *colours)]
+                # judged per voxel by its points' mean colour: a pixel's noise is as large as a pale board's
+                # departure from its wall, and one point nearer the board made a voxel of wall the board's
+                cells, which = np.unique(pkeys[idx], return_inverse=True)
+                mean = np.stack([np.bincount(which, rgb[idx, k], len(cells)) for k in range(3)], 1)
+                mean /= np.bincount(which, minlength=len(cells))[:, None]
+                idx = idx[_nearer(mean, np.arange(len(cells)), *colours)[which]]
         else:
             idx, contact = idx[~flush], idx[flush]
         if len(idx) < 8:

@@ -581,7 +581,7 @@ def test_dilated_rows_are_the_members_and_their_26_neighbours():
 
 def test_a_door_is_lifted_without_the_wall_its_box_takes_in():
     """A box drawn around a brown door on a grey wall, with a margin of wall on each side: the
-    flush object lifted from it is the door's pixels (stages/map.py, `flush_trim`), not the box's;
+    flush object lifted from it is the door's voxels (stages/map.py, `flush_trim`), not the box's;
     without the trim it is the whole box."""
     from matlens.schemas import REGISTRY
     from matlens.stages.map import _nearer
@@ -600,10 +600,38 @@ def test_a_door_is_lifted_without_the_wall_its_box_takes_in():
     for stage in (trimmed, whole):
         stage.setup()
     lifted = trimmed._lift(box, z, pu, pv, walls, on_floor, pkeys, rgb)
-    assert door[lifted].all() and len(lifted) >= 0.99 * door.sum()  # (a noisy pixel or two may go)
+    cells, which = np.unique(pkeys[inside], return_inverse=True)  # judged per voxel: the door's are mostly door
+    share = np.bincount(which, door[inside]) / np.bincount(which)
+    assert set(cells[share > 0.5]) <= set(pkeys[lifted]) <= set(cells[share >= 0.5])
     assert set(whole._lift(box, z, pu, pv, walls, on_floor, pkeys, rgb)) == set(np.flatnonzero(inside))
     near = _nearer(rgb, np.flatnonzero(inside), np.median(rgb[inside], 0), np.median(rgb[~inside], 0))
     assert (near == door[inside]).mean() > 0.99
+
+
+def test_a_pale_board_is_lifted_without_the_wall_where_pixel_noise_is_as_large_as_its_departure():
+    """A pale grey board on an off-white wall (swarm seed 702's white board: 0.008 apart in hue), with
+    the renders' pixel noise, in a box with a voxel of wall on each side: the flush trim judges each
+    voxel by its points' mean colour (map v15), so the lifted voxels are the board's. Judged point by
+    point, nearly every voxel of the margin had a point nearer the board, and the object took in
+    the wall around it (swarm 702: 176 of its 307 voxels wall, then judged plain wall)."""
+    from matlens.schemas import REGISTRY
+    from matlens.stages.voxels import pack
+    rng = np.random.default_rng(5)
+    pv, pu = (a.reshape(-1) for a in np.mgrid[0:60, 0:80])
+    board = (pu >= 24) & (pu < 56) & (pv >= 8) & (pv < 52)  # on voxel edges: 4 x 4 pixels a voxel
+    rgb = np.where(board[:, None], [158.0, 160.0, 163.0], [150.0, 150.0, 145.0]) + rng.normal(0, 8, (len(pu), 3))
+    z = np.full(len(pu), 2.0)
+    pkeys = pack(np.floor(np.stack([(pu - 40) * 0.01, (pv - 32) * 0.01, z], 1) / 0.04))
+    walls, on_floor = np.ones(len(pu), np.int64), np.zeros(len(pu), bool)
+    box = REGISTRY.new("vision_msgs/msg/BoundingBox2D", size_x=40.0, size_y=52.0)
+    box.center.position.x, box.center.position.y = 40.0, 30.0  # pixels 20-60 x 4-56: 4 of wall each side
+    inside = (pu >= 20) & (pu < 60) & (pv >= 4) & (pv < 56)
+    stage = Map()
+    stage.setup()
+    lifted = set(pkeys[stage._lift(box, z, pu, pv, walls, on_floor, pkeys, rgb)])
+    on_board, margin = set(pkeys[board]), set(pkeys[inside & ~board])
+    assert len(lifted & on_board) >= 0.95 * len(on_board)
+    assert len(lifted & margin) <= 0.2 * len(margin)
 
 
 def test_an_unnamed_strip_of_wall_must_stand_out_more_than_a_named_door():

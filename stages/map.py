@@ -201,7 +201,9 @@ class _PlainStructure:
     touches: all of those within `RING` metres of it, or, where the ring holds fewer than
     `NEAREST`, the `NEAREST` nearest within `REACH` metres (a count that grows with the
     distance, so no pose change of a millimetre switches between two sets), by `BRIGHTER`
-    times in brightness. Fewer than 50 within `REACH`: it cannot be told from the wall. The
+    times in brightness. Fewer than 50 within `REACH`: it is judged again once the objects
+    judged plain structure count as free structure (detections of strips of wall beside a door took
+    all of its wall), and is plain wall if those are still too few. The
     map's voxels are read once per call of `confirmed`, and only when some object is mostly
     structure."""
 
@@ -238,10 +240,10 @@ class _PlainStructure:
         self.floorish = height < floor + 0.15 if floor is not None else np.zeros(len(vm.keys), bool)
         self.colours = vm.colours().astype(np.float64)
 
-    def __call__(self, keys: np.ndarray, views: int = 2, named: bool | str = True) -> bool:
-        """Whether the object of member `keys`, seen in `views` frames, is plain structure;
-        `named`: the class the class head names it (a YOLO model's own, of no known size, counts
-        as flat), or False for none."""
+    def __call__(self, keys: np.ndarray, views: int = 2, named: bool | str = True) -> bool | None:
+        """Whether the object of member `keys`, seen in `views` frames, is plain structure (None:
+        fewer than 50 free voxels of its wall or floor to compare with); `named`: the class the class
+        head names it (a YOLO model's own, of no known size, counts as flat), or False for none."""
         vm = self.vm
         if len(vm.keys) == 0:
             return False
@@ -278,8 +280,18 @@ class _PlainStructure:
         near, dist = near[dist < np.inf], dist[dist < np.inf]
         order = np.argsort(dist, kind="stable")
         near, ring = near[order], int(np.searchsorted(dist[order], self.RING / vm.voxel_size, side="right"))
-        return not _stands_out(self.colours, struct, near[:max(ring, self.NEAREST)], self.BRIGHTER,
-                                self._hue(named))
+        rest = near[:max(ring, self.NEAREST)]
+        if len(rest) < 50:
+            return None
+        return not _stands_out(self.colours, struct, rest, self.BRIGHTER, self._hue(named))
+
+    def release(self, plain: set[int]) -> None:
+        """Let the voxels of the objects judged plain structure (`plain`: their indices) count as
+        free wall or floor from now on: a strip of wall a detection took beside a door is wall."""
+        if self.ijk is None or not plain:
+            return
+        hit = [o.keys for i, o in enumerate(self.stage.objects) if i not in plain]
+        self.free = self.structure & ~dilated_rows(self.vm.keys, np.concatenate(hit)) if hit else self.structure
 
     def _hue(self, named: bool | str) -> float:
         """How far in hue an object named so must stand out (HUE, HUE_UNNAMED, HUE_SOLID)."""
@@ -434,7 +446,7 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "15"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "16"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
@@ -897,12 +909,27 @@ class Map(Stage):
         c = self.config
         kept: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         plain = _PlainStructure(self)
-        for o in sorted(range(len(self.objects)), key=lambda i: -self.objects[i].observations):
+        order = sorted(range(len(self.objects)), key=lambda i: -self.objects[i].observations)
+        members, named, verdict = {}, {}, {}
+        for o in order:
             obj = self.objects[o]
-            mk, ms = obj.members(c["member_ratio"], c["min_hits"])
+            members[o] = obj.members(c["member_ratio"], c["min_hits"])
             cls = obj.object_class(c["class_threshold"], c["class_min_objectness"])[0] if obj.class_weight > 0 else UNKNOWN
-            named = cls if cls != UNKNOWN else False
-            if not len(mk) or plain(mk, obj.observations, named):
+            named[o] = cls if cls != UNKNOWN else False
+            verdict[o] = plain(members[o][0], obj.observations, named[o]) if len(members[o][0]) else True
+        # an object whose wall other objects took all of (strips of wall beside a door) is judged
+        # again once some of those are judged plain wall, with their voxels as free wall
+        undecided = [o for o in order if verdict[o] is None]
+        while undecided:
+            plain.release({o for o in order if verdict[o] is True})
+            for o in undecided:
+                verdict[o] = plain(members[o][0], self.objects[o].observations, named[o])
+            if len(still := [o for o in undecided if verdict[o] is None]) == len(undecided):
+                break
+            undecided = still
+        for o in order:
+            mk, ms = members[o]
+            if verdict[o] is not False:  # plain, or still nothing to tell it from: no object
                 continue
             if any(self.objects[k].cls == self.objects[o].cls and np.isin(mk, km, assume_unique=True).mean() >= 0.4
                    for k, (km, _) in kept.items()):

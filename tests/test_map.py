@@ -703,6 +703,20 @@ def test_a_patch_whose_wall_is_free_only_beyond_a_metre_is_judged_against_that_w
         assert _first_shown(wall, rgb, [(poster, "poster"), (beside, "poster")]) == shown
 
 
+def test_a_door_whose_wall_strips_of_wall_took_is_judged_against_them_once_they_are_plain_wall():
+    """Detections of the strips of wall on both sides of a door (kitchen 701's long drive: 16 and
+    18 views, named doors) took all of its wall within 2 m: the free wall is 2.04 m off, past
+    _PlainStructure.REACH. The far strip has free wall beside it and is judged plain wall; its
+    voxels then count as free wall, and the door is judged against them (map v16): shown when
+    brown, plain wall in the wall's own colour. Map v15 took it for plain wall either way."""
+    wall = np.array([(x, 0, z) for x in range(160) for z in range(30)])
+    door = (wall[:, 0] >= 40) & (wall[:, 0] < 60) & (wall[:, 2] < 25)
+    left, right = (wall[:, 0] < 60) & ~door, (wall[:, 0] >= 60) & (wall[:, 0] < 110)  # left: over the door too
+    for colour, shown in (([58.0, 42.0, 19.0], True), (WALL_GREY, False)):
+        rgb = np.where(door[:, None], colour, WALL_GREY)
+        assert _first_shown(wall, rgb, [(door, "door"), (left, "door"), (right, "door")]) == shown
+
+
 def test_a_patch_of_wall_named_a_solid_thing_must_stand_out_more_than_one_named_a_flat_thing():
     """A patch of wall 0.006 apart in hue from it (random 701's corner came 0.002-0.005): an
     object when the class head calls it a door (a flat thing may lie flush with a wall), plain

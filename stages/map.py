@@ -116,8 +116,9 @@ HEIGHT_BIN = 0.01
 WALL_SLOPE = 0.02  # a wall is remembered when its points' spread from the plane is under this share of its
 # width seen (its heading then known within about a degree): a 22-degree plane across a desk and the wall
 # behind, 4 cm spread over 1.4 m, was remembered long and held the wall back (office seed 701, 600 frames)
-NARROW_HUE = 0.025  # how far (rg-chromaticity) a narrow upright plane's colour departs from the walls' to be
-# an object's side: the kitchen-822 refrigerator's 0.036-0.15; strips of the conference-701 walls 0.015
+NARROW_HUE = 0.016  # how far (rg-chromaticity) a narrow upright plane's colour departs from the walls' to be
+# an object's side: the kitchen-822 refrigerator's 0.036-0.15, kitchen-701's grey one 0.019-0.024 (map v17; 0.025
+# before); strips of the conference-701 walls 0.008-0.011, and 0.015 once
 
 
 def _box_mean(a: np.ndarray, n: int) -> np.ndarray:
@@ -446,7 +447,7 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "16"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "17"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
@@ -464,7 +465,9 @@ class Map(Stage):
     # 13: one the class head names a solid thing (a cupboard) must stand out by a hue of 0.01 (HUE_SOLID)
     # 14: an object is `other` unless its views' mean probability of the fused material passes
     # other_threshold too (MapObject.view_mean); 15: the flush trim judges each voxel by its points' mean
-    # colour, not each point (a pale board's departure from its wall is within a pixel's noise)
+    # colour, not each point (a pale board's departure from its wall is within a pixel's noise); 16: an object
+    # with too little free wall to compare with is judged again once the objects judged plain count as free;
+    # 17: a narrow upright plane 0.016 apart in hue from the walls is an object's side (NARROW_HUE, was 0.025)
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),

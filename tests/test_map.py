@@ -717,6 +717,30 @@ def test_a_door_whose_wall_strips_of_wall_took_is_judged_against_them_once_they_
         assert _first_shown(wall, rgb, [(door, "door"), (left, "door"), (right, "door")]) == shown
 
 
+def test_a_narrow_face_of_a_grey_refrigerator_is_its_side_but_a_strip_of_wall_is_wall():
+    """A frame of a wide wall and, at its end, a tall face 0.7 m wide that bounds the view (a
+    refrigerator's side at the image's edge). Its colour 0.02 apart in hue from the wall's (kitchen
+    701's grey refrigerator: 0.019-0.024 over the long drive) makes it no wall, so it is not
+    remembered as one (map v17, NARROW_HUE 0.016; 0.025 took it for a wall, and the refrigerator for
+    plain wall); 0.01 apart (the conference room's strips of wall: 0.008-0.011) it is wall."""
+    rng = np.random.default_rng(0)
+    x, z = np.meshgrid(np.arange(-2.0, 1.5, 0.02), np.arange(0.0, 2.5, 0.02))
+    back = np.stack([x.ravel(), np.full(x.size, 3.0), z.ravel()], 1)
+    y, z = np.meshgrid(np.arange(2.3, 3.0, 0.02), np.arange(0.0, 1.8, 0.02))
+    side = np.stack([np.full(y.size, 1.5), y.ravel(), z.ravel()], 1)
+    pts = np.concatenate([back, side]) + rng.normal(0, 0.003, (len(back) + len(side), 3))
+    for hue, wall in ((0.02, False), (0.01, True)):
+        step = hue * (WALL_GREY.sum() + 3) / np.sqrt(2)  # red up, green down: this far apart in rg-chromaticity
+        rgb = np.concatenate([np.tile(WALL_GREY, (len(back), 1)), np.tile(WALL_GREY + [step, -step, 0], (len(side), 1))])
+        stage = Map()
+        stage.setup()
+        stage.up = np.array([0.0, 0.0, 1.0])
+        flags = stage._walls(pts, np.array([0.0, 0.0, 0.5]), np.ones(len(pts), bool), rgb)
+        assert (flags[:len(back)] > 0).all()
+        assert ((flags[len(back):] > 0).mean() > 0.9) == wall
+        assert len(stage.walls) == 1 + wall  # only walls are remembered
+
+
 def test_a_patch_of_wall_named_a_solid_thing_must_stand_out_more_than_one_named_a_flat_thing():
     """A patch of wall 0.006 apart in hue from it (random 701's corner came 0.002-0.005): an
     object when the class head calls it a door (a flat thing may lie flush with a wall), plain

@@ -38,7 +38,8 @@ networks spend nothing on frames the map would skip).
   frames it was detected in that saw the voxel (`seen`) and those whose lifted points fell in
   it (`hits`); its voxels are those with hits / seen >= `member_ratio`. This carves away
   what only some views put inside the box (floor in the box's corners, wall beside it). An
-  object mostly made of another's voxels and seen less often is a duplicate and not shown;
+  object mostly made of another's voxels and seen less often is a duplicate and not shown (its
+  views' materials count for the other when the class head names both the same);
   one mostly made of structure is shown only if seen twice and its colour departs from that
   floor or wall around it (_PlainStructure).
 - Materials: log-probability Bayesian fusion (Kimera-Semantics): each observation adds
@@ -90,6 +91,8 @@ that work grew with the map to half the map's time on a 60-s drive (40 of 82 s).
 """
 
 from __future__ import annotations
+
+import copy
 
 import cv2
 import numpy as np
@@ -373,6 +376,15 @@ class MapObject:
         sure = sure and (largest is None or plausible_size(name, largest, size_ratio))
         return (name if sure else UNKNOWN), float(p)
 
+    def pooled(self, duplicates: list["MapObject"]) -> "MapObject":
+        """A copy with the material evidence of `duplicates` added: objects the map leaves out as
+        this one seen again (views the association did not link) are views of the same thing."""
+        out = copy.copy(self)
+        for d in duplicates:
+            out.logp, out.view_p = out.logp + d.logp, out.view_p + d.view_p
+            out.view_weight, out.materials = out.view_weight + d.view_weight, out.materials + d.materials
+        return out
+
     def view_mean(self) -> np.ndarray:
         """The views' mean material probabilities (weighted as fused): what a typical view says."""
         if self.view_weight <= 0:
@@ -447,7 +459,7 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "17"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "18"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
@@ -467,7 +479,8 @@ class Map(Stage):
     # other_threshold too (MapObject.view_mean); 15: the flush trim judges each voxel by its points' mean
     # colour, not each point (a pale board's departure from its wall is within a pixel's noise); 16: an object
     # with too little free wall to compare with is judged again once the objects judged plain count as free;
-    # 17: a narrow upright plane 0.016 apart in hue from the walls is an object's side (NARROW_HUE, was 0.025)
+    # 17: a narrow upright plane 0.016 apart in hue from the walls is an object's side (NARROW_HUE, was 0.025);
+    # 18: a shown object's material pools that of its duplicates the class head names the same (MapObject.pooled)
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
@@ -536,6 +549,7 @@ class Map(Stage):
         self.other_classes = {n.strip() for n in c["other_classes"].split(",") if n.strip()}
         self.vmap = VoxelMap(c["voxel_size"], c["max_voxels"])
         self.objects: list[MapObject] = []
+        self.evidence: dict[int, MapObject] = {}  # a shown object's, with its duplicates' materials (confirmed)
         self.frame_index = -1
         self.processed = 0
         self.heights = np.zeros(4000, np.int64)  # point heights, 1 cm bins from -20 m
@@ -899,7 +913,7 @@ class Map(Stage):
         for o, obj in enumerate(self.objects):
             mine = owner == o
             if mine.any():
-                labels[mine] = CLASSES.index(self._label_of(obj)[0])
+                labels[mine] = CLASSES.index(self._label_of(self.evidence.get(o, obj))[0])
                 ids[mine] = obj.id
         return ijk, labels, segments, ids, vm.colours(keep), owner
 
@@ -908,12 +922,13 @@ class Map(Stage):
         wall or floor of the colour around it is no object (_PlainStructure). One whose
         voxels are for the most part (40 %) another's of the same class seen in more frames is
         a duplicate (a detection lifted onto the wall behind, a view association missed) and
-        is left out rather than merged, so its stray voxels do not join the other."""
+        is left out rather than merged, so its stray voxels do not join the other; its materials
+        join the other's (self.evidence) when the class head names both the same."""
         c = self.config
         kept: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         plain = _PlainStructure(self)
         order = sorted(range(len(self.objects)), key=lambda i: -self.objects[i].observations)
-        members, named, verdict = {}, {}, {}
+        members, named, verdict, duplicates = {}, {}, {}, {}
         for o in order:
             obj = self.objects[o]
             members[o] = obj.members(c["member_ratio"], c["min_hits"])
@@ -934,10 +949,14 @@ class Map(Stage):
             mk, ms = members[o]
             if verdict[o] is not False:  # plain, or still nothing to tell it from: no object
                 continue
-            if any(self.objects[k].cls == self.objects[o].cls and np.isin(mk, km, assume_unique=True).mean() >= 0.4
-                   for k, (km, _) in kept.items()):
+            twin = next((k for k, (km, _) in kept.items() if self.objects[k].cls == self.objects[o].cls
+                         and np.isin(mk, km, assume_unique=True).mean() >= 0.4), None)
+            if twin is not None:
+                if named[o] and named[o] == named[twin]:  # a chair under a desk is left out, and is no desk
+                    duplicates.setdefault(twin, []).append(self.objects[o])
                 continue
             kept[o] = (mk, ms)
+        self.evidence = {k: self.objects[k].pooled(d) for k, d in duplicates.items()}
         return kept
 
     def _propagate(self, segments, owner, centres) -> None:
@@ -971,7 +990,7 @@ class Map(Stage):
             centres = (unpack(keys) + 0.5) * vs
             lo, hi = centres.min(0) - vs / 2, centres.max(0) + vs / 2
             mid, size, cen = (lo + hi) / 2, hi - lo, centres.mean(0)
-            label, p = self._label_of(obj)
+            label, p = self._label_of(self.evidence.get(o, obj))
             # the size check goes by the 2nd-98th percentile of its voxels along each axis: a few stray
             # voxels (kitchen 811: a trash bin's box 2.36 m tall, 0.56 m without them) judge no class
             largest = float((np.diff(np.percentile(centres, [2, 98], axis=0), axis=0)[0] + vs).max())

@@ -553,6 +553,44 @@ def test_an_object_whose_views_are_all_unsure_is_other_however_many_there_are():
     assert label(split)[0] == "wood"
 
 
+def test_the_views_of_an_object_seen_again_as_a_duplicate_count_for_it():
+    """Random 701's refrigerator was two map objects on the same voxels (27 and 20 views, both named
+    refrigerator): the map shows the one seen more, whose views' mean metal was 0.49, so `other`;
+    the other one's views (0.70) were dropped with it. Map v18 pools the materials of a duplicate
+    the class head names the same: metal. A duplicate named otherwise (a chair under a desk) is
+    another thing, and its views do not count."""
+    from matlens.schemas import REGISTRY
+    from matlens.stages.map import MapObject
+    from matlens.stages.voxels import pack
+    stage = Map()
+    stage.setup()
+    block = np.array([(x, y, z) for x in range(10) for y in range(10) for z in range(20)])
+    for frame in range(3):
+        stage.vmap.integrate((block + 0.5) * stage.vmap.voxel_size, np.full((len(block), 3), 90.0), frame,
+                             np.zeros(len(block), bool))
+    keys = np.sort(pack(block))
+
+    def seen(views: int, metal: float, cls: str, part: np.ndarray) -> MapObject:
+        obj = MapObject(len(stage.objects) + 1, "object")
+        p = np.full(len(MATERIALS), (1 - metal) / (len(MATERIALS) - 1))
+        p[MATERIALS.index("metal")] = metal
+        for _ in range(views):
+            obj.add(part, keys, np.zeros(3))
+            obj.fuse(p)
+            obj.vote({cls: 0.9}, 1.0, 1.0)
+        return obj
+
+    def material(*others) -> str:
+        stage.objects = [seen(27, 0.45, "refrigerator", keys)] + [seen(*o) for o in others]
+        kept = stage.confirmed()
+        assert list(kept) == [0]  # the others are duplicates, not shown
+        return stage._object_array(REGISTRY.new("std_msgs/msg/Header"), kept).objects[0].material
+
+    assert material() == "other"
+    assert material((20, 0.70, "refrigerator", keys[:1500])) == "metal"
+    assert material((20, 0.05, "chair", keys[:1500])) == "other"
+
+
 def test_a_first_axis_run_is_every_voxel_with_that_first_coordinate():
     """The plain-structure test reads the voxels near an object from one run of the sorted keys
     (stages/voxels.py first_axis_run): exactly those whose first coordinate is in range."""

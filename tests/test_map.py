@@ -743,7 +743,7 @@ def test_a_patch_whose_wall_is_free_only_beyond_a_metre_is_judged_against_that_w
 
 def test_a_door_whose_wall_strips_of_wall_took_is_judged_against_them_once_they_are_plain_wall():
     """Detections of the strips of wall on both sides of a door (kitchen 701's long drive: 16 and
-    18 views, named doors) took all of its wall within 2 m: the free wall is 2.04 m off, past
+    18 views, named doors) took all of its wall within 2 m: the free wall is over 2 m off, past
     _PlainStructure.REACH. The far strip has free wall beside it and is judged plain wall; its
     voxels then count as free wall, and the door is judged against them (map v16): shown when
     brown, plain wall in the wall's own colour. Map v15 took it for plain wall either way."""

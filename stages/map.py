@@ -74,7 +74,8 @@ networks spend nothing on frames the map would skip).
 - Propagation: a voxel claimed by objects takes the material of the one claiming it most
   surely. A segment whose voxels are at least `fill_ratio` claimed is one object: its
   unclaimed voxels take the material of the nearest claiming object's centroid (the thesis's
-  rule, restricted to objects the segment overlaps). A segment mostly unclaimed keeps its
+  rule, restricted to objects the segment overlaps), except those within `floor_clearance` of
+  the floor (floor that slam's tilt lifted out of the floor band joins what stands on it). A segment mostly unclaimed keeps its
   unclaimed voxels UNLABELLED (255), not `other`; so does everything no object claims.
 
 Up and floor: when the poses' frame is gravity aligned (the cameras' mean up, -y of the optical
@@ -459,7 +460,7 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "18"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "19"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
@@ -480,7 +481,8 @@ class Map(Stage):
     # colour, not each point (a pale board's departure from its wall is within a pixel's noise); 16: an object
     # with too little free wall to compare with is judged again once the objects judged plain count as free;
     # 17: a narrow upright plane 0.016 apart in hue from the walls is an object's side (NARROW_HUE, was 0.025);
-    # 18: a shown object's material pools that of its duplicates the class head names the same (MapObject.pooled)
+    # 18: a shown object's material pools that of its duplicates the class head names the same (MapObject.pooled);
+    # 19: propagation fills no voxel on the floor (a slam pose's tilt lifts floor out of its band)
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
@@ -907,7 +909,9 @@ class Map(Stage):
         free = vm.structure[keep] * 2 < vm.obs[keep]  # walls and floor are left out of the segments
         if free.any():
             segments[free] = mscc(ijk[free], self.factors, c["min_segment"])
-        self._propagate(segments, owner, centres)
+        floor = self.floor_height() if self.up is not None else None
+        low = centres @ self.up < floor + c["floor_clearance"] if floor is not None else np.zeros(n, bool)
+        self._propagate(segments, owner, centres, low)
         labels = np.full(n, UNLABELLED, np.uint8)
         ids = np.zeros(n, np.uint32)
         for o, obj in enumerate(self.objects):
@@ -959,8 +963,10 @@ class Map(Stage):
         self.evidence = {k: self.objects[k].pooled(d) for k, d in duplicates.items()}
         return kept
 
-    def _propagate(self, segments, owner, centres) -> None:
-        """Fill mostly claimed segments with their nearest claiming object (in place on owner)."""
+    def _propagate(self, segments, owner, centres, low) -> None:
+        """Fill mostly claimed segments with their nearest claiming object (in place on owner),
+        but not their voxels on the floor (`low`): floor a slam pose's tilt lifted out of the
+        floor band joins the segment of what stands on it, and is no part of it."""
         c = self.config
         top = int(segments.max(initial=0)) + 1  # an empty map (nothing seen twice yet) has no segments
         seg_claimed = np.bincount(segments[owner >= 0], minlength=top)
@@ -968,7 +974,7 @@ class Map(Stage):
         fill = np.flatnonzero((seg_claimed >= c["fill_ratio"] * seg_size) & (seg_claimed > 0))
         for s in fill[fill > 0]:
             members = np.flatnonzero(segments == s)
-            gaps = members[owner[members] < 0]
+            gaps = members[(owner[members] < 0) & ~low[members]]
             if not len(gaps):
                 continue
             claimants = np.unique(owner[members][owner[members] >= 0])

@@ -591,6 +591,39 @@ def test_the_views_of_an_object_seen_again_as_a_duplicate_count_for_it():
     assert material((20, 0.05, "chair", keys[:1500])) == "other"
 
 
+def test_floor_out_of_the_floor_band_is_not_filled_with_what_stands_on_it():
+    """A box on the floor, and beside it a patch of floor that is not structure (slam's poses tilt
+    the floor out of its band: office 701's default flow gave a robot 635 voxels of floor). The
+    patch and the box are one segment, mostly the box's, so propagation filled the patch with the
+    box's material (map v18). Map v19 fills no voxel on the floor: the patch stays unlabelled, the
+    box keeps all of its voxels."""
+    from matlens.stages.map import CLASSES, MapObject
+    from matlens.stages.voxels import pack
+    stage = Map()
+    stage.setup()
+    vs = stage.vmap.voxel_size
+    stage.up, stage.cam_pos = np.array([0.0, 0.0, 1.0]), [np.array([0.0, 0.0, 0.3])]
+    floor = np.array([(x, y, 0) for x in range(40) for y in range(40)])
+    patch = (floor[:, 0] >= 20) & (floor[:, 0] < 35) & (floor[:, 1] >= 10) & (floor[:, 1] < 20)
+    box = np.array([(x, y, z) for x in range(10, 20) for y in range(10, 20) for z in range(1, 11)])
+    pts = np.concatenate([floor, box]) * vs + [0.5 * vs, 0.5 * vs, 0.01]  # the floor's points 1 cm up
+    structure = np.concatenate([~patch, np.zeros(len(box), bool)])
+    stage.heights += np.bincount(stage._height_bins(pts), minlength=len(stage.heights))
+    for frame in range(3):
+        stage.vmap.integrate(pts, np.full((len(pts), 3), 120.0), frame, structure)
+    obj = MapObject(1, "object")
+    wood = np.full(len(MATERIALS), 0.01)
+    wood[MATERIALS.index("wood")] = 1 - 0.01 * (len(MATERIALS) - 1)
+    for _ in range(3):
+        obj.add(np.sort(pack(box)), np.sort(pack(np.concatenate([floor, box]))), box.mean(0) * vs)
+        obj.fuse(wood)
+    stage.objects = [obj]
+    ijk, labels, *_ = stage.labelled(stage.confirmed())
+    at = {tuple(v): int(lab) for v, lab in zip(ijk, labels)}
+    assert all(at[tuple(v)] == CLASSES.index("wood") for v in box)
+    assert all(at[tuple(v)] == UNLABELLED for v in floor[patch])
+
+
 def test_a_first_axis_run_is_every_voxel_with_that_first_coordinate():
     """The plain-structure test reads the voxels near an object from one run of the sorted keys
     (stages/voxels.py first_axis_run): exactly those whose first coordinate is in range."""

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from matlens.flows.analysis.trajectory import align, associate, ate, read_kitti, read_tum, rpe, umeyama
+from matlens.flows.analysis.trajectory import (align, alignment, associate, ate, read_kitti, read_tum, rpe, umeyama,
+                                               view_alignment)
 from tests.trajfiles import from_pose_messages, write_kitti, write_tum
 from matlens.schemas import REGISTRY
 from matlens.stages.geometry import matrix_to_quat
@@ -48,6 +49,41 @@ def test_umeyama_recovers_a_similarity():
     assert np.allclose(R2, R) and np.allclose(t2, (1, 2, 3)) and s2 == pytest.approx(1.7)
     R3, t3, s3 = umeyama(src, src @ R.T + (1, 2, 3))
     assert np.allclose(R3, R) and np.allclose(t3, (1, 2, 3)) and s3 == 1.0
+
+
+def test_a_nearly_straight_drive_is_aligned_by_what_its_cameras_saw():
+    """A 1.3 m drive 4 cm wide (the suite's short drives), estimated in a frame turned and moved
+    from the reference's, with 2 mm of position noise and 0.05 degrees of orientation noise. The
+    positions leave the rotation about the drive loose: their alignment is degrees off, which moves
+    a side wall 2 m away by centimetres. view_alignment, by positions and orientations, is within 0.1
+    degrees, and puts what the cameras saw where the true transform does, within a millimetre."""
+    rng = np.random.default_rng(2)
+    n = 90
+    ref = np.tile(np.eye(4), (n, 1, 1))
+    for k in range(n):
+        ref[k, :3, :3] = _rot(2, 0.2 * np.sin(k / 15)) @ _rot(0, -np.pi / 2)  # looking along +y, level
+        ref[k, :3, 3] = (0.02 * np.sin(k / 10), 1.3 * k / n, 0.3)
+    moved = np.eye(4)
+    moved[:3, :3], moved[:3, 3] = _rot(2, 0.9) @ _rot(1, 0.05), (1.0, -2.0, 0.1)
+    est = np.linalg.inv(moved) @ ref
+    est[:, :3, 3] += rng.normal(0, 0.002, (n, 3))
+    for k in range(n):
+        est[k, :3, :3] = est[k, :3, :3] @ _rot(k % 3, np.radians(rng.normal(0, 0.05)))
+
+    def degrees_off(T):
+        return np.degrees(np.arccos(np.clip((np.trace(T[:3, :3] @ moved[:3, :3].T) - 1) / 2, -1, 1)))
+
+    by_positions, by_views = alignment(est, ref)[0], view_alignment(est, ref)
+    assert degrees_off(by_positions) > 0.5
+    assert degrees_off(by_views) < 0.1
+    ray = np.array([1.0, 0.0, 1.0]) * np.sqrt(2)  # 2 m from the camera, 45 degrees right of its axis: a side wall
+
+    def missed(T):  # how far such points land from where the reference's cameras saw them, mean
+        seen = (est[:, :3, :3] @ ray + est[:, :3, 3]) @ T[:3, :3].T + T[:3, 3]
+        return np.linalg.norm(seen - ref[:, :3, :3] @ ray - ref[:, :3, 3], axis=1).mean()
+    assert missed(by_views) < missed(moved) + 0.001  # no worse than the true transform, within a millimetre
+    assert missed(by_positions) > 0.015  # 2.3 cm, where the true transform leaves 3.5 mm of noise
+    assert np.allclose(view_alignment(ref, ref), np.eye(4), atol=1e-9)  # pass-through poses: the identity
 
 
 def test_association_pairs_nearest_stamps_once():

@@ -24,7 +24,8 @@ the channel, never reported as zero):
 - poses: ATE and RPE of the run's trajectory against /groundtruth/pose (flows/trajectory.py).
 - map: voxel label accuracy and per-object 3D IoU (flows/mapmetrics.py), in the ground-truth
   frame: SLAM poses live in their own map frame, so the map is first moved by the SE(3) that
-  aligns the run's trajectory to the ground truth (the identity for pass-through poses).
+  aligns what the run's cameras saw to the ground truth's (their positions and the points 2 m
+  along their axes: trajectory.view_alignment; the identity for pass-through poses).
 - timing: per stage ms/frame from the runner's timing channels.
 """
 
@@ -257,7 +258,9 @@ def eval_material(log: RunLog, matches: dict, detections: dict | None = None) ->
 
 
 def eval_poses(log: RunLog) -> tuple[dict, np.ndarray | None]:
-    """ATE/RPE of the run's poses and the 4x4 that moves the run's map frame onto the ground truth."""
+    """ATE/RPE of the run's poses and the 4x4 that moves the run's map frame onto the ground truth
+    (trajectory.view_alignment: by the cameras' positions and orientations, where the ATE's
+    alignment goes by the positions only)."""
     topic = log.pose_topic()
     gt = log.poses.get(GT_POSE)
     if not gt:
@@ -271,6 +274,9 @@ def eval_poses(log: RunLog) -> tuple[dict, np.ndarray | None]:
         result["lost_frames"] = int(np.sum(np.array(list(log.states.values())) == TrackingState.LOST))
     stats, alignment, _ = pose_errors(est, gt)
     result.update(stats)
+    if alignment is not None:  # the map is moved by what its cameras saw, not by their positions alone
+        common = sorted(set(est) & set(gt))
+        alignment = trajectory.view_alignment(np.stack([est[t] for t in common]), np.stack([gt[t] for t in common]))
     return result, alignment
 
 

@@ -102,6 +102,23 @@ def alignment(poses_est: np.ndarray, poses_ref: np.ndarray, mode: str = "se3") -
     return T, 1.0
 
 
+def view_alignment(poses_est: np.ndarray, poses_ref: np.ndarray, reach: float = 2.0) -> np.ndarray:
+    """The rigid 4 x 4 that moves what the estimate's cameras saw onto the reference's: Umeyama over
+    each pose's position and the points `reach` metres along its three axes. A map lies metres from
+    its cameras, so the alignment's rotation error moves it by reach times the angle, and positions
+    alone leave the rotation about a drive that is nearly straight loose (a 1.3 m drive 4 cm wide:
+    3 degrees, 10 cm at 2 m); the orientations fix it. For ATE, `alignment` (positions, as evo)."""
+    E, Q = np.asarray(poses_est, float), np.asarray(poses_ref, float)
+
+    def points(P):
+        return np.concatenate([P[:, :3, 3]] + [P[:, :3, 3] + reach * P[:, :3, k] for k in range(3)])
+
+    R, t, _ = umeyama(points(E), points(Q))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
 def align(poses_est: np.ndarray, poses_ref: np.ndarray, mode: str = "se3") -> tuple[np.ndarray, float]:
     """The estimate moved onto the reference ("se3", "sim3" or "none") and the fitted scale."""
     T, s = alignment(poses_est, poses_ref, mode)

@@ -258,9 +258,7 @@ def eval_material(log: RunLog, matches: dict, detections: dict | None = None) ->
 
 
 def eval_poses(log: RunLog) -> tuple[dict, np.ndarray | None]:
-    """ATE/RPE of the run's poses and the 4x4 that moves the run's map frame onto the ground truth
-    (trajectory.view_alignment: by the cameras' positions and orientations, where the ATE's
-    alignment goes by the positions only)."""
+    """ATE/RPE of the run's poses and the 4x4 that moves the run's map frame onto the ground truth."""
     topic = log.pose_topic()
     gt = log.poses.get(GT_POSE)
     if not gt:
@@ -274,17 +272,16 @@ def eval_poses(log: RunLog) -> tuple[dict, np.ndarray | None]:
         result["lost_frames"] = int(np.sum(np.array(list(log.states.values())) == TrackingState.LOST))
     stats, alignment, _ = pose_errors(est, gt)
     result.update(stats)
-    if alignment is not None:  # the map is moved by what its cameras saw, not by their positions alone
-        common = sorted(set(est) & set(gt))
-        alignment = trajectory.view_alignment(np.stack([est[t] for t in common]), np.stack([gt[t] for t in common]))
     return result, alignment
 
 
 def pose_errors(est: dict[int, np.ndarray], ref: dict[int, np.ndarray]) -> tuple[dict, np.ndarray | None, tuple]:
     """ATE (SE(3)-aligned, straight drives included) and RPE over 1 frame and 1 s of `est`
     against `ref`, both keyed by log time (every channel carries its frame's log time, so
-    frames pair exactly); the 4x4 that moves `est`'s frame onto `ref`'s; the per-frame
-    deviation after alignment (log times, metres). The same functions the tests check against evo."""
+    frames pair exactly); the 4x4 that moves `est`'s frame, and the map made in it, onto `ref`'s
+    (trajectory.view_alignment: by what the cameras saw, where the ATE aligns the positions
+    only); the per-frame deviation after the ATE's alignment (log times, metres). The same
+    functions the tests check against evo."""
     common = sorted(set(est) & set(ref))
     if len(common) < 3:
         return {"skipped": f"only {len(common)} frames have both poses"}, None, ([], [])
@@ -300,7 +297,7 @@ def pose_errors(est: dict[int, np.ndarray], ref: dict[int, np.ndarray]) -> tuple
     worst = int(np.argmax(dev))
     out["max_deviation"] = {"m": float(dev[worst]), "log_time": int(common[worst]),
                             "s": float((common[worst] - common[0]) / 1e9)}
-    return out, r.alignment, (common, dev.tolist())
+    return out, trajectory.view_alignment(E, Q), (common, dev.tolist())
 
 
 def eval_map(log: RunLog, alignment: np.ndarray | None, plots: dict | None = None) -> dict:

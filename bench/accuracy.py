@@ -10,8 +10,9 @@ the total), and the ATE; then the mean and the worst session.
 The anchor is the thesis (table 4.17: mean IoU 0.78-0.81 per room); figures are not asserted.
 
 Sessions are kept under --out (default recordings/accuracy), so a second run only re-runs
-what the cache does not hold. A full run (6 rooms x 90 and 600 frames, two flows) takes
-about an hour on two cores; `--frames 90` alone about 10 minutes.
+what the cache does not hold. A full run from nothing (6 rooms x 90 and 600 frames, two flows,
+the simulation included) took 15 minutes on two cores in session 16, `--frames 90` alone 4; with
+the sessions and the other stages cached, a map change is judged in about 5.
 
     python bench/accuracy.py [--frames 90 600] [--rooms conference kitchen ...] [--seed 701]
                              [--flows default] [--set map.pose_topic=... --suffix -stream]

@@ -570,8 +570,9 @@ def train_frozen(samples: Samples, cfg: TrainConfig, val: Samples | None = None,
             if cfg.max_steps is not None and step >= cfg.max_steps:
                 break
             b = order[s:s + cfg.batch]
-            value = head_loss(net.from_pooled(f_tr[b], z_tr[b]), net.from_pooled(f_tr[b], z_tr[b], prior_grad=False),
-                              y_tr[b], weight, cfg.other_weight)
+            logits = net.from_pooled(f_tr[b], z_tr[b])
+            unsure = net.from_pooled(f_tr[b], z_tr[b], prior_grad=False) if cfg.other_weight > 0 else logits
+            value = head_loss(logits, unsure, y_tr[b], weight, cfg.other_weight)
             opt.zero_grad()
             value.backward()
             opt.step()

@@ -437,13 +437,19 @@ def class_votes(classified, det):
     return {h.class_id: float(h.score) / total for h in hyps}, score, min(1.0, total / score)
 
 
+def depth_grid(depth: np.ndarray, stride: int, smooth: int, sigma: float) -> np.ndarray:
+    """Every `stride`-th pixel of a depth image (uint16 mm or float metres) in metres, smoothed as
+    `smooth_depth` does (0: no depth)."""
+    z = smooth_depth(depth.astype(np.float32) * (0.001 if depth.dtype == np.uint16 else 1.0), smooth, sigma)
+    return z[::stride, ::stride]
+
+
 def backproject(depth: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int, smooth: int, sigma: float,
-                max_depth: float):
+                max_depth: float, grid: np.ndarray | None = None):
     """(map-frame points, depth, pixel u, v) of every `stride`-th pixel of a depth image (uint16
     mm or float metres), smoothed as `smooth_depth` does, from 0.1 m to `max_depth`; K is the
-    row-major 3 x 3 camera matrix, T the camera pose."""
-    z = smooth_depth(depth.astype(np.float32) * (0.001 if depth.dtype == np.uint16 else 1.0), smooth, sigma)
-    z = z[::stride, ::stride]
+    row-major 3 x 3 camera matrix, T the camera pose; `grid`: that image's depth_grid, if made."""
+    z = depth_grid(depth, stride, smooth, sigma) if grid is None else grid
     v, u = np.mgrid[0:depth.shape[0]:stride, 0:depth.shape[1]:stride]
     ok = (z > 0.1) & (z < max_depth) & np.isfinite(z)
     z, u, v = z[ok], u[ok], v[ok]
@@ -460,7 +466,7 @@ def drawn(out: list[Output]) -> list[Output]:
 
 class Map(Stage):
     name = "map"
-    version = "19"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
+    version = "20"  # 3: pieces over wholes, min_score, plain wall or floor not mapped; /matlens/map/markers;
     # 4: each object's class (class_id) fused from /matlens/detections/classified (class_min_objectness: off
     # by default, so the same output); 5: walls that bound the view found small, sought first and remembered;
     # flush patches judged against the same wall; one-view patches not shown; materials weighed by the
@@ -482,7 +488,8 @@ class Map(Stage):
     # with too little free wall to compare with is judged again once the objects judged plain count as free;
     # 17: a narrow upright plane 0.016 apart in hue from the walls is an object's side (NARROW_HUE, was 0.025);
     # 18: a shown object's material pools that of its duplicates the class head names the same (MapObject.pooled);
-    # 19: propagation fills no voxel on the floor (a slam pose's tilt lifts floor out of its band)
+    # 19: propagation fills no voxel on the floor (a slam pose's tilt lifts floor out of its band); 20: a voxel
+    # seen through more often than seen is free space, in no object and not in the map (`carve`)
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),
@@ -525,6 +532,8 @@ class Map(Stage):
               "say (comma-separated; the thesis's polyester screens, a person)"),
         Param("snapshot_every", int, 10, "objects and voxels every n processed frames (0: the final map only)",
               min=0),
+        Param("carve", bool, True, "a voxel that more keyframes saw through than saw (a flying pixel at an "
+              "object's edge) is left out of the map (VoxelMap.see_through)"),
         Param("flush_trim", bool, True, "a flush object (a poster, a door, a mat) keeps the voxels of its box whose points' "
               "mean colour is nearer its colour than the rest of its wall's"),
     )
@@ -618,7 +627,10 @@ class Map(Stage):
         K = np.asarray(frame.messages[c["info_topic"]].k, np.float64)
         if K[0] <= 0 or K[4] <= 0:
             raise StageError(f"map: {c['info_topic']} has no intrinsics (K is zero)")
-        pts, z, u, v = backproject(depth, K, T, c["stride"], c["smooth"], c["disparity_sigma"], c["max_depth"])
+        grid = depth_grid(depth, c["stride"], c["smooth"], c["disparity_sigma"])
+        if c["carve"]:
+            self.vmap.see_through(T, K, grid, c["stride"], c["disparity_sigma"])
+        pts, z, u, v = backproject(depth, K, T, c["stride"], c["smooth"], c["disparity_sigma"], c["max_depth"], grid)
         rgb_msg = frame.get(c["rgb_topic"])
         rgb = None
         if rgb_msg is not None:
@@ -892,7 +904,7 @@ class Map(Stage):
         objects; see the module docstring."""
         c = self.config
         vm = self.vmap
-        keep = np.flatnonzero(vm.obs >= c["min_voxel_obs"])
+        keep = np.flatnonzero((vm.obs >= c["min_voxel_obs"]) & ~vm.carved())
         keys = vm.keys[keep]  # sorted
         ijk = unpack(keys)
         n = len(keys)
@@ -929,13 +941,17 @@ class Map(Stage):
         is left out rather than merged, so its stray voxels do not join the other; its materials
         join the other's (self.evidence) when the class head names both the same."""
         c = self.config
+        vm = self.vmap
         kept: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         plain = _PlainStructure(self)
         order = sorted(range(len(self.objects)), key=lambda i: -self.objects[i].observations)
         members, named, verdict, duplicates = {}, {}, {}, {}
+        carved = vm.keys[vm.carved()] if len(vm.keys) else vm.keys
         for o in order:
             obj = self.objects[o]
-            members[o] = obj.members(c["member_ratio"], c["min_hits"])
+            mk, ms = obj.members(c["member_ratio"], c["min_hits"])
+            solid = ~np.isin(mk, carved, assume_unique=True)  # no voxel of free space
+            members[o] = mk[solid], ms[solid]
             cls = obj.object_class(c["class_threshold"], c["class_min_objectness"])[0] if obj.class_weight > 0 else UNKNOWN
             named[o] = cls if cls != UNKNOWN else False
             verdict[o] = plain(members[o][0], obj.observations, named[o]) if len(members[o][0]) else True

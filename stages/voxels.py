@@ -10,6 +10,7 @@ and, among equals, those seen longest ago, down to 80 % of the cap.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
@@ -56,6 +57,10 @@ def dilated_rows(keys: np.ndarray, members: np.ndarray) -> np.ndarray:
     return mask
 
 
+CARVE_RATIO = 2.0  # a voxel is free space once seen through this many times more often than seen (OctoMap's
+# log-odds of a hit, 0.85, and a miss, 0.4: about two misses outweigh a hit)
+
+
 class VoxelMap:
     def __init__(self, voxel_size: float, max_voxels: int):
         self.voxel_size = voxel_size
@@ -66,6 +71,7 @@ class VoxelMap:
         self.rgb_sum = np.zeros((0, 3), np.float64)
         self.last = np.zeros(0, np.int32)
         self.structure = np.zeros(0, np.uint32)  # keyframes in which the voxel lay on a wall or the floor
+        self.through = np.zeros(0, np.uint32)  # keyframes that saw a surface beyond the voxel (see_through)
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -85,8 +91,8 @@ class VoxelMap:
         if new.any():
             at = rows[new]  # where the new keys go, keeping the arrays sorted
             self.keys = np.insert(self.keys, at, uniq[new])
-            self.obs, self.points, self.last, self.structure = (np.insert(a, at, 0) for a in
-                                                                (self.obs, self.points, self.last, self.structure))
+            self.obs, self.points, self.last, self.structure, self.through = (
+                np.insert(a, at, 0) for a in (self.obs, self.points, self.last, self.structure, self.through))
             self.rgb_sum = np.insert(self.rgb_sum, at, 0.0, axis=0)
             rows = np.searchsorted(self.keys, uniq)
         self.obs[rows] += 1
@@ -106,6 +112,37 @@ class VoxelMap:
         keep = np.sort(order[len(order) - target:])  # (still sorted by key)
         self.keys, self.obs, self.points = self.keys[keep], self.obs[keep], self.points[keep]
         self.rgb_sum, self.last, self.structure = self.rgb_sum[keep], self.last[keep], self.structure[keep]
+        self.through = self.through[keep]
+
+    def see_through(self, T: np.ndarray, K: np.ndarray, grid: np.ndarray, stride: int, sigma: float) -> None:
+        """Count a keyframe against each voxel it saw through: every depth of `grid` (a depth_grid:
+        metres at every `stride`-th pixel, 0 none) over the voxel's image (a square as wide as its
+        diagonal) lies beyond it by more than two voxels and three times the depth noise (`sigma`
+        in inverse metres). A flying pixel at an object's edge, smoothed halfway to the wall
+        behind, puts a voxel in the air once; the views from elsewhere see the wall through it. A
+        voxel the edge of a surface only grazes keeps a pixel of that surface in its square."""
+        if not len(self.keys):
+            return
+        cam = ((unpack(self.keys) + 0.5) * self.voxel_size - T[:3, 3]) @ T[:3, :3]
+        z = cam[:, 2]
+        ahead = np.flatnonzero(z > 0.1)
+        z = z[ahead]
+        gu = np.floor((K[0] * cam[ahead, 0] / z + K[2]) / stride).astype(np.int64)
+        gv = np.floor((K[4] * cam[ahead, 1] / z + K[5]) / stride).astype(np.int64)
+        h, w = grid.shape
+        inside = (gu >= 0) & (gu < w) & (gv >= 0) & (gv < h)
+        ahead, z, gu, gv = ahead[inside], z[inside], gu[inside], gv[inside]
+        # the nearest depth in a 3 x 3 window, of the pixels that have one (a depth jump's pixels have
+        # none: smooth_depth drops them); none at all is no evidence
+        nearest = cv2.erode(np.where(grid > 0, grid, np.inf).astype(np.float32), np.ones((3, 3), np.uint8),
+                            borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+        seen = nearest[gv, gu]
+        beyond = np.isfinite(seen) & (seen > z + np.maximum(2 * self.voxel_size, 3 * sigma * z * z))
+        self.through[ahead[beyond]] += 1
+
+    def carved(self) -> np.ndarray:
+        """Per voxel: seen through (see_through) in at least two keyframes and more often than seen."""
+        return (self.through >= 2) & (self.through > CARVE_RATIO * self.obs)
 
     def colours(self, rows=slice(None)) -> np.ndarray:
         """Mean colour (uint8 RGB) of the voxels at `rows` (all by default)."""

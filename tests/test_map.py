@@ -151,21 +151,24 @@ def _header(t):
                         stamp=REGISTRY.new("builtin_interfaces/msg/Time", sec=t // 10**9, nanosec=t % 10**9))
 
 
-def _wall_and_box_frames(n=8, w=320, h=240, f=300.0, margins=None, materials=None, slide=0.6):
+def _wall_and_box_frames(n=8, w=320, h=240, f=300.0, margins=None, materials=None, slide=0.6, halo=()):
     """A wall 3 m away filling the view and a 0.4 m square face 2 m away, from n camera positions
     `slide` m apart end to end; its 2D box has a margin of wall all round (`margins[i]` px, 20
-    by default) and the material stage calls it `materials[i]` (wood by default) at confidence 8."""
+    by default) and the material stage calls it `materials[i]` (wood by default) at confidence 8.
+    In the frames `halo`, the 6 cm of wall beside the face's right edge read 2.06 m: flying pixels."""
     cx, cy = w / 2, h / 2
     info = REGISTRY.new("sensor_msgs/msg/CameraInfo", height=h, width=w, k=[f, 0, cx, 0, f, cy, 0, 0, 1])
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     rng = np.random.default_rng(1)
     for i in range(n):
         t = 10**9 * (i + 1)
-        shift = slide * (i / (n - 1) - 0.5)        # camera x in the map frame
+        shift = slide * (i / (n - 1) - 0.5)        # camera x in the map frame (the face: x -0.2 to 0.2)
         x, y = (u - cx) / f, (v - cy) / f          # ray directions at z = 1
         z = np.full((h, w), 3.0)
         on_box = (np.abs(x * 2.0 + shift) <= 0.2) & (np.abs(y * 2.0) <= 0.2)
         z[on_box] = 2.0
+        if i in halo:
+            z[(x * 2.06 + shift > 0.2) & (x * 2.06 + shift <= 0.26) & (np.abs(y * 2.06) <= 0.2)] = 2.06
         z = z + rng.normal(0, 0.004, z.shape)
         depth = np.round(z * 1000).astype(np.uint16)
         cols = np.flatnonzero(on_box.any(0))
@@ -182,7 +185,7 @@ def _wall_and_box_frames(n=8, w=320, h=240, f=300.0, margins=None, materials=Non
         mats = REGISTRY.new("matlens_msgs/msg/MaterialArray", header=_header(t), classes=list(MATERIALS),
                             materials=[material_of("0", materials[i] if materials else "wood", 8.0)])
         pose = REGISTRY.new("geometry_msgs/msg/PoseStamped", header=_header(t), pose=REGISTRY.new(
-            "geometry_msgs/msg/Pose", position=REGISTRY.new("geometry_msgs/msg/Point", x=-shift, y=0.0, z=0.0),
+            "geometry_msgs/msg/Pose", position=REGISTRY.new("geometry_msgs/msg/Point", x=shift, y=0.0, z=0.0),
             orientation=REGISTRY.new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)))
         img = REGISTRY.new("sensor_msgs/msg/Image", header=_header(t), height=h, width=w, encoding="16UC1", step=2 * w,
                            data=depth.view(np.uint8).reshape(-1))
@@ -205,6 +208,31 @@ def test_background_around_a_box_is_not_absorbed(walls):
     face = (np.abs(centres[:, 2] - 2.0) < 0.1)
     assert wood.sum() >= 0.9 * face.sum() and face.sum() >= 80  # the face: about (0.4 / 0.04)^2 voxels
     assert set(np.unique(labels)) == {UNLABELLED, MATERIALS.index("wood")}
+
+
+def test_flying_pixels_beside_an_object_are_carved_by_the_views_that_see_the_wall_through_them():
+    """Two of ten views read 6 cm of the wall beside a face as 2.06 m, as a depth edge smoothed
+    towards the face does: the same depth cluster as the face, so map v19 labels that strip wood.
+    The other views see the wall 3 m away through it (VoxelMap.see_through); map v20 leaves it out
+    of the map, and keeps every voxel of the face."""
+    def mapped(carve: bool):
+        stage = Map(every=1, snapshot_every=0, carve=carve)
+        stage.setup()
+        for frame in _wall_and_box_frames(n=10, halo=(0, 1)):
+            stage.process(frame)
+        vox = {o.topic: o.msg for o in stage.finish()}["/matlens/map/voxels"]
+        return (np.asarray(vox.ijk).reshape(-1, 3) + 0.5) * vox.voxel_size, np.asarray(vox.labels)
+
+    for carve in (False, True):
+        centres, labels = mapped(carve)
+        strip = (centres[:, 0] > 0.2) & (centres[:, 0] < 0.27) & (np.abs(centres[:, 2] - 2.06) < 0.03)
+        face = (np.abs(centres[:, 0]) < 0.2) & (np.abs(centres[:, 2] - 2.0) < 0.03)
+        wood = labels == MATERIALS.index("wood")
+        if not carve:
+            assert (strip & wood).sum() >= 10  # the v19 map: the strip is the face's
+        else:
+            assert strip.sum() == 0
+            assert face.sum() >= 80 and wood[face].all()
 
 
 def _cube(origin, n=10):

@@ -11,6 +11,11 @@ networks spend nothing on frames the map would skip).
   smooth_depth: without it D435 noise at 3 m smears every surface over a 20 cm thick shell),
   every `stride`-th pixel up to `max_depth`, is back-projected with the frame's pose into the
   voxel hash of stages/voxels.py (colour, observation counts, bounded by `max_voxels`).
+- Free space (`carve`): each mapped frame also counts, per voxel of the map, whether its depth
+  around the voxel's pixel lies beyond it (VoxelMap.see_through). A voxel seen through twice as
+  often as seen, and at least twice, is free space (OctoMap's odds of a hit and a miss): the
+  flying pixels a depth edge leaves in the air beside an object. It is in no object and not in
+  the map.
 - Structure: points within `floor_clearance` of the floor and points on walls are structure;
   each voxel counts the frames it was. Walls (_walls) are the frame's vertical planes 1.2 m
   tall holding `wall_fraction` of its points, or a fifth of that when the plane bounds the

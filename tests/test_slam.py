@@ -382,6 +382,20 @@ def test_a_handheld_camera_is_tracked_without_the_rover_model(tmp_path):
     assert len(gs) == 600 and ate(gs, gT, ps, pT)["rmse"] < 0.02
 
 
+@pytest.mark.xfail(strict=True, reason="known failure (README, handheld): a wall and the floor with two small "
+                   "boxes before it leave the odometry a line to slide along; slam loses the drive")
+def test_a_handheld_camera_is_tracked_before_a_bare_wall_and_the_floor(tmp_path):
+    """Experiments, 3 s handheld (seed 43): the camera turns from the room to a wall and the floor
+    3.6 m away with two cardboard boxes before it (frames 36-47). Slam v7 loses 37 of the 90
+    frames and is 16 cm off on the rest (session 17). When it holds, this passes: make it a test."""
+    simulate(tmp_path / "h", "experiments", frames=90, seed=43, motion="handheld", quiet=True)
+    out = _run(tmp_path, tmp_path / "h", "hand")
+    assert sum(s.state == LOST for _, s in out[STATE]) <= 2
+    gs, gT = from_pose_messages([o for _, o in _truth(tmp_path / "h")])
+    ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
+    assert ate(gs, gT, ps, pT)["rmse"] < 0.02
+
+
 def test_under_the_rover_locks_no_loop_edge_is_sought_by_global_registration():
     """A loop edge under the floor and wall locks must lie within loop_reach of the estimate,
     which the estimate and its four shifts seed already: the RANSAC seed (0.4 s a try) is

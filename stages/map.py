@@ -12,8 +12,8 @@ networks spend nothing on frames the map would skip).
   every `stride`-th pixel up to `max_depth`, is back-projected with the frame's pose into the
   voxel hash of stages/voxels.py (colour, observation counts, bounded by `max_voxels`).
 - Free space (`carve`): each mapped frame also counts, per voxel of the map, whether its depth
-  around the voxel's pixel lies beyond it (VoxelMap.see_through). A voxel seen through twice as
-  often as seen, and at least twice, is free space (OctoMap's odds of a hit and a miss): the
+  around the voxel's pixel lies beyond it (VoxelMap.see_through). A voxel seen through more than
+  twice as often as seen is free space (OctoMap's odds of a hit and a miss): the
   flying pixels a depth edge leaves in the air beside an object. It is in no object and not in
   the map.
 - Structure: points within `floor_clearance` of the floor and points on walls are structure;
@@ -537,8 +537,8 @@ class Map(Stage):
               "say (comma-separated; the thesis's polyester screens, a person)"),
         Param("snapshot_every", int, 10, "objects and voxels every n processed frames (0: the final map only)",
               min=0),
-        Param("carve", bool, True, "a voxel that more keyframes saw through than saw (a flying pixel at an "
-              "object's edge) is left out of the map (VoxelMap.see_through)"),
+        Param("carve", bool, True, "a voxel that keyframes saw through more than twice as often as they saw it "
+              "(a flying pixel at an object's edge) is left out of the map (VoxelMap.see_through)"),
         Param("flush_trim", bool, True, "a flush object (a poster, a door, a mat) keeps the voxels of its box whose points' "
               "mean colour is nearer its colour than the rest of its wall's"),
     )

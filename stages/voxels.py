@@ -57,7 +57,7 @@ def dilated_rows(keys: np.ndarray, members: np.ndarray) -> np.ndarray:
     return mask
 
 
-CARVE_RATIO = 2.0  # a voxel is free space once seen through this many times more often than seen (OctoMap's
+CARVE_RATIO = 2.0  # a voxel is free space once seen through more than this many times as often as seen (OctoMap's
 # log-odds of a hit, 0.85, and a miss, 0.4: about two misses outweigh a hit)
 
 
@@ -115,12 +115,13 @@ class VoxelMap:
         self.through = self.through[keep]
 
     def see_through(self, T: np.ndarray, K: np.ndarray, grid: np.ndarray, stride: int, sigma: float) -> None:
-        """Count a keyframe against each voxel it saw through: every depth of `grid` (a depth_grid:
-        metres at every `stride`-th pixel, 0 none) over the voxel's image (a square as wide as its
-        diagonal) lies beyond it by more than two voxels and three times the depth noise (`sigma`
-        in inverse metres). A flying pixel at an object's edge, smoothed halfway to the wall
-        behind, puts a voxel in the air once; the views from elsewhere see the wall through it. A
-        voxel the edge of a surface only grazes keeps a pixel of that surface in its square."""
+        """Count a keyframe against each voxel it saw through: the nearest depth of `grid` (a
+        depth_grid: metres at every `stride`-th pixel, 0 none) in the 3 x 3 samples around the
+        voxel's centre, of those that have one, lies beyond it by more than two voxels and three
+        times the depth noise (`sigma` in inverse metres). Depth past the map's `max_depth` counts:
+        a far wall seen through a voxel is evidence, if too noisy to map. A flying pixel at an
+        object's edge, smoothed halfway to the wall behind, puts a voxel in the air once; the views
+        from elsewhere see the wall through it."""
         if not len(self.keys):
             return
         cam = ((unpack(self.keys) + 0.5) * self.voxel_size - T[:3, 3]) @ T[:3, :3]
@@ -141,8 +142,9 @@ class VoxelMap:
         self.through[ahead[beyond]] += 1
 
     def carved(self) -> np.ndarray:
-        """Per voxel: seen through (see_through) in at least two keyframes and more often than seen."""
-        return (self.through >= 2) & (self.through > CARVE_RATIO * self.obs)
+        """Per voxel: seen through (see_through) more than CARVE_RATIO times as often as seen (a
+        voxel exists once seen, so a voxel seen once must be seen through three times)."""
+        return self.through > CARVE_RATIO * self.obs
 
     def colours(self, rows=slice(None)) -> np.ndarray:
         """Mean colour (uint8 RGB) of the voxels at `rows` (all by default)."""

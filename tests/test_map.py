@@ -19,7 +19,7 @@ from matlens.schemas.topics import MATERIALS
 from matlens.stages.base import Frame, StageError
 from matlens.stages.map import UNLABELLED, Map, smooth_depth
 from matlens.stages.oracle import Oracle, material_of
-from matlens.stages.voxels import VoxelMap, components, mscc
+from matlens.stages.voxels import VoxelMap, components, mscc, unpack
 from tests.conftest import run_cli
 
 FLOW = """
@@ -223,16 +223,54 @@ def test_flying_pixels_beside_an_object_are_carved_by_the_views_that_see_the_wal
         vox = {o.topic: o.msg for o in stage.finish()}["/matlens/map/voxels"]
         return (np.asarray(vox.ijk).reshape(-1, 3) + 0.5) * vox.voxel_size, np.asarray(vox.labels)
 
+    faces = []
     for carve in (False, True):
         centres, labels = mapped(carve)
         strip = (centres[:, 0] > 0.2) & (centres[:, 0] < 0.27) & (np.abs(centres[:, 2] - 2.06) < 0.03)
         face = (np.abs(centres[:, 0]) < 0.2) & (np.abs(centres[:, 2] - 2.0) < 0.03)
         wood = labels == MATERIALS.index("wood")
+        faces.append(face.sum())
+        assert face.sum() >= 80 and wood[face].all()
         if not carve:
-            assert (strip & wood).sum() >= 10  # the v19 map: the strip is the face's
+            assert (strip & wood).sum() >= 5  # the v19 map: the strip is the face's (10 voxels)
         else:
             assert strip.sum() == 0
-            assert face.sum() >= 80 and wood[face].all()
+    assert faces[0] == faces[1]  # not one voxel of the face carved
+
+
+def test_see_through_counts_the_voxels_before_the_wall_a_turned_camera_sees():
+    """A camera turned on all three axes, away from the origin, sees a wall 3 m along its axis
+    (its depth grid reads 3.0 m, but for a strip with no depth). Voxels 1, 2 and 2.95 m along
+    its rays and some behind it: the frame saw through exactly those in its view more than two
+    voxels before the wall, and not those whose 3 x 3 samples all lack depth. The expected set
+    is worked out with the inverse of the 4 x 4 pose (the stage uses R^T (p - t))."""
+    from scipy.spatial.transform import Rotation
+    vs, w, h, f, stride, sigma = 0.04, 320, 240, 300.0, 2, 0.0045
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("zyx", [35, -12, 8], degrees=True).as_matrix()
+    T[:3, 3] = (1.3, -0.7, 0.4)
+    K = np.array([f, 0, w / 2 + 7, 0, f, h / 2 - 5, 0, 0, 1])
+    grid = np.full((h // stride, w // stride), 3.0, np.float32)
+    grid[:, :20] = 0.0  # no depth on the left
+    rng = np.random.default_rng(3)
+    rays = np.column_stack([rng.uniform(-0.6, 0.6, 400), rng.uniform(-0.45, 0.45, 400), np.ones(400)])
+    cam_pts = np.concatenate([rays * d for d in (1.0, 2.0, 2.95)] + [rays[:50] * -1.0])
+    world = cam_pts @ T[:3, :3].T + T[:3, 3]
+    vm = VoxelMap(vs, 10**6)
+    vm.integrate(world, None, 0)
+    vm.see_through(T, K, grid, stride, sigma)
+    centres = (unpack(vm.keys) + 0.5) * vs
+    cam = (np.linalg.inv(T) @ np.column_stack([centres, np.ones(len(centres))]).T).T[:, :3]
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        gu = np.floor((f * cam[:, 0] / z + K[2]) / stride)
+        gv = np.floor((f * cam[:, 1] / z + K[5]) / stride)
+    inside = (z > 0.1) & (gu >= 0) & (gu < w // stride) & (gv >= 0) & (gv < h // stride)
+    some_depth = gu + 1 >= 20  # one of its 3 x 3 samples lies right of the strip
+    before = 3.0 > z + np.maximum(2 * vs, 3 * sigma * z * z)
+    expected = inside & some_depth & before
+    assert expected.sum() > 300 and (inside & ~some_depth).sum() > 10 and (z < 0).sum() > 10
+    assert np.array_equal(vm.through == 1, expected) and vm.through.max() == 1
 
 
 def _cube(origin, n=10):

@@ -382,7 +382,7 @@ def test_a_handheld_camera_is_tracked_without_the_rover_model(tmp_path):
     assert len(gs) == 600 and ate(gs, gT, ps, pT)["rmse"] < 0.02
 
 
-@pytest.mark.xfail(strict=True, reason="known failure (README, handheld): a wall and the floor with two small "
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="known failure (README, handheld): a wall and the floor with two small "
                    "boxes before it leave the odometry a line to slide along; slam loses the drive")
 def test_a_handheld_camera_is_tracked_before_a_bare_wall_and_the_floor(tmp_path):
     """Experiments, 3 s handheld (seed 43): the camera turns from the room to a wall and the floor

@@ -494,7 +494,7 @@ class Map(Stage):
     # 17: a narrow upright plane 0.016 apart in hue from the walls is an object's side (NARROW_HUE, was 0.025);
     # 18: a shown object's material pools that of its duplicates the class head names the same (MapObject.pooled);
     # 19: propagation fills no voxel on the floor (a slam pose's tilt lifts floor out of its band); 20: a voxel
-    # seen through more often than seen is free space, in no object and not in the map (`carve`)
+    # seen through more than twice as often as seen is free space, in no object and not in the map (`carve`)
     NARROW_WALL = 1.0  # metres along the floor: a wall found narrower must have the other walls' colour
     params = (
         Param("depth_topic", str, DEPTH), Param("rgb_topic", str, COLOR, "colour for the voxels (optional)"),

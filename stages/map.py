@@ -239,10 +239,7 @@ class _PlainStructure:
     def _prepare(self) -> None:
         """The whole map's voxel positions, kinds, colours and free structure (the costly part)."""
         vm = self.vm
-        hit = [o.keys for o in self.stage.objects]
-        # the structure to compare with: what no object ever took (a door's voxels are structure too),
-        # nor touches: a door's edge voxel mixes the door's colour into the wall's
-        self.free = self.structure & ~dilated_rows(vm.keys, np.concatenate(hit)) if hit else self.structure
+        self._free_of_objects(set())
         self.ijk = unpack(vm.keys)
         floor = self.stage.floor_height() if self.stage.up is not None else None
         height = ((self.ijk + 0.5) * vm.voxel_size) @ self.stage.up if floor is not None else None
@@ -300,6 +297,12 @@ class _PlainStructure:
         free wall or floor from now on: a strip of wall a detection took beside a door is wall."""
         if self.ijk is None or not plain:
             return
+        self._free_of_objects(plain)
+
+    def _free_of_objects(self, plain: set[int]) -> None:
+        """The structure to compare with: what no object (but those judged `plain`) ever took (a
+        door's voxels are structure too), nor touches: a door's edge voxel mixes the door's colour
+        into the wall's."""
         hit = [o.keys for i, o in enumerate(self.stage.objects) if i not in plain]
         self.free = self.structure & ~dilated_rows(self.vm.keys, np.concatenate(hit)) if hit else self.structure
 

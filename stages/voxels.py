@@ -135,7 +135,7 @@ class VoxelMap:
         ahead, z, gu, gv = ahead[inside], z[inside], gu[inside], gv[inside]
         # the nearest depth in a 3 x 3 window, of the pixels that have one (a depth jump's pixels have
         # none: smooth_depth drops them); none at all is no evidence
-        nearest = cv2.erode(np.where(grid > 0, grid, np.inf).astype(np.float32), np.ones((3, 3), np.uint8),
+        nearest = cv2.erode(np.where(grid > 0, grid, np.float32(np.inf)), np.ones((3, 3), np.uint8),
                             borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
         seen = nearest[gv, gu]
         beyond = np.isfinite(seen) & (seen > z + np.maximum(2 * self.voxel_size, 3 * sigma * z * z))

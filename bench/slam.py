@@ -45,8 +45,8 @@ def bare_odometry(session: Path, stage: Slam) -> float:
     K[:2] /= s
     Kt = o3d.core.Tensor(K)
     od = o3d.t.pipelines.odometry
-    method = {"point_to_plane": od.Method.PointToPlane, "hybrid": od.Method.Hybrid,
-              "intensity": od.Method.Intensity}[c["method"]]
+    method = {"point_to_plane": od.Method.PointToPlane, "hybrid": od.Method.Hybrid, "intensity": od.Method.Intensity,
+              "auto": od.Method.PointToPlane}[c["method"]]  # auto: the bench's session is a rover
     frames = [o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(np.ascontiguousarray(a, np.float32) / 255.0),
                                        o3d.t.geometry.Image(np.ascontiguousarray(d))) for a, d in zip(rgb, depth)]
     t0 = time.perf_counter()

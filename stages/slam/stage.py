@@ -71,8 +71,9 @@ class Passthrough:
 
 class Slam(Stage):
     name = "slam"
-    version = "7"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
-    # 6: the rover motion model corrects translation only; 7: no global (RANSAC) loop seed under the rover locks
+    version = "8"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
+    # 6: the rover motion model corrects translation only; 7: no global (RANSAC) loop seed under the rover locks;
+    # 8: fitness over the pixels with depth; a free camera tracks by hybrid odometry on vignetting-flattened grey
     stateless = False
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",
@@ -80,12 +81,13 @@ class Slam(Stage):
         Param("pose_topic", str, GT_POSE, "PoseStamped topic republished in passthrough mode"),
         Param("rgb_topic", str, COLOR), Param("depth_topic", str, DEPTH), Param("info_topic", str, COLOR_INFO),
         Param("tf_topic", str, TF_STATIC, "static transforms giving the base_link -> optical mount"),
-        Param("method", str, "point_to_plane", "dense odometry term",
-              choices=("point_to_plane", "hybrid", "intensity")),
+        Param("method", str, "auto", "dense odometry term (auto: point_to_plane on a rover, hybrid otherwise)",
+              choices=("auto", "point_to_plane", "hybrid", "intensity")),
         Param("scale", int, 2, "odometry works on every n-th pixel", min=1, max=4),
         Param("depth_max", float, 6.0, "depth beyond this is ignored, metres", min=0.5),
         Param("min_valid", float, 0.1, "share of pixels with depth a frame needs to be tracked", min=0.0, max=1.0),
-        Param("min_fitness", float, 0.3, "share of pixels in correspondence for a verified pose", min=0.0, max=1.0),
+        Param("min_fitness", float, 0.3, "share of the pixels with depth in correspondence for a verified pose",
+              min=0.0, max=1.0),
         Param("max_residual", float, 0.02, "largest inlier RMS residual of a verified pose, metres", min=0.0),
         Param("max_jump", float, 0.1, "largest departure from the constant-velocity prediction, metres", min=0.0),
         Param("max_speed", float, 2.0, "fastest plausible camera motion, m/s (the rover: 1.0)", min=0.0),
@@ -165,7 +167,8 @@ class Slam(Stage):
         if depth.shape[:2] != rgb.shape[:2]:
             raise StageError(f"slam: depth {depth.shape[1]}x{depth.shape[0]} is not aligned to colour "
                              f"{rgb.shape[1]}x{rgb.shape[0]}")
-        image, valid, pixels = rgbd(rgb, depth, c["scale"], c["depth_max"], c["min_valid"])
+        image, valid, pixels = rgbd(rgb, depth, c["scale"], c["depth_max"], c["min_valid"],
+                                     self.camera.vignetting)
         i, t = self.index, hdr.stamp.sec + hdr.stamp.nanosec * 1e-9
         self.index += 1
         if not self.keyframes:  # the first frame with enough depth starts the map (its origin)

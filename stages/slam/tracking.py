@@ -20,6 +20,8 @@ RESIDUAL = 0.1  # metres: the point-to-plane noise of one surface sample, as the
 
 od = o3d.t.pipelines.odometry
 METHODS = {"point_to_plane": od.Method.PointToPlane, "hybrid": od.Method.Hybrid, "intensity": od.Method.Intensity}
+HYBRID_SHARE = 0.8  # hybrid's fitness over point-to-plane's on the same frames, 0.75-0.89 over four handheld
+#                     rooms at 3-15 frames apart (it also drops pixels whose depth gradient is undefined)
 
 
 class Tracker:
@@ -28,16 +30,29 @@ class Tracker:
     def __init__(self, config: dict, camera: Camera, orb: OrbFeatures):
         self.config, self.camera, self.orb = config, camera, orb
 
+    def method(self) -> str:
+        """The odometry term: `auto` is point-to-plane on a rover (its motion model holds the
+        direction a wall and the floor leave free) and hybrid for a free camera, whose intensity
+        term holds it (DESIGN.md: the slide was 11-36 cm geometric, under 1 cm hybrid)."""
+        m = self.config["method"]
+        return m if m != "auto" else "point_to_plane" if self.camera.rover else "hybrid"
+
     def odometry(self, source, target, init: np.ndarray):
-        """(T_target_source, fitness, inlier rmse) of dense RGB-D odometry, or None if it fails."""
-        c = self.config
+        """(T_target_source, fitness, inlier rmse) of dense RGB-D odometry, or None if it fails. The
+        fitness is the share of the frame's depth pixels in correspondence as point-to-plane counts
+        them: open3d's counts every pixel, so a fifth without depth read as a fifth less overlap."""
+        c, method = self.config, self.method()
         try:
             r = od.rgbd_odometry_multi_scale(source, target, self.camera.K_small, o3d.core.Tensor(init), 1000.0,
                                              c["depth_max"], [od.OdometryConvergenceCriteria(n) for n in (10, 5, 3)],
-                                             METHODS[c["method"]], od.OdometryLossParams(0.07, 0.05, 0.1))
+                                             METHODS[method], od.OdometryLossParams(0.07, 0.05, 0.1))
         except RuntimeError:
             return None
-        return r.transformation.numpy(), float(r.fitness), float(r.inlier_rmse)
+        z = source.depth.as_tensor().numpy()
+        share = np.count_nonzero((z > 0) & (z < c["depth_max"] * 1000)) / z.size
+        if method == "hybrid":
+            share *= HYBRID_SHARE
+        return r.transformation.numpy(), min(float(r.fitness) / max(share, 1e-3), 1.0), float(r.inlier_rmse)
 
     def verified(self, image, kf: Keyframe, guess: np.ndarray, min_fitness: float | None = None,
                  check_jump: bool = True, after: np.ndarray | None = None, predicted: bool = False):

@@ -73,8 +73,8 @@ class Vignetting:
     and each frame's exposure, divided out of the grey image the intensity term compares: it
     assumes a point keeps its brightness wherever it lies in the image. b is the running mean of
     each frame's least-squares fit of log grey, held to [-1, 0] (a lens only darkens its corners):
-    one frame's fit follows the scene (on TUM fr1/rpy it swung from -2.2 to +3.3 in 8 frames), the
-    mean over many views follows the lens. Left in (28 % at the simulated D435's corners), hybrid
+    one frame's fit follows the scene (on TUM fr1/rpy from +0.17 to +0.94 in 8 frames: brighter
+    corners), the mean over many views follows the lens. Left in (28 % at the simulated D435's corners), hybrid
     odometry seeded at the truth slid 14-20 cm along a wall on noise-free depth (experiments
     handheld, frames 51-55); divided out, under 1 cm."""
 

@@ -59,13 +59,18 @@ def rgbd(rgb: np.ndarray, depth: np.ndarray, scale: int, depth_max: float, min_v
     pixels with depth, the pixel count). Its colour is grey flattened by `vignetting` (without
     one, only the exposure is divided out)."""
     small_d = np.ascontiguousarray(depth[::scale, ::scale])
-    valid = float(np.mean((small_d > 0) & (small_d < depth_max * 1000)))
+    valid = depth_share(small_d, depth_max)
     if valid < min_valid:
         return None, valid, small_d.size
     small_c = rgb[::scale, ::scale]
     if vignetting is not None:
         vignetting.learn(small_c)
     return (vignetting or Vignetting()).image(small_c, o3d.t.geometry.Image(small_d)), valid, small_d.size
+
+
+def depth_share(depth_mm: np.ndarray, depth_max: float) -> float:
+    """The share of pixels with a depth the odometry uses (above 0, under `depth_max` metres)."""
+    return np.count_nonzero((depth_mm > 0) & (depth_mm < depth_max * 1000)) / depth_mm.size
 
 
 class Vignetting:

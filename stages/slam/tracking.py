@@ -10,7 +10,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
-from .camera import Camera
+from .camera import Camera, depth_share
 from .keyframes import Keyframe, OrbFeatures
 from .rover import onto_axis
 from .se3 import blend, exp, rotation_deg
@@ -48,8 +48,7 @@ class Tracker:
                                              METHODS[method], od.OdometryLossParams(0.07, 0.05, 0.1))
         except RuntimeError:
             return None
-        z = source.depth.as_tensor().numpy()
-        share = np.count_nonzero((z > 0) & (z < c["depth_max"] * 1000)) / z.size
+        share = depth_share(source.depth.as_tensor().numpy(), c["depth_max"])
         if method == "hybrid":
             share *= HYBRID_SHARE
         return r.transformation.numpy(), min(float(r.fitness) / max(share, 1e-3), 1.0), float(r.inlier_rmse)

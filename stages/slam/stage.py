@@ -71,9 +71,11 @@ class Passthrough:
 
 class Slam(Stage):
     name = "slam"
-    version = "8"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
+    version = "9"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
     # 6: the rover motion model corrects translation only; 7: no global (RANSAC) loop seed under the rover locks;
-    # 8: fitness over the pixels with depth; a free camera tracks by hybrid odometry on vignetting-flattened grey
+    # 8: fitness over the pixels with depth; a free camera tracks by hybrid odometry on vignetting-flattened grey;
+    # 9: a free camera's hybrid solve is seeded by an intensity solve, the frame's grey gain-matched to the
+    # keyframe's; its keyframes follow the geometric overlap rather than the odometry's fitness
     stateless = False
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",
@@ -81,8 +83,9 @@ class Slam(Stage):
         Param("pose_topic", str, GT_POSE, "PoseStamped topic republished in passthrough mode"),
         Param("rgb_topic", str, COLOR), Param("depth_topic", str, DEPTH), Param("info_topic", str, COLOR_INFO),
         Param("tf_topic", str, TF_STATIC, "static transforms giving the base_link -> optical mount"),
-        Param("method", str, "auto", "dense odometry term (auto: point_to_plane on a rover, hybrid otherwise)",
-              choices=("auto", "point_to_plane", "hybrid", "intensity")),
+        Param("method", str, "auto", "dense odometry term (auto: point_to_plane on a rover, intensity_hybrid "
+              "otherwise: intensity, then hybrid from its result)",
+              choices=("auto", "point_to_plane", "hybrid", "intensity", "intensity_hybrid")),
         Param("scale", int, 2, "odometry works on every n-th pixel", min=1, max=4),
         Param("depth_max", float, 6.0, "depth beyond this is ignored, metres", min=0.5),
         Param("min_valid", float, 0.1, "share of pixels with depth a frame needs to be tracked", min=0.0, max=1.0),
@@ -190,7 +193,8 @@ class Slam(Stage):
         self._accept(i, frame.log_time, hdr, kf, T_kf, pose, t)
         self.lost = False
         inliers = int(fitness * valid * pixels)
-        if not (state == TrackingState.RELOCALIZED or is_new_keyframe(T_kf, fitness, c)):  # relocalised: a keyframe,
+        held = fitness if self.camera.rover else self.tracker.overlap(image, kf.image, T_kf)
+        if not (state == TrackingState.RELOCALIZED or is_new_keyframe(T_kf, held, c)):  # relocalised: a keyframe,
             return self._pose_out(hdr, pose, state, False, kf, inliers, rmse)              # linked into the graph
         new = self._add_keyframe(i, image, rgb, depth, pose, kf)
         self.frames[-1] = (frame.log_time, hdr, new.id, np.eye(4))

@@ -19,7 +19,12 @@ RESIDUAL = 0.1  # metres: the point-to-plane noise of one surface sample, as the
 #                 depth errors are centimetres at 3 m and correlated over neighbouring pixels)
 
 od = o3d.t.pipelines.odometry
-METHODS = {"point_to_plane": od.Method.PointToPlane, "hybrid": od.Method.Hybrid, "intensity": od.Method.Intensity}
+# each method is one or more odometry solves, each seeded by the one before: open3d's hybrid term
+# does not converge from a few centimetres off (a 4-8 cm seed ends 2.3-5.2 cm off, even on noise-free
+# depth without blur), while intensity alone converges from there but keeps a bias (0.5-0.8 cm);
+# intensity, then hybrid from its result, lands within 0.1-0.4 cm from every such seed (DESIGN.md)
+METHODS = {"point_to_plane": (od.Method.PointToPlane,), "hybrid": (od.Method.Hybrid,),
+           "intensity": (od.Method.Intensity,), "intensity_hybrid": (od.Method.Intensity, od.Method.Hybrid)}
 HYBRID_SHARE = 0.8  # hybrid's fitness over point-to-plane's on the same frames, 0.75-0.89 over four handheld
 #                     rooms at 3-15 frames apart (it also drops pixels whose depth gradient is undefined)
 
@@ -32,26 +37,64 @@ class Tracker:
 
     def method(self) -> str:
         """The odometry term: `auto` is point-to-plane on a rover (its motion model holds the
-        direction a wall and the floor leave free) and hybrid for a free camera, whose intensity
-        term holds it (DESIGN.md: the slide was 11-36 cm geometric, under 1 cm hybrid)."""
+        direction a wall and the floor leave free) and, for a free camera, intensity then hybrid,
+        whose intensity term holds it (DESIGN.md: the slide was 11-36 cm geometric, under 1 cm hybrid)."""
         m = self.config["method"]
-        return m if m != "auto" else "point_to_plane" if self.camera.rover else "hybrid"
+        return m if m != "auto" else "point_to_plane" if self.camera.rover else "intensity_hybrid"
 
     def odometry(self, source, target, init: np.ndarray):
         """(T_target_source, fitness, inlier rmse) of dense RGB-D odometry, or None if it fails. The
         fitness is the share of the frame's depth pixels in correspondence as point-to-plane counts
         them: open3d's counts every pixel, so a fifth without depth read as a fifth less overlap."""
         c, method = self.config, self.method()
-        try:
-            r = od.rgbd_odometry_multi_scale(source, target, self.camera.K_small, o3d.core.Tensor(init), 1000.0,
-                                             c["depth_max"], [od.OdometryConvergenceCriteria(n) for n in (10, 5, 3)],
-                                             METHODS[method], od.OdometryLossParams(0.07, 0.05, 0.1))
-        except RuntimeError:
-            return None
         share = depth_share(source.depth.as_tensor().numpy(), c["depth_max"])
-        if method == "hybrid":
+        terms, seed, r = METHODS[method], o3d.core.Tensor(init), None
+        if terms[0] != od.Method.PointToPlane:
+            source = self.gain_matched(source, target, init)
+        for k, term in enumerate(terms):
+            try:
+                r = od.rgbd_odometry_multi_scale(source, target, self.camera.K_small, seed, 1000.0, c["depth_max"],
+                                                 [od.OdometryConvergenceCriteria(n) for n in (10, 5, 3)], term,
+                                                 od.OdometryLossParams(0.07, 0.05, 0.1))
+            except RuntimeError:
+                r = None
+            if k == len(terms) - 1 or (r is not None and self.holds(r, init, share)):
+                seed = r.transformation if r is not None else seed
+        if r is None:
+            return None
+        if terms[-1] == od.Method.Hybrid:
             share *= HYBRID_SHARE
         return r.transformation.numpy(), min(float(r.fitness) / max(share, 1e-3), 1.0), float(r.inlier_rmse)
+
+    def overlap(self, source, target, T: np.ndarray) -> float:
+        """The share of the frame's depth pixels (every 4th) that land inside the keyframe's image
+        on a depth within 10 % of their own: how much of the view the keyframe still holds. Dense
+        odometry's fitness also drops the pixels whose depth noise exceeds its 7 cm cut: 0.56-0.68
+        a frame after a keyframe at 3-5 m (experiments handheld, frames 104-110), where this is
+        0.89-0.94, so a keyframe came every 2-4 frames."""
+        src, _, total = correspondences(source, target, T, self.camera.small(), self.config["depth_max"])
+        return src.size / max(total, 1)
+
+    def gain_matched(self, source, target, T: np.ndarray):
+        """The frame with its grey scaled to the keyframe's brightness on the pixels both see at T.
+        Each image is normalised to its own mean, so a poster coming into view darkens the rest;
+        open3d's intensity term has no gain of its own and is that sensitive: frame 41 of the
+        experiments drive against frame 21 ends 16 cm off, 0.5 cm with its grey 2 % brighter."""
+        src, dst, _ = correspondences(source, target, T, self.camera.small(), self.config["depth_max"])
+        grey = source.color.as_tensor().numpy()
+        if src.size < 100:
+            return source
+        seen = float(target.color.as_tensor().numpy()[..., 0].reshape(-1)[dst].sum())
+        gain = seen / max(float(grey[..., 0].reshape(-1)[src].sum()), 1e-6)
+        return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(np.ascontiguousarray(grey * gain)), source.depth)
+
+    def holds(self, r, init: np.ndarray, share: float) -> bool:
+        """Whether an early solve may seed the next: in correspondence (`min_fitness`) and within
+        `max_jump` of the seed. Intensity alone runs off by metres where the view has little
+        texture (experiments handheld, frames 22-28: fitness 0.00-0.05); the next solve then starts
+        from the seed instead."""
+        moved = np.linalg.norm(r.transformation.numpy()[:3, 3] - init[:3, 3])
+        return float(r.fitness) / max(share, 1e-3) >= self.config["min_fitness"] and moved <= self.config["max_jump"]
 
     def verified(self, image, kf: Keyframe, guess: np.ndarray, min_fitness: float | None = None,
                  check_jump: bool = True, after: np.ndarray | None = None, predicted: bool = False):
@@ -102,6 +145,28 @@ class Tracker:
             if r is not None and self.consistent(image, kf, r[1]):
                 return r
         return None
+
+
+def correspondences(source, target, T: np.ndarray, K: np.ndarray, depth_max: float):
+    """(flat pixel indices in the source, those in the target, the source's depth pixels counted)
+    of every 4th source pixel with depth that T_target_source puts inside the target image on a
+    target depth within 10 % of its own."""
+    d = source.depth.as_tensor().numpy()
+    h, w = d.shape[:2]
+    v, u = np.mgrid[0:h:4, 0:w:4].reshape(2, -1)
+    z = d.reshape(h, w)[v, u] / 1000.0
+    ok = (z > 0) & (z < depth_max)
+    v, u, z = v[ok], u[ok], z[ok]
+    p = T[:3, :3] @ np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z]) + T[:3, 3:]
+    front = p[2] > 0.1
+    pu, pv = np.full(z.shape, -1), np.full(z.shape, -1)
+    pu[front] = np.round(K[0, 0] * p[0, front] / p[2, front] + K[0, 2])
+    pv[front] = np.round(K[1, 1] * p[1, front] / p[2, front] + K[1, 2])
+    inside = np.flatnonzero(front & (pu >= 0) & (pu < w) & (pv >= 0) & (pv < h))
+    dst = pv[inside] * w + pu[inside]
+    seen = target.depth.as_tensor().numpy().reshape(-1)[dst] / 1000.0
+    agree = np.abs(seen - p[2, inside]) < 0.1 * p[2, inside]
+    return (v * w + u)[inside[agree]], dst[agree], z.size
 
 
 def towards(T: np.ndarray, guess: np.ndarray, hessian: np.ndarray, sigma: float) -> np.ndarray:

@@ -15,7 +15,7 @@ from matlens.flows.pipeline.runner import run_flow
 from matlens.flows.log.session import Session
 from matlens.schemas.topics import COLOR, DEPTH
 from matlens.flows.sim.simulate import FrameMaker, mount, simulate
-from matlens.stages.slam.camera import Vignetting, radius2
+from matlens.stages.slam.camera import Camera, Vignetting, radius2
 from matlens.flows.analysis.trajectory import ate
 from tests.trajfiles import from_pose_messages
 from matlens.schemas import REGISTRY
@@ -165,8 +165,9 @@ def test_bad_parameters_are_one_sentence():
     assert set(Slam().outputs()) == {POSE, STATE, TRAJECTORY, MAP_POINTS, TF}
 
 
-def test_tum_freiburg1_within_two_centimetres(tmp_path):
-    """Real Kinect frames (30 of fr1/rpy, fast rotation) against their motion-capture ground truth."""
+def test_tum_freiburg1_within_one_and_a_half_centimetres(tmp_path):
+    """Real Kinect frames (30 of fr1/rpy, fast rotation) against their motion-capture ground truth
+    (slam v7 1.68 cm, v8 1.30, v9 1.01)."""
     src = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr1_rpy_head30"
     if not (src / "rgb.txt").is_file():
         pytest.skip(f"{src} is not there")
@@ -177,7 +178,7 @@ def test_tum_freiburg1_within_two_centimetres(tmp_path):
     assert all(s.state in (TRACKING, RELOCALIZED) for _, s in out[STATE])
     gs, gT = from_pose_messages([o for _, o in _truth(tmp_path / "tum")])
     ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
-    assert len(ps) == len(gs) == 30 and ate(gs, gT, ps, pT)["rmse"] < 0.02
+    assert len(ps) == len(gs) == 30 and ate(gs, gT, ps, pT)["rmse"] < 0.015
 
 
 def test_floor_and_wall_locks_undo_tilt_height_and_heading(sessions):
@@ -373,6 +374,35 @@ def test_vignetting_is_learnt_from_the_frames_and_never_brightens_the_corners():
     assert lamp.b == 0.0 and np.allclose(grey, lamp_lit * (0.5 / lamp_lit.mean()), atol=1e-4)
 
 
+def _plane_image(grey: np.ndarray, depth_m: float):
+    import open3d as o3d
+    depth = np.full(grey.shape, int(depth_m * 1000), np.uint16)
+    colour = np.ascontiguousarray(np.repeat(grey[..., None], 3, axis=2), dtype=np.float32)
+    return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(colour), o3d.t.geometry.Image(depth))
+
+
+def test_overlap_and_gain_follow_the_geometry_of_a_plane():
+    """A wall 2 m away, fronto-parallel, seen by a camera 0.5 m to the side: the pixels that stay
+    in view are those the shift (fx 0.5 / 2 = 65.5 of 320 pixels) does not carry past the image
+    edge, and the frame's grey, 0.8 of the keyframe's, is brought back to it on those pixels."""
+    from matlens.stages.slam.tracking import Tracker
+
+    camera = Camera()
+    camera.calibrate(np.array([[524.0, 0, 320], [0, 524.0, 240], [0, 0, 1]]), 2, np.eye(4), False)
+    tracker = Tracker(dict(Slam().config), camera, None)
+    texture = np.random.default_rng(0).uniform(0.2, 0.8, (240, 320)).astype(np.float32)
+    keyframe, frame = _plane_image(texture, 2.0), _plane_image(0.8 * texture, 2.0)
+    assert tracker.overlap(frame, keyframe, np.eye(4)) == 1.0
+    shifted = np.eye(4)
+    shifted[0, 3] = 0.5  # T_keyframe_frame: the frame's points move 0.5 m to the right
+    assert abs(tracker.overlap(frame, keyframe, shifted) - (1 - 65.5 / 320)) < 0.015
+    behind = np.eye(4)
+    behind[2, 3] = -2.5  # the wall behind the keyframe's camera
+    assert tracker.overlap(frame, keyframe, behind) == 0.0
+    matched = tracker.gain_matched(frame, keyframe, np.eye(4)).color.as_tensor().numpy()[..., 0]
+    assert np.allclose(matched, texture, rtol=1e-4)
+
+
 def test_one_plane_refuses_a_rug_on_the_floor():
     from matlens.stages.slam.rover import one_plane
 
@@ -389,29 +419,29 @@ def test_a_handheld_camera_is_tracked_without_the_rover_model(tmp_path):
     """20 s in the kitchen: 6-DoF turns near 1 rad/s with motion blur and no base_link mount (the
     free motion model), at the D435's 640 x 480 (at 320 x 240 odometry on 160 x 120 loses these
     turns), mostly looking 3-4 m across the room at walls and floor. Slam v4: 2.5 cm; v5, the
-    motion prior and the chain's graph solve: 1.5; v8, hybrid odometry: 2.8 (twice), over the 2 cm
-    target (README, handheld). About 3 min: `pytest -m slow`; bench/handheld.py measures 60-s
-    drives."""
+    motion prior and the chain's graph solve: 1.5; v8, hybrid odometry: 2.8 (twice); v9, hybrid
+    seeded by intensity on gain-matched grey: 1.05. About 1 min: `pytest -m slow`;
+    bench/handheld.py measures 60-s drives."""
     simulate(tmp_path / "h", "kitchen", frames=600, seed=43, motion="handheld", quiet=True)
     out = _run(tmp_path, tmp_path / "h", "hand")
     assert sum(s.state == LOST for _, s in out[STATE]) <= 2
     gs, gT = from_pose_messages([o for _, o in _truth(tmp_path / "h")])
     ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
-    assert len(gs) == 600 and ate(gs, gT, ps, pT)["rmse"] < 0.035
+    assert len(gs) == 600 and ate(gs, gT, ps, pT)["rmse"] < 0.02
 
 
 def test_a_handheld_camera_is_tracked_before_a_bare_wall_and_the_floor(tmp_path):
     """Experiments, 3 s handheld (seed 43): the camera turns from the room to a wall and the floor
     3.6 m away with two cardboard boxes before it (frames 36-55), where geometry leaves a line
     to slide along. Slam v7 (point-to-plane) lost 37 of the 90 frames and was 16 cm off on the
-    rest; v8 (hybrid odometry on vignetting-flattened grey) loses none, 4.8 cm. The issue's
-    target is 2 cm (README, handheld: not met)."""
+    rest; v8 (hybrid odometry on vignetting-flattened grey) loses none, 4.8 cm; v9 (hybrid seeded
+    by intensity on gain-matched grey, keyframes by overlap) none, 0.8 cm."""
     simulate(tmp_path / "h", "experiments", frames=90, seed=43, motion="handheld", quiet=True)
     out = _run(tmp_path, tmp_path / "h", "hand")
     assert sum(s.state == LOST for _, s in out[STATE]) <= 2
     gs, gT = from_pose_messages([o for _, o in _truth(tmp_path / "h")])
     ps, pT = from_pose_messages([o for _, o in out[TRAJECTORY]])
-    assert ate(gs, gT, ps, pT)["rmse"] < 0.07
+    assert ate(gs, gT, ps, pT)["rmse"] < 0.02
 
 
 def test_under_the_rover_locks_no_loop_edge_is_sought_by_global_registration():

@@ -11,13 +11,15 @@ from .se3 import rotation_deg
 
 
 class Keyframe:
-    __slots__ = ("descriptors", "fpfh", "frame", "hessian", "id", "image", "points", "pose", "uv")
+    __slots__ = ("descriptors", "fpfh", "frame", "hessian", "id", "image", "points", "pose", "reach", "uv")
 
     def __init__(self, kid, frame, image, pose, points, descriptors, uv):
         self.id, self.frame, self.image, self.pose = kid, frame, image, pose
         self.points, self.descriptors, self.uv = points, descriptors, uv  # ORB: 3D in the keyframe, N x 32, N x 2
         self.fpfh = None  # (cloud, FPFH features) for global registration
         self.hessian = None  # 6 x 6 point-to-plane information of the keyframe's surface (rotation, translation)
+        self.reach = 1.0  # free camera: the fitness of the first frame tracked against it, the share of its depth
+        #                   pixels that depth noise leaves within odometry's 7 cm cut (0.28-0.48 with a wall 5 m off)
 
 
 def is_new_keyframe(T_kf: np.ndarray, fitness: float, config: dict) -> bool:

@@ -193,6 +193,8 @@ class Slam(Stage):
         self._accept(i, frame.log_time, hdr, kf, T_kf, pose, t)
         self.lost = False
         inliers = int(fitness * valid * pixels)
+        if not self.camera.rover and kf.frame == i - 1 and state == TrackingState.TRACKING:
+            kf.reach = fitness  # the frame after a keyframe: what depth noise leaves its view (Keyframe.reach)
         held = fitness if self.camera.rover else self.tracker.overlap(image, kf.image, T_kf)
         if not (state == TrackingState.RELOCALIZED or is_new_keyframe(T_kf, held, c)):  # relocalised: a keyframe,
             return self._pose_out(hdr, pose, state, False, kf, inliers, rmse)              # linked into the graph

@@ -42,10 +42,11 @@ class Tracker:
         m = self.config["method"]
         return m if m != "auto" else "point_to_plane" if self.camera.rover else "intensity_hybrid"
 
-    def odometry(self, source, target, init: np.ndarray):
+    def odometry(self, source, target, init: np.ndarray, reach: float = 1.0):
         """(T_target_source, fitness, inlier rmse) of dense RGB-D odometry, or None if it fails. The
         fitness is the share of the frame's depth pixels in correspondence as point-to-plane counts
-        them: open3d's counts every pixel, so a fifth without depth read as a fifth less overlap."""
+        them: open3d's counts every pixel, so a fifth without depth read as a fifth less overlap.
+        `reach` is the fitness the target's view allows (Keyframe.reach)."""
         c, method = self.config, self.method()
         share = depth_share(source.depth.as_tensor().numpy(), c["depth_max"])
         terms, seed, r = METHODS[method], o3d.core.Tensor(init), None
@@ -58,7 +59,7 @@ class Tracker:
                                                  od.OdometryLossParams(0.07, 0.05, 0.1))
             except RuntimeError:
                 r = None
-            if k == len(terms) - 1 or (r is not None and self.holds(r, init, share)):
+            if k == len(terms) - 1 or (r is not None and self.holds(r, init, share * reach)):
                 seed = r.transformation if r is not None else seed
         if r is None:
             return None
@@ -103,7 +104,7 @@ class Tracker:
         `predicted` (the guess is the constant-velocity prediction) towards the guess where
         the keyframe's surfaces leave it free."""
         c = self.config
-        r = self.odometry(image, kf.image, guess)
+        r = self.odometry(image, kf.image, guess, kf.reach)
         if r is None:
             return None
         T, fitness, rmse = r
@@ -111,7 +112,7 @@ class Tracker:
             T = onto_axis(T, kf.pose, kf.hessian, after, self.camera.mount)
         elif predicted and c["prior_sigma"] > 0 and kf.hessian is not None:
             T = towards(T, guess, kf.hessian, c["prior_sigma"])
-        if fitness < (c["min_fitness"] if min_fitness is None else min_fitness) or rmse > c["max_residual"]:
+        if fitness < (c["min_fitness"] if min_fitness is None else min_fitness) * kf.reach or rmse > c["max_residual"]:
             return None
         if check_jump and np.linalg.norm(T[:3, 3] - guess[:3, 3]) > c["max_jump"]:
             return None
@@ -122,7 +123,7 @@ class Tracker:
         whose cost is flat along some direction (a bare wall and floor) does not, and is no proof."""
         seed = T.copy()
         seed[:3, 3] += (0.035, 0.0, 0.035)
-        r = self.odometry(image, kf.image, seed)
+        r = self.odometry(image, kf.image, seed, kf.reach)
         return r is not None and np.linalg.norm(r[0][:3, 3] - T[:3, 3]) < self.config["consistency"]
 
     def relocalise(self, keyframes: list[Keyframe], image, rgb, depth, coast: np.ndarray, gap: int):

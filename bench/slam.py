@@ -26,6 +26,7 @@ from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH  # noqa: E402
 from matlens.flows.sim.simulate import simulate  # noqa: E402
 from matlens.stages.images import image_array  # noqa: E402
 from matlens.stages.slam import Slam  # noqa: E402
+from matlens.stages.slam.tracking import METHODS  # noqa: E402
 
 FRAMES = 120
 
@@ -45,15 +46,15 @@ def bare_odometry(session: Path, stage: Slam) -> float:
     K[:2] /= s
     Kt = o3d.core.Tensor(K)
     od = o3d.t.pipelines.odometry
-    method = {"point_to_plane": od.Method.PointToPlane, "hybrid": od.Method.Hybrid, "intensity": od.Method.Intensity,
-              "auto": od.Method.PointToPlane}[c["method"]]  # auto: the bench's session is a rover
+    terms = METHODS["point_to_plane" if c["method"] == "auto" else c["method"]]  # auto: the bench's session is a rover
     frames = [o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(np.ascontiguousarray(a, np.float32) / 255.0),
                                        o3d.t.geometry.Image(np.ascontiguousarray(d))) for a, d in zip(rgb, depth)]
     t0 = time.perf_counter()
     for a, b in zip(frames[1:], frames[:-1]):
-        od.rgbd_odometry_multi_scale(a, b, Kt, o3d.core.Tensor(np.eye(4)), 1000.0, c["depth_max"],
-                                     [od.OdometryConvergenceCriteria(n) for n in (10, 5, 3)], method,
-                                     od.OdometryLossParams(0.07, 0.05, 0.1))
+        for method in terms:
+            od.rgbd_odometry_multi_scale(a, b, Kt, o3d.core.Tensor(np.eye(4)), 1000.0, c["depth_max"],
+                                         [od.OdometryConvergenceCriteria(n) for n in (10, 5, 3)], method,
+                                         od.OdometryLossParams(0.07, 0.05, 0.1))
     return (len(frames) - 1) / (time.perf_counter() - t0)
 
 

@@ -75,7 +75,8 @@ class Slam(Stage):
     # 6: the rover motion model corrects translation only; 7: no global (RANSAC) loop seed under the rover locks;
     # 8: fitness over the pixels with depth; a free camera tracks by hybrid odometry on vignetting-flattened grey;
     # 9: a free camera's hybrid solve is seeded by an intensity solve, the frame's grey gain-matched to the
-    # keyframe's; its keyframes follow the geometric overlap rather than the odometry's fitness
+    # keyframe's; its keyframes follow the geometric overlap rather than the odometry's fitness, and its fitness
+    # checks are relative to each keyframe's reach
     stateless = False
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",
@@ -89,8 +90,8 @@ class Slam(Stage):
         Param("scale", int, 2, "odometry works on every n-th pixel", min=1, max=4),
         Param("depth_max", float, 6.0, "depth beyond this is ignored, metres", min=0.5),
         Param("min_valid", float, 0.1, "share of pixels with depth a frame needs to be tracked", min=0.0, max=1.0),
-        Param("min_fitness", float, 0.3, "share of the pixels with depth in correspondence for a verified pose",
-              min=0.0, max=1.0),
+        Param("min_fitness", float, 0.3, "share of the pixels with depth in correspondence for a verified pose "
+              "(a free camera: of the share the keyframe's next frame had)", min=0.0, max=1.0),
         Param("max_residual", float, 0.02, "largest inlier RMS residual of a verified pose, metres", min=0.0),
         Param("max_jump", float, 0.1, "largest departure from the constant-velocity prediction, metres", min=0.0),
         Param("max_speed", float, 2.0, "fastest plausible camera motion, m/s (the rover: 1.0)", min=0.0),
@@ -109,8 +110,8 @@ class Slam(Stage):
         Param("restart_after", int, 0, "lost this many frames, start a new map segment (0: stay lost)", min=0),
         Param("kf_translation", float, 0.25, "new keyframe after this much motion, metres", min=0.0),
         Param("kf_rotation", float, 12.0, "new keyframe after this much rotation, degrees", min=0.0),
-        Param("kf_fitness", float, 0.6, "new keyframe when the overlap with the current one drops below", min=0.0,
-              max=1.0),
+        Param("kf_fitness", float, 0.6, "new keyframe when the overlap with the current one drops below (a rover: "
+              "the odometry's fitness; a free camera: the share of its depth pixels seen there)", min=0.0, max=1.0),
         Param("loop_closure", bool, True, "detect revisits and optimise the pose graph"),
         Param("loop_gap", int, 15, "loop candidates are at least this many keyframes old", min=2),
         Param("loop_fitness", float, 0.5, "overlap a loop edge needs", min=0.0, max=1.0),

@@ -383,8 +383,8 @@ def _plane_image(grey: np.ndarray, depth_m: float):
 
 def test_overlap_and_gain_follow_the_geometry_of_a_plane():
     """A wall 2 m away, fronto-parallel, seen by a camera 0.5 m to the side: the pixels that stay
-    in view are those the shift (fx 0.5 / 2 = 65.5 of 320 pixels) does not carry past the image
-    edge, and the frame's grey, 0.8 of the keyframe's, is brought back to it on those pixels."""
+    in view are those the shift (262 px x 0.5 m / 2 m = 65.5 of 320 pixels) does not carry past
+    the image edge, and the frame's grey, 0.8 of the keyframe's, is brought back to it there."""
     from matlens.stages.slam.tracking import Tracker
 
     camera = Camera()

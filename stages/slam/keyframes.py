@@ -19,7 +19,7 @@ class Keyframe:
         self.fpfh = None  # (cloud, FPFH features) for global registration
         self.hessian = None  # 6 x 6 point-to-plane information of the keyframe's surface (rotation, translation)
         self.reach = 1.0  # free camera: the fitness of the first frame tracked against it, the share of its depth
-        #                   pixels that depth noise leaves within odometry's 7 cm cut (0.28-0.48 with a wall 5 m off)
+        #                   pixels that depth noise leaves within odometry's 7 cm cut (0.48 with a wall 5 m off)
 
 
 def is_new_keyframe(T_kf: np.ndarray, fitness: float, config: dict) -> bool:

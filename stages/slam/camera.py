@@ -56,16 +56,19 @@ class Camera:
 def rgbd(rgb: np.ndarray, depth: np.ndarray, scale: int, depth_max: float, min_valid: float,
          vignetting: "Vignetting | None" = None):
     """(the every-`scale`-th-pixel RGB-D image or None with too little depth, the share of
-    pixels with depth, the pixel count). Its colour is grey flattened by `vignetting` (without
-    one, only the exposure is divided out)."""
+    pixels with depth, the pixel count). Its colour is grey flattened by `vignetting`; without
+    one (point-to-plane reads no colour) the colour as it is: learning and flattening cost 0.8 ms
+    of the 2.2 a 640 x 480 frame takes here."""
     small_d = np.ascontiguousarray(depth[::scale, ::scale])
     valid = depth_share(small_d, depth_max)
     if valid < min_valid:
         return None, valid, small_d.size
     small_c = rgb[::scale, ::scale]
-    if vignetting is not None:
-        vignetting.learn(small_c)
-    return (vignetting or Vignetting()).image(small_c, o3d.t.geometry.Image(small_d)), valid, small_d.size
+    if vignetting is None:
+        colour = o3d.t.geometry.Image(np.ascontiguousarray(small_c, dtype=np.float32) / 255.0)
+        return o3d.t.geometry.RGBDImage(colour, o3d.t.geometry.Image(small_d)), valid, small_d.size
+    vignetting.learn(small_c)
+    return vignetting.image(small_c, o3d.t.geometry.Image(small_d)), valid, small_d.size
 
 
 def depth_share(depth_mm: np.ndarray, depth_max: float) -> float:

@@ -172,7 +172,7 @@ class Slam(Stage):
             raise StageError(f"slam: depth {depth.shape[1]}x{depth.shape[0]} is not aligned to colour "
                              f"{rgb.shape[1]}x{rgb.shape[0]}")
         image, valid, pixels = rgbd(rgb, depth, c["scale"], c["depth_max"], c["min_valid"],
-                                     self.camera.vignetting)
+                                     self.camera.vignetting if self.tracker.reads_colour() else None)
         i, t = self.index, hdr.stamp.sec + hdr.stamp.nanosec * 1e-9
         self.index += 1
         if not self.keyframes:  # the first frame with enough depth starts the map (its origin)

@@ -42,6 +42,10 @@ class Tracker:
         m = self.config["method"]
         return m if m != "auto" else "point_to_plane" if self.camera.rover else "intensity_hybrid"
 
+    def reads_colour(self) -> bool:
+        """Whether the odometry has an intensity term (the images then need flattened grey)."""
+        return METHODS[self.method()] != (od.Method.PointToPlane,)
+
     def odometry(self, source, target, init: np.ndarray, reach: float = 1.0):
         """(T_target_source, fitness, inlier rmse) of dense RGB-D odometry, or None if it fails. The
         fitness is the share of the frame's depth pixels in correspondence as point-to-plane counts
@@ -50,7 +54,7 @@ class Tracker:
         c, method = self.config, self.method()
         share = depth_share(source.depth.as_tensor().numpy(), c["depth_max"])
         terms, seed, r = METHODS[method], o3d.core.Tensor(init), None
-        if terms[0] != od.Method.PointToPlane:
+        if self.reads_colour():
             source = self.gain_matched(source, target, init)
         for k, term in enumerate(terms):
             try:

@@ -52,6 +52,27 @@ class ImageStats(Stage):
         return [Output("/test/stats", _detections(rgb.header, [mean, valid], ["mean", "valid"]))]
 
 
+class SetupClock(ImageStats):
+    """ImageStats on a topic of its own whose setup takes `setup_s` seconds; every instance notes
+    when it finished setting up and when it processed a frame in `events`."""
+
+    name = "setupclock"
+    params = ImageStats.params + (Param("setup_s", float, 0.0, min=0.0), Param("topic", str, "/test/clock"))
+    events: list[tuple[str, float]] = []  # ("set up" or "frame", time.monotonic())
+
+    def outputs(self):
+        return {self.config["topic"]: "vision_msgs/msg/Detection2DArray"}
+
+    def setup(self):
+        time.sleep(self.config["setup_s"])
+        SetupClock.events.append(("set up", time.monotonic()))
+
+    def process(self, frame: Frame):
+        SetupClock.events.append(("frame", time.monotonic()))
+        out = super().process(frame)[0]
+        return [Output(self.config["topic"], out.msg)]
+
+
 class FailingStats(ImageStats):
     """ImageStats that fails on frame `fail_at`, as a stage with a bug or bad input does."""
 

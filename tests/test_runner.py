@@ -329,3 +329,20 @@ def test_cli_run_prints_stage_statuses(session, flow_file):
     assert "stats" in proc.stdout and "16 frames" in proc.stdout
     again = run_cli("run", str(session.root), "--flow", str(flow_file), "--run", "cli", check=True)
     assert (again.stdout + again.stderr).count("reused") >= 2  # the status table and the runner's note
+
+
+def test_a_pass_sets_up_every_stage_before_any_processes_a_frame(session, tmp_path):
+    """The stages of one pass run on threads. A setup that imports a large package (the material
+    stage imports torch on a first run) raced scipy in another stage's thread, which read the
+    half-imported module and raised; now every stage is set up before the threads start."""
+    from tests.stagekit import SetupClock
+
+    flow = tmp_path / "clock.toml"
+    flow.write_text('[stages.slow]\nuses = "tests.stagekit:SetupClock"\nsetup_s = 0.5\ntopic = "/test/slow"\n'
+                    '[stages.quick]\nuses = "tests.stagekit:SetupClock"\ntopic = "/test/quick"\n')
+    SetupClock.events.clear()
+    run_flow(session, load_flow(str(flow)), "clock", workers=1, quiet=True)
+    set_up = [t for e, t in SetupClock.events if e == "set up"]
+    frames = [t for e, t in SetupClock.events if e == "frame"]
+    assert len(set_up) == 2 and len(frames) == 2 * 16
+    assert min(frames) > max(set_up)

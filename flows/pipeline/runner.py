@@ -320,6 +320,13 @@ def _run_pass(group: list[Planned], session: Session, run_dir: Path, keys: dict,
             else:
                 disk_readers[read_as[name].get(t, t)].append(feed)
     files = [session.mcap] + sorted({p for n in group for p in on_disk(n)})
+    # Set up here, one stage after another, before any thread runs: a setup may import a large
+    # package (the material stage imports torch to export its graph on a first run) while
+    # another stage's thread calls scipy, which reads the half-imported module from sys.modules
+    # and raises (scipy's array_api_compat: "partially initialized module 'torch'").
+    for node in group:
+        if not (node.spec.stage.stateless and workers > 1):  # those set up in their worker processes
+            _setup(node.spec.stage)
     jobs = {"log reader": lambda: onepass.hub(LogReader(files).messages(list(disk_readers)), disk_readers,
                                               list(feeds.values()), abort)}
     for node in group:
@@ -327,7 +334,7 @@ def _run_pass(group: list[Planned], session: Session, run_dir: Path, keys: dict,
         outlet = onepass.Outlet(name, stage_readers[name], feeds[name])
         jobs[name] = (lambda node=node, outlet=outlet: _run_stage(
             node, [], run_dir / f"{node.spec.name}.mcap", keys, totals[node.spec.name], workers, quiet,
-            read_as=read_as[node.spec.name], feed=feeds[node.spec.name], outlet=outlet))
+            read_as=read_as[node.spec.name], feed=feeds[node.spec.name], outlet=outlet, set_up=True))
     with side_by_side():
         reports = onepass.run_threads(jobs, abort, list(feeds.values()))
     for node in group:
@@ -353,9 +360,10 @@ def _lag(stage: Stage, workers: int) -> int:
 
 def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, total: int | None,
                workers: int, quiet: bool, split: Split | None = None, read_as: dict[str, str] | None = None,
-               feed: onepass.Feed | None = None, outlet: onepass.Outlet | None = None) -> dict:
+               feed: onepass.Feed | None = None, outlet: onepass.Outlet | None = None, set_up: bool = False) -> dict:
     """One stage over its frames: read from `inputs`, or, in a pass, from `feed`, answering
-    the stages of the pass that read it through `outlet`."""
+    the stages of the pass that read it through `outlet` (`set_up`: its setup already ran, in
+    the pass's thread)."""
     spec, stage = node.spec, node.spec.stage
     declared = stage.inputs()
     trigger = next((i for i in declared if i.trigger), next(i for i in declared if not i.latched))
@@ -380,7 +388,8 @@ def _run_stage(node: Planned, inputs: list[Path], target: Path, keys: dict, tota
             results = (r for done in ordered_map(_worker_process, batches, workers, _worker_init,
                                                   (spec.uses, spec.params)) for r in done)
         else:
-            _setup(stage)
+            if not set_up:
+                _setup(stage)
             results = (r for b in _batched(frames, batch) for r in _process_frames(stage, b))
         last_time = None
         for log_time, encoded, seconds, warnings in results:

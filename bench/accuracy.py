@@ -34,6 +34,7 @@ from matlens.flows.log.session import Session  # noqa: E402
 from matlens.flows.pipeline.flowdef import load_flow  # noqa: E402
 from matlens.flows.pipeline.runner import run_flow  # noqa: E402
 from matlens.flows.report.tables import table  # noqa: E402
+from matlens.flows.sim.render import RENDERER_VERSION  # noqa: E402
 from matlens.flows.sim.simulate import simulate  # noqa: E402
 
 ROOMS = ("conference", "kitchen", "office", "experiments", "swarm", "random")
@@ -65,7 +66,7 @@ def main() -> None:
     rows, by_flow = [], {f: [] for f in args.flows}
     for frames in args.frames:
         for room in args.rooms:
-            path = args.out / f"{room}-s{args.seed}-{frames}"
+            path = args.out / f"{room}-s{args.seed}-{frames}-r{RENDERER_VERSION}"
             if not (path / "session.mcap").exists():
                 simulate(path, room, frames, args.seed, quiet=True)
             session = Session.open(path)

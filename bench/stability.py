@@ -31,6 +31,7 @@ from matlens.flows.log.session import Session  # noqa: E402
 from matlens.flows.pipeline.flowdef import load_flow  # noqa: E402
 from matlens.flows.pipeline.runner import run_flow  # noqa: E402
 from matlens.flows.report.tables import table  # noqa: E402
+from matlens.flows.sim.render import RENDERER_VERSION  # noqa: E402
 from matlens.flows.sim.simulate import simulate  # noqa: E402
 from matlens.schemas.topics import SLAM_POSE  # noqa: E402
 
@@ -65,7 +66,7 @@ def main() -> None:
     args = ap.parse_args()
     rows, spreads = [], {c: [] for c in COLUMNS}
     for room in args.rooms:
-        path = args.out / f"{room}-s{args.seed}-{args.frames}"
+        path = args.out / f"{room}-s{args.seed}-{args.frames}-r{RENDERER_VERSION}"
         if not (path / "session.mcap").exists():
             simulate(path, room, args.frames, args.seed, quiet=True)
         session = Session.open(path)

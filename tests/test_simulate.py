@@ -14,7 +14,7 @@ import pytest
 
 from matlens.flows.log.reader import LogReader
 from matlens.flows.log.summary import summarize
-from matlens.flows.sim.render import BASELINE, DISPARITY_SIGMA, STEREO_F, SUBPIXEL, part_mesh
+from matlens.flows.sim.render import BASELINE, DISPARITY_SIGMA, STEREO_F, SUBPIXEL, Camera, Renderer, part_mesh
 from matlens.flows.sim.room import INVENTORIES, ROOMS, build_room
 from matlens.schemas.topics import COLOR, COLOR_INFO, DEPTH
 from matlens.flows.sim.simulate import simulate
@@ -165,6 +165,36 @@ def test_depth_lies_on_the_object_surfaces_within_the_noise_model(frames):
     assert 0.4 < np.median(err / sig) < 1.0  # |gaussian| has median 0.67 sigma: noise as modelled, no bias
     if glass_total:
         assert glass_valid / glass_total < 0.5  # glass mostly returns nothing
+
+
+def test_each_frame_draws_noise_of_its_own(frames):
+    """Depth noise that repeats between frames at a shifted offset is a pattern that moves with no
+    motion of the camera, and odometry follows it (the old noise bank: 0.57 cm along the motion).
+    Frames at one pose: their disparity noise is uncorrelated at every shift up to 16 pixels, and
+    the same frame index renders the same bytes."""
+    camera = Camera.d435(160, 120)
+    renderer = Renderer(build_room("conference", 4), camera, 4)
+    T = _pose_matrix(frames[0]["/groundtruth/pose"].pose)
+    fb = STEREO_F * camera.width / 640 * BASELINE
+
+    def disparity_noise(i):
+        f = renderer.render(T, i, 1.0)
+        ok = (f.depth_mm > 0) & (f.depth_true > 0)
+        r = np.where(ok, fb / np.where(ok, f.depth_mm / 1000, 1) - fb / np.where(ok, f.depth_true, 1), 0.0)
+        ok &= np.abs(r) < 6 * DISPARITY_SIGMA  # not glass, whose wrong returns lie where the glass is
+        return np.where(ok, r - r[ok].mean(), 0.0), f
+
+    noise = [disparity_noise(i) for i in range(5)]
+    assert 0.5 * DISPARITY_SIGMA < noise[0][0][noise[0][0] != 0].std() < 2 * DISPARITY_SIGMA
+    again = renderer.render(T, 3, 1.0)
+    assert np.array_equal(again.depth_mm, noise[3][1].depth_mm) and np.array_equal(again.rgb, noise[3][1].rgb)
+    shifts = np.r_[0:17, -16:0]
+    for i in range(5):
+        for j in range(i + 1, 5):
+            a, b = noise[i][0], noise[j][0]
+            corr = np.fft.irfft2(np.fft.rfft2(a).conj() * np.fft.rfft2(b), a.shape)
+            corr /= np.sqrt((a * a).sum() * (b * b).sum())
+            assert np.abs(corr[np.ix_(shifts, shifts)]).max() < 0.1, (i, j)
 
 
 def test_short_drive_respects_limits_and_returns_to_start(frames):

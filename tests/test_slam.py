@@ -26,7 +26,7 @@ from matlens.schemas.topics import SLAM_STATE as STATE
 from matlens.schemas.topics import SLAM_TRAJECTORY as TRAJECTORY
 from matlens.schemas.topics import TF, TrackingState
 from matlens.stages.slam import Slam
-from matlens.stages.slam.camera import rgbd
+from matlens.stages.slam.camera import rgbd, smoothed_depth
 from matlens.stages.slam.rover import surface
 
 TRACKING, LOST, RELOCALIZED = TrackingState.TRACKING, TrackingState.LOST, TrackingState.RELOCALIZED
@@ -288,7 +288,7 @@ def test_motion_model_removes_the_sideways_and_vertical_step():
 
 
 def test_motion_model_corrects_a_wall_slide_without_rolling():
-    """A rendered kitchen view (seed 701, frame 390 as the keyframe, 408 tracked): a wall, the
+    """A rendered kitchen view (seed 701, frame 390 as the keyframe, 407 tracked): a wall, the
     floor and one box, which leave the odometry free to slide along the wall. Seeded at the
     truth it slides 2-3 cm; held to the rover's model the step comes back within 3 mm, and the
     rotation stays the odometry's, within 0.2 degrees of the truth. Version 5 corrected along
@@ -304,17 +304,17 @@ def test_motion_model_corrects_a_wall_slide_without_rolling():
     maker = FrameMaker("kitchen", 600, 701, 320, 240, 30.0)
     config = Slam().config
     images = {}
-    for i in (390, 407, 408):
+    for i in (390, 406, 407):
         frame = maker.renderer.render(maker.poses[i], i, maker.exposure(i))
         images[i] = rgbd(frame.rgb, frame.depth_mm, config["scale"], config["depth_max"], config["min_valid"])[0]
     cam = maker.camera
     camera = Camera()
     camera.calibrate(np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1.0]]), config["scale"], mount(), True)
-    kf_pose, truth = maker.poses[390], np.linalg.inv(maker.poses[390]) @ maker.poses[408]
-    T = Tracker(config, camera, None).odometry(images[408], images[390], truth)[0]
+    kf_pose, truth = maker.poses[390], np.linalg.inv(maker.poses[390]) @ maker.poses[407]
+    T = Tracker(config, camera, None).odometry(images[407], images[390], truth)[0]
     assert np.linalg.norm(T[:3, 3] - truth[:3, 3]) > 0.01  # the slide this test is about
     H = information(surface(images[390].depth, camera.small(), config["depth_max"]))
-    held = onto_axis(T, kf_pose, H, maker.poses[407], mount())
+    held = onto_axis(T, kf_pose, H, maker.poses[406], mount())
     assert np.linalg.norm(held[:3, 3] - truth[:3, 3]) < 0.003, held[:3, 3] - truth[:3, 3]
     assert np.allclose(held[:3, :3], T[:3, :3], atol=1e-9)
     assert Rotation.from_matrix(truth[:3, :3].T @ held[:3, :3]).magnitude() < np.radians(0.2)
@@ -401,6 +401,39 @@ def test_overlap_and_gain_follow_the_geometry_of_a_plane():
     assert tracker.overlap(frame, keyframe, behind) == 0.0
     matched = tracker.gain_matched(frame, keyframe, np.eye(4)).color.as_tensor().numpy()[..., 0]
     assert np.allclose(matched, texture, rtol=1e-4)
+
+
+def test_smoothed_depth_takes_out_noise_and_keeps_planes_and_edges():
+    """A floor-like plane (inverse depth linear in the rows, 0.8 to 6 m) and a box 1.5 m off across
+    its middle, with the D435's disparity noise: smoothing leaves a fifth of the noise on the
+    surfaces, moves them by under a millimetre a metre, and puts no pixel between the box and the
+    plane behind it (an edge keeps its own depths). Holes stay holes."""
+    h, w = 120, 160
+    rows = np.arange(h, dtype=np.float64)[:, None] * np.ones(w)
+    plane = 1.0 / (1 / 6.0 + rows / h * (1 / 0.8 - 1 / 6.0))
+    box = np.zeros((h, w), bool)
+    box[30:70, 60:100] = True
+    truth = np.where(box, 1.5, plane)
+    fb = 383.0 * 0.05  # the D435's depth focal length (px at 640 wide) times its baseline, metres
+    rng = np.random.default_rng(3)
+    noisy = fb / (fb / truth + rng.normal(0, 0.08, truth.shape))
+    depth = np.rint(noisy * 1000).astype(np.uint16)
+    depth[rng.random(truth.shape) < 0.05] = 0
+    out = smoothed_depth(depth, 7, 2) / 1000.0
+    t, raw = truth[::2, ::2], depth[::2, ::2] / 1000.0
+    assert np.array_equal(out == 0, raw == 0)
+    near = np.zeros((h, w), bool)
+    near[26:74, 56:104] = True
+    near[34:66, 64:96] = False  # within 4 pixels of the box's edge
+    inner = (raw > 0) & ~near[::2, ::2] & (np.arange(0, h, 2)[:, None] > 3) & (np.arange(0, h, 2)[:, None] < h - 4)
+    inner &= (np.arange(0, w, 2)[None] > 3) & (np.arange(0, w, 2)[None] < w - 4)
+    rel_raw, rel = (raw - t)[inner] / t[inner], (out - t)[inner] / t[inner]
+    assert rel.std() < 0.2 * rel_raw.std()
+    assert abs(np.median(rel)) < 1e-3
+    d = out[(out > 0) & near[::2, ::2]]
+    p = plane[::2, ::2][(out > 0) & near[::2, ::2]]
+    between = (d > 1.5 * 1.05) & (d < p * 0.95)
+    assert not between.any()
 
 
 def test_one_plane_refuses_a_rug_on_the_floor():

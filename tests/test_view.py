@@ -50,7 +50,7 @@ def _verify(path):
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     root = tmp_path_factory.mktemp("view") / "s"
-    simulate(root, "office", frames=FRAMES, seed=3, width=160, height=120, quiet=True)
+    simulate(root, "office", frames=FRAMES, seed=3, width=320, height=240, quiet=True)
     s = Session.open(root)
     run_flow(s, load_flow("default"), "a", quiet=True)
     run_flow(s, load_flow("default", ["detect.min_area=2000"]), "b", quiet=True)

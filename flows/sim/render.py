@@ -20,6 +20,10 @@ import open3d as o3d
 
 from matlens.flows.sim.room import Room, SimObject
 
+# Written into each session's metadata; a change to what the same seed renders bumps it.
+# 2: every frame draws its own camera and depth noise (1: a bank of two fields at shifted offsets).
+RENDERER_VERSION = "2"
+
 # D435 stereo model: depth imager focal length (px at 640 wide), baseline, disparity noise.
 STEREO_F, BASELINE, DISPARITY_SIGMA, SUBPIXEL = 383.0, 0.050, 0.08, 1 / 32
 MIN_Z, MAX_Z = 0.28, 6.0
@@ -103,10 +107,8 @@ class Renderer:
         self.glass_of = self.look_of == "glass"
         self.rays_opt = camera.rays_optical()
         self.z_of_t = self.rays_opt[..., 2]  # depth z = t * (ray . optical axis)
-        n_rng = np.random.default_rng([seed, 7])
+        self.seed = seed
         h, w = camera.height, camera.width
-        self.noise_bank = n_rng.normal(size=(2, h + 16, w + 16, 3)).astype(np.float32)
-        self.uniform_bank = n_rng.uniform(size=(2, h + 16, w + 16)).astype(np.float32)
         yy, xx = np.mgrid[0:h, 0:w]
         r2 = ((xx - w / 2) ** 2 + (yy - h / 2) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
         self.vignette = (1.0 - 0.28 * r2).astype(np.float32)[..., None]
@@ -146,16 +148,17 @@ class Renderer:
             behind_t = t_hit[gi] + 0.01 + bt
         z = (t_hit * self.z_of_t.reshape(-1)).astype(np.float32)
 
-        # camera: exposure, vignetting, noise, 8 bits
-        k = frame_index % 2
-        oy, ox = (frame_index * 7) % 16, (frame_index * 11) % 16
-        noise = self.noise_bank[k, oy:oy + h, ox:ox + w]
+        # camera: exposure, vignetting, noise, 8 bits. Each frame draws its own noise (seeded by the
+        # frame): a bank of fields reused at shifted offsets gave odometry a pattern that moves
+        # between frames, and point-to-plane followed it 0.57 cm along the motion (session 19).
+        rng = np.random.default_rng([self.seed, 7, frame_index])
+        noise = rng.standard_normal((h, w, 3), dtype=np.float32)
         img = colour.reshape(h, w, 3) * exposure * self.vignette
         img = img + noise * (0.008 + 0.018 * np.sqrt(np.clip(img, 0, 1)))
         rgb = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
 
         # depth: stereo noise in disparity, quantisation, dropouts
-        uni = self.uniform_bank[k, oy:oy + h, ox:ox + w].reshape(-1)
+        uni = rng.random(h * w, dtype=np.float32)
         zq = z.copy()
         if glass.any():
             wrong = uni[gi] < 0.3  # a few glass pixels return the surface behind, the rest nothing
@@ -164,7 +167,7 @@ class Renderer:
         fb = STEREO_F * scale * BASELINE
         with np.errstate(divide="ignore"):
             disparity = fb / np.where(zq > 0, zq, np.inf)
-        disparity = disparity + noise[..., 0].reshape(-1) * DISPARITY_SIGMA
+        disparity = disparity + rng.standard_normal(h * w, dtype=np.float32) * DISPARITY_SIGMA
         disparity = np.round(disparity / SUBPIXEL) * SUBPIXEL
         with np.errstate(divide="ignore"):
             zn = np.where(disparity > 0, fb / disparity, 0.0)
@@ -179,7 +182,7 @@ class Renderer:
         edge[:, :-1] |= dzx
         edge[1:, :] |= dzy
         edge[:-1, :] |= dzy
-        invalid |= edge.reshape(-1) & (uni.reshape(-1) < 0.7)
+        invalid |= edge.reshape(-1) & (uni < 0.7)
         depth_mm = np.where(invalid, 0, np.clip(np.round(zn * 1000), 0, 65535)).astype(np.uint16)
         instances = self.object_of[gid].reshape(h, w)
         return Frame(rgb.reshape(h, w, 3), depth_mm.reshape(h, w), instances, zimg)

@@ -40,7 +40,7 @@ from matlens.flows.log.writer import LogWriter
 from matlens.flows.pipeline.parallel import ordered_map
 from matlens.flows.progress import Progress
 from matlens.flows.log.session import SESSION_FILE, writes_session
-from matlens.flows.sim.render import Camera, Renderer, part_mesh, structure_meshes
+from matlens.flows.sim.render import RENDERER_VERSION, Camera, Renderer, part_mesh, structure_meshes
 from matlens.flows.sim.room import ROOMS, Room, build_room
 from matlens.schemas.topics import (COLOR_INFO, DEPTH_INFO, GT_BOXES, GT_INSTANCES, GT_OBJECTS, GT_POSE,
                                     GT_VOXELS, OPTICAL, QOS_LATCHED, TF, TF_STATIC, BASE_LINK_GT, WORLD_FRAME)
@@ -405,7 +405,7 @@ def _simulate(out: Path, room_name: str, frames: int, seed: int, width: int, hei
                                               "width": str(width), "height": str(height), "fps": str(fps),
                                               "transport": transport, "jpeg_quality": str(jpeg_quality),
                                               "loop": str(maker.motion.loop).lower(), "objects": str(len(room.objects)),
-                                              "motion": motion})
+                                              "motion": motion, "renderer": RENDERER_VERSION})
     if progress:
         progress.close()
     return path

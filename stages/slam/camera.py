@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 
+import cv2
 import numpy as np
 import open3d as o3d
 
@@ -54,12 +55,13 @@ class Camera:
 
 
 def rgbd(rgb: np.ndarray, depth: np.ndarray, scale: int, depth_max: float, min_valid: float,
-         vignetting: "Vignetting | None" = None):
+         vignetting: "Vignetting | None" = None, smooth: int = 0):
     """(the every-`scale`-th-pixel RGB-D image or None with too little depth, the share of
-    pixels with depth, the pixel count). Its colour is grey flattened by `vignetting`; without
-    one (point-to-plane reads no colour) the colour as it is: learning and flattening cost 0.8 ms
-    of the 2.2 a 640 x 480 frame takes here."""
-    small_d = np.ascontiguousarray(depth[::scale, ::scale])
+    pixels with depth, the pixel count). Its depth is `smoothed_depth` over `smooth` pixels (0:
+    as recorded); its colour is grey flattened by `vignetting`; without one (point-to-plane reads
+    no colour) the colour as it is: learning and flattening cost 0.8 ms of the 2.2 a 640 x 480
+    frame takes here."""
+    small_d = smoothed_depth(depth, smooth, scale) if smooth > 1 else np.ascontiguousarray(depth[::scale, ::scale])
     valid = depth_share(small_d, depth_max)
     if valid < min_valid:
         return None, valid, small_d.size
@@ -69,6 +71,53 @@ def rgbd(rgb: np.ndarray, depth: np.ndarray, scale: int, depth_max: float, min_v
         return o3d.t.geometry.RGBDImage(colour, o3d.t.geometry.Image(small_d)), valid, small_d.size
     vignetting.learn(small_c)
     return vignetting.image(small_c, o3d.t.geometry.Image(small_d)), valid, small_d.size
+
+
+def smoothed_depth(depth_mm: np.ndarray, size: int, scale: int = 1, spread: float = 0.01) -> np.ndarray:
+    """The depth (mm) at every `scale`-th pixel, its inverse the mean of the inverse depths in the
+    `size` x `size` square around it where they lie on a plane, their RMS off it under `spread`
+    per metre (a surface, not an edge; elsewhere the pixel keeps its own). Inverse depth, because a
+    plane's is linear in the pixel coordinates (a mean keeps it on the plane, and the plane taken
+    out leaves the noise: a floor near the camera changes its inverse depth by 5 % over 7 rows) and
+    stereo noise is Gaussian in it, the same at every depth (the D435's: 0.08 px of disparity over
+    383 px x 5 cm, 0.0042 per metre; `spread` is 2.4 times that). Dense odometry takes the depth of each pixel as exact when it
+    solves for the motion; noisy depth there shortens the motion it finds (regression dilution).
+    Simulated handheld frames (experiments, seed 43, frames 300-330 against frame 300, seeded at
+    the truth): intensity-seeded hybrid odometry ended -0.58 cm along the motion on average with
+    the D435's stereo noise, -0.19 cm on noise-free depth."""
+    d = depth_mm.astype(np.float32)
+    valid = d > 0
+    inv = cv2.divide(1.0, d)
+    inv[~valid] = 0.0
+    r = size // 2
+    one, ramp = np.ones(size, np.float32), np.arange(-r, r + 1, dtype=np.float32)
+    ramp2 = ramp * ramp
+
+    def window(values: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
+        """The sum over each window around a kept pixel of values times kx(dx) ky(dy)."""
+        rows = cv2.sepFilter2D(values, -1, kx, np.ones(1, np.float32), borderType=cv2.BORDER_CONSTANT)
+        cols = np.ascontiguousarray(rows[:, ::scale])
+        return cv2.sepFilter2D(cols, -1, np.ones(1, np.float32), ky, borderType=cv2.BORDER_CONSTANT)[::scale]
+
+    # a least-squares plane in (dx, dy) through the valid inverse depths of each window
+    m = valid.astype(np.float32)
+    n = np.maximum(window(m, one, one), 1.0)
+    mx, my = window(m, ramp, one) / n, window(m, one, ramp) / n
+    sxx = window(m, ramp2, one) - n * mx * mx
+    syy = window(m, one, ramp2) - n * my * my
+    sxy = window(m, ramp, ramp) - n * mx * my
+    total = window(inv, one, one)
+    cx, cy = window(inv, ramp, one) - mx * total, window(inv, one, ramp) - my * total
+    det = sxx * syy - sxy * sxy
+    det = np.where(np.abs(det) > 1e-6, det, np.inf)
+    bx, by = (syy * cx - sxy * cy) / det, (sxx * cy - sxy * cx) / det
+    mean = total / n
+    residual = (window(inv * inv, one, one) - total * mean - bx * cx - by * cy) / n
+    centre = mean - bx * mx - by * my  # the plane at the pixel itself
+    own = d[::scale, ::scale]
+    surface = (own > 0) & (n >= size) & (residual < (spread / 1000) ** 2) & (centre > 0)
+    out = np.where(surface, 1.0 / np.where(surface, centre, 1.0), own)
+    return np.rint(out).astype(depth_mm.dtype) if depth_mm.dtype.kind in "ui" else out.astype(depth_mm.dtype)
 
 
 def depth_share(depth_mm: np.ndarray, depth_max: float) -> float:

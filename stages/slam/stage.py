@@ -71,12 +71,12 @@ class Passthrough:
 
 class Slam(Stage):
     name = "slam"
-    version = "9"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
+    version = "10"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
     # 6: the rover motion model corrects translation only; 7: no global (RANSAC) loop seed under the rover locks;
     # 8: fitness over the pixels with depth; a free camera tracks by hybrid odometry on vignetting-flattened grey;
     # 9: a free camera's hybrid solve is seeded by an intensity solve, the frame's grey gain-matched to the
     # keyframe's; its keyframes follow the geometric overlap rather than the odometry's fitness, and its fitness
-    # checks are relative to each keyframe's reach
+    # checks are relative to each keyframe's reach; 10: odometry reads depth smoothed where the surface is smooth
     stateless = False
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",
@@ -88,6 +88,9 @@ class Slam(Stage):
               "otherwise: intensity, then hybrid from its result)",
               choices=("auto", "point_to_plane", "hybrid", "intensity", "intensity_hybrid")),
         Param("scale", int, 2, "odometry works on every n-th pixel", min=1, max=4),
+        Param("depth_smooth", int, 11, "intensity and hybrid odometry read each depth as the mean inverse depth "
+              "over this many pixels square where the surface is smooth: stereo noise in the depth shortens the "
+              "motion they find (0 or 1: the depth as recorded; point-to-plane always reads it so)", min=0, max=15),
         Param("depth_max", float, 6.0, "depth beyond this is ignored, metres", min=0.5),
         Param("min_valid", float, 0.1, "share of pixels with depth a frame needs to be tracked", min=0.0, max=1.0),
         Param("min_fitness", float, 0.3, "share of the pixels with depth in correspondence for a verified pose "
@@ -171,8 +174,9 @@ class Slam(Stage):
         if depth.shape[:2] != rgb.shape[:2]:
             raise StageError(f"slam: depth {depth.shape[1]}x{depth.shape[0]} is not aligned to colour "
                              f"{rgb.shape[1]}x{rgb.shape[0]}")
+        colour = self.tracker.reads_colour()
         image, valid, pixels = rgbd(rgb, depth, c["scale"], c["depth_max"], c["min_valid"],
-                                     self.camera.vignetting if self.tracker.reads_colour() else None)
+                                     self.camera.vignetting if colour else None, c["depth_smooth"] if colour else 0)
         i, t = self.index, hdr.stamp.sec + hdr.stamp.nanosec * 1e-9
         self.index += 1
         if not self.keyframes:  # the first frame with enough depth starts the map (its origin)

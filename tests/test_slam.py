@@ -453,7 +453,8 @@ def test_a_handheld_camera_is_tracked_without_the_rover_model(tmp_path):
     free motion model), at the D435's 640 x 480 (at 320 x 240 odometry on 160 x 120 loses these
     turns), mostly looking 3-4 m across the room at walls and floor. Slam v4: 2.5 cm; v5, the
     motion prior and the chain's graph solve: 1.5; v8, hybrid odometry: 2.8 (twice); v9, hybrid
-    seeded by intensity on gain-matched grey: 1.05. About 1 min: `pytest -m slow`;
+    seeded by intensity on gain-matched grey: 1.05; v10, depth smoothed for it (and the simulator's
+    fresh noise): 0.78. About 1 min: `pytest -m slow`;
     bench/handheld.py measures 60-s drives."""
     simulate(tmp_path / "h", "kitchen", frames=600, seed=43, motion="handheld", quiet=True)
     out = _run(tmp_path, tmp_path / "h", "hand")
@@ -468,7 +469,8 @@ def test_a_handheld_camera_is_tracked_before_a_bare_wall_and_the_floor(tmp_path)
     3.6 m away with two cardboard boxes before it (frames 36-55), where geometry leaves a line
     to slide along. Slam v7 (point-to-plane) lost 37 of the 90 frames and was 16 cm off on the
     rest; v8 (hybrid odometry on vignetting-flattened grey) loses none, 4.8 cm; v9 (hybrid seeded
-    by intensity on gain-matched grey, keyframes by overlap) none, 0.8 cm."""
+    by intensity on gain-matched grey, keyframes by overlap) none, 0.8 cm; v10 (depth smoothed for
+    it; the simulator's fresh noise, on which v9 gives 1.06) none, 0.45 cm."""
     simulate(tmp_path / "h", "experiments", frames=90, seed=43, motion="handheld", quiet=True)
     out = _run(tmp_path, tmp_path / "h", "hand")
     assert sum(s.state == LOST for _, s in out[STATE]) <= 2

@@ -264,6 +264,35 @@ def test_floor_position_solve_weights_disagreeing_edges():
     assert np.allclose(xy, [[0.0, 0.0], [1.75, 0.0]], atol=1e-9)
 
 
+def test_a_loop_edge_says_nothing_along_the_line_a_wall_and_the_floor_leave_free():
+    """A keyframe sees a wall (normal x), the floor (normal z) and the side of a small box
+    (normal y: 2 % of the points, as the few things before office 701's walls). A loop edge
+    weighted by that surface's information and 5 cm off along y leaves the two keyframes where
+    their odometry edge puts them; 5 cm off along x (into the wall), it pulls them by its share.
+    open3d's point-to-point information held y as firmly as x."""
+    from matlens.stages.slam.posegraph import solve_positions, surface_information
+    from matlens.stages.slam.rover import information
+
+    u, v = np.meshgrid(np.linspace(-1, 1, 20), np.linspace(0, 2, 20))
+    wall = np.stack([np.full(u.size, 3.0), u.ravel(), v.ravel()], 1)
+    floor = np.stack([1 + v.ravel(), u.ravel(), np.zeros(u.size)], 1)
+    side = np.stack([np.full(16, 2.5), np.full(16, 0.3), np.linspace(0, 0.3, 16)], 1)
+    normals = np.concatenate([np.tile((-1.0, 0, 0), (u.size, 1)), np.tile((0, 0, 1.0), (u.size, 1)),
+                              np.tile((0, -1.0, 0), (16, 1))])
+    H = information((np.concatenate([wall, floor, side]), normals))
+    info = surface_information(H, 600.0)
+    assert np.isclose(np.trace(info), 600.0) and np.allclose(info[3:, 3:][1], 0.0)
+    poses = [np.eye(4), np.eye(4)]
+    poses[1][:3, 3] = (1.0, 0.0, 0.0)
+    odometry = (1, 0, poses[1].copy(), np.eye(6) * 100.0)
+    for off, moved in (((0.0, 0.05, 0.0), False), ((0.05, 0.0, 0.0), True)):
+        loop = poses[1].copy()
+        loop[:3, 3] += off
+        xy = solve_positions(poses, [odometry, (1, 0, loop, info)], np.eye(3)[:, :2])
+        assert np.allclose(xy[0], 0.0), off
+        assert np.linalg.norm(xy[1] - (1.0, 0.0)) > 0.01 if moved else np.allclose(xy[1], (1.0, 0.0), atol=1e-6), off
+
+
 def _step_in_base(T_kf_frame, mount):
     """The step of base_link from the keyframe (also the previous pose) to the frame, in base_link."""
     return mount @ T_kf_frame @ np.linalg.inv(mount)
@@ -434,6 +463,43 @@ def test_smoothed_depth_takes_out_noise_and_keeps_planes_and_edges():
     p = plane[::2, ::2][(out > 0) & near[::2, ::2]]
     between = (d > 1.5 * 1.05) & (d < p * 0.95)
     assert not between.any()
+
+
+def test_the_trajectory_spreads_a_keyframes_correction_over_the_frames_before_it():
+    """Keyframe 1 was made 10 cm along x from keyframe 0 at a steady speed, and the graph moved
+    it to 12 cm and turned it 2 degrees: the three frames tracked against keyframe 0 between them
+    lie where a steady motion to the corrected keyframe puts them (within 1 mm, the turn taken
+    about keyframe 0, and 0.01 degrees; kept on keyframe 0 they were up to 1.5 cm off), so the
+    trajectory has no step at keyframe 1. A frame tracked against keyframe 0 after keyframe 1 was
+    made, and a keyframe not made from keyframe 0 (a restart), keep keyframe 0's pose times their
+    own."""
+    from scipy.spatial.transform import Rotation
+
+    from matlens.stages.slam.keyframes import Keyframe
+    from matlens.stages.slam.se3 import blend
+
+    def shift(x, degrees=0.0):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("z", degrees, degrees=True).as_matrix()
+        T[0, 3] = x
+        return T
+
+    stage = Slam()
+    stage.setup()
+    k0 = Keyframe(0, 0, None, np.eye(4), None, None, None)
+    k1 = Keyframe(1, 4, None, shift(0.12, 2.0), None, None, None)
+    k1.parent, k1.offset = 0, shift(0.10)
+    stage.keyframes = [k0, k1]
+    stage.frames = [(t, None, 0, shift(0.025 * t)) for t in range(4)]  # (log time, header, keyframe, T_kf_frame)
+    stage.frames += [(4, None, 1, np.eye(4)), (5, None, 0, shift(0.1))]
+    poses = stage.trajectory()
+    for t in range(4):
+        steady = blend(k0.pose, k1.pose, t / 4)
+        E = np.linalg.inv(steady) @ poses[t]
+        assert np.linalg.norm(E[:3, 3]) < 1e-3 and Rotation.from_matrix(E[:3, :3]).magnitude() < np.radians(0.01), t
+    assert np.allclose(poses[4], k1.pose) and np.allclose(poses[5], shift(0.1))
+    k1.parent = None
+    assert np.allclose(stage.trajectory()[2], shift(0.05))
 
 
 def test_one_plane_refuses_a_rug_on_the_floor():

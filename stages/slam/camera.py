@@ -74,17 +74,18 @@ def rgbd(rgb: np.ndarray, depth: np.ndarray, scale: int, depth_max: float, min_v
 
 
 def smoothed_depth(depth_mm: np.ndarray, size: int, scale: int = 1, spread: float = 0.01) -> np.ndarray:
-    """The depth (mm) at every `scale`-th pixel, its inverse the mean of the inverse depths in the
-    `size` x `size` square around it where they lie on a plane, their RMS off it under `spread`
-    per metre (a surface, not an edge; elsewhere the pixel keeps its own). Inverse depth, because a
-    plane's is linear in the pixel coordinates (a mean keeps it on the plane, and the plane taken
-    out leaves the noise: a floor near the camera changes its inverse depth by 5 % over 7 rows) and
-    stereo noise is Gaussian in it, the same at every depth (the D435's: 0.08 px of disparity over
-    383 px x 5 cm, 0.0042 per metre; `spread` is 2.4 times that). Dense odometry takes the depth of each pixel as exact when it
-    solves for the motion; noisy depth there shortens the motion it finds (regression dilution).
+    """The depth (mm) at every `scale`-th pixel from the least-squares plane through the inverse
+    depths of the `size` x `size` window around it, where their RMS off that plane is under
+    `spread` per metre (a surface, not an edge: elsewhere, or with under `size` depths in the
+    window, the pixel keeps its own). Dense odometry takes each pixel's depth as exact when it
+    solves for the motion, and noise in it shortens the motion found (regression dilution).
+    Inverse depth, because a plane's is linear in the pixel coordinates (a floor stays put; the
+    plain mean of the depths bulges it) and stereo noise is Gaussian in it and the same at every
+    depth (the D435's: 0.08 px of disparity over 383 px x 5 cm, 0.0042 per metre; `spread` is 2.4
+    times that). The plane, not the mean, so that holes in the window do not tip the value.
     Simulated handheld frames (experiments, seed 43, frames 300-330 against frame 300, seeded at
-    the truth): intensity-seeded hybrid odometry ended -0.58 cm along the motion on average with
-    the D435's stereo noise, -0.19 cm on noise-free depth."""
+    the truth): intensity-seeded hybrid odometry ended -0.89 cm along the motion on average,
+    -0.18 cm on noise-free depth, and -0.18 cm on this depth with `size` 11."""
     d = depth_mm.astype(np.float32)
     valid = d > 0
     inv = cv2.divide(1.0, d)

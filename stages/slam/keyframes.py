@@ -11,7 +11,8 @@ from .se3 import rotation_deg
 
 
 class Keyframe:
-    __slots__ = ("descriptors", "fpfh", "frame", "hessian", "id", "image", "points", "pose", "reach", "uv")
+    __slots__ = ("descriptors", "fpfh", "frame", "hessian", "id", "image", "offset", "parent", "points", "pose",
+                 "reach", "uv")
 
     def __init__(self, kid, frame, image, pose, points, descriptors, uv):
         self.id, self.frame, self.image, self.pose = kid, frame, image, pose
@@ -20,6 +21,8 @@ class Keyframe:
         self.hessian = None  # 6 x 6 point-to-plane information of the keyframe's surface (rotation, translation)
         self.reach = 1.0  # free camera: the fitness of the first frame tracked against it, the share of its depth
         #                   pixels that depth noise leaves within odometry's 7 cm cut (0.48 with a wall 5 m off)
+        self.parent: int | None = None  # the keyframe it was tracked from (none: the first, or a restart)
+        self.offset = np.eye(4)         # its pose in the parent's when it was made (the odometry's edge)
 
 
 def is_new_keyframe(T_kf: np.ndarray, fitness: float, config: dict) -> bool:

@@ -38,6 +38,18 @@ def solve_positions(poses: list[np.ndarray], edges, E: np.ndarray) -> np.ndarray
     return p.reshape(-1, 2)
 
 
+def surface_information(hessian: np.ndarray, total: float, free: float = 0.05) -> np.ndarray:
+    """A surface's point-to-plane information (6 x 6: rotation, translation) scaled to trace
+    `total`, with the translations it holds under `free` times as firmly as its firmest dropped
+    (eigenvalues set to 0). Weak is not wrong enough: office 701's loop edges, 5-8 cm off along a
+    direction holding 0.6 % of the firmest, still pulled the chain 5 cm their way, since 55
+    odometry edges in series are as soft as that."""
+    out = hessian.astype(np.float64).copy()
+    w, V = np.linalg.eigh(out[3:, 3:])
+    out[3:, 3:] = (V * np.where(w >= free * w.max(), w, 0.0)) @ V.T
+    return out * (total / np.trace(out))
+
+
 class PoseGraph:
     def __init__(self, config: dict, camera: Camera):
         self.config, self.camera = config, camera
@@ -48,11 +60,18 @@ class PoseGraph:
         self.graph.nodes.append(reg.PoseGraphNode(pose))
 
     def add_edge(self, src: Keyframe, dst: Keyframe, T_dst_src: np.ndarray, uncertain: bool,
-                 refinement: bool = False) -> None:
-        """An odometry edge, weighted by its information matrix over the two keyframes' depth."""
+                 refinement: bool = False, along_surface: bool = False) -> None:
+        """An odometry edge, weighted by its information matrix over the two keyframes' depth.
+        `along_surface`: that weight shared out as `surface_information` of dst's surface, so the
+        edge says nothing along the directions its surfaces leave free, where raw point-to-plane
+        registration slides. open3d's matrix counts point-to-point correspondences and trusts a
+        slide along a wall as much as a step into it: office 701's rover loop edges were 5-8 cm
+        off along the wall, and the graph took the trajectory from 9.6 to 17.3 mm."""
         info = od.compute_odometry_information_matrix(src.image.depth, dst.image.depth, self.camera.K_small,
                                                       o3d.core.Tensor(T_dst_src), 0.07, 1000.0,
                                                       self.config["depth_max"]).numpy()
+        if along_surface and dst.hessian is not None and np.trace(dst.hessian) > 0:
+            info = surface_information(dst.hessian, np.trace(info))
         self.graph.edges.append(reg.PoseGraphEdge(src.id, dst.id, T_dst_src, info, uncertain=uncertain))
         if refinement:
             self.refinements.add(len(self.graph.edges) - 1)

@@ -20,6 +20,7 @@ from .keyframes import Keyframe, OrbFeatures, is_new_keyframe
 from .loops import LoopCloser
 from .posegraph import PoseGraph
 from .rover import RoverLocks, information, surface
+from .se3 import blend
 from .tracking import MotionPrior, Tracker
 
 
@@ -71,12 +72,14 @@ class Passthrough:
 
 class Slam(Stage):
     name = "slam"
-    version = "10"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
+    version = "12"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
     # 6: the rover motion model corrects translation only; 7: no global (RANSAC) loop seed under the rover locks;
     # 8: fitness over the pixels with depth; a free camera tracks by hybrid odometry on vignetting-flattened grey;
     # 9: a free camera's hybrid solve is seeded by an intensity solve, the frame's grey gain-matched to the
     # keyframe's; its keyframes follow the geometric overlap rather than the odometry's fitness, and its fitness
-    # checks are relative to each keyframe's reach; 10: odometry reads depth smoothed where the surface is smooth
+    # checks are relative to each keyframe's reach; 10: odometry reads depth smoothed where the surface is smooth;
+    # 11: the trajectory spreads the graph's correction of each keyframe over the frames before it;
+    # 12: under the rover locks a loop edge holds only the translations its keyframe's surfaces hold
     stateless = False
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",
@@ -88,9 +91,10 @@ class Slam(Stage):
               "otherwise: intensity, then hybrid from its result)",
               choices=("auto", "point_to_plane", "hybrid", "intensity", "intensity_hybrid")),
         Param("scale", int, 2, "odometry works on every n-th pixel", min=1, max=4),
-        Param("depth_smooth", int, 11, "intensity and hybrid odometry read each depth as the mean inverse depth "
-              "over this many pixels square where the surface is smooth: stereo noise in the depth shortens the "
-              "motion they find (0 or 1: the depth as recorded; point-to-plane always reads it so)", min=0, max=15),
+        Param("depth_smooth", int, 11, "intensity and hybrid odometry read each depth from a plane fitted to the "
+              "inverse depths of this many pixels square where the surface is smooth: stereo noise in the depth "
+              "shortens the motion they find (0 or 1: the depth as recorded; point-to-plane always reads it so)",
+              min=0, max=15),
         Param("depth_max", float, 6.0, "depth beyond this is ignored, metres", min=0.5),
         Param("min_valid", float, 0.1, "share of pixels with depth a frame needs to be tracked", min=0.0, max=1.0),
         Param("min_fitness", float, 0.3, "share of the pixels with depth in correspondence for a verified pose "
@@ -215,10 +219,31 @@ class Slam(Stage):
             return []
         if self.closed or self._chain_solve():
             self._optimise()
-        out = [Output(SLAM_TRAJECTORY, self._pose_msg(hdr, self.keyframes[kid].pose @ T), t)
-               for t, hdr, kid, T in self.frames]
+        out = [Output(SLAM_TRAJECTORY, self._pose_msg(hdr, pose), t)
+               for (t, hdr, _, _), pose in zip(self.frames, self.trajectory())]
         t, hdr = self.frames[-1][:2]
         return out + tf_of(out, self.camera.mount) + self._map_out(hdr, t)
+
+    def trajectory(self) -> list[np.ndarray]:
+        """Each accepted frame's pose in the map. A frame is tracked against a keyframe; where the
+        graph moved the next keyframe away from where that odometry put it, the frames between
+        take that correction in proportion to their time between the two, rather than none until
+        the next keyframe takes it all at once (60-s handheld drives: keyframe steps 0.5-1.0 cm off
+        on average, the other steps 0.2)."""
+        made = {}
+        for t, _, kid, _ in self.frames:
+            made.setdefault(kid, t)  # a keyframe's own frame is the first tracked against it
+        poses = []
+        for t, _, kid, T in self.frames:
+            a = self.keyframes[kid]
+            b = self.keyframes[kid + 1] if kid + 1 < len(self.keyframes) else None
+            if b is not None and b.parent == kid and b.id in made and made[kid] < t < made[b.id]:
+                w = (t - made[kid]) / (made[b.id] - made[kid])
+                moved = np.linalg.inv(a.pose) @ b.pose @ np.linalg.inv(b.offset)  # in a's frame
+                poses.append(a.pose @ blend(np.eye(4), moved, w) @ T)
+            else:
+                poses.append(a.pose @ T)
+        return poses
 
     def _chain_solve(self) -> bool:
         """Whether to solve the graph at the end without a loop: without the rover locks (whose
@@ -298,7 +323,8 @@ class Slam(Stage):
             kf.hessian = information(surf)
         self.graph.add_node(pose)
         if parent is not None:
-            self.graph.add_edge(kf, parent, np.linalg.inv(parent.pose) @ pose, uncertain=False)
+            kf.parent, kf.offset = parent.id, np.linalg.inv(parent.pose) @ pose
+            self.graph.add_edge(kf, parent, kf.offset, uncertain=False)
             if parent.id >= 1:
                 older = self.keyframes[parent.id - 1]
                 r = self.tracker.verified(image, older, np.linalg.inv(older.pose) @ pose, check_jump=False)
@@ -318,7 +344,7 @@ class Slam(Stage):
             return
         before = self.graph.snapshot()
         for old, T in edges:
-            self.graph.add_edge(kf, old, T, uncertain=True)
+            self.graph.add_edge(kf, old, T, uncertain=True, along_surface=locked)
         self._optimise()
         if self.graph.strained(self.keyframes, locked):
             self.graph.restore(before, self.keyframes)

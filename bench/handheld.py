@@ -25,6 +25,7 @@ from matlens.flows.log.reader import LogReader  # noqa: E402
 from matlens.flows.log.session import Session  # noqa: E402
 from matlens.flows.pipeline.flowdef import load_flow  # noqa: E402
 from matlens.flows.pipeline.runner import run_flow  # noqa: E402
+from matlens.flows.sim.render import RENDERER_VERSION  # noqa: E402
 from matlens.flows.sim.simulate import simulate  # noqa: E402
 from matlens.schemas.topics import GT_POSE, SLAM_STATE, SLAM_TRAJECTORY  # noqa: E402
 from matlens.stages.geometry import pose_matrix  # noqa: E402
@@ -66,7 +67,7 @@ def main() -> None:
         for room in args.rooms:
             figures = {}
             for motion in ("rover", "handheld"):
-                root = base / f"{room}-{motion}-{args.frames}"
+                root = base / f"{room}-{motion}-{args.frames}-r{RENDERER_VERSION}"
                 if not (root / "session.mcap").is_file():
                     simulate(root, room, args.frames, seed=SEED, motion=motion, quiet=True)
                 figures[motion] = slam_ate(root, flow)

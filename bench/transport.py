@@ -28,6 +28,7 @@ from matlens.flows.log.session import Session  # noqa: E402
 from matlens.flows.log.summary import channel_counts  # noqa: E402
 from matlens.flows.pipeline.flowdef import load_flow  # noqa: E402
 from matlens.flows.pipeline.runner import run_flow  # noqa: E402
+from matlens.flows.sim.render import RENDERER_VERSION  # noqa: E402
 from matlens.flows.sim.simulate import simulate  # noqa: E402
 from matlens.flows.sources.ingest import import_source  # noqa: E402
 from matlens.schemas import messages  # noqa: E402
@@ -124,7 +125,7 @@ def main() -> int:
     try:
         raw = args.session
         if raw is None:
-            raw = root / f"conference-{args.frames}"
+            raw = root / f"conference-{args.frames}-r{RENDERER_VERSION}"
             if not (raw / "session.mcap").is_file():
                 simulate(raw, "conference", args.frames, 0, quiet=True)
         found = sessions(raw, qualities, root)

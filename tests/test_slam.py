@@ -448,7 +448,7 @@ def test_smoothed_depth_takes_out_noise_and_keeps_planes_and_edges():
     noisy = fb / (fb / truth + rng.normal(0, 0.08, truth.shape))
     depth = np.rint(noisy * 1000).astype(np.uint16)
     depth[rng.random(truth.shape) < 0.05] = 0
-    out = smoothed_depth(depth, 7, 2) / 1000.0
+    out = smoothed_depth(depth, 7, 2, spread=0.01) / 1000.0  # the noise is 640 px wide's, so its spread
     t, raw = truth[::2, ::2], depth[::2, ::2] / 1000.0
     assert np.array_equal(out == 0, raw == 0)
     near = np.zeros((h, w), bool)

@@ -50,6 +50,8 @@ def _verify(path):
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     root = tmp_path_factory.mktemp("view") / "s"
+    # 320 x 240: at 160 x 120 slam lost 9 of the 12 frames once the renderer drew fresh noise
+    # every frame (session 20), and detect found nothing there with either noise
     simulate(root, "office", frames=FRAMES, seed=3, width=320, height=240, quiet=True)
     s = Session.open(root)
     run_flow(s, load_flow("default"), "a", quiet=True)

@@ -73,7 +73,7 @@ def rgbd(rgb: np.ndarray, depth: np.ndarray, scale: int, depth_max: float, min_v
     return vignetting.image(small_c, o3d.t.geometry.Image(small_d)), valid, small_d.size
 
 
-def smoothed_depth(depth_mm: np.ndarray, size: int, scale: int = 1, spread: float = 0.01) -> np.ndarray:
+def smoothed_depth(depth_mm: np.ndarray, size: int, scale: int = 1, spread: float | None = None) -> np.ndarray:
     """The depth (mm) at every `scale`-th pixel from the least-squares plane through the inverse
     depths of the `size` x `size` window around it, where their RMS off that plane is under
     `spread` per metre (a surface, not an edge: elsewhere, or with under `size` depths in the
@@ -81,11 +81,15 @@ def smoothed_depth(depth_mm: np.ndarray, size: int, scale: int = 1, spread: floa
     solves for the motion, and noise in it shortens the motion found (regression dilution).
     Inverse depth, because a plane's is linear in the pixel coordinates (a floor stays put; the
     plain mean of the depths bulges it) and stereo noise is Gaussian in it and the same at every
-    depth (the D435's: 0.08 px of disparity over 383 px x 5 cm, 0.0042 per metre; `spread` is 2.4
-    times that). The plane, not the mean, so that holes in the window do not tip the value.
+    depth (the D435's at 640 px wide: 0.08 px of disparity over 383 px x 5 cm, 0.0042 per metre,
+    and twice that at half the width, whose pixels are twice as coarse; `spread` defaults to 2.4
+    times that, 0.01 per metre at 640 px). The plane, not the mean, so that holes in the window do
+    not tip the value. An even `size` takes the odd one above it.
     Simulated handheld frames (experiments, seed 43, frames 300-330 against frame 300, seeded at
     the truth): intensity-seeded hybrid odometry ended -0.89 cm along the motion on average,
     -0.18 cm on noise-free depth, and -0.18 cm on this depth with `size` 11."""
+    if spread is None:
+        spread = 0.01 * 640 / depth_mm.shape[1]
     d = depth_mm.astype(np.float32)
     valid = d > 0
     inv = cv2.divide(1.0, d)
@@ -118,7 +122,9 @@ def smoothed_depth(depth_mm: np.ndarray, size: int, scale: int = 1, spread: floa
     own = d[::scale, ::scale]
     surface = (own > 0) & (n >= size) & (residual < (spread / 1000) ** 2) & (centre > 0)
     out = np.where(surface, 1.0 / np.where(surface, centre, 1.0), own)
-    return np.rint(out).astype(depth_mm.dtype) if depth_mm.dtype.kind in "ui" else out.astype(depth_mm.dtype)
+    if depth_mm.dtype.kind in "ui":  # a plane nearly edge-on can put the fit past the type's range
+        return np.clip(np.rint(out), 0, np.iinfo(depth_mm.dtype).max).astype(depth_mm.dtype)
+    return out.astype(depth_mm.dtype)
 
 
 def depth_share(depth_mm: np.ndarray, depth_max: float) -> float:

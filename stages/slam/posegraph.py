@@ -46,7 +46,9 @@ def surface_information(hessian: np.ndarray, total: float, free: float = 0.05) -
     odometry edges in series are as soft as that."""
     out = hessian.astype(np.float64).copy()
     w, V = np.linalg.eigh(out[3:, 3:])
-    out[3:, 3:] = (V * np.where(w >= free * w.max(), w, 0.0)) @ V.T
+    kept = V[:, w >= free * w.max()]
+    P = kept @ kept.T  # onto the translations kept: Q^T H Q with Q = diag(I, P) stays positive semidefinite
+    out[:3, 3:], out[3:, :3], out[3:, 3:] = out[:3, 3:] @ P, P @ out[3:, :3], P @ out[3:, 3:] @ P
     return out * (total / np.trace(out))
 
 
@@ -66,7 +68,7 @@ class PoseGraph:
         edge says nothing along the directions its surfaces leave free, where raw point-to-plane
         registration slides. open3d's matrix counts point-to-point correspondences and trusts a
         slide along a wall as much as a step into it: office 701's rover loop edges were 5-8 cm
-        off along the wall, and the graph took the trajectory from 9.6 to 17.3 mm."""
+        off along the wall, and its drive was 17.3 mm off with them, 4.7 mm without loops."""
         info = od.compute_odometry_information_matrix(src.image.depth, dst.image.depth, self.camera.K_small,
                                                       o3d.core.Tensor(T_dst_src), 0.07, 1000.0,
                                                       self.config["depth_max"]).numpy()

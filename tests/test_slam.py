@@ -443,9 +443,11 @@ def test_smoothed_depth_takes_out_noise_and_keeps_planes_and_edges():
     box = np.zeros((h, w), bool)
     box[30:70, 60:100] = True
     truth = np.where(box, 1.5, plane)
-    fb = 383.0 * 0.05  # the D435's depth focal length (px at 640 wide) times its baseline, metres
+    from matlens.flows.sim.render import BASELINE, DISPARITY_SIGMA, STEREO_F
+
+    fb = STEREO_F * BASELINE  # the simulated D435's at 640 px wide
     rng = np.random.default_rng(3)
-    noisy = fb / (fb / truth + rng.normal(0, 0.08, truth.shape))
+    noisy = fb / (fb / truth + rng.normal(0, DISPARITY_SIGMA, truth.shape))
     depth = np.rint(noisy * 1000).astype(np.uint16)
     depth[rng.random(truth.shape) < 0.05] = 0
     out = smoothed_depth(depth, 7, 2, spread=0.01) / 1000.0  # the noise is 640 px wide's, so its spread

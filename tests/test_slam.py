@@ -432,6 +432,29 @@ def test_overlap_and_gain_follow_the_geometry_of_a_plane():
     assert np.allclose(matched, texture, rtol=1e-4)
 
 
+def test_slam_gives_one_answer_for_one_input():
+    """Two pipeline versions over one log can be diffed only if each gives one answer. open3d's
+    parallel sums round in another order from run to run: six solves of one pair on two threads
+    gave six results, up to 5e-5 apart, which tracking can carry into keyframe choices. On the
+    stage's one thread (`threads`) they are the same to the bit, and open3d's threads are as before."""
+    import open3d as o3d
+    from scipy.ndimage import gaussian_filter
+
+    from matlens.stages.slam.stage import open3d_threads
+    from matlens.stages.slam.tracking import Tracker
+
+    camera = Camera()
+    camera.calibrate(np.array([[524.0, 0, 320], [0, 524.0, 240], [0, 0, 1]]), 2, np.eye(4), False)
+    config = dict(Slam().config)
+    tracker = Tracker(config, camera, None)
+    texture = gaussian_filter(np.random.default_rng(0).uniform(0.2, 0.8, (240, 320)), 2).astype(np.float32)
+    keyframe, frame = _plane_image(texture, 2.0), _plane_image(np.roll(texture, 2, axis=1), 2.0)
+    before = o3d.utility.get_max_threads()
+    with open3d_threads(config["threads"]):
+        solves = {tracker.odometry(frame, keyframe, np.eye(4))[0].tobytes() for _ in range(6)}
+    assert len(solves) == 1 and o3d.utility.get_max_threads() == before
+
+
 def test_smoothed_depth_takes_out_noise_and_keeps_planes_and_edges():
     """A floor-like plane (inverse depth linear in the rows, 0.8 to 6 m) and a box 1.5 m off across
     its middle, with the D435's disparity noise: smoothing leaves a fifth of the noise on the

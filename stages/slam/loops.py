@@ -81,6 +81,7 @@ class LoopCloser:
         (ps, fs), (pd, fd) = features(src, K, depth_max), features(dst, K, depth_max)
         if len(ps.points) < 100 or len(pd.points) < 100:
             return None
+        o3d.utility.random.seed(src.id * 100003 + dst.id)  # the same pair draws the same samples on every run
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
             r = reg.registration_ransac_based_on_feature_matching(
                 ps, pd, fs, fd, True, 0.08, reg.TransformationEstimationPointToPoint(False), 3,

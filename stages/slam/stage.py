@@ -4,7 +4,10 @@ is its own module so it can be read and tested alone; DESIGN.md says why each wo
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
+import open3d as o3d
 
 from matlens.schemas import REGISTRY
 from matlens.schemas.messages import header, point_cloud, pose_stamped
@@ -22,6 +25,19 @@ from .posegraph import PoseGraph
 from .rover import RoverLocks, information, surface
 from .se3 import blend
 from .tracking import MotionPrior, Tracker
+
+
+@contextmanager
+def open3d_threads(n: int):
+    """open3d limited to n threads (0: as it was) for the block, then as it was: slam's output must
+    be a function of its input, or two pipeline versions over one log cannot be diffed."""
+    before = o3d.utility.get_max_threads()
+    if n > 0:
+        o3d.utility.set_max_threads(n)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(before)
 
 
 def tracking_state(hdr, state: int, keyframe: bool, kf_id: int, inliers: int, residual: float):
@@ -72,14 +88,15 @@ class Passthrough:
 
 class Slam(Stage):
     name = "slam"
-    version = "12"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
+    version = "13"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
     # 6: the rover motion model corrects translation only; 7: no global (RANSAC) loop seed under the rover locks;
     # 8: fitness over the pixels with depth; a free camera tracks by hybrid odometry on vignetting-flattened grey;
     # 9: a free camera's hybrid solve is seeded by an intensity solve, the frame's grey gain-matched to the
     # keyframe's; its keyframes follow the geometric overlap rather than the odometry's fitness, and its fitness
     # checks are relative to each keyframe's reach; 10: odometry reads depth smoothed where the surface is smooth;
     # 11: the trajectory spreads the graph's correction of each keyframe over the frames before it;
-    # 12: under the rover locks a loop edge holds only the translations its keyframe's surfaces hold
+    # 12: under the rover locks a loop edge holds only the translations its keyframe's surfaces hold;
+    # 13: open3d on one thread and RANSAC seeded by the keyframe pair, so one log gives one trajectory
     stateless = False
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",
@@ -128,6 +145,9 @@ class Slam(Stage):
               min=0.0),
         Param("orb_features", int, 600, "ORB features per keyframe", min=50),
         Param("map_every", int, 10, "publish the map points every n-th keyframe (and at the end)", min=1),
+        Param("threads", int, 1, "threads open3d's solves may use: with one, a log gives the same trajectory on "
+              "every run (parallel sums round in another order each time, and the track follows them); "
+              "0: every core, about 1.2x faster on two", min=0),
     )
 
     def inputs(self) -> list[Input]:
@@ -166,9 +186,13 @@ class Slam(Stage):
         self.restarts = 0
 
     def process(self, frame: Frame) -> list[Output]:
-        c = self.config
-        if c["mode"] == "passthrough":
+        if self.config["mode"] == "passthrough":
             return self.passthrough.process(frame)
+        with open3d_threads(self.config["threads"]):
+            return self._process(frame)
+
+    def _process(self, frame: Frame) -> list[Output]:
+        c = self.config
         rgb_msg = frame.messages[c["rgb_topic"]]
         hdr = rgb_msg.header
         if self.camera.K is None:
@@ -217,6 +241,10 @@ class Slam(Stage):
             return self.passthrough.finish()
         if not self.keyframes:
             return []
+        with open3d_threads(self.config["threads"]):
+            return self._finish()
+
+    def _finish(self) -> list[Output]:
         if self.closed or self._chain_solve():
             self._optimise()
         out = [Output(SLAM_TRAJECTORY, self._pose_msg(hdr, pose), t)

@@ -124,7 +124,7 @@ def test_changing_a_parameter_reruns_that_stage_and_downstream_only(session, flo
 def test_a_stage_whose_input_is_made_again_runs_again(session, flow_file):
     """Run a's `stats` sidecar is damaged, so run b makes it again; b's `total` then reads b's
     new `stats`, not a's `total` of the same key (made from a's input: a stage that is not
-    bitwise repeatable, slam, would make it differ)."""
+    bitwise repeatable, as slam was before v13 and is with `threads` = 0, would make it differ)."""
     from mcap.reader import make_reader
 
     run_flow(session, load_flow(str(flow_file)), "a", quiet=True)

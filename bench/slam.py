@@ -51,7 +51,7 @@ def bare_odometry(session: Path, stage: Slam) -> float:
                                        o3d.t.geometry.Image(np.ascontiguousarray(d))) for a, d in zip(rgb, depth)]
     t0 = time.perf_counter()
     for a, b in zip(frames[1:], frames[:-1]):
-        for method in terms:
+        for method in (step[0] for step in terms):  # each step's first term (the one that usually holds)
             od.rgbd_odometry_multi_scale(a, b, Kt, o3d.core.Tensor(np.eye(4)), 1000.0, c["depth_max"],
                                          [od.OdometryConvergenceCriteria(n) for n in (10, 5, 3)], method,
                                          od.OdometryLossParams(0.07, 0.05, 0.1))

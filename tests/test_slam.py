@@ -455,6 +455,50 @@ def test_slam_gives_one_answer_for_one_input():
     assert len(solves) == 1 and o3d.utility.get_max_threads() == before
 
 
+def _corner_image(T_kf_frame: np.ndarray):
+    """A grey without texture on a back wall 3 m off, a side wall and the floor, seen from
+    T_kf_frame at 320 x 240 (fx 262): the intensity term has nothing to hold."""
+    import open3d as o3d
+    planes = [((0, 0, 1.0), 3.0), ((-1.0, 0, 0), 1.2), ((0, -1.0, 0), -0.9)]  # n . p = c, keyframe axes (y down)
+    v, u = np.mgrid[0:240, 0:320]
+    rays = np.stack([(u - 160) / 262.0, (v - 120) / 262.0, np.ones(u.shape)], -1) @ T_kf_frame[:3, :3].T
+    depth = np.full(u.shape, np.inf)
+    for n, c in planes:
+        along = rays @ np.array(n)
+        t = (c - T_kf_frame[:3, 3] @ np.array(n)) / np.where(np.abs(along) > 1e-9, along, np.nan)
+        depth = np.where((t > 0.1) & (t < depth), t, depth)  # the rays' z is 1: t is the frame's depth
+    grey = np.full((240, 320, 3), 0.5, np.float32)
+    return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(grey),
+                                    o3d.t.geometry.Image(np.where(np.isfinite(depth), depth * 1000, 0).astype(np.uint16)))
+
+
+def test_where_intensity_cannot_hold_point_to_plane_seeds_the_hybrid_solve():
+    """A free camera's odometry: intensity, then hybrid from its result. Before a corner of bare
+    grey walls intensity has no gradient to follow, and open3d's hybrid solve from a seed 9.4 cm
+    off ends 7 cm off; point-to-plane converges from there, and hybrid from its result lands on
+    the corner. The odometry keeps whichever hybrid solve has the lower residual (v14)."""
+    from matlens.stages.slam import tracking
+    from matlens.stages.slam.stage import open3d_threads
+
+    camera = Camera()
+    camera.calibrate(np.array([[524.0, 0, 320], [0, 524.0, 240], [0, 0, 1]]), 2, np.eye(4), False)
+    tracker = tracking.Tracker(dict(Slam().config), camera, None)
+    truth = np.eye(4)
+    truth[:3, 3] = (0.10, 0.02, 0.15)
+    keyframe, frame = _corner_image(np.eye(4)), _corner_image(truth)
+    seed = truth.copy()
+    seed[:3, 3] += (0.08, 0.0, 0.05)
+    off = lambda T: np.linalg.norm(T[:3, 3] - truth[:3, 3])
+    with open3d_threads(1):
+        T, _, rmse = tracker.odometry(frame, keyframe, seed)
+        assert tracker._solve(frame, keyframe, seed, tracking.I) is None  # intensity alone: a singular system
+        from_seed = tracker._solve(frame, keyframe, seed, tracking.H)
+        geometric = tracker._solve(frame, keyframe, seed, tracking.P).transformation.numpy()
+        from_geometry = tracker._solve(frame, keyframe, geometric, tracking.H)
+    assert off(from_seed.transformation.numpy()) > 0.05 and off(T) < 0.002
+    assert rmse == min(from_seed.inlier_rmse, from_geometry.inlier_rmse)
+
+
 def test_smoothed_depth_takes_out_noise_and_keeps_planes_and_edges():
     """A floor-like plane (inverse depth linear in the rows, 0.8 to 6 m) and a box 1.5 m off across
     its middle, with the D435's disparity noise: smoothing leaves a fifth of the noise on the

@@ -19,12 +19,14 @@ RESIDUAL = 0.1  # metres: the point-to-plane noise of one surface sample, as the
 #                 depth errors are centimetres at 3 m and correlated over neighbouring pixels)
 
 od = o3d.t.pipelines.odometry
-# each method is one or more odometry solves, each seeded by the one before: open3d's hybrid term
-# does not converge from a few centimetres off (a 4-8 cm seed ends 2.3-5.2 cm off, even on noise-free
-# depth without blur), while intensity alone converges from there but keeps a bias (0.5-0.8 cm);
-# intensity, then hybrid from its result, lands within 0.1-0.4 cm from every such seed (DESIGN.md)
-METHODS = {"point_to_plane": (od.Method.PointToPlane,), "hybrid": (od.Method.Hybrid,),
-           "intensity": (od.Method.Intensity,), "intensity_hybrid": (od.Method.Intensity, od.Method.Hybrid)}
+P, H, I = od.Method.PointToPlane, od.Method.Hybrid, od.Method.Intensity
+# each method is a sequence of steps, each seeded by the step before (Tracker.odometry). open3d's hybrid
+# term does not converge from a few centimetres off (a 4-8 cm seed ends 2.3-5.2 cm off, even on
+# noise-free depth without blur), while intensity alone converges from there but keeps a bias
+# (0.5-0.8 cm): intensity, then hybrid from its result, lands within 0.1-0.4 cm from every such seed.
+# Where intensity alone runs off (little texture), hybrid is solved from the prediction and from
+# point-to-plane's result, and the lower residual kept (DESIGN.md: v14)
+METHODS = {"point_to_plane": ((P,),), "hybrid": ((H,),), "intensity": ((I,),), "intensity_hybrid": ((I, P), (H,))}
 HYBRID_SHARE = 0.8  # hybrid's fitness over point-to-plane's on the same frames, 0.75-0.89 over four handheld
 #                     rooms at 3-15 frames apart (it also drops pixels whose depth gradient is undefined)
 
@@ -44,32 +46,54 @@ class Tracker:
 
     def reads_colour(self) -> bool:
         """Whether the odometry has an intensity term (the images then need flattened grey)."""
-        return METHODS[self.method()] != (od.Method.PointToPlane,)
+        return METHODS[self.method()] != ((P,),)
 
     def odometry(self, source, target, init: np.ndarray, reach: float = 1.0):
         """(T_target_source, fitness, inlier rmse) of dense RGB-D odometry, or None if it fails. The
         fitness is the share of the frame's depth pixels in correspondence as point-to-plane counts
         them: open3d's counts every pixel, so a fifth without depth read as a fifth less overlap.
-        `reach` is the fitness the target's view allows (Keyframe.reach)."""
-        c, method = self.config, self.method()
+        `reach` is the fitness the target's view allows (Keyframe.reach).
+
+        A step's first term whose result holds (`holds`) seeds the next step. If the first does
+        not, the next step starts from the step's own seed and from each other term's result
+        that holds. The last step solves from every seed and keeps the lowest inlier residual:
+        before a wall 4 m off with a strip of floor and two boxes (experiments handheld, frames
+        866-874) hybrid from the prediction slid 1-15 cm along the wall and from point-to-plane's
+        result landed within 0.5 cm, while before a bare wall (office, frames 824-827) it was the
+        other way round; in both the better solve had the lower residual. The last step has one term."""
+        c, steps = self.config, METHODS[self.method()]
         share = depth_share(source.depth.as_tensor().numpy(), c["depth_max"])
-        terms, seed, r = METHODS[method], o3d.core.Tensor(init), None
         if self.reads_colour():
             source = self.gain_matched(source, target, init)
-        for k, term in enumerate(terms):
-            try:
-                r = od.rgbd_odometry_multi_scale(source, target, self.camera.K_small, seed, 1000.0, c["depth_max"],
-                                                 [od.OdometryConvergenceCriteria(n) for n in (10, 5, 3)], term,
-                                                 od.OdometryLossParams(0.07, 0.05, 0.1))
-            except RuntimeError:
-                r = None
-            if k == len(terms) - 1 or (r is not None and self.holds(r, init, share * reach)):
-                seed = r.transformation if r is not None else seed
-        if r is None:
+        seeds = [init]
+        for terms in steps[:-1]:
+            seeds = [after for seed in seeds for after in self._step(source, target, seed, terms, init, share * reach)]
+        solved = [r for r in (self._solve(source, target, seed, steps[-1][0]) for seed in seeds) if r is not None]
+        if not solved:
             return None
-        if terms[-1] == od.Method.Hybrid:
+        r = min(solved, key=lambda r: float(r.inlier_rmse))
+        if steps[-1] == (H,):
             share *= HYBRID_SHARE
         return r.transformation.numpy(), min(float(r.fitness) / max(share, 1e-3), 1.0), float(r.inlier_rmse)
+
+    def _step(self, source, target, seed: np.ndarray, terms, init: np.ndarray, share: float) -> list[np.ndarray]:
+        """The seeds one step passes on from one seed: its first term's result if that holds, else
+        the seed itself and the result of each other term that holds."""
+        first = self._solve(source, target, seed, terms[0])
+        if first is not None and self.holds(first, init, share):
+            return [first.transformation.numpy()]
+        rest = [self._solve(source, target, seed, term) for term in terms[1:]]
+        return [seed] + [r.transformation.numpy() for r in rest if r is not None and self.holds(r, init, share)]
+
+    def _solve(self, source, target, seed: np.ndarray, term):
+        """One multi-scale odometry solve, or None where open3d fails (a singular system)."""
+        try:
+            return od.rgbd_odometry_multi_scale(source, target, self.camera.K_small, o3d.core.Tensor(seed), 1000.0,
+                                                self.config["depth_max"],
+                                                [od.OdometryConvergenceCriteria(n) for n in (10, 5, 3)], term,
+                                                od.OdometryLossParams(0.07, 0.05, 0.1))
+        except RuntimeError:
+            return None
 
     def overlap(self, source, target, T: np.ndarray) -> float:
         """The share of the frame's depth pixels (every 4th) that land inside the keyframe's image

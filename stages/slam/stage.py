@@ -88,7 +88,7 @@ class Passthrough:
 
 class Slam(Stage):
     name = "slam"
-    version = "13"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
+    version = "14"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
     # 6: the rover motion model corrects translation only; 7: no global (RANSAC) loop seed under the rover locks;
     # 8: fitness over the pixels with depth; a free camera tracks by hybrid odometry on vignetting-flattened grey;
     # 9: a free camera's hybrid solve is seeded by an intensity solve, the frame's grey gain-matched to the
@@ -96,7 +96,8 @@ class Slam(Stage):
     # checks are relative to each keyframe's reach; 10: odometry reads depth smoothed where the surface is smooth;
     # 11: the trajectory spreads the graph's correction of each keyframe over the frames before it;
     # 12: under the rover locks a loop edge holds only the translations its keyframe's surfaces hold;
-    # 13: open3d on one thread and RANSAC seeded by the keyframe pair, so one log gives one trajectory
+    # 13: open3d on one thread and RANSAC seeded by the keyframe pair, so one log gives one trajectory;
+    # 14: where intensity alone does not hold, hybrid also from point-to-plane's result, the lower residual kept
     stateless = False
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",
@@ -105,7 +106,8 @@ class Slam(Stage):
         Param("rgb_topic", str, COLOR), Param("depth_topic", str, DEPTH), Param("info_topic", str, COLOR_INFO),
         Param("tf_topic", str, TF_STATIC, "static transforms giving the base_link -> optical mount"),
         Param("method", str, "auto", "dense odometry term (auto: point_to_plane on a rover, intensity_hybrid "
-              "otherwise: intensity, then hybrid from its result)",
+              "otherwise: intensity, then hybrid from its result; where intensity does not hold, hybrid from the "
+              "prediction and from point-to-plane's result, the lower residual kept)",
               choices=("auto", "point_to_plane", "hybrid", "intensity", "intensity_hybrid")),
         Param("scale", int, 2, "odometry works on every n-th pixel", min=1, max=4),
         Param("depth_smooth", int, 11, "intensity and hybrid odometry read each depth from a plane fitted to the "

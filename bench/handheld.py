@@ -5,7 +5,10 @@ about 1 rad/s, motion blur, no rover mount) and the rover drive of the same room
 length; slam (track, defaults) on both; ATE after alignment (eval's). Target: <= 2 cm on the
 handheld drives; the rover's ATE is the anchor (<= 1 cm), printed as the ratio.
 
-    .venv/bin/python bench/handheld.py [--frames 1800] [--rooms office kitchen] [--keep DIR]
+A single drive's ATE moves by centimetres with a small change of code or seed (slam is chaotic
+there, though each run repeats exactly), so judge a change over several seeds (`--seeds 43 44`).
+
+    .venv/bin/python bench/handheld.py [--frames 1800] [--rooms office kitchen] [--seeds 43 44] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from matlens.flows.sim.simulate import simulate  # noqa: E402
 from matlens.schemas.topics import GT_POSE, SLAM_STATE, SLAM_TRAJECTORY  # noqa: E402
 from matlens.stages.geometry import pose_matrix  # noqa: E402
 
-SEED, TARGET = 43, 0.02
+SEED, TARGET = 43, 0.02  # seed 43: the drives of the README's tables
 
 
 def stamped(msgs) -> tuple[np.ndarray, np.ndarray]:
@@ -56,24 +59,28 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=1800)
     ap.add_argument("--rooms", nargs="+", default=["office", "kitchen"])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[SEED])
     ap.add_argument("--keep", type=Path)
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="matlens-handheld-"))
     base = args.keep or tmp
     flow = tmp / "slam.toml"
     flow.write_text('[stages.slam]\nmode = "track"\n')
-    print(f"handheld: slam over {args.frames} frames ({args.frames / 30:.0f} s at 30 fps), seed {SEED}")
+    print(f"handheld: slam over {args.frames} frames ({args.frames / 30:.0f} s at 30 fps)")
     try:
-        for room in args.rooms:
-            figures = {}
-            for motion in ("rover", "handheld"):
-                root = base / f"{room}-{motion}-{args.frames}-r{RENDERER_VERSION}"
-                if not (root / "session.mcap").is_file():
-                    simulate(root, room, args.frames, seed=SEED, motion=motion, quiet=True)
-                figures[motion] = slam_ate(root, flow)
-            (hand, lost), (rover, _) = figures["handheld"], figures["rover"]
-            print(f"  {room:<10} handheld ATE {hand * 100:5.2f} cm (target <= {TARGET * 100:.0f}), {lost} frames lost; "
-                  f"rover {rover * 100:5.2f} cm; ratio handheld / rover {hand / max(rover, 1e-9):.1f}")
+        for seed in args.seeds:
+            for room in args.rooms:
+                figures = {}
+                for motion in ("rover", "handheld"):
+                    suffix = "" if seed == SEED else f"-s{seed}"
+                    root = base / f"{room}-{motion}-{args.frames}-r{RENDERER_VERSION}{suffix}"
+                    if not (root / "session.mcap").is_file():
+                        simulate(root, room, args.frames, seed=seed, motion=motion, quiet=True)
+                    figures[motion] = slam_ate(root, flow)
+                (hand, lost), (rover, _) = figures["handheld"], figures["rover"]
+                print(f"  {room:<10} seed {seed}: handheld ATE {hand * 100:5.2f} cm (target <= {TARGET * 100:.0f}), "
+                      f"{lost} frames lost; rover {rover * 100:5.2f} cm; ratio handheld / rover "
+                      f"{hand / max(rover, 1e-9):.1f}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

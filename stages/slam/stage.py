@@ -149,7 +149,7 @@ class Slam(Stage):
         Param("map_every", int, 10, "publish the map points every n-th keyframe (and at the end)", min=1),
         Param("threads", int, 1, "threads open3d's solves may use: with one, a log gives the same trajectory on "
               "every run (parallel sums round in another order each time, and the track follows them); "
-              "0: every core, about 1.2x faster on two", min=0),
+              "0: every core, 1.2-1.4x faster on two", min=0),
     )
 
     def inputs(self) -> list[Input]:

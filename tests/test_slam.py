@@ -499,6 +499,33 @@ def test_where_intensity_cannot_hold_point_to_plane_seeds_the_hybrid_solve():
     assert rmse == min(from_seed.inlier_rmse, from_geometry.inlier_rmse)
 
 
+def test_a_lost_camera_takes_orb_seeds_a_loop_candidate_would_not():
+    """Swarm, handheld seed 44: lost before a plain wall at frame 1,269, the camera is 0.8 m from
+    the keyframe of frame 1,258 when it sees the room again (frame 1,400). They share 24 ORB
+    matches past the ratio test and 12 PnP inliers, under a loop candidate's 15 and 30, and the
+    PnP seed is 13 cm off, near enough for dense odometry to verify. v14 took no seed and stayed
+    lost for the drive's last 531 frames."""
+    from matlens.stages.slam.keyframes import Keyframe, OrbFeatures
+    from matlens.stages.slam.tracking import RELOCALISE_ORB
+    from matlens.stages.images import image_array
+
+    maker = FrameMaker("swarm", 1800, 44, 640, 480, 30.0, "handheld")
+    camera = Camera()
+    camera.calibrate(np.array([[maker.camera.fx, 0, maker.camera.cx], [0, maker.camera.fy, maker.camera.cy],
+                               [0, 0, 1]]), 2, np.eye(4), False)
+    orb = OrbFeatures(dict(Slam().config), camera)
+    seen = {}
+    for i in (1258, 1400):
+        msgs = {topic: REGISTRY.decode(typ, data) for topic, typ, data in maker.make(i)}
+        seen[i] = orb.extract(image_array(msgs[COLOR]), image_array(msgs[DEPTH]))
+    uv, des, pts = seen[1258]
+    keyframe = Keyframe(0, 1258, None, np.eye(4), pts, des, uv)
+    assert orb.matches(*seen[1400], [keyframe]) == []
+    (kf, T), = orb.matches(*seen[1400], [keyframe], **RELOCALISE_ORB)
+    truth = np.linalg.inv(maker.poses[1258]) @ maker.poses[1400]
+    assert kf is keyframe and np.linalg.norm(T[:3, 3] - truth[:3, 3]) < 0.2
+
+
 def test_smoothed_depth_takes_out_noise_and_keeps_planes_and_edges():
     """A floor-like plane (inverse depth linear in the rows, 0.8 to 6 m) and a box 1.5 m off across
     its middle, with the D435's disparity noise: smoothing leaves a fifth of the noise on the

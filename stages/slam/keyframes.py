@@ -53,8 +53,10 @@ class OrbFeatures:
         pts = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
         return uv, des, pts
 
-    def matches(self, uv, des, pts, keyframes: list[Keyframe], exclude=(), limit=3):
-        """The keyframes sharing the most ORB matches with a frame, each with a PnP seed T_kf_frame."""
+    def matches(self, uv, des, pts, keyframes: list[Keyframe], exclude=(), limit=3, min_matches: int = 15,
+                min_inliers: int = 30):
+        """The keyframes sharing the most ORB matches with a frame (at least `min_matches` past the
+        ratio test), each with a PnP seed T_kf_frame (at least `min_inliers` inliers)."""
         if len(des) < 10:
             return []
         scored = []
@@ -63,7 +65,7 @@ class OrbFeatures:
                 continue
             pairs = self.matcher.knnMatch(kf.descriptors, des, k=2)
             good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.75 * p[1].distance]
-            if len(good) >= 15:
+            if len(good) >= min_matches:
                 scored.append((len(good), kf.id, kf, good))
         scored.sort(key=lambda x: -x[0])
         out = []
@@ -72,7 +74,7 @@ class OrbFeatures:
             x = np.array([kf.uv[g.queryIdx] for g in good], np.float64)   # keyframe pixels
             ok, rvec, tvec, inl = cv2.solvePnPRansac(P, x, self.camera.K, None, iterationsCount=200,
                                                      reprojectionError=3.0, confidence=0.99)
-            if not ok or inl is None or len(inl) < 30:
+            if not ok or inl is None or len(inl) < min_inliers:
                 continue
             T = np.eye(4)
             T[:3, :3] = cv2.Rodrigues(rvec)[0]

@@ -88,7 +88,7 @@ class Passthrough:
 
 class Slam(Stage):
     name = "slam"
-    version = "14"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
+    version = "15"  # 4: /tf (map -> base_link) of the trajectory; 5: free model: motion prior, graph solved at the end;
     # 6: the rover motion model corrects translation only; 7: no global (RANSAC) loop seed under the rover locks;
     # 8: fitness over the pixels with depth; a free camera tracks by hybrid odometry on vignetting-flattened grey;
     # 9: a free camera's hybrid solve is seeded by an intensity solve, the frame's grey gain-matched to the
@@ -97,7 +97,8 @@ class Slam(Stage):
     # 11: the trajectory spreads the graph's correction of each keyframe over the frames before it;
     # 12: under the rover locks a loop edge holds only the translations its keyframe's surfaces hold;
     # 13: open3d on one thread and RANSAC seeded by the keyframe pair, so one log gives one trajectory;
-    # 14: where intensity alone does not hold, hybrid also from point-to-plane's result, the lower residual kept
+    # 14: where intensity alone does not hold, hybrid also from point-to-plane's result, the lower residual kept;
+    # 15: a lost camera takes ORB seeds with fewer matches than a loop candidate
     stateless = False
     params = (
         Param("mode", str, "track", "track: RGB-D SLAM; passthrough: republish poses from pose_topic",

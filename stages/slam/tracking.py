@@ -27,6 +27,10 @@ P, H, I = od.Method.PointToPlane, od.Method.Hybrid, od.Method.Intensity
 # Where intensity alone runs off (little texture), hybrid is solved from the prediction and from
 # point-to-plane's result, and the lower residual kept (DESIGN.md: v14)
 METHODS = {"point_to_plane": ((P,),), "hybrid": ((H,),), "intensity": ((I,),), "intensity_hybrid": ((I, P), (H,))}
+# a lost camera's ORB seeds need fewer matches than a loop candidate's (15 past the ratio test, 30 PnP
+# inliers): a dense solve verifies each from two seeds. Swarm handheld seed 44 was lost from frame 1,269
+# to the end (531 frames): 11-24 matches to keyframes 0.8-1 m away, 12-25 inliers, seeds 13-30 cm off
+RELOCALISE_ORB = {"min_matches": 10, "min_inliers": 12}
 HYBRID_SHARE = 0.8  # hybrid's fitness over point-to-plane's on the same frames, 0.75-0.89 over four handheld
 #                     rooms at 3-15 frames apart (it also drops pixels whose depth gradient is undefined)
 
@@ -169,7 +173,7 @@ class Tracker:
                     and self.consistent(image, kf, r[1]):
                 return r
         uv, des, pts = self.orb.extract(rgb, depth)
-        for kf, seed in self.orb.matches(uv, des, pts, keyframes, exclude=tried, limit=2):
+        for kf, seed in self.orb.matches(uv, des, pts, keyframes, exclude=tried, limit=2, **RELOCALISE_ORB):
             r = self.verified(image, kf, seed, check_jump=False)
             if r is not None and self.consistent(image, kf, r[1]):
                 return r

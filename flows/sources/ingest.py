@@ -254,6 +254,22 @@ def _k(msg) -> np.ndarray:
     return np.asarray(getattr(msg, "k", getattr(msg, "K", None)), dtype=np.float64)
 
 
+def _messages(reader, src: Path, connections):
+    """reader.messages over `connections`, where what the reader raises (a chunk that does not
+    decompress, a checksum mismatch: a damaged file) becomes one sentence; errors of the loop
+    that reads them are not caught here."""
+    it = reader.messages(connections=connections)
+    while True:
+        try:
+            item = next(it)
+        except StopIteration:
+            return
+        except Exception as exc:
+            hint = f"; `matlens repair {src} -o FIXED.mcap` keeps every intact chunk" if src.suffix == ".mcap" else ""
+            raise SourceError(f"{src} is damaged and cannot be read to its end ({type(exc).__name__}: {exc}){hint}.") from None
+        yield item
+
+
 @writes_session
 def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topic: str | None = None,
                info_topic: str | None = None, quiet: bool = False, transport: tuple = ("raw", JPEG_QUALITY)) -> dict:
@@ -294,7 +310,7 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
         wanted = [c for c in reader.connections if c.topic in (colour_t, depth_t, info_t) or c.topic in by_topic]
         kept = Kept(reader, {colour_t, depth_t, info_t}, transport[0])
         colour_bag_t0 = None
-        for conn, t, raw in reader.messages(connections=wanted + kept.static_connections):
+        for conn, t, raw in _messages(reader, src, wanted + kept.static_connections):
             if conn.topic in (colour_t, depth_t):  # pass 1 keeps stamps only: a bag may not fit in memory
                 (colours if conn.topic == colour_t else depths).append(_raw_stamp(raw, reader.is2) or t)
                 colour_bag_t0 = t if colour_bag_t0 is None and conn.topic == colour_t else colour_bag_t0
@@ -327,7 +343,7 @@ def import_bag(src: Path, out: Path, colour_topic: str | None = None, depth_topi
         images = [c for c in wanted if c.topic in (colour_t, depth_t)]
         kept.shift = colours[0] + offset - colour_bag_t0 if offset else 0
         with LogWriter(path) as w:
-            for conn, t, raw in reader.messages(connections=images + kept.connections):  # pass 2: each pair written
+            for conn, t, raw in _messages(reader, src, images + kept.connections):  # pass 2: each pair written
                 if conn.topic not in seen:                                               # once both are read
                     kept.copy(w, conn, t, raw)
                     continue

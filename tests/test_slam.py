@@ -410,15 +410,20 @@ def _plane_image(grey: np.ndarray, depth_m: float):
     return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(colour), o3d.t.geometry.Image(depth))
 
 
-def test_overlap_and_gain_follow_the_geometry_of_a_plane():
-    """A wall 2 m away, fronto-parallel, seen by a camera 0.5 m to the side: the pixels that stay
-    in view are those the shift (262 px x 0.5 m / 2 m = 65.5 of 320 pixels) does not carry past
-    the image edge, and the frame's grey, 0.8 of the keyframe's, is brought back to it there."""
+def _free_tracker():
+    """A free camera's Tracker at 640 x 480 (fx 524), odometry on every second pixel, defaults."""
     from matlens.stages.slam.tracking import Tracker
 
     camera = Camera()
     camera.calibrate(np.array([[524.0, 0, 320], [0, 524.0, 240], [0, 0, 1]]), 2, np.eye(4), False)
-    tracker = Tracker(dict(Slam().config), camera, None)
+    return Tracker(dict(Slam().config), camera, None)
+
+
+def test_overlap_and_gain_follow_the_geometry_of_a_plane():
+    """A wall 2 m away, fronto-parallel, seen by a camera 0.5 m to the side: the pixels that stay
+    in view are those the shift (262 px x 0.5 m / 2 m = 65.5 of 320 pixels) does not carry past
+    the image edge, and the frame's grey, 0.8 of the keyframe's, is brought back to it there."""
+    tracker = _free_tracker()
     texture = np.random.default_rng(0).uniform(0.2, 0.8, (240, 320)).astype(np.float32)
     keyframe, frame = _plane_image(texture, 2.0), _plane_image(0.8 * texture, 2.0)
     assert tracker.overlap(frame, keyframe, np.eye(4)) == 1.0
@@ -441,16 +446,12 @@ def test_slam_gives_one_answer_for_one_input():
     from scipy.ndimage import gaussian_filter
 
     from matlens.stages.slam.stage import open3d_threads
-    from matlens.stages.slam.tracking import Tracker
 
-    camera = Camera()
-    camera.calibrate(np.array([[524.0, 0, 320], [0, 524.0, 240], [0, 0, 1]]), 2, np.eye(4), False)
-    config = dict(Slam().config)
-    tracker = Tracker(config, camera, None)
+    tracker = _free_tracker()
     texture = gaussian_filter(np.random.default_rng(0).uniform(0.2, 0.8, (240, 320)), 2).astype(np.float32)
     keyframe, frame = _plane_image(texture, 2.0), _plane_image(np.roll(texture, 2, axis=1), 2.0)
     before = o3d.utility.get_max_threads()
-    with open3d_threads(config["threads"]):
+    with open3d_threads(tracker.config["threads"]):
         solves = {tracker.odometry(frame, keyframe, np.eye(4))[0].tobytes() for _ in range(6)}
     assert len(solves) == 1 and o3d.utility.get_max_threads() == before
 
@@ -480,9 +481,7 @@ def test_where_intensity_cannot_hold_point_to_plane_seeds_the_hybrid_solve():
     from matlens.stages.slam import tracking
     from matlens.stages.slam.stage import open3d_threads
 
-    camera = Camera()
-    camera.calibrate(np.array([[524.0, 0, 320], [0, 524.0, 240], [0, 0, 1]]), 2, np.eye(4), False)
-    tracker = tracking.Tracker(dict(Slam().config), camera, None)
+    tracker = _free_tracker()
     truth = np.eye(4)
     truth[:3, 3] = (0.10, 0.02, 0.15)
     keyframe, frame = _corner_image(np.eye(4)), _corner_image(truth)
